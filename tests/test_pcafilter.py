@@ -11,18 +11,24 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from posecast.engine import rotations as R
-from posecast.engine.dbbuild import STANDING_KINDS
+from posecast.engine.dbbuild import STANDING_KINDS, upper_pca_weights
 from posecast.engine.gesture import Lexicon
 from posecast.engine.motiondb import ClipKind, MotionDB, PCAModel, load
 from posecast.engine.pca import fit_pca, upper_body_vectors
 from posecast.engine.pcafilter import (
     FilterSpec,
+    apply_matrix,
+    dependent_mask,
     filter_pose,
     filter_scales,
     filter_upper,
     joint_mask,
+    map_matrix,
+    map_pose,
     pc_coefficients,
     pc_energy_above,
+    pc_residual_above,
+    scale_matrix,
 )
 from posecast.engine.skeleton import LOWER_MASK, NUM_JOINTS, UPPER_DIM
 
@@ -140,6 +146,113 @@ def test_shape_errors() -> None:
         filter_pose(np.zeros((2, 25, 3)), _model(d=30), np.ones(30))
 
 
+# --------------------------------------------------------------------------- map mode
+def test_scale_matrix_is_the_filter() -> None:
+    m = _model()
+    x = RNG.normal(size=(4, 48))
+    s = filter_scales(48, 9, 3, "cosine")
+    mat = scale_matrix(m, s)
+    np.testing.assert_allclose(m.mean + (x - m.mean) @ mat, filter_upper(x, m, s), atol=1e-9)
+    np.testing.assert_allclose(FilterSpec(9, 3, "cosine").matrix(m), mat)
+    p = RNG.normal(size=(3, 25, 3))
+    np.testing.assert_allclose(apply_matrix(p, m, mat), filter_pose(p, m, s), atol=1e-9)
+
+
+def test_map_is_the_gaussian_conditional_mean() -> None:
+    """With a full-rank model and small noise, the free joints get
+    ``m_f + S_fh S_hh^-1 (x_h - m_h)`` of the model's covariance; held joints and the
+    lower body stay exactly; the free joints' input does not matter."""
+    m = _model(seed=3)
+    free = joint_mask("vl5 vt6 vc4 l_sternoclavicular")
+    fd = np.repeat(free[9:], 3)
+    c = m.components.astype(np.float64)
+    cov = (c.T * m.explained_variance.astype(np.float64)) @ c
+    x = RNG.normal(size=(5, 25, 3))
+    y = map_pose(x, m, free, noise=1e-12)
+    up = x[:, 9:].reshape(5, 48)
+    mu = m.mean.astype(np.float64)
+    want = mu[fd] + (up[:, ~fd] - mu[~fd]) @ np.linalg.solve(cov[np.ix_(~fd, ~fd)],
+                                                            cov[np.ix_(~fd, fd)])  # fmt: skip
+    np.testing.assert_allclose(y[:, 9:].reshape(5, 48)[:, fd], want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(y[:, ~free], x[:, ~free])
+    x2 = x.copy()
+    x2[:, free] = RNG.normal(size=(5, int(free.sum()), 3))
+    np.testing.assert_allclose(map_pose(x2, m, free, noise=1e-12), y, atol=1e-9)
+
+
+def test_map_recovers_a_posture_in_the_span_and_noise_shrinks_to_the_mean() -> None:
+    m = _model(seed=5)
+    free = joint_mask("vl1 vt10 vt1 r_sternoclavicular")
+    coef = RNG.normal(size=(3, 12)) * np.sqrt(m.explained_variance[:12])
+    up = m.mean + coef @ m.components[:12]  # postures of the first 12 components only
+    x = np.zeros((3, 25, 3))
+    x[:, 9:] = up.reshape(3, 16, 3)
+    truth = x.copy()
+    x[:, free] = 0.0
+    y = map_pose(x, m, free, noise=1e-12, num_components=12)  # 36 held dims, 12 unknowns
+    np.testing.assert_allclose(y, truth, atol=1e-5)
+    huge = map_pose(x, m, free, noise=1e9)  # the prior wins: the free joints go to the mean
+    mean = np.broadcast_to(m.mean.reshape(16, 3), (3, 16, 3))[:, free[9:]]
+    np.testing.assert_allclose(huge[:, free], mean, atol=1e-5)
+
+
+def test_map_matrix_holds_everything_without_free_joints_and_validates() -> None:
+    m = _model()
+    np.testing.assert_array_equal(map_matrix(m, np.zeros(25, bool)), np.eye(48))
+    keep = joint_mask("vl5")
+    f = map_matrix(m, joint_mask("vl5 vl1"))
+    g = FilterSpec(mode="map").matrix(m, joint_mask("vl1"))
+    x = RNG.normal(size=(2, 25, 3))
+    np.testing.assert_allclose(map_pose(x, m, joint_mask("vl5 vl1"), keep=keep),
+                               apply_matrix(x, m, g), atol=1e-12)  # fmt: skip
+    assert not np.allclose(f, g)
+    with pytest.raises(ValueError, match="upper-body joints, got \\['l_knee'\\]"):
+        map_matrix(m, joint_mask("l_knee vl5"))
+    with pytest.raises(ValueError, match="noise must be a finite number > 0"):
+        map_matrix(m, joint_mask("vl5"), noise=0.0)
+    with pytest.raises(ValueError, match=r"free must have shape \(25,\)"):
+        map_matrix(m, np.ones(16, bool))
+    with pytest.raises(ValueError, match="num_components must be >= 1"):
+        map_matrix(m, joint_mask("vl5"), num_components=0)
+    with pytest.raises(ValueError, match="filter mode must be one of"):
+        FilterSpec(mode="regress")
+    with pytest.raises(ValueError, match="filter noise must be"):
+        FilterSpec(mode="map", noise=-1.0)
+    with pytest.raises(ValueError, match=r"matrix must have shape \(48, 48\)"):
+        apply_matrix(x, m, np.eye(47))
+
+
+def test_dependent_mask_leaves_keyed_joints_held() -> None:
+    assert dependent_mask().sum() == 9
+    np.testing.assert_array_equal(dependent_mask(), joint_mask(TRUNK))
+    x = np.zeros((4, 25, 3))
+    x[2, joint_mask("vc4")] = 0.1  # a head gesture keys the neck
+    x[:, joint_mask("r_shoulder")] = 0.5
+    np.testing.assert_array_equal(dependent_mask(x), joint_mask(TRUNK) & ~joint_mask("vc4"))
+
+
+def test_residual_above() -> None:
+    c = np.array([[3.0, 4.0, 0.0, 12.0], [0.0, 0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(pc_residual_above(c, 1), [np.sqrt(160.0), 0.0])
+    np.testing.assert_allclose(pc_residual_above(c, 4), [0.0, 0.0])
+    with pytest.raises(ValueError, match="k must lie in"):
+        pc_residual_above(c, 5)
+
+
+def test_upper_pca_weights_balance_gesture_families() -> None:
+    kind = np.array([ClipKind.GESTURE, ClipKind.GESTURE, ClipKind.REST, ClipKind.GESTURE,
+                     ClipKind.OTHER])  # fmt: skip
+    sources = ["bandai/a.bvh", "bandai/b.bvh", "reactidle/c.bvh", "accad/d.bvh", "x/e"]
+    n = np.array([100, 300, 5000, 50, 70])
+    w = upper_pca_weights(kind, sources, n)
+    np.testing.assert_allclose(w * n, [0.125, 0.375, 0.0, 0.5, 0.0])  # per family 1/2
+    idle = upper_pca_weights(np.array([ClipKind.REST, ClipKind.OTHER, ClipKind.TRANSITION]),
+                             ["a/x", "b/y", "c/z"], np.array([10, 20, 30]))  # fmt: skip
+    np.testing.assert_allclose(idle, [0.025, 0.0, 0.025])
+    with pytest.raises(ValueError, match="one entry per clip"):
+        upper_pca_weights(kind, sources[:2], n)
+
+
 # --------------------------------------------------------------------------- real data
 @pytest.fixture(scope="module")
 def real(mocap_db: Path) -> MotionDB:
@@ -154,79 +267,174 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(R.quat_angle(R.quat_from_expmap(a), R.quat_from_expmap(b)))
 
 
-def test_figures_4_and_5_energy_above_pc20(real: MotionDB) -> None:
-    """Real gesture postures have little energy above PC 20; postures keyed for a few
-    joints (the procedural lexicon; real postures with the trunk put at neutral) more."""
-    pca = real.pca_upper
-    g = real.clips_of_kind(ClipKind.GESTURE)
-    x = upper_body_vectors(np.asarray(real.expmap[_frames(real, g)], np.float64))
-    e_real = np.median(pc_energy_above(pc_coefficients(x, pca), 20))
-    standing = np.flatnonzero(np.isin(real.clip_kind, [int(k) for k in STANDING_KINDS]))
-    xs = upper_body_vectors(np.asarray(real.expmap[_frames(real, standing)], np.float64))
-    e_all = np.median(pc_energy_above(pc_coefficients(xs, pca), 20))
+def _keyed_postures() -> np.ndarray:
+    """``(n, 25, 3)`` the procedural lexicon's frames away from the neutral ends."""
     keyed = np.concatenate([k.expmap for k in Lexicon(None).gestures]).astype(np.float64)
-    keyed = keyed[np.abs(keyed).max(axis=(1, 2)) > 0.05]  # leave out the neutral ends
-    e_keyed = np.median(pc_energy_above(pc_coefficients(upper_body_vectors(keyed), pca), 20))
-    trunk = joint_mask(TRUNK)
-    z = np.asarray(real.expmap[_frames(real, g)], np.float64).copy()
-    z[:, trunk] = 0.0
-    e_zero = np.median(pc_energy_above(pc_coefficients(upper_body_vectors(z), pca), 20))
-    print(f"\nenergy above PC 20 (median share): all standing frames {e_all:.4f}, real "
-          f"gesture postures {e_real:.4f}, procedural keyed postures {e_keyed:.4f}, real "
-          f"gestures with the trunk at neutral {e_zero:.4f}")  # fmt: skip
-    assert e_all < e_real < e_keyed
-    assert e_zero > 1.3 * e_real
-    assert e_keyed > 1.3 * e_real
+    return keyed[np.abs(keyed).max(axis=(1, 2)) > 0.05]
+
+
+def _gesture_basis(db: MotionDB, exclude: np.ndarray | None = None) -> PCAModel:
+    """The upper-body PCA the way ``dbbuild`` fits it, optionally without some clips."""
+    kind = np.asarray(db.clip_kind).copy()
+    if exclude is not None:
+        kind[exclude] = int(ClipKind.OTHER)
+    lengths = np.asarray(db.clip_stop - db.clip_start)
+    w = upper_pca_weights(kind, db.clip_sources, lengths)
+    fitted = np.flatnonzero(w > 0)
+    x = upper_body_vectors(np.asarray(db.expmap[_frames(db, fitted)], np.float64))
+    return fit_pca(x, weights=np.repeat(w[fitted], lengths[fitted]))
+
+
+def _standing_basis(db: MotionDB, exclude: np.ndarray | None = None) -> PCAModel:
+    """The former basis: every standing frame, equally weighted."""
+    use = np.isin(db.clip_kind, [int(k) for k in STANDING_KINDS])
+    if exclude is not None:
+        use &= ~exclude
+    return fit_pca(upper_body_vectors(np.asarray(db.expmap[_frames(db, np.flatnonzero(use))],
+                                                 np.float64)))  # fmt: skip
+
+
+def _energy(x: np.ndarray, model: PCAModel) -> tuple[float, float]:
+    """Median share of the energy above PC 20 and median residual norm there (degrees)."""
+    c = pc_coefficients(upper_body_vectors(x), model)
+    return (float(np.median(pc_energy_above(c, 20))),
+            float(np.degrees(np.median(pc_residual_above(c, 20)))))  # fmt: skip
+
+
+def _bandai_styles(db: MotionDB) -> tuple[np.ndarray, list[str]]:
+    bandai = np.array([s.startswith("bandai-namco/") for s in db.clip_sources])
+    styles = sorted({db.clip_styles[c] for c in np.flatnonzero(bandai)} - {""})
+    assert len(styles) >= 10
+    return bandai, styles
+
+
+def test_the_filter_basis_is_fitted_on_gestures_balanced_per_family(real: MotionDB) -> None:
+    assert real.meta["pca_upper_fitted_on"] == ["GESTURE"]
+    assert real.meta["pca_upper_families"] == ["accad-female1", "bandai-namco"]
+    fit = _gesture_basis(real)
+    np.testing.assert_allclose(real.pca_upper.mean, fit.mean, atol=1e-6)
+    np.testing.assert_allclose(real.pca_upper.explained_variance, fit.explained_variance,
+                               rtol=1e-3, atol=1e-9)  # fmt: skip
+    k = int(np.sum(fit.explained_variance_ratio > 1e-6))  # the rest: variance ~0, any basis
+    assert k >= 30
+    np.testing.assert_allclose(real.pca_upper.components[:k], fit.components[:k], atol=1e-4)
+
+
+def test_figures_4_and_5_energy_above_pc20(real: MotionDB) -> None:
+    """Figure 4 (a posture from the database the PCA was fitted on: little above PC 20)
+    against Figure 5 (postures keyed for a few joints: far more), as the share of the PC
+    energy (about the mean) and as the residual norm above PC 20; also on Bandai styles
+    held out of the fit, and against the former all-standing-frames basis."""
+    g = real.clips_of_kind(ClipKind.GESTURE)
+    gest = np.asarray(real.expmap[_frames(real, g)], np.float64)
+    zero = gest.copy()
+    zero[:, joint_mask(TRUNK)] = 0.0
+    idle = np.flatnonzero(np.isin(real.clip_kind, [int(k) for k in STANDING_KINDS])
+                          & (real.clip_kind != int(ClipKind.GESTURE)))  # fmt: skip
+    rows = {"standing idle frames": np.asarray(real.expmap[_frames(real, idle)], np.float64),
+            "real gesture frames": gest, "procedural keyed postures": _keyed_postures(),
+            "real gestures, trunk at neutral": zero}  # fmt: skip
+    table = {}
+    for basis, model in (("gesture", real.pca_upper), ("standing", _standing_basis(real))):
+        for name, x in rows.items():
+            table[basis, name] = _energy(x, model)
+    # held out: each Bandai style left out of the fit, its gesture frames measured
+    bandai, styles = _bandai_styles(real)
+    held_real, held_keyed = [], []
+    for style in styles:
+        held = bandai & np.array([s == style for s in real.clip_styles])
+        test = held & (real.clip_kind == int(ClipKind.GESTURE))
+        model = _gesture_basis(real, exclude=held)
+        held_real.append(_energy(np.asarray(real.expmap[_frames(real, np.flatnonzero(test))],
+                                            np.float64), model))  # fmt: skip
+        held_keyed.append(_energy(rows["procedural keyed postures"], model))
+    table["gesture, style held out", "real gesture frames"] = tuple(np.mean(held_real, axis=0))
+    table["gesture, style held out", "procedural keyed postures"] = tuple(
+        np.mean(held_keyed, axis=0)
+    )
+    print("\nabove PC 20 of 48 (medians): share of the energy / residual norm")
+    for (basis, name), (share, norm) in table.items():
+        print(f"  {basis:24s} {name:32s} {100 * share:5.2f}%  {norm:5.1f} deg")
+
+    def ratio(basis: str, what: str, i: int) -> float:
+        return table[basis, what][i] / table[basis, "real gesture frames"][i]
+
+    # the communicative basis: keyed postures far above real ones, in both measures
+    assert ratio("gesture", "procedural keyed postures", 0) > 3.0
+    assert ratio("gesture", "procedural keyed postures", 1) > 1.5
+    assert ratio("gesture", "real gestures, trunk at neutral", 0) > 1.6
+    assert ratio("gesture", "real gestures, trunk at neutral", 1) > 1.3
+    # ... still clearly above real gestures the fit has never seen
+    assert ratio("gesture, style held out", "procedural keyed postures", 0) > 1.5
+    assert ratio("gesture, style held out", "procedural keyed postures", 1) > 1.2
+    # ... much clearer than with the all-standing basis (idle-dominated)
+    assert ratio("gesture", "procedural keyed postures", 0) > 2 * ratio(
+        "standing", "procedural keyed postures", 0
+    )
 
 
 def test_after_the_filter_the_spine_and_shoulders_move(real: MotionDB) -> None:
-    scales = FilterSpec().scales(real.pca_upper)
     trunk = joint_mask(TRUNK)
-    rest = filter_pose(np.zeros((1, 25, 3)), real.pca_upper, scales)
-    assert _angle_deg(rest[:, trunk], np.zeros((1, int(trunk.sum()), 3))).max() < 3.0
-    for g in Lexicon(None).gestures:
-        y = filter_pose(g.expmap.astype(np.float64), real.pca_upper, scales)
-        moved = _angle_deg(y[:, trunk], np.broadcast_to(rest[:, trunk], y[:, trunk].shape))
-        assert moved.max() > 1.5, g.lexeme  # degrees, over the gesture
-        if g.mode != "HEAD":  # an arm gesture moves the spine and the clavicles
-            assert moved[:, :5].max() > 1.0 and moved[:, 7:].max() > 1.0, g.lexeme
+    for spec in (FilterSpec(), FilterSpec(mode="map")):
+        mat = spec.matrix(real.pca_upper)
+        rest = apply_matrix(np.zeros((1, 25, 3)), real.pca_upper, mat)
+        off = _angle_deg(rest[:, trunk], np.zeros((1, int(trunk.sum()), 3))).max()
+        print(f"\n{spec.mode}: the neutral posture's trunk moves {off:.1f} deg")
+        if spec.mode == "scale":  # the neutral posture moves a little (no gesture frame)
+            assert off < 4.0
+        for g in Lexicon(None).gestures:
+            x = g.expmap.astype(np.float64)
+            y = apply_matrix(x, real.pca_upper, spec.matrix(real.pca_upper,
+                                                            dependent_mask(x)))  # fmt: skip
+            moved = _angle_deg(y[:, trunk], np.broadcast_to(rest[:, trunk], y[:, trunk].shape))
+            assert moved.max() > 1.5, (spec.mode, g.lexeme)  # degrees, over the gesture
+            if g.mode != "HEAD":  # an arm gesture moves the spine and the clavicles
+                assert moved[:, :5].max() > 1.0 and moved[:, 7:].max() > 1.0, g.lexeme
+            if spec.mode == "map":  # every joint the gesture keys stays as keyed
+                held = ~dependent_mask(x)
+                np.testing.assert_allclose(y[:, held], x[:, held], atol=1e-9)
 
 
 def test_dependent_joints_recovered_on_held_out_styles(real: MotionDB) -> None:
-    """Leave one Bandai style out of the PCA, put the trunk of its gesture frames at
-    neutral, filter: the trunk comes back closer to the truth, the arms stay close."""
+    """Leave one Bandai style out of the PCA, put the spine, neck and clavicles of its
+    gesture frames at neutral, estimate them: the paper's filter brings them closer to
+    the truth and moves the arms a little; the MAP projection does clearly better still
+    with the arms exactly as asked."""
     db = real
-    standing = np.isin(db.clip_kind, [int(k) for k in STANDING_KINDS])
-    bandai = np.array(["bandai" in s for s in db.clip_sources])
-    styles = sorted({db.clip_styles[c] for c in np.flatnonzero(bandai)} - {""})
-    assert len(styles) >= 10
+    bandai, styles = _bandai_styles(db)
     trunk = joint_mask(TRUNK)
     arms = joint_mask("l_shoulder l_elbow l_radiocarpal r_shoulder r_elbow r_radiocarpal")
     e = np.asarray(db.expmap, np.float64)
-    base, err, arm_err = [], [], []
+    err: dict[str, list[float]] = {}
+    arm: dict[str, list[float]] = {}
     for style in styles:
         held = bandai & np.array([s == style for s in db.clip_styles])
-        test = held & (db.clip_kind == int(ClipKind.GESTURE))
-        if not test.any():
-            continue
-        model = fit_pca(upper_body_vectors(e[_frames(db, np.flatnonzero(standing & ~held))]))
-        truth = e[_frames(db, np.flatnonzero(test))]
+        truth = e[_frames(db, np.flatnonzero(held & (db.clip_kind == int(ClipKind.GESTURE))))]
         x = truth.copy()
         x[:, trunk] = 0.0
-        y = filter_pose(x, model, FilterSpec().scales(model))
-        base.append(_angle_deg(x[:, trunk], truth[:, trunk]).mean())
-        err.append(_angle_deg(y[:, trunk], truth[:, trunk]).mean())
-        arm_err.append(_angle_deg(y[:, arms], truth[:, arms]).mean())
-    b, f, a = (float(np.mean(v)) for v in (base, err, arm_err))
-    better = sum(x < y for x, y in zip(err, base, strict=True))
-    print(
-        f"\nleave-one-style-out over {len(base)} styles: trunk error neutral {b:.2f} deg, "
-        f"filtered {f:.2f} deg ({100 * (1 - f / b):.0f}% lower); keyed arm joints moved "
-        f"{a:.2f} deg; styles improved {better}/{len(base)}"
-    )
-    assert f < 0.9 * b
-    assert better >= 0.8 * len(base)
-    assert a < 5.0
+        gesture = _gesture_basis(db, exclude=held)
+        standing = _standing_basis(db, exclude=held)
+        out = {"neutral": x,
+               "scale, standing basis": filter_pose(x, standing, FilterSpec().scales(standing)),
+               "scale": filter_pose(x, gesture, FilterSpec().scales(gesture)),
+               "map, standing basis": map_pose(x, standing),
+               "map": map_pose(x, gesture)}  # fmt: skip
+        for name, y in out.items():
+            err.setdefault(name, []).append(float(_angle_deg(y[:, trunk], truth[:, trunk]).mean()))
+            arm.setdefault(name, []).append(float(_angle_deg(y[:, arms], truth[:, arms]).mean()))
+    base = np.array(err["neutral"])
+    print(f"\nleave-one-style-out over {len(styles)} Bandai styles: spine/neck/clavicle error")
+    for name, v in err.items():
+        f = float(np.mean(v))
+        print(f"  {name:22s} {f:5.2f} deg ({100 * (1 - f / base.mean()):4.1f}% below neutral, "
+              f"{int(np.sum(np.array(v) < base))}/{len(styles)} styles better), keyed arm "
+              f"joints moved {np.mean(arm[name]):.2f} deg")  # fmt: skip
+    b, s, m = (float(np.mean(err[k])) for k in ("neutral", "scale", "map"))
+    assert s < 0.9 * b and m < 0.8 * b  # both recover, the projection clearly more
+    assert m < 0.92 * s
+    assert np.sum(np.array(err["map"]) < base) >= 0.8 * len(styles)
+    assert np.sum(np.array(err["scale"]) < base) >= 0.8 * len(styles)
+    assert np.mean(arm["scale"]) < 5.0 and max(arm["map"]) < 1e-6
 
 
 def test_posecast_naturalize(tmp_path: Path, mocap_db: Path) -> None:

@@ -228,10 +228,13 @@ def test_overlay_weights_fades_protection_and_layers(starter_db: MotionDB) -> No
     want = x[list(rows).index(shrug_row), head] + \
         x[list(rows).index(nod_row), head] * act[1] / act.max()  # fmt: skip
     np.testing.assert_allclose(ov2.expmap[0, head], want, atol=1e-5)
-    # protected joints are not filtered: the keyed elbow comes through unchanged
+    # protected joints are not filtered: the shrug's keyed elbow comes through unchanged
+    # (the filtered nod, an additive row that does not protect it, may add a trace)
     elbow = sim.db.skeleton.index["l_elbow"]
     g = r.lexicon.gestures[[gg.name for gg in r.lexicon.gestures].index("procedural/shrug")]
-    np.testing.assert_allclose(ov2.expmap[0, elbow], g.expmap[30, elbow], atol=1e-4)
+    np.testing.assert_allclose(x[list(rows).index(shrug_row), elbow], g.expmap[30, elbow],
+                               atol=1e-4)  # fmt: skip
+    np.testing.assert_allclose(ov2.expmap[0, elbow], g.expmap[30, elbow], atol=5e-3)
 
 
 def test_batched_equals_one_by_one(starter_db: MotionDB) -> None:

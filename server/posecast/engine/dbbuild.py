@@ -21,9 +21,19 @@ same way:
    when its sole is within ``CONTACT_HEIGHT`` of the floor and its lower point (ankle or
    toe) moves slower than ``CONTACT_SPEED`` horizontally.
 5. **PCA** of the 78-dim full posture (``pca.full_posture_vectors`` with the clip origin
-   of step 2, i.e. the root's x, z relative to the feet) and of the 48-dim upper body, fitted
-   on every frame of every *standing* clip: REST, TRANSITION, GESTURE and SUPPLEMENTAL
-   (OTHER clips, e.g. locomotion kept for reference, are not fitted).
+   of step 2, i.e. the root's x, z relative to the feet), fitted on every frame of every
+   *standing* clip: REST, TRANSITION, GESTURE and SUPPLEMENTAL (OTHER clips, e.g.
+   locomotion kept for reference, are not fitted). The 48-dim **upper-body** PCA is the
+   basis of the gesture filter (``pcafilter``), which the paper asks to be
+   "representative for general motions that are expressed by humans during
+   communication": it is fitted on the GESTURE frames only, weighted so that every
+   *source family* (the first component of ``ClipData.source``: ``bandai-namco``,
+   ``accad-female1``, ...) counts the same in all (``upper_pca_weights``). Without any
+   GESTURE clip it falls back to all standing frames, equally weighted. Measured on
+   ``../shared/mocap``: against the all-standing fit (dominated by ReActIdle's idle
+   frames) keyed postures stand out 4x instead of 1.4x in energy above PC 20, and
+   adding idle frames back (5-20% of the weight) only blurs that (and the held-out
+   recovery of dependent joints): see ``tests/test_pcafilter.py``.
 6. ``rest_pc_std``: the spread of each full-body PC *within* resting motion: the pooled
    within-clip standard deviation over REST clips (each clip about its own mean, so the
    differences between performers' or emotions' resting postures do not count as
@@ -362,9 +372,11 @@ def assemble(
         if standing[i]
     ]
     x_full = np.concatenate(full_vecs)
-    x_upper = upper_body_vectors(np.concatenate([expmaps[i] for i in np.flatnonzero(standing)]))
     pca_full = fit_pca(x_full)
-    pca_upper = fit_pca(x_upper)
+    w_upper = upper_pca_weights(kind, [c.source for c in clips], lengths)
+    fitted = np.flatnonzero(w_upper > 0)
+    x_upper = upper_body_vectors(np.concatenate([expmaps[i] for i in fitted]))
+    pca_upper = fit_pca(x_upper, weights=np.repeat(w_upper[fitted], lengths[fitted]))
 
     # 6. spread of the full-body PCs within resting motion
     rest_std, pooled = _rest_spread(clips, roots, expmaps, pca_full)
@@ -376,6 +388,11 @@ def assemble(
     meta_out["synthetic"] = bool(synthetic)
     meta_out["rest_pc_std_pooled"] = [float(v) for v in pooled]
     meta_out["pca_fitted_on"] = [k.name for k in STANDING_KINDS]
+    gestures_fitted = bool(np.any(kind[fitted] == int(ClipKind.GESTURE)))
+    meta_out["pca_upper_fitted_on"] = (
+        ["GESTURE"] if gestures_fitted else [k.name for k in STANDING_KINDS]
+    )
+    meta_out["pca_upper_families"] = sorted({source_family(clips[int(i)].source) for i in fitted})
     db = MotionDB(
         fps=float(fps),
         root_pos=root_all,
@@ -405,6 +422,44 @@ def assemble(
         clip_source_time=np.array([c.source_time for c in clips], dtype=np.float32),
     )
     return db.freeze()
+
+
+def source_family(source: str) -> str:
+    """The source family of a clip: the first component of its ``source`` path."""
+    return source.replace("\\", "/").split("/", 1)[0]
+
+
+def upper_pca_weights(
+    kind: NDArray[np.integer[Any]], sources: Sequence[str], lengths: NDArray[np.integer[Any]]
+) -> NDArray[np.float64]:
+    """Per-frame weight of each clip in the upper-body PCA fit (module docstring, step 5).
+
+    Args:
+        kind: ``(C,)`` ``ClipKind`` of each clip.
+        sources: the C clips' ``ClipData.source``.
+        lengths: ``(C,)`` frames per clip (after resampling).
+
+    Returns:
+        ``(C,)`` float64 weight of each *frame* of each clip, summing to 1 over all frames:
+        GESTURE clips share the weight equally per source family (within a family, per
+        frame), every other clip gets 0; with no GESTURE clip, all standing clips (REST,
+        TRANSITION, SUPPLEMENTAL) get equal per-frame weights.
+    """
+    k = np.asarray(kind)
+    n = np.asarray(lengths, dtype=np.float64)
+    if k.shape != n.shape or len(sources) != k.shape[0]:
+        raise ValueError("kind, sources and lengths must have one entry per clip")
+    gesture = (k == int(ClipKind.GESTURE)) & (n > 0)
+    if not gesture.any():
+        standing = np.isin(k, [int(s) for s in STANDING_KINDS]) & (n > 0)
+        return np.where(standing, 1.0 / max(float(n[standing].sum()), 1.0), 0.0)
+    fam = np.array([source_family(s) for s in sources], dtype=object)
+    w = np.zeros(k.shape[0])
+    families = sorted(set(fam[gesture]))
+    for f in families:
+        sel = gesture & (fam == f)
+        w[sel] = 1.0 / (len(families) * float(n[sel].sum()))
+    return w
 
 
 def _rest_spread(

@@ -24,6 +24,28 @@ Conventions:
 * protected joints (``keep``) get their input rotation back after filtering: the paper's
   proposed fix for gestures whose details matter.
 
+Two estimators (``MODES``):
+
+* ``"scale"`` (the default, the paper's filter): ``filter_pose`` with ``FilterSpec``
+  scales. Every upper-body joint changes, the keyed ones too (the arms move a little
+  away from what was asked);
+* ``"map"``: a constrained projection. The *free* joints (by default the dependent ones,
+  ``DEPENDENT_JOINTS``: spine, neck and clavicles, minus any the input keys) are
+  estimated, every other upper-body joint is *held* exactly as asked. Read the PCA as a
+  Gaussian prior on postures (mean ``m``, covariance ``C^T diag(v) C`` over its
+  components with variance ``v > 0``) and the held dimensions ``h`` as observations
+  with noise variance ``noise`` (rad^2): the MAP coefficients are
+  ``c = (C_h C_h^T + noise * diag(1 / v))^{-1} C_h (x_h - m_h)`` (least squares on the
+  held joints, ridge-regularised by the PC variances) and the free joints become
+  ``m_f + C_f^T c``. As ``noise -> 0`` this is the conditional mean of the free joints
+  given the held ones. It is linear in ``x`` like the scaling filter:
+  ``y = m + (x - m) M`` with the ``(48, 48)`` matrix ``map_matrix``, so it costs the
+  same per frame. Measured on held-out Bandai styles (``tests/test_pcafilter.py``) it
+  recovers the dependent joints clearly better than truncation, with the arms exact.
+
+``scale_matrix`` gives the scaling filter as the same kind of matrix, and
+``apply_matrix`` applies either to whole poses.
+
 Everything is batched over leading axes and pure numpy.
 """
 
@@ -40,16 +62,25 @@ from .motiondb import PCAModel
 from .skeleton import CANONICAL, NUM_JOINTS, PROFILES, UPPER_DIM, UPPER_INDEX
 
 __all__ = [
+    "DEFAULT_NOISE",
     "DEFAULT_START",
     "DEFAULT_WIDTH",
+    "DEPENDENT_JOINTS",
+    "MODES",
     "SHAPES",
     "FilterSpec",
+    "apply_matrix",
+    "dependent_mask",
     "filter_pose",
     "filter_scales",
     "filter_upper",
     "joint_mask",
+    "map_matrix",
+    "map_pose",
     "pc_coefficients",
     "pc_energy_above",
+    "pc_residual_above",
+    "scale_matrix",
 ]
 
 #: The paper's filter start, PC index 20 of 48 (components 0..19 are kept whole).
@@ -58,6 +89,19 @@ DEFAULT_START = 20
 DEFAULT_WIDTH = 4
 #: Filter shapes.
 SHAPES = ("step", "ramp", "cosine")
+#: Estimators: the paper's scaling filter, or the MAP constrained projection.
+MODES = ("scale", "map")
+#: Observation noise variance of the held joints in "map" mode, rad^2 (0.57 deg std):
+#: the best of 1e-5 .. 3e-3 on held-out Bandai styles (1e-5 and 1e-4 within 0.1%).
+DEFAULT_NOISE = 1e-4
+#: Joints the "map" mode estimates by default: the spine, neck and shoulder girdle,
+#: which the paper says depend on keyed arms and head.
+DEPENDENT_JOINTS = ("vl5", "vl1", "vt10", "vt6", "vt1", "vc4", "vc2",
+                    "l_sternoclavicular", "r_sternoclavicular")  # fmt: skip
+#: Components with a variance below this share of the first one's are left out of the
+#: "map" prior (the retargeted data has exact linear constraints, e.g. joints that
+#: always share one source rotation, which leave components of variance ~0).
+_MIN_VARIANCE_SHARE = 1e-9
 
 
 @dataclass(frozen=True)
@@ -70,15 +114,25 @@ class FilterSpec:
             dimension D.
         width: components over which the scale falls to 0 (``> 0``; ignored by "step").
         shape: "step", "ramp" or "cosine".
+        mode: "scale" (the paper's filter: start, width and shape apply) or "map" (the
+            constrained projection, ``map_matrix``: noise applies, and ``start`` caps
+            the number of components of the prior when given).
+        noise: observation noise variance of the held joints in "map" mode, rad^2, > 0.
     """
 
     start: float | None = None
     width: float = DEFAULT_WIDTH
     shape: str = "ramp"
+    mode: str = "scale"
+    noise: float = DEFAULT_NOISE
 
     def __post_init__(self) -> None:
         if self.shape not in SHAPES:
             raise ValueError(f"filter shape must be one of {SHAPES}, got {self.shape!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"filter mode must be one of {MODES}, got {self.mode!r}")
+        if not (np.isfinite(self.noise) and self.noise > 0):
+            raise ValueError(f"filter noise must be a finite number > 0, got {self.noise!r}")
         if self.start is not None and not (np.isfinite(self.start) and self.start >= 0):
             raise ValueError(f"filter start must be a finite number >= 0, got {self.start!r}")
         if not (np.isfinite(self.width) and self.width > 0):
@@ -91,9 +145,22 @@ class FilterSpec:
         return float(round(DEFAULT_START * dim / UPPER_DIM))
 
     def scales(self, model: PCAModel) -> NDArray[np.float64]:
-        """``(K,)`` float64 scale of each of ``model``'s components, in [0, 1]."""
+        """``(K,)`` float64 scale of each of ``model``'s components, in [0, 1] (the
+        "scale" mode's filter, whatever ``mode`` says)."""
         return filter_scales(model.num_components, self.resolved_start(model.dim),
                              self.width, self.shape)  # fmt: skip
+
+    def matrix(self, model: PCAModel, free: ArrayLike | None = None) -> NDArray[np.float64]:
+        """The ``(48, 48)`` float64 matrix ``M`` of this filter: ``y = m + (x - m) M``.
+
+        "scale": ``scale_matrix(model, self.scales(model))`` (``free`` is ignored);
+        "map": ``map_matrix(model, free, noise, start)`` with ``free`` the ``(25,)`` bool
+        joints to estimate (default ``dependent_mask()``).
+        """
+        if self.mode == "scale":
+            return scale_matrix(model, self.scales(model))
+        k = None if self.start is None else max(1, int(np.ceil(self.start)))
+        return map_matrix(model, dependent_mask() if free is None else free, self.noise, k)
 
 
 def filter_scales(
@@ -225,3 +292,178 @@ def joint_mask(names: str | Iterable[str]) -> NDArray[np.bool_]:
             raise ValueError(f"unknown joint {n!r}; expected one of {', '.join(CANONICAL.names)}")
         m[CANONICAL.index[c]] = True
     return m
+
+
+def pc_residual_above(coefs: ArrayLike, k: int = DEFAULT_START) -> NDArray[np.float64]:
+    """Norm of the part of a posture in components ``k`` and up (0-based), radians.
+
+    ``coefs (..., K)`` -> ``(...,)`` float64 ``sqrt(sum(c[k:]**2))``: since the components
+    are orthonormal this is the length of the 48-dim exp-map vector that the step filter
+    from ``k`` removes. Unlike ``pc_energy_above`` it does not shrink when the posture is
+    far from the mean elsewhere (big arm movements).
+    """
+    c = np.asarray(coefs, dtype=np.float64)
+    if c.ndim < 1 or not 0 <= k <= c.shape[-1]:
+        raise ValueError(f"k must lie in [0, {c.shape[-1] if c.ndim else 0}], got {k}")
+    return np.sqrt(np.sum(c[..., k:] ** 2, axis=-1))
+
+
+def _upper_model(model: PCAModel) -> None:
+    if model.dim != UPPER_DIM:
+        raise ValueError(f"model must be an upper-body PCA of dimension {UPPER_DIM}, "
+                         f"got {model.dim}")  # fmt: skip
+
+
+def scale_matrix(model: PCAModel, scales: ArrayLike) -> NDArray[np.float64]:
+    """The scaling filter as a ``(D, D)`` float64 matrix ``C^T diag(scales) C``.
+
+    ``filter_upper(x, model, scales) == mean + (x - mean) @ scale_matrix(model, scales)``
+    for ``(K,)`` scales.
+    """
+    s = np.asarray(scales, dtype=np.float64)
+    if s.shape != (model.num_components,):
+        raise ValueError(f"scales must have shape ({model.num_components},), got {s.shape}")
+    c = model.components.astype(np.float64)
+    return (c.T * s) @ c
+
+
+def dependent_mask(expmap: ArrayLike | None = None, tol: float = 1e-6) -> NDArray[np.bool_]:
+    """``(25,)`` bool: the ``DEPENDENT_JOINTS`` an animation leaves for "map" to estimate.
+
+    Without ``expmap``, all of ``DEPENDENT_JOINTS``. With ``expmap (..., 25, 3)`` (radians,
+    e.g. the frames of one keyed gesture), only those that stay at the neutral posture
+    (``|exp map| <= tol`` radians in every frame): a dependent joint the animation keys is
+    held like the other keyed joints.
+    """
+    m = joint_mask(DEPENDENT_JOINTS)
+    if expmap is None:
+        return m
+    e = np.asarray(expmap, dtype=np.float64)
+    if e.ndim < 2 or e.shape[-2:] != (NUM_JOINTS, 3):
+        raise ValueError(f"expmap must have shape (..., {NUM_JOINTS}, 3), got {e.shape}")
+    norms = np.linalg.norm(e.reshape(-1, NUM_JOINTS, 3), axis=-1)
+    neutral = np.all(norms <= tol, axis=0) if norms.shape[0] else np.ones(NUM_JOINTS, bool)
+    return m & neutral
+
+
+def map_matrix(
+    model: PCAModel,
+    free: ArrayLike,
+    noise: float = DEFAULT_NOISE,
+    num_components: int | None = None,
+) -> NDArray[np.float64]:
+    """The "map" estimator (module docstring) as a ``(48, 48)`` float64 matrix ``M``.
+
+    Args:
+        model: the upper-body PCA (dimension 48); its components with variance above
+            ``1e-9`` of the first one's form the prior.
+        free: ``(25,)`` bool, the joints to estimate (upper-body joints only); every
+            other upper-body joint is held.
+        noise: observation noise variance of the held joints, rad^2, > 0.
+        num_components: use at most the first this many components (default all).
+
+    Returns:
+        ``M`` with ``y = mean + (x - mean) @ M`` for row vectors ``x (..., 48)``: the
+        held dimensions pass through (identity rows and columns), the free dimensions'
+        input is ignored (zero rows) and their output is the MAP estimate.
+
+    Raises:
+        ValueError: a wrong model or mask shape, a lower-body joint in ``free``,
+            ``noise <= 0`` or ``num_components < 1``.
+    """
+    _upper_model(model)
+    f = np.asarray(free, dtype=bool)
+    if f.shape != (NUM_JOINTS,):
+        raise ValueError(f"free must have shape ({NUM_JOINTS},), got {f.shape}")
+    lower = np.setdiff1d(np.flatnonzero(f), UPPER_INDEX)
+    if lower.size:
+        raise ValueError(f"free joints must be upper-body joints, got "
+                         f"{[CANONICAL.names[j] for j in lower]}")  # fmt: skip
+    if not (np.isfinite(noise) and noise > 0):
+        raise ValueError(f"noise must be a finite number > 0, got {noise!r}")
+    if num_components is not None and num_components < 1:
+        raise ValueError(f"num_components must be >= 1, got {num_components}")
+    fd = np.repeat(f[UPPER_INDEX], 3)
+    hd = ~fd
+    m = np.eye(UPPER_DIM)
+    if not fd.any():
+        return m
+    var = model.explained_variance.astype(np.float64)
+    use = np.flatnonzero(var > _MIN_VARIANCE_SHARE * max(float(var.max(initial=0.0)), 1e-300))
+    if num_components is not None:
+        use = use[:num_components]
+    m[fd] = 0.0
+    if use.size == 0 or not hd.any():
+        return m  # no prior, or nothing held: the free joints go to the mean
+    c = model.components.astype(np.float64)[use]  # (K, 48)
+    ch = c[:, hd]
+    a = ch @ ch.T + noise * np.diag(1.0 / var[use])
+    b = np.linalg.solve(a, ch)  # (K, nh): coefficients per held input dimension
+    m[np.ix_(hd, fd)] = b.T @ c[:, fd]
+    return m
+
+
+def apply_matrix(
+    expmap: ArrayLike, model: PCAModel, matrix: ArrayLike, keep: ArrayLike | None = None
+) -> NDArray[np.float64]:
+    """Apply a filter matrix (``scale_matrix``, ``map_matrix``) to whole poses.
+
+    Args:
+        expmap: ``(..., 25, 3)`` exp maps of the canonical joints, radians.
+        model: the upper-body PCA (its mean is the origin of the matrix).
+        matrix: ``(48, 48)``, ``y = mean + (x - mean) @ matrix`` on the upper body.
+        keep: optional ``(25,)`` or ``(..., 25)`` bool protected joints (input returned).
+
+    Returns:
+        ``(..., 25, 3)`` float64 poses; the root and legs pass through unchanged.
+    """
+    _upper_model(model)
+    e = _float(expmap)
+    if e.ndim < 2 or e.shape[-2:] != (NUM_JOINTS, 3):
+        raise ValueError(f"expmap must have shape (..., {NUM_JOINTS}, 3), got {e.shape}")
+    mat = np.asarray(matrix, dtype=np.float64)
+    if mat.shape != (UPPER_DIM, UPPER_DIM):
+        raise ValueError(f"matrix must have shape ({UPPER_DIM}, {UPPER_DIM}), got {mat.shape}")
+    lead = e.shape[:-2]
+    mean = model.mean.astype(np.float64)
+    out = e.astype(np.float64, copy=True)
+    up = out[..., UPPER_INDEX, :].reshape(*lead, UPPER_DIM)
+    out[..., UPPER_INDEX, :] = (mean + (up - mean) @ mat).reshape(*lead, -1, 3)
+    if keep is not None:
+        k = np.asarray(keep, dtype=bool)
+        if k.shape[-1:] != (NUM_JOINTS,):
+            raise ValueError(f"keep must have shape (..., {NUM_JOINTS}), got {k.shape}")
+        out = np.where(k[..., None], e, out)
+    return out
+
+
+def map_pose(
+    expmap: ArrayLike,
+    model: PCAModel,
+    free: ArrayLike | None = None,
+    noise: float = DEFAULT_NOISE,
+    num_components: int | None = None,
+    keep: ArrayLike | None = None,
+) -> NDArray[np.float64]:
+    """The "map" estimator on whole poses: estimate ``free`` joints, hold the rest.
+
+    Args:
+        expmap: ``(..., 25, 3)`` exp maps of the canonical joints, radians.
+        model: the upper-body PCA.
+        free: ``(25,)`` bool joints to estimate; default ``dependent_mask(expmap)`` (the
+            spine, neck and clavicles the animation leaves at neutral).
+        noise, num_components: see ``map_matrix``.
+        keep: optional ``(25,)`` bool protected joints: removed from ``free``.
+
+    Returns:
+        ``(..., 25, 3)`` float64 poses: held joints, the root and the legs exactly as
+        given, free joints estimated.
+    """
+    f = dependent_mask(expmap) if free is None else np.asarray(free, dtype=bool)
+    if keep is not None:
+        k = np.asarray(keep, dtype=bool)
+        if k.shape != (NUM_JOINTS,):
+            raise ValueError(f"keep must have shape ({NUM_JOINTS},), got {k.shape}")
+        f = f & ~k
+    # held joints bit-exact (the identity rows would add rounding of the mean)
+    return apply_matrix(expmap, model, map_matrix(model, f, noise, num_components), keep=~f)
