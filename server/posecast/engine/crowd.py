@@ -31,7 +31,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import kernels as K
-from .emotion_select import select_transition
+from .decisions import gap_rows, kth_true, prefer
+from .emotion_select import eligible_transitions
 from .kernels import IK_RAMP, MAX_REACH, RELOCK_DISTANCE, FootState, Tracks
 from .library import IdleLibrary, build_library
 from .motiondb import MotionDB, Posture
@@ -50,8 +51,13 @@ class Phase(IntEnum):
     SUPPLEMENTAL = 2
 
 
-#: Largest joint rotation (radians) between the current pose and a clip's first frame
-#: for the clip to be chosen when a closer one exists (see Crowd._compatible).
+#: Largest joint rotation (radians, joints below the root) between the current pose and a
+#: clip's first frame for the clip to be chosen (the *junction compatibility* filter):
+#: a character whose arms are crossed does not start a clip whose arms hang, as no fade
+#: turns a joint half a turn gracefully. All candidates stay when none is compatible, and
+#: the filter applies only where there are several (``decisions.gap_rows`` measures it
+#: against the database frame the character's idle motion shows: decisions never depend
+#: on gesture layers or noise).
 MAX_JUNCTION_GAP = 2.0
 #: Fastest joint rotation a cross-fade may cause, radians per second (see _start_clip).
 MAX_FADE_SPEED = 6.0
@@ -199,9 +205,8 @@ class Crowd:
         self.basis = K.basis(self.lib.style_offsets, self.lib.noise_components)
         # Decisions read these per clip: plain arrays (indexing a memmap is slow).
         self._clip_len = self.frames.clip_stop - self.frames.clip_start
-        self._first_rot = np.ascontiguousarray(
-            np.asarray(db.rotations)[self.frames.clip_start, 1:], np.float64
-        )  # (clips, J - 1, 4): each clip's first frame, joints below the root
+        self._clip_to = _read_only(np.asarray(db.clip_to))
+        self._rotations = _read_only(db.rotations)
         n = max(1, self.capacity)
         self.capacity = n
         self.active = np.zeros(n, bool)
@@ -363,12 +368,13 @@ class Crowd:
                 self.next_event[slot] = min(int(self.next_event[slot]), tick)
 
     # ------------------------------------------------------------------ decisions
-    def _rate(self, s: int) -> float:
-        return float(self.params.speed[s] * self.db.fps / self.tick_rate)
-
-    def _start_initial_rest(self, s: int, tick: int) -> None:
+    def _rng(self, s: int) -> np.random.Generator:
         rng = self.rngs[s]
         assert rng is not None
+        return rng
+
+    def _start_initial_rest(self, s: int, tick: int) -> None:
+        rng = self._rng(s)
         pool = np.concatenate(self.lib.transitions_from)
         if self.clip_masks[s] is not None:
             mask = self.clip_masks[s]
@@ -398,164 +404,173 @@ class Crowd:
         self.feet.last_root_yaw[s] = 0.0
         self.blend_start[s] = tick
         self.blend_ticks[s] = 0
-        self._begin_rest(s, tick, clip, record=False)
+        one = np.array([s], np.int64)
+        self._begin_rests(one, tick, self.cur.clip[one], record=False)
 
-    def _begin_rest(self, s: int, tick: int, clip: int, record: bool = True) -> None:
-        rng = self.rngs[s]
-        assert rng is not None
-        p = self.params
-        if p.adapt[s]:
-            offset = (p.alpha[s] - self.emotion[s, 1]) * p.beta[s] * p.pause_offset[s]
-        else:
-            offset = p.pause_offset[s]
-        pause = p.pause_min[s] + rng.uniform(0.0, 1.0) * max(offset, 0.0)
-        ticks = max(1, round(pause * self.tick_rate))
-        self.phase[s] = int(Phase.REST)
-        self.next_event[s] = tick + ticks
-        if record and self.record_events:
-            c = int(self.category[s])
-            e, a = self.emotion[s]
-            self.events.append(Event(s, tick, "rest", clip, c, c, ticks, (float(e), float(a))))
-
-    def _decide(self, s: int, tick: int) -> None:
-        if self.phase[s] == Phase.REST:
-            self._end_rest(s, tick)
-        else:
-            clip = int(self.cur.clip[s])
-            to = int(self.db.clip_to[clip])
-            if to >= 0:
-                self.category[s] = to
+    def _decide(self, due: NDArray[np.int64], tick: int) -> None:
+        """Decisions of the characters ``due (D,)`` (slots, ascending) whose rest or clip
+        ends at ``tick``, all at once; events are recorded in slot order."""
+        first = len(self.events)
+        resting = self.phase[due] == Phase.REST
+        ends = due[~resting]
+        if ends.size:
+            clips = self.cur.clip[ends]
+            to = self._clip_to[clips]
+            self.category[ends] = np.where(to >= 0, to, self.category[ends])
             # Hold the clip's last frame: the rest posture is where the shift ended.
-            self.cur.pos0[s] = self._track_pos(self.cur, s, tick)
-            self.cur.t0[s] = tick
-            self.cur.rate[s] = 0.0
-            self._begin_rest(s, tick, clip)
+            self.cur.pos0[ends] = self._track_pos(self.cur, ends, tick)
+            self.cur.t0[ends] = tick
+            self.cur.rate[ends] = 0.0
+            self._begin_rests(ends, tick, clips)
+        if ends.size < due.size:
+            self._end_rests(due[resting], tick)
+        if len(self.events) - first > 1:
+            self.events[first:] = sorted(self.events[first:], key=lambda ev: ev.slot)
 
-    def _end_rest(self, s: int, tick: int) -> None:
-        rng = self.rngs[s]
-        assert rng is not None
-        mask = self.clip_masks[s]
-        supp = self.lib.supplemental
-        if mask is not None:
-            supp = supp[mask[supp]]
-        kind = "shift"
-        matched = True
-        forced = int(self.forced_target[s])
-        if forced >= 0 and forced == int(self.category[s]):
-            forced = -1
-            self.forced_target[s] = -1
-        if forced < 0 and supp.size and rng.uniform() < self.params.supp_rate[s]:
-            supp = self._compatible(s, supp, tick)
-        else:
-            supp = supp[:0]
-        if supp.size:
-            clip = int(supp[rng.integers(supp.size)])
-            kind = "supplemental"
-            self.phase[s] = int(Phase.SUPPLEMENTAL)
-        else:
-            cands = self.lib.transitions_from[int(self.category[s])]
+    def _begin_rests(self, slots: NDArray[np.int64], tick: int, clips: NDArray[np.int64],
+                     record: bool = True) -> None:  # fmt: skip
+        """Start a rest of ``slots (R,)`` at ``tick``, its length drawn from equation 2
+        (one draw from each character's generator); ``clips (R,)`` the clips held."""
+        p = self.params
+        # Generator.random() draws the same number as uniform(0.0, 1.0), faster.
+        u = np.array([self._rng(s).random() for s in slots.tolist()])
+        fixed = p.pause_offset[slots]
+        adapted = (p.alpha[slots] - self.emotion[slots, 1]) * p.beta[slots] * fixed
+        offset = np.where(p.adapt[slots], adapted, fixed)
+        pause = p.pause_min[slots] + u * np.maximum(offset, 0.0)
+        ticks = np.maximum(1.0, np.rint(pause * self.tick_rate)).astype(np.int64)
+        self.phase[slots] = int(Phase.REST)
+        self.next_event[slots] = tick + ticks
+        if record and self.record_events:
+            cat, emo = self.category[slots].tolist(), self.emotion[slots].tolist()
+            for s, clip, c, n, (e, a) in zip(slots.tolist(), clips.tolist(), cat,
+                                             ticks.tolist(), emo, strict=True):  # fmt: skip
+                self.events.append(Event(s, tick, "rest", clip, c, c, n, (e, a)))
+
+    def _end_rests(self, slots: NDArray[np.int64], tick: int) -> None:
+        """End the rests of ``slots (R,)``: each starts a supplemental idle (with the
+        profile's probability) or a balance shift out of its resting posture, chosen by the
+        rules of ``select_transition`` among the clips compatible with its pose
+        (``MAX_JUNCTION_GAP``), avoiding the clip just played. Vectorized over characters as
+        boolean ``(R, I)`` masks over the idle clips (``decisions.DecisionTables``); each
+        character's generator draws what the one-character rules would draw."""
+        t = self.lib.decisions
+        n = slots.size
+        rows = np.arange(n)
+        allowed = np.ones((n, t.num_columns), bool)
+        for r, s in enumerate(slots.tolist()):
+            mask = self.clip_masks[s]
             if mask is not None:
-                cands = cands[mask[cands]]
-            if forced >= 0:
-                to_target = cands[np.asarray(self.db.clip_to)[cands] == forced]
-                if to_target.size:
-                    cands = to_target
-                self.forced_target[s] = -1
-            if cands.size == 0:  # no shift out of this posture: any shift will do
-                cands = np.concatenate(self.lib.transitions_from)
-                if mask is not None:
-                    cands = cands[mask[cands]]
-            cands = self._compatible(s, cands, tick)
-            performer = self.db.clip_performers[int(self.cur.clip[s])]
-            clip, matched = select_transition(
-                self.db, cands, self.emotion[s], rng, avoid=int(self.last_clip[s]),
-                performer=performer,
+                allowed[r] = mask[t.clips]
+        cat = self.category[slots].astype(np.int64)
+        forced = self.forced_target[slots].astype(np.int64)
+        reached = (forced >= 0) & (forced == cat)
+        forced[reached] = -1
+        self.forced_target[slots[reached]] = -1
+        supp = allowed & t.supplemental
+        rngs = [self._rng(s) for s in slots.tolist()]
+        u = np.full(n, np.inf)
+        for r in np.flatnonzero((forced < 0) & supp.any(axis=1)).tolist():
+            u[r] = rngs[r].random()  # the same number as uniform()
+        is_supp = u < self.params.supp_rate[slots]
+        shift = ~is_supp
+
+        held = self.cur.clip[slots]
+        frames = self.frames.clip_start[held] + np.rint(self._track_pos(self.cur, slots, tick))
+        gaps = gap_rows(t, self._rotations, held, frames.astype(np.int64))
+        compatible = gaps <= MAX_JUNCTION_GAP
+
+        trans = allowed & ~t.supplemental
+        cands = trans & (t.start == cat[:, None])
+        wants = forced >= 0
+        if wants.any():
+            to_target = cands & (t.end == forced[:, None])
+            cands = np.where((wants & to_target.any(axis=1))[:, None], to_target, cands)
+            self.forced_target[slots[wants]] = -1
+        # no shift out of this posture: any shift will do
+        cands = np.where(cands.any(axis=1)[:, None], cands, trans)
+        pool = np.where(is_supp[:, None], supp, cands)
+        pool = prefer(pool, pool & compatible)
+        matched = np.ones(n, bool)
+        if shift.any():
+            last = self.last_clip[slots[shift]]
+            avoid = np.where(last >= 0, t.column[np.maximum(last, 0)], -1)
+            pool[shift], matched[shift] = eligible_transitions(
+                pool[shift], self.emotion[slots[shift]], t.intervals, t.neutral,
+                t.performer, t.clip_performer[held[shift]], avoid,
             )  # fmt: skip
-            self.phase[s] = int(Phase.SHIFT)
-        self._start_clip(s, tick, clip)
-        self.last_clip[s] = clip
+        counts = pool.sum(axis=1).tolist()
+        k = np.array([rng.integers(c) for rng, c in zip(rngs, counts, strict=True)], np.int64)
+        col = kth_true(pool, k)
+        clips = t.clips[col]
+        self.phase[slots] = np.where(is_supp, int(Phase.SUPPLEMENTAL), int(Phase.SHIFT))
+        self._start_clips(slots, tick, clips, gaps[rows, col])
+        self.last_clip[slots] = clips
         if self.record_events:
-            e, a = self.emotion[s]
-            self.events.append(Event(
-                s, tick, kind, clip, int(self.db.clip_from[clip]), int(self.db.clip_to[clip]),
-                0, (float(e), float(a)), matched,
-            ))  # fmt: skip
+            emo = self.emotion[slots].tolist()
+            for r, s in enumerate(slots.tolist()):
+                c = int(clips[r])
+                self.events.append(Event(
+                    s, tick, "supplemental" if is_supp[r] else "shift", c,
+                    int(self.db.clip_from[c]), int(self.db.clip_to[c]), 0,
+                    (emo[r][0], emo[r][1]), bool(matched[r]),
+                ))  # fmt: skip
 
-    def _compatible(self, s: int, clips: NDArray[np.int64], tick: int) -> NDArray[np.int64]:
-        """The ``clips`` whose first frame no joint is more than MAX_JUNCTION_GAP from now.
-
-        A character whose arms are crossed does not start a clip whose arms hang: no fade
-        turns a joint half a turn gracefully. All of ``clips`` when none is compatible.
-        """
-        if clips.size <= 1:
-            return clips
-        gap = self._junction_gap(self._track_frame(self.cur, s, tick), clips)
-        ok = gap <= MAX_JUNCTION_GAP
-        return clips[ok] if ok.any() else clips
-
-    def _track_frame(self, tr: Tracks, s: int, tick: int) -> int:
-        """The database frame a track shows at ``tick`` (nearest)."""
-        return int(self.frames.clip_start[int(tr.clip[s])]) + round(self._track_pos(tr, s, tick))
-
-    def _junction_gap(self, frame: int, clips: Any) -> NDArray[np.float64]:
-        """Largest joint rotation (radians, below the root) from database ``frame`` (the
-        idle motion the character plays: decisions never depend on gesture layers or noise)
-        to the first frame of each of ``clips``: ``R.quat_angle`` per joint, maximised; the
-        angle of ``a^-1 b`` is ``2 arccos |a . b|``, so only the smallest dot product is
-        needed."""
-        here = np.asarray(self.db.rotations[frame, 1:], dtype=np.float64)
-        d = np.abs(np.einsum("...jc,jc->...j", self._first_rot[clips], here))
-        return 2.0 * np.arccos(np.clip(d.min(axis=-1), 0.0, 1.0))
-
-    def _start_clip(self, s: int, tick: int, clip: int) -> None:
-        """Fade from whatever plays now into ``clip``, aligned to where the character stands."""
+    def _start_clips(self, slots: NDArray[np.int64], tick: int, clips: NDArray[np.int64],
+                     gap: NDArray[np.float64]) -> None:  # fmt: skip
+        """Fade ``slots (R,)`` from whatever plays now into ``clips (R,)``, aligned to where
+        each character stands; ``gap (R,)`` radians, the junction gap from the pose now to
+        each clip's first frame (see ``MAX_JUNCTION_GAP``)."""
+        cur, prev, fs = self.cur, self.prev, self.feet
         # The outgoing track keeps playing (clamped at its end) during the fade.
-        self.prev.copy_rows(s, self.cur)
-        self.prev.pos0[s] = self._track_pos(self.cur, s, tick)
-        self.prev.t0[s] = tick
-        f0 = int(self.frames.clip_start[clip])
-        # Align the clip's feet (two points: heading and position) onto where the feet
+        pos = self._track_pos(cur, slots, tick)
+        for name in ("clip", "pos0", "t0", "rate", "yaw", "off"):
+            getattr(prev, name)[slots] = getattr(cur, name)[slots]
+        prev.pos0[slots] = pos
+        prev.t0[slots] = tick
+        f0 = self.frames.clip_start[clips]
+        # Align each clip's feet (two points: heading and position) onto where the feet
         # stand now; with feet close together the foot line is unreliable and the root's
         # heading is used instead.
-        # (Scalar arithmetic: this runs once per decision, numpy calls on 3-vectors cost more
-        # than the arithmetic; same float64 operations as the array form.)
-        fs = self.feet
-        lock, last, locked = fs.lock[s].tolist(), fs.last[s].tolist(), fs.locked[s].tolist()
-        h0 = lock[0] if locked[0] else last[0]
-        h1 = lock[1] if locked[1] else last[1]
-        t0, t1 = self.lib.foot_pos[f0].tolist()
-        dh = (h0[0] - h1[0], h0[2] - h1[2])
-        dt = (t0[0] - t1[0], t0[2] - t1[2])
-        yaw = float(fs.last_root_yaw[s]) - float(self.lib.root_yaw[f0])
-        if min(math.hypot(*dh), math.hypot(*dt)) > 0.1:
-            feet_yaw = math.atan2(dt[1], dt[0]) - math.atan2(dh[1], dh[0])
-            # Trust the feet unless they disagree with the root by more than 45 degrees
-            # (feet side by side but turned, or crossed).
-            d = feet_yaw - yaw
-            if abs(math.atan2(math.sin(d), math.cos(d))) < math.pi / 4:
-                yaw = feet_yaw
-        c, sn = math.cos(yaw), math.sin(yaw)
-        tx, tz = (t0[0] + t1[0]) / 2, (t0[2] + t1[2]) / 2
-        mx, mz = (h0[0] + h1[0]) / 2, (h0[2] + h1[2]) / 2
-        self.cur.clip[s] = clip
-        self.cur.pos0[s] = 0.0
-        self.cur.t0[s] = tick
-        self.cur.rate[s] = self._rate(s)
-        self.cur.yaw[s] = yaw
-        self.cur.off[s] = (mx - (c * tx + sn * tz), 0.0, mz - (-sn * tx + c * tz))
-        self.blend_start[s] = tick
+        h = np.where(fs.locked[slots][:, :, None], fs.lock[slots], fs.last[slots])  # (R, 2, 3)
+        tf = self.lib.foot_pos[f0].astype(np.float64)
+        dhx, dhz = h[:, 0, 0] - h[:, 1, 0], h[:, 0, 2] - h[:, 1, 2]
+        dtx, dtz = tf[:, 0, 0] - tf[:, 1, 0], tf[:, 0, 2] - tf[:, 1, 2]
+        yaw = fs.last_root_yaw[slots] - self.lib.root_yaw[f0].astype(np.float64)
+        feet_yaw = np.arctan2(dtz, dtx) - np.arctan2(dhz, dhx)
+        d = feet_yaw - yaw
+        # Trust the feet unless they disagree with the root by more than 45 degrees (feet
+        # side by side but turned, or crossed).
+        trust = (np.minimum(np.hypot(dhx, dhz), np.hypot(dtx, dtz)) > 0.1) & (
+            np.abs(np.arctan2(np.sin(d), np.cos(d))) < math.pi / 4
+        )
+        yaw = np.where(trust, feet_yaw, yaw)
+        c, sn = np.cos(yaw), np.sin(yaw)
+        tx, tz = (tf[:, 0, 0] + tf[:, 1, 0]) / 2, (tf[:, 0, 2] + tf[:, 1, 2]) / 2
+        mx, mz = (h[:, 0, 0] + h[:, 1, 0]) / 2, (h[:, 0, 2] + h[:, 1, 2]) / 2
+        rate = self.params.speed[slots] * self.db.fps / self.tick_rate
+        cur.clip[slots] = clips
+        cur.pos0[slots] = 0.0
+        cur.t0[slots] = tick
+        cur.rate[slots] = rate
+        cur.yaw[slots] = yaw
+        cur.off[slots] = np.stack([mx - (c * tx + sn * tz), np.zeros(slots.size),
+                                   mz - (-sn * tx + c * tz)], axis=1)  # fmt: skip
+        self.blend_start[slots] = tick
         # Fade for the profile's blend time, longer when the poses differ a lot, so that
         # no joint turns faster than MAX_FADE_SPEED (the smoothstep's peak slope is 1.5).
-        gap = float(self._junction_gap(self._track_frame(self.prev, s, tick), clip))
         need = 1.5 * gap / MAX_FADE_SPEED * self.tick_rate
-        base = self.params.blend_time[s] * self.tick_rate
-        self.blend_ticks[s] = max(1, math.ceil(max(float(base), need)))
-        length = int(self._clip_len[clip]) - 1
-        self.next_event[s] = tick + max(1, math.ceil(length / float(self.cur.rate[s])))
+        base = self.params.blend_time[slots] * self.tick_rate
+        self.blend_ticks[slots] = np.maximum(1.0, np.ceil(np.maximum(base, need))).astype(np.int64)
+        length = self._clip_len[clips] - 1
+        self.next_event[slots] = tick + np.maximum(1.0, np.ceil(length / rate)).astype(np.int64)
 
-    def _track_pos(self, tr: Tracks, s: int, tick: int) -> float:
-        length = int(self._clip_len[tr.clip[s]]) - 1
-        return min(max(float(tr.pos0[s] + tr.rate[s] * (tick - tr.t0[s])), 0.0), float(length))
+    def _track_pos(self, tr: Tracks, slots: NDArray[np.int64], tick: int) -> NDArray[np.float64]:
+        """``(R,)`` float64 frames from the clip's start that track ``tr`` shows at
+        ``tick`` for ``slots (R,)`` (clamped to the clip)."""
+        length = (self._clip_len[tr.clip[slots]] - 1).astype(np.float64)
+        pos = tr.pos0[slots] + tr.rate[slots] * (tick - tr.t0[slots])
+        return np.minimum(np.maximum(pos, 0.0), length)
 
     # ------------------------------------------------------------------ the tick
     def step(self, tick: int, overlay: Overlay | None = None) -> Poses:
@@ -569,8 +584,9 @@ class Crowd:
         self.last_tick = tick
         idx = np.flatnonzero(self.active)
         # 1. Decisions, only where a rest or a clip ended.
-        for s in idx[self.next_event[idx] <= tick]:
-            self._decide(int(s), tick)
+        due = idx[self.next_event[idx] <= tick]
+        if due.size:
+            self._decide(due, tick)
 
         # 2. Emotion smoothing toward the targets.
         tau = self.params.tau[idx]

@@ -1,4 +1,10 @@
-"""Emotional clip selection (section 3.3.1): target intervals with a neutral fallback."""
+"""Emotional clip selection (section 3.3.1): target intervals with a neutral fallback.
+
+``select_transition`` applies the rules to one character's candidate list;
+``eligible_transitions`` applies the same rules to many characters at once, each row a
+boolean mask over the same clips (the crowd's batched decisions); drawing uniformly among
+a row's eligible clips then gives what ``select_transition`` would.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .decisions import prefer
 from .motiondb import MotionDB
 
 
@@ -54,3 +61,49 @@ def select_transition(
         if keep.any():
             pool = pool[keep]
     return int(pool[rng.integers(pool.size)]), matched
+
+
+def eligible_transitions(
+    candidates: NDArray[np.bool_],
+    emotion: NDArray[Any],
+    intervals: NDArray[np.float32],
+    neutral: NDArray[np.bool_],
+    performer: NDArray[np.int64],
+    current_performer: NDArray[np.int64],
+    avoid: NDArray[np.int64],
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """``select_transition``'s pool for many characters at once, as masks over I clips.
+
+    Args:
+        candidates: ``(R, I)`` bool, each character's candidate clips (no row empty).
+        emotion: ``(R, 2)`` (e_e, e_a) of each character.
+        intervals: ``(I, 4)`` float32 target intervals ``[e_min, e_max, a_min, a_max]``
+            (compared in float32, as ``interval_contains`` does).
+        neutral: ``(I,)`` bool, the neutral fallback set.
+        performer: ``(I,)`` int64 performer id of each clip.
+        current_performer: ``(R,)`` int64 performer id of the clip each character plays.
+        avoid: ``(R,)`` int64 column of the clip each character played last, -1 for none.
+
+    Returns:
+        ``(pool, matched)``: ``(R, I)`` bool, the clips one of which is drawn uniformly
+        (same rules and order as ``select_transition``), and ``(R,)`` bool, whether a
+        target interval contained the emotion.
+
+    Raises:
+        ValueError: a row of ``candidates`` is empty.
+    """
+    if candidates.shape[0] == 0:
+        return candidates.copy(), np.zeros(0, bool)
+    if not candidates.any(axis=1).all():
+        raise ValueError("no candidate clips to choose from")
+    iv = np.asarray(intervals, np.float32)
+    e = np.asarray(emotion, np.float64).astype(np.float32)
+    ee, ea = e[:, 0:1], e[:, 1:2]
+    inside = candidates & (iv[:, 0] <= ee) & (ee <= iv[:, 1]) & (iv[:, 2] <= ea) & (ea <= iv[:, 3])
+    matched: NDArray[np.bool_] = np.asarray(inside.any(axis=1))
+    neut: NDArray[np.bool_] = candidates & neutral
+    fallback = np.where(np.asarray(neut.any(axis=1))[:, None], neut, candidates)
+    pool = np.where(matched[:, None], inside, fallback)
+    pool = prefer(pool, pool & (performer == current_performer[:, None]))
+    cols = np.arange(pool.shape[1])
+    return prefer(pool, pool & (cols != avoid[:, None])), matched

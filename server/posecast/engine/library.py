@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import rotations as R
+from .decisions import DecisionTables, build_tables
 from .ik import LEG_JOINTS, leg_fk
 from .motiondb import ClipKind, MotionDB
 
@@ -40,6 +41,8 @@ class IdleLibrary:
         style_points: ``(S2, 2)`` float32 emotion (e, a) of each emotional resting style.
         style_offsets: ``(S2, J, 3)`` float32 exp-map offsets of that style's resting
             posture from the neutral one (upper body only; zeros elsewhere).
+        style_names: the styles' names, in the order of ``style_points``.
+        decisions: idle-clip tables of the crowd's batched decisions (``decisions``).
     """
 
     db: MotionDB
@@ -53,6 +56,7 @@ class IdleLibrary:
     style_points: NDArray[np.float32]
     style_offsets: NDArray[np.float32]
     style_names: tuple[str, ...]
+    decisions: DecisionTables
 
 
 def _within_clip_std(db: MotionDB, clips: NDArray[np.int64], k: int) -> NDArray[np.float64]:
@@ -107,6 +111,7 @@ def build_library(db: MotionDB) -> IdleLibrary:
         style_points=_ro(points),
         style_offsets=_ro(offsets),
         style_names=names,
+        decisions=build_tables(db, transitions_from, supplemental),
     )
 
 

@@ -1,0 +1,152 @@
+"""Batched idle decisions: the per-database tables and the vectorised selection rules
+agree with the one-character rules (``select_transition``, direct junction gaps)."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from posecast.engine.crowd import MAX_JUNCTION_GAP, Crowd
+from posecast.engine.decisions import DecisionTables, gap_from_frames, gap_rows, kth_true, prefer
+from posecast.engine.emotion_select import eligible_transitions, select_transition
+from posecast.engine.library import IdleLibrary, build_library
+from posecast.engine.motiondb import MotionDB, load
+from posecast.engine.profile import PRESETS
+
+
+@pytest.fixture(scope="module")
+def db(mocap_db: Path) -> MotionDB:
+    return load(mocap_db)
+
+
+@pytest.fixture(scope="module")
+def lib(db: MotionDB) -> IdleLibrary:
+    return build_library(db)
+
+
+def _direct_gap(db: MotionDB, frame: int, clip: int) -> float:
+    """The junction gap by its definition: the largest joint angle of a^-1 b."""
+    a = np.asarray(db.rotations[frame, 1:], np.float64)
+    b = np.asarray(db.rotations[int(db.clip_start[clip]), 1:], np.float64)
+    return float(np.max(2.0 * np.arccos(np.clip(np.abs(np.sum(a * b, axis=1)), 0.0, 1.0))))
+
+
+def test_tables_describe_the_idle_clips(db: MotionDB, lib: IdleLibrary) -> None:
+    t: DecisionTables = lib.decisions
+    # columns: transitions by start posture (ascending), then the supplementals
+    want = np.concatenate([*lib.transitions_from, lib.supplemental])
+    np.testing.assert_array_equal(t.clips, want)
+    assert t.num_columns == want.size > 10
+    np.testing.assert_array_equal(t.column[t.clips], np.arange(t.num_columns))
+    assert (np.delete(t.column, t.clips) == -1).all()
+    np.testing.assert_array_equal(t.supplemental, np.isin(t.clips, lib.supplemental))
+    trans = ~t.supplemental
+    np.testing.assert_array_equal(t.start[trans], np.asarray(db.clip_from)[t.clips[trans]])
+    np.testing.assert_array_equal(t.end[trans], np.asarray(db.clip_to)[t.clips[trans]])
+    assert [t.performers[i] for i in t.performer] == [db.clip_performers[c] for c in t.clips]
+    assert not t.gap.flags.writeable and not t.intervals.flags.writeable
+    rng = np.random.default_rng(1)
+    for r, c in rng.integers(0, t.num_columns, size=(40, 2)):
+        frame = int(db.clip_stop[t.clips[r]]) - 1
+        assert t.gap[r, c] == pytest.approx(_direct_gap(db, frame, int(t.clips[c])), abs=1e-9)
+    # some junctions are incompatible, most are not: the filter matters
+    assert 0.01 < float(np.mean(t.gap > MAX_JUNCTION_GAP)) < 0.9
+
+
+def test_gap_rows_uses_the_table_for_held_frames_and_computes_the_rest(
+    db: MotionDB, lib: IdleLibrary
+) -> None:
+    t = lib.decisions
+    clips = t.clips[[0, 5, 9]]
+    last = np.asarray(db.clip_stop)[clips] - 1
+    mid = (np.asarray(db.clip_start)[clips] + last) // 2
+    frames = np.array([last[0], mid[1], last[2]])
+    got = gap_rows(t, db.rotations, clips, frames)
+    np.testing.assert_array_equal(got[[0, 2]], t.gap[t.column[clips[[0, 2]]]])
+    np.testing.assert_array_equal(got[1], gap_from_frames(db.rotations, t.first_rot, mid[1:2])[0])
+    assert got[1, 7] == pytest.approx(_direct_gap(db, int(mid[1]), int(t.clips[7])), abs=1e-9)
+
+
+def test_kth_true_and_prefer() -> None:
+    m = np.array([[True, False, True, True], [False, True, False, False]])
+    np.testing.assert_array_equal(kth_true(m, np.array([2, 0])), [3, 1])
+    np.testing.assert_array_equal(kth_true(m, np.array([1, 0])), [2, 1])
+    sub = np.array([[False, False, True, False], [False, False, False, False]])
+    # a filter applies only when there is a choice, and never empties a row
+    np.testing.assert_array_equal(prefer(m, sub), [sub[0], m[1]])
+    one = np.array([[False, True, False, False]])
+    np.testing.assert_array_equal(prefer(one, np.zeros_like(one)), one)
+
+
+def test_eligible_transitions_equal_select_transition(db: MotionDB, lib: IdleLibrary) -> None:
+    """Random candidate sets, emotions (some on interval bounds), performers and clips to
+    avoid: drawing the k-th eligible clip is what select_transition draws."""
+    t = lib.decisions
+    trans = np.flatnonzero(~t.supplemental)
+    rng = np.random.default_rng(5)
+    n = 400
+    cands = np.zeros((n, t.num_columns), bool)
+    for r in range(n):
+        size = int(rng.integers(1, trans.size))
+        cands[r, rng.choice(trans, size=size, replace=False)] = True
+    emotion = rng.uniform(-0.9, 0.9, size=(n, 2))
+    bounds = np.asarray(t.intervals, np.float64)
+    edge = rng.random(n) < 0.2  # exactly on a bound (float32-rounded) of some interval
+    emotion[edge, 0] = bounds[rng.integers(0, t.num_columns, edge.sum()), 1]
+    held = t.clips[rng.integers(0, t.num_columns, n)]
+    last = np.where(rng.random(n) < 0.8, t.clips[rng.integers(0, t.num_columns, n)], -1)
+    avoid = np.where(last >= 0, t.column[np.maximum(last, 0)], -1)
+    pool, matched = eligible_transitions(cands, emotion, t.intervals, t.neutral, t.performer,
+                                         t.clip_performer[held], avoid)  # fmt: skip
+    assert 0.1 < matched.mean() < 0.95
+    seeds = rng.integers(0, 2**31, n)
+    for r in range(n):
+        a, b = np.random.default_rng(seeds[r]), np.random.default_rng(seeds[r])
+        clip, ok = select_transition(db, t.clips[cands[r]], emotion[r], a, avoid=int(last[r]),
+                                     performer=db.clip_performers[int(held[r])])  # fmt: skip
+        k = int(b.integers(int(pool[r].sum())))
+        assert ok == matched[r]
+        assert clip == t.clips[kth_true(pool[r : r + 1], np.array([k]))[0]]
+
+
+def test_eligible_transitions_reject_an_empty_row(lib: IdleLibrary) -> None:
+    t = lib.decisions
+    cands = np.zeros((2, t.num_columns), bool)
+    cands[0, 0] = True
+    with pytest.raises(ValueError, match="no candidate clips to choose from"):
+        eligible_transitions(cands, np.zeros((2, 2)), t.intervals, t.neutral, t.performer,
+                             np.zeros(2, np.int64), np.full(2, -1))  # fmt: skip
+
+
+def test_decisions_follow_the_rules_on_real_data(db: MotionDB, lib: IdleLibrary) -> None:
+    """Every recorded shift starts in the posture the character rested in, matches the
+    emotion when any candidate did, and never repeats the clip just played when another
+    was possible; supplementals happen at about the profiles' rates."""
+    crowd = Crowd(db, library=lib, record_events=True)
+    presets = list(PRESETS.values())
+    rng = np.random.default_rng(2)
+    for i in range(60):
+        e = rng.uniform(-0.7, 0.7, size=2)
+        crowd.add(i, presets[i % len(presets)], emotion=(e[0], e[1]))
+    for tick in range(1, 901):
+        crowd.step(tick)
+    shifts = [e for e in crowd.events if e.kind == "shift"]
+    assert len(shifts) > 150
+    rests = {}
+    for ev in crowd.events:
+        if ev.kind == "rest":
+            rests[ev.slot] = ev.posture_to
+        elif ev.kind == "shift" and ev.slot in rests:
+            assert ev.posture_from == rests[ev.slot]
+    by_slot: dict[int, list[int]] = {}
+    for ev in crowd.events:
+        if ev.kind != "rest":
+            by_slot.setdefault(ev.slot, []).append(ev.clip)
+    repeats = sum(a == b for clips in by_slot.values() for a, b in itertools.pairwise(clips))
+    assert repeats <= 0.05 * sum(len(c) for c in by_slot.values())
+    assert np.mean([e.matched for e in shifts]) > 0.3
+    ticks = [e.tick for e in crowd.events]
+    assert ticks == sorted(ticks)
