@@ -463,5 +463,26 @@ def test_posecast_naturalize(tmp_path: Path, mocap_db: Path) -> None:
     assert dq[:, keep].max() < 0.1 and dq[:, LOWER_MASK].max() < 0.1  # kept, and the legs
     trunk = joint_mask(TRUNK)
     assert dq[:, trunk].max() > 1.0  # the spine and clavicles now move
+    # --mode map: only the spine, neck and clavicles are estimated, the rest is as keyed
+    rc = main(["naturalize", str(src), "-o", str(out), "--database", str(mocap_db),
+               "--mode", "map"])  # fmt: skip
+    assert rc == 0
+    m = read_bvh(out)
+    dq = np.degrees(R.quat_angle(m.rotations[:, [m.names.index(n) for n in CANONICAL.names]], q))
+    assert dq[:, ~trunk].max() < 1e-3  # arms, head and legs exactly as keyed
+    moving = dq[:, trunk] - dq[:1, trunk]  # the estimate follows the arm over the gesture
+    assert np.abs(moving).max() > 1.0
+    rc = main(["naturalize", str(src), "-o", str(out), "--database", str(mocap_db),
+               "--mode", "map", "--free", "vl5 vl1", "--noise", "1e-3"])  # fmt: skip
+    assert rc == 0
+    m = read_bvh(out)
+    dq = np.degrees(R.quat_angle(m.rotations[:, [m.names.index(n) for n in CANONICAL.names]], q))
+    free = joint_mask("vl5 vl1")
+    assert dq[:, ~free].max() < 1e-3 and dq[:, free].max() > 0.1
     assert main(["naturalize", str(src), "-o", str(out), "--keep", "elbow"]) == 2
     assert main(["naturalize", str(tmp_path / "none.bvh"), "-o", str(out)]) == 2
+    assert main(["naturalize", str(src), "-o", str(out), "--free", "vl5"]) == 2  # needs map
+    assert main(["naturalize", str(src), "-o", str(out), "--mode", "map",
+                 "--free", "l_knee"]) == 2  # fmt: skip
+    assert main(["naturalize", str(src), "-o", str(out), "--mode", "map",
+                 "--noise", "0"]) == 2  # fmt: skip
