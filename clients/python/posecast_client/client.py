@@ -181,6 +181,16 @@ def _urls(url: str) -> tuple[str, str]:
     )
 
 
+def _with_port(base: str, port: int) -> str:
+    """``base`` (scheme://host[:port]/path) with its port replaced."""
+    if not 0 < port < 65536:
+        raise ValueError(f"stream_port must be in 1..65535, got {port}")
+    parts = urlsplit(base)
+    host = parts.hostname or ""
+    host = f"[{host}]" if ":" in host else host
+    return urlunsplit((parts.scheme, f"{host}:{port}", parts.path, "", ""))
+
+
 class PosecastClient:
     """A connected client; create it with :func:`connect`.
 
@@ -547,6 +557,7 @@ async def connect(
     endpoint: str = "stream",
     queue_size: int = 256,
     open_timeout: float = 10.0,
+    stream_port: int | Literal["auto"] | None = None,
 ) -> PosecastClient:
     """Connect to a server (``http://host:port``) and wait for its hello and schema.
 
@@ -555,13 +566,25 @@ async def connect(
         key: an API key (sent as a Bearer header, and as ``?key=`` on the socket).
         endpoint: ``"stream"`` or ``"control"`` (control keys; BML over the socket).
         queue_size: frames kept for a slow consumer before the oldest are dropped.
+        stream_port: where the stream socket goes: None, the HTTP port's ``/v1/stream``;
+            ``"auto"``, the server's broadcast stream port when it has one (``stream_port``
+            of ``GET /v1/health``), else the HTTP port; a number, that port. The protocol
+            is the same; REST calls always use ``url``.
 
     Raises :class:`Disconnected` when the server refuses the socket (its ``bye`` says why).
     """
     if endpoint not in ("stream", "control"):
         raise ValueError("endpoint must be 'stream' or 'control'")
+    if stream_port is not None and endpoint != "stream":
+        raise ValueError("stream_port applies to endpoint 'stream' only")
     http_base, ws_base = _urls(url)
     headers = {"authorization": f"Bearer {key}"} if key else {}
+    if stream_port == "auto":
+        async with httpx.AsyncClient(timeout=open_timeout) as http:
+            health = _json_or_raise(await http.get(f"{http_base}/v1/health"))
+        stream_port = health.get("stream_port")
+    if stream_port is not None:
+        ws_base = _with_port(ws_base, int(stream_port))
     ws_url = f"{ws_base}/v1/{endpoint}" + (f"?{urlencode({'key': key})}" if key else "")
     ws = await ws_connect(
         ws_url, max_size=None, compression=None, open_timeout=open_timeout, max_queue=64

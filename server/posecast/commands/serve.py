@@ -23,6 +23,7 @@ LIMIT_FLAGS = {
     "request_burst": int,
     "slow_subscriber_seconds": float,
     "stream_send_buffer_bytes": int,
+    "stream_write_limit_bytes": int,
     "control_queue_messages": int,
 }
 
@@ -39,6 +40,12 @@ def register(sub: Any) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML settings file")
     p.add_argument("--host", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="TCP port (default 8765; 0 = any free port)")
+    p.add_argument(
+        "--stream-port",
+        type=int,
+        help="port of the broadcast pose stream (default: port + 1, any free one when "
+        "--port is 0; 0 = any free port; -1 = off)",
+    )
     p.add_argument("--tick-rate", type=float, help="ticks per second, 1-120 (default 30)")
     p.add_argument("--database", help="motion database file (default: the built-in one)")
     p.add_argument("--seed", type=int, help="simulation seed (default 0)")
@@ -127,6 +134,7 @@ def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
     for name in (
         "host",
         "port",
+        "stream_port",
         "tick_rate",
         "database",
         "seed",

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import socket
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -19,6 +20,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from .. import __version__
 from ..engine.motiondb import MotionDB
 from ..formats.database import open_database
+from .broadcast import PATH, BroadcastServer, bind_stream_socket, event_loop_name
 from .demo import start_demo
 from .errors import ApiError, error_body, install_error_handlers
 from .metrics import Metrics
@@ -40,6 +42,8 @@ BML and emotions from dialogue managers.
 * `WS /v1/stream`: pose frames (binary, see `protocol/SPEC.md`) for the characters a
   subscriber selects, at the tick rate or a divisor of it.
 * `WS /v1/control`: BML and emotions in, acknowledgements and BML feedback out.
+* `ws://HOST:STREAM_PORT/v1/stream` (the port is `stream_port` in `/v1/health`): the same
+  pose stream, served by a broadcast loop that carries many more subscribers.
 
 Authentication (when the server has API keys): `Authorization: Bearer KEY` or
 `X-API-Key: KEY` (WebSockets may use `?key=KEY`). Scopes: `stream` < `control` < `admin`.
@@ -118,8 +122,14 @@ class HttpGuard:
         await send({"type": "http.response.body", "body": body})
 
 
-def create_app(settings: Settings | None = None, database: MotionDB | None = None) -> FastAPI:
-    """A new app; ``database`` (already loaded) saves loading ``settings.database``."""
+def create_app(
+    settings: Settings | None = None,
+    database: MotionDB | None = None,
+    stream_socket: socket.socket | None = None,
+) -> FastAPI:
+    """A new app; ``database`` (already loaded) saves loading ``settings.database``;
+    ``stream_socket`` (listening) is where the broadcast stream serves (default: bound by
+    the lifespan as ``settings.stream_port`` says, see :mod:`.broadcast`)."""
     settings = settings or Settings()
     metrics = Metrics()
 
@@ -131,6 +141,16 @@ def create_app(settings: Settings | None = None, database: MotionDB | None = Non
         warm = await asyncio.to_thread(state.warm_up)
         log.info("engine warmed up in %.2f s", warm)
         state.start()
+        sock = stream_socket if stream_socket is not None else bind_stream_socket(settings)
+        stream = BroadcastServer(state, sock) if sock is not None else None
+        if stream is not None:
+            await stream.start()
+            log.info(
+                "broadcast stream on port %d%s (event loop %s)",
+                stream.port,
+                PATH,
+                event_loop_name(),
+            )
         if settings.demo:
             await start_demo(state, settings.demo, gestures=settings.demo_gestures)
         await app.state.vmc.start_configured(state)
@@ -146,6 +166,8 @@ def create_app(settings: Settings | None = None, database: MotionDB | None = Non
         finally:
             await app.state.vmc.stop_all()
             await state.stop()
+            if stream is not None:
+                await stream.stop()
 
     app = FastAPI(
         title="posecast",

@@ -11,11 +11,23 @@ The fan-out keeps its own copy of the character table, fed by the ``TableDelta``
 :class:`~.host.TickOutput`, and brings each connection's copy to the version of a frame
 before the frame goes out (deltas from a bounded history, else the whole table). Its input
 is only ``TickOutput``: it could run in another process, fed from a message bus.
+
+Connections of the broadcast stream port (:mod:`.broadcast`) are
+:class:`BroadcastConnection` objects in the same groups. They have no sender task and no
+slots: each tick the group's frame is framed once as a WebSocket message (server frames
+are unmasked and no extension is negotiated, so the bytes are the same for every
+connection) and written to every member's transport at once, as ``websockets.broadcast``
+does, minus its per-connection framing. A member holding more than ``write_limit`` unsent
+bytes is skipped (a dropped frame, counted per connection; the client gets a
+``frames_dropped`` warning when skipping starts, then at most once a second); skipped
+without a break for ``slow_seconds``, it is closed with ``bye`` ``too_slow``. Control
+messages (table deltas, answers) are never skipped.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import struct
 import time
 from collections import deque
@@ -25,13 +37,17 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from websockets.asyncio.server import broadcast
+from websockets.frames import Frame as WsFrame
+from websockets.frames import Opcode
+from websockets.protocol import State as WsState
 
 from posecast_protocol.client_messages import Box, CharacterSelection, Region, Subscribe
 from posecast_protocol.errors import ErrorCode, ProtocolError
 from posecast_protocol.frames import HEADER_SIZE, Encoding, encode_frame
 from posecast_protocol.pca import PcaBasis
 from posecast_protocol.schema import CharacterEntry, characters_delta, characters_full
-from posecast_protocol.server_messages import encode_server_message
+from posecast_protocol.server_messages import encode_server_message, warning
 from posecast_protocol.wire import Format
 
 from ..engine.kinematics import fk_canonical
@@ -142,7 +158,7 @@ class TableMirror:
 class Subscription:
     """One subscription of one connection."""
 
-    conn: StreamConnection
+    conn: StreamConnection | BroadcastConnection
     number: int
     spec: StreamSpec
     request: Subscribe
@@ -184,15 +200,56 @@ class StreamConnection:
 
 
 @dataclass(eq=False)
+class BroadcastConnection:
+    """A connection of the broadcast stream port as the fan-out sees it.
+
+    Attributes:
+        ws: the ``websockets`` server connection.
+        fmt: the format of its control messages.
+        frames_sent, frames_dropped: frames written, frames skipped (write buffer full).
+        skipping_since: server-clock time of the first skip of the current run of skips.
+    """
+
+    ws: Any
+    mirror: TableMirror
+    fmt: Format = "json"
+    subscriptions: dict[int, Subscription] = field(default_factory=dict)
+    table_version: int | None = None
+    pca_sent: bool = False
+    closing: str | None = None
+    frames_sent: int = 0
+    frames_dropped: int = 0
+    skipping_since: float | None = None
+    warned_at: float = -math.inf
+    dropped_warned: int = 0
+
+    def write(self, msg: str | bytes) -> None:
+        """Write a control message now (never skipped; a closed connection ignores it)."""
+        broadcast((self.ws,), msg)
+
+    def sync_table(self) -> None:
+        """Bring the peer's table to the fan-out's version (deltas, else the full table)."""
+        want = self.mirror.version
+        if self.table_version == want:
+            return
+        msgs = self.mirror.catch_up(self.table_version, want, self.fmt)
+        for m in msgs if msgs is not None else [self.mirror.full_message(self.fmt)]:
+            self.write(m)
+        self.table_version = want
+
+
+@dataclass(eq=False)
 class Group:
     spec: StreamSpec
     members: list[Subscription] = field(default_factory=list)
+    #: Broadcast members by subscription number (each number gets its own frame bytes).
+    receivers: dict[int, list[BroadcastConnection]] = field(default_factory=dict)
     ids_version: int = -1
     id_indices: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 #: Called to close a connection: (connection, bye code, reason).
-DropFn = Callable[[StreamConnection, ErrorCode, str], None]
+DropFn = Callable[[StreamConnection | BroadcastConnection, ErrorCode, str], None]
 
 
 class Fanout:
@@ -205,7 +262,9 @@ class Fanout:
         max_subscriptions: per connection.
         drop: called to close a connection (the WebSocket layer does the closing).
         entries, version: the character table to start from.
-        clock: the server clock (seconds, as frame timestamps), for the send-delay metric.
+        clock: the server clock (seconds, as frame timestamps), for the send-delay metric
+            and the broadcast connections' skip times.
+        write_limit: unsent bytes above which a broadcast connection skips a frame.
     """
 
     def __init__(
@@ -218,8 +277,11 @@ class Fanout:
         entries: Iterable[CharacterEntry] = (),
         version: int = 0,
         clock: Callable[[], float] | None = None,
+        write_limit: int = 64 * 1024,
     ) -> None:
         self.metrics = metrics
+        self.write_limit = write_limit
+        self.broadcast_connections: set[BroadcastConnection] = set()
         self.clock = clock
         self.basis = basis
         self.slow_seconds = slow_seconds
@@ -239,8 +301,19 @@ class Fanout:
         outbox.before_frame = conn.before_frame
         outbox.on_sent = self._on_sent
         self.connections.add(conn)
-        self.metrics.stream_connections.set(len(self.connections))
+        self._count_connections()
         return conn
+
+    def connect_broadcast(self, ws: Any, fmt: Format = "json") -> BroadcastConnection:
+        """Register a connection of the broadcast port (``ws``: a ``websockets`` server
+        connection); its table starts unknown (:meth:`BroadcastConnection.sync_table`)."""
+        conn = BroadcastConnection(ws, self.mirror, fmt)
+        self.broadcast_connections.add(conn)
+        self._count_connections()
+        return conn
+
+    def _count_connections(self) -> None:
+        self.metrics.stream_connections.set(len(self.connections) + len(self.broadcast_connections))
 
     def _on_sent(self, nbytes: int, stamp: float) -> None:
         self.metrics.frames_sent.inc()
@@ -248,23 +321,30 @@ class Fanout:
         if self.clock is not None:
             self.metrics.send_delay.observe(self.clock() - stamp)
 
-    def disconnect(self, conn: StreamConnection) -> None:
+    def disconnect(self, conn: StreamConnection | BroadcastConnection) -> None:
         for sub in list(conn.subscriptions.values()):
             self._leave(sub)
         conn.subscriptions.clear()
-        self.connections.discard(conn)
-        self.metrics.stream_connections.set(len(self.connections))
+        if isinstance(conn, BroadcastConnection):
+            self.broadcast_connections.discard(conn)
+        else:
+            self.connections.discard(conn)
+        self._count_connections()
         self._count_subscribers()
 
     @property
     def num_subscribers(self) -> int:
-        return sum(len(g.members) for g in self.groups.values())
+        return sum(
+            len(g.members) + sum(len(r) for r in g.receivers.values()) for g in self.groups.values()
+        )
 
     def _count_subscribers(self) -> None:
         self.metrics.subscribers.set(self.num_subscribers)
 
     # ------------------------------------------------------------------ subscriptions
-    def subscribe(self, conn: StreamConnection, req: Subscribe) -> Subscription:
+    def subscribe(
+        self, conn: StreamConnection | BroadcastConnection, req: Subscribe
+    ) -> Subscription:
         """Add a subscription; raises ``ProtocolError`` (limit, unknown ids, pca)."""
         if len(conn.subscriptions) >= self.max_subscriptions:
             raise ProtocolError(
@@ -290,12 +370,18 @@ class Fanout:
         group = self.groups.get(spec)
         if group is None:
             group = self.groups[spec] = Group(spec)
-        group.members.append(sub)
+        if isinstance(conn, BroadcastConnection):
+            group.receivers.setdefault(number, []).append(conn)
+        else:
+            group.members.append(sub)
         self._count_subscribers()
         return sub
 
     def unsubscribe(
-        self, conn: StreamConnection, number: int | None, request_id: str | int | None = None
+        self,
+        conn: StreamConnection | BroadcastConnection,
+        number: int | None,
+        request_id: str | int | None = None,
     ) -> list[int]:
         """End one subscription (or all when ``number`` is None); returns their numbers."""
         if number is None:
@@ -315,12 +401,19 @@ class Fanout:
         return numbers
 
     def _leave(self, sub: Subscription) -> None:
-        sub.conn.outbox.drop_slot(sub.number)
+        conn = sub.conn
         group = self.groups.get(sub.spec)
-        if group is None:
-            return
-        group.members = [m for m in group.members if m is not sub]
-        if not group.members:
+        if isinstance(conn, BroadcastConnection):
+            if group is not None:
+                r = group.receivers.get(sub.number, [])
+                r[:] = [c for c in r if c is not conn]
+                if not r:
+                    group.receivers.pop(sub.number, None)
+        else:
+            conn.outbox.drop_slot(sub.number)
+            if group is not None:
+                group.members = [m for m in group.members if m is not sub]
+        if group is not None and not group.members and not group.receivers:
             del self.groups[sub.spec]
 
     # ------------------------------------------------------------------ per tick
@@ -332,6 +425,7 @@ class Fanout:
             for conn in self.connections:
                 if not conn.subscriptions:  # subscribers catch up before their next frame
                     conn.sync_table()
+            self._sync_broadcast()
         rows_of: NDArray[np.int64] | None = None
         world: NDArray[np.float32] | None = None
         for group in list(self.groups.values()):
@@ -373,12 +467,94 @@ class Fanout:
                     buf = bytearray(frame)
                     struct.pack_into("<H", buf, SUBSCRIPTION_OFFSET, sub.number)
                     data = patched[sub.number] = bytes(buf)
+                assert isinstance(sub.conn, StreamConnection)
                 if not sub.conn.outbox.put_frame(
                     sub.number, data, out.table_version, out.timestamp
                 ):
                     self.metrics.frames_dropped.inc()
+            for number, conns in list(group.receivers.items()):
+                data = patched.get(number)
+                if data is None:
+                    buf = bytearray(frame)
+                    struct.pack_into("<H", buf, SUBSCRIPTION_OFFSET, number)
+                    data = patched[number] = bytes(buf)
+                self._broadcast_frame(conns, data, out.timestamp)
         self._check_slow()
         self.publish_seconds = time.perf_counter() - t0
+
+    def _sync_broadcast(self) -> None:
+        """Send the table change to every broadcast connection (one write of the same
+        message per connection holding the same version), before any frame of it."""
+        want = self.mirror.version
+        by_have: dict[tuple[int | None, Format], list[BroadcastConnection]] = {}
+        for c in self.broadcast_connections:
+            if c.table_version != want:
+                by_have.setdefault((c.table_version, c.fmt), []).append(c)
+        for (have, fmt), conns in by_have.items():
+            msgs = self.mirror.catch_up(have, want, fmt)
+            for m in msgs if msgs is not None else [self.mirror.full_message(fmt)]:
+                broadcast([c.ws for c in conns], m)
+            for c in conns:
+                c.table_version = want
+
+    def _broadcast_frame(self, conns: list[BroadcastConnection], data: bytes, stamp: float) -> None:
+        """Write one frame to every connection that can take it (see the module doc)."""
+        wire = WsFrame(Opcode.BINARY, data).serialize(mask=False, extensions=[])
+        limit = self.write_limit
+        now = self.clock() if self.clock is not None else time.time()
+        sent = dropped = 0
+        slow: list[BroadcastConnection] = []
+        is_open = WsState.OPEN
+        for c in conns:
+            ws = c.ws
+            if ws.protocol.state is not is_open:
+                continue  # closing: its session ends it
+            transport = ws.transport
+            if transport.get_write_buffer_size() > limit:
+                dropped += 1
+                c.frames_dropped += 1
+                if c.skipping_since is None:
+                    c.skipping_since = now
+                elif now - c.skipping_since > self.slow_seconds:
+                    slow.append(c)
+                    continue
+                if now - c.warned_at >= 1.0:
+                    self._warn_dropped(c, now)
+                continue
+            transport.write(wire)
+            c.frames_sent += 1
+            c.skipping_since = None
+            sent += 1
+        if sent:
+            self.metrics.frames_sent.inc(sent)
+            self.metrics.frame_bytes_sent.inc(sent * len(data))
+            self.metrics.send_delay.observe(now - stamp)
+        if dropped:
+            self.metrics.frames_dropped.inc(dropped)
+        for c in slow:
+            if c.closing is None:
+                c.closing = "too_slow"
+                self.metrics.subscribers_dropped.inc(1.0, "too_slow")
+                self.drop(
+                    c,
+                    ErrorCode.TOO_SLOW,
+                    f"frames were skipped for {self.slow_seconds:g} s without a break: the "
+                    "subscriber is not reading (or its network is too slow for its "
+                    "subscriptions)",
+                )
+                self.disconnect(c)
+
+    def _warn_dropped(self, c: BroadcastConnection, now: float) -> None:
+        n = c.frames_dropped - c.dropped_warned
+        c.warned_at = now
+        c.dropped_warned = c.frames_dropped
+        msg = warning(
+            "frames_dropped",
+            f"{n} frame(s) not sent since the last warning ({c.frames_dropped} in all): more "
+            f"than {self.write_limit} bytes wait to be sent to this client; it is closed "
+            f"after {self.slow_seconds:g} s of skipped frames",
+        )
+        c.write(encode_server_message(msg, c.fmt))
 
     def _id_rows(self, group: Group, rows_of: NDArray[np.int64]) -> NDArray[np.int64]:
         sel = group.spec.selection
@@ -407,7 +583,7 @@ class Fanout:
 
     def stats(self) -> dict[str, Any]:
         return {
-            "connections": len(self.connections),
+            "connections": len(self.connections) + len(self.broadcast_connections),
             "subscribers": self.num_subscribers,
             "groups": len(self.groups),
         }

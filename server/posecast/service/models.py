@@ -145,3 +145,8 @@ class Health(BaseModel):
     uptime_seconds: float
     database: dict[str, Any]
     bml: bool = Field(description="whether BML realization is available")
+    stream_port: int | None = Field(
+        default=None,
+        description="TCP port of the broadcast pose stream (ws://HOST:PORT/v1/stream, same "
+        "protocol as WS /v1/stream, cheaper per subscriber); null when it is off",
+    )

@@ -17,23 +17,32 @@ import uvicorn
 from fastapi import FastAPI
 
 from .app import create_app
-from .settings import Settings, check_bind
+from .broadcast import PATH, bind_stream_socket, event_loop_name
+from .settings import Settings, SettingsError, check_bind
 
 #: The line printed once the server accepts connections (tools parse it).
 READY_LINE = "posecast: listening on {url}"
+#: Printed just before it when the broadcast stream listens.
+STREAM_LINE = "posecast: broadcast stream on {url} ({loop})"
 
 
 class PosecastServer(uvicorn.Server):
     """uvicorn's server, with a graceful goodbye to every socket and a ready line."""
 
-    def __init__(self, config: uvicorn.Config, app: FastAPI, url: str) -> None:
+    def __init__(
+        self, config: uvicorn.Config, app: FastAPI, url: str, stream_url: str | None = None
+    ) -> None:
         super().__init__(config)
         self.posecast_app = app
         self.url = url
+        self.stream_url = stream_url
 
     async def startup(self, sockets: list[socket.socket] | None = None) -> None:
         await super().startup(sockets)
         if self.started:
+            if self.stream_url is not None:
+                line = STREAM_LINE.format(url=self.stream_url, loop=event_loop_name())
+                print(line, flush=True)
             print(READY_LINE.format(url=self.url), flush=True)
 
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
@@ -60,14 +69,27 @@ def build_server(
 ) -> tuple[PosecastServer, socket.socket]:
     """The server and its bound socket (raises ``SettingsError`` for a refused bind)."""
     check_bind(settings)
-    app = create_app(settings)
-    sock = bind(settings.host, settings.port)
+    try:
+        stream_sock = bind_stream_socket(settings)
+    except ValueError as e:
+        raise SettingsError(str(e)) from None
+    try:
+        sock = bind(settings.host, settings.port)
+    except OSError:
+        if stream_sock is not None:
+            stream_sock.close()
+        raise
+    app = create_app(settings, stream_socket=stream_sock)
     host, port = sock.getsockname()[:2]
     shown = f"[{host}]" if ":" in host else host
+    stream_url = None
+    if stream_sock is not None:
+        stream_url = f"ws://{shown}:{stream_sock.getsockname()[1]}{PATH}"
     config = uvicorn.Config(
         app,
         log_level=settings.log_level,
         lifespan="on",
+        loop="auto",  # uvloop when installed (uvicorn[standard]); the broadcast stream shares it
         ws="websockets-sansio",
         # Larger than our own limit, so that an oversized message gets a precise error
         # from the protocol layer instead of a bare 1009 close.
@@ -76,7 +98,7 @@ def build_server(
         timeout_graceful_shutdown=5,
         **uvicorn_options,
     )
-    return PosecastServer(config, app, f"http://{shown}:{port}"), sock
+    return PosecastServer(config, app, f"http://{shown}:{port}", stream_url), sock
 
 
 def run(settings: Settings) -> int:

@@ -77,6 +77,13 @@ class Limits(BaseModel):
         description="kernel send buffer per connection (SO_SNDBUF), so a "
         "stalled subscriber is noticed soon; 0 = the OS default (autotuned, up to megabytes)",
     )
+    stream_write_limit_bytes: int = Field(
+        default=64 * 1024,
+        ge=1024,
+        description="broadcast stream port: a frame is skipped (counted, and the client "
+        "warned) for a connection holding more unsent bytes than this; skipped for "
+        "slow_subscriber_seconds in a row, it is closed",
+    )
     control_queue_messages: int = Field(
         default=10_000,
         ge=16,
@@ -98,6 +105,14 @@ class Settings(BaseSettings):
 
     host: str = Field(default="127.0.0.1", description="address to listen on")
     port: int = Field(default=8765, ge=0, le=65535, description="TCP port (0 = any free port)")
+    stream_port: int | None = Field(
+        default=None,
+        ge=-1,
+        le=65535,
+        description="TCP port of the broadcast pose stream (ws://HOST:PORT/v1/stream, the "
+        "websockets library's own server, for many subscribers); default (unset): port + 1, "
+        "or any free port when port is 0; 0 = any free port; -1 = off",
+    )
     tick_rate: float = Field(default=30.0, ge=1.0, le=120.0, description="ticks per second")
     database: Path | None = Field(
         default=None, description="motion database file (default: built-in)"

@@ -17,6 +17,7 @@ import asyncio
 import dataclasses
 import logging
 import socket
+from collections.abc import Mapping
 from typing import Any
 
 from starlette.types import ASGIApp, Receive, Scope, Send
@@ -42,7 +43,7 @@ from ..formats.emotionml import EmotionRequest
 from .auth import AuthError, Principal
 from .control import Listener, engine_error
 from .errors import ApiError
-from .fanout import StreamConnection
+from .fanout import BroadcastConnection, StreamConnection
 from .outbox import Outbox, Overflow
 from .settings import Scope as KeyScope
 from .state import ServiceState
@@ -100,144 +101,64 @@ CLOSE_POLICY = 1008
 CLOSE_INTERNAL = 1011
 
 
-class Session:
-    """One socket: its outbox, its optional stream connection, its requests."""
+class SessionBase:
+    """What both pose-stream endpoints do with a connection's messages, whatever carries
+    them: rate limiting, parsing, subscriptions, ping, BML and emotion, errors.
 
-    def __init__(
-        self, state: ServiceState, ws: WebSocket, principal: Principal, kind: str, fmt: Format
-    ) -> None:
+    Subclasses provide :meth:`send` (queue or write one encoded server message) and
+    :meth:`close`; ``conn`` is the connection as the fan-out sees it.
+    """
+
+    conn: StreamConnection | BroadcastConnection | None
+
+    def __init__(self, state: ServiceState, principal: Principal, kind: str, fmt: Format) -> None:
         self.state = state
         self.fmt: Format = fmt
-        self.ws = ws
         self.principal = principal
         self.kind = kind
         self.id = state.next_session_id()
-        lim = state.settings.limits
-        self.outbox = Outbox(WsPeer(ws), max_messages=lim.control_queue_messages)
-        self.conn: StreamConnection | None = None
-        self.transport: Any = ws.scope.get(TRANSPORT_KEY)
-        self._closing: asyncio.Task[None] | None = None
+        self.conn = None
 
-    # ------------------------------------------------------------------ lifecycle
-    async def run(self) -> None:
-        st = self.state
-        st.sessions.add(self)
-        self._tune_socket()
-        self.conn = st.fanout.connect(self.outbox, self.fmt)
-        self.send(self.encode(st.hello(self.id)))
-        self.send(self.encode(st.schema_message))
-        self.conn.sync_table()
-        self.outbox.start()
-        try:
-            await self._receive_loop()
-        finally:
-            if self._closing is None:
-                self._detach()
-                await self.outbox.stop()
-            else:
-                await asyncio.shield(self._closing)
-            st.sessions.discard(self)
-
-    def _tune_socket(self) -> None:
-        size = self.state.settings.limits.stream_send_buffer_bytes
-        if self.transport is None or size <= 0:
-            return
-        sock = self.transport.get_extra_info("socket")
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
-        except (OSError, AttributeError):  # not a TCP socket (tests, other servers)
-            pass
-
-    def _detach(self) -> None:
-        if self.conn is not None:
-            self.state.fanout.disconnect(self.conn)
+    def send(self, msg: str | bytes) -> None:
+        raise NotImplementedError
 
     def close(self, code: ErrorCode, reason: str, ws_code: int) -> asyncio.Task[None]:
-        """Close with ``bye`` and a close frame (idempotent; returns the closing task)."""
-        if self._closing is None:
-            self._closing = asyncio.get_running_loop().create_task(
-                self._close(code, reason, ws_code)
-            )
-        return self._closing
-
-    async def _close(self, code: ErrorCode, reason: str, ws_code: int) -> None:
-        self._detach()
-        slow = code is ErrorCode.TOO_SLOW
-        if not slow:
-            await self.outbox.flush(timeout=1.0)
-        await self.outbox.stop()
-        # A stalled peer gets as long as the drop limit to read what is queued and the bye.
-        wait = max(2.0, self.state.settings.limits.slow_subscriber_seconds) if slow else 2.0
-        try:
-            async with asyncio.timeout(wait):
-                msg = self.encode(bye(code, reason))
-                peer = WsPeer(self.ws)
-                await (peer.send_text(msg) if isinstance(msg, str) else peer.send_bytes(msg))
-                # The close reason repeats the bye code (SPEC.md, 1).
-                await self.ws.send(
-                    {"type": "websocket.close", "code": ws_code, "reason": code.value}
-                )
-        except TimeoutError:
-            if self.transport is not None:
-                self.transport.abort()
-        except Exception:  # the peer is gone already
-            pass
+        raise NotImplementedError
 
     def encode(self, msg: dict[str, Any]) -> str | bytes:
         return encode_server_message(msg, self.fmt)
-
-    def send(self, msg: str | bytes) -> None:
-        try:
-            self.outbox.send(msg)
-        except Overflow:
-            self.state.metrics.subscribers_dropped.inc(1.0, "queue_overflow")
-            self.close(
-                ErrorCode.TOO_SLOW,
-                f"more than {self.outbox.max_messages} messages are waiting: the client is "
-                "not reading",
-                CLOSE_POLICY,
-            )
 
     def error(self, code: str, message: str, request_id: str | int | None) -> None:
         self.state.metrics.errors.inc(1.0, code)
         self.send(self.encode(_error(code, message, request_id)))
 
-    # ------------------------------------------------------------------ receiving
-    async def _receive_loop(self) -> None:
+    def receive(self, data: str | bytes) -> None:
+        """Handle one client message (text or binary); every failure is answered."""
         lim = self.state.settings.limits
-        while True:
-            msg = await self.ws.receive()
-            if msg["type"] == "websocket.disconnect":
-                return
-            data = msg.get("text")
-            if data is None:
-                data = msg.get("bytes")
-            if data is None or self._closing is not None:
-                continue
-            # Every message costs a token, malformed ones too; the answer still names the
-            # message's request id when it can be read.
-            wait = self.state.limiter.check(self.principal.id)
-            try:
-                parsed = parse_client_message(data, max_bytes=lim.max_ws_message_bytes)
-            except ProtocolError as e:
-                if wait > 0:
-                    err = self.state.limiter.api_error(wait)
-                    self.error(err.code, err.message, e.request_id)
-                else:
-                    self.error(e.code.value, e.message, e.request_id)
-                continue
+        # Every message costs a token, malformed ones too; the answer still names the
+        # message's request id when it can be read.
+        wait = self.state.limiter.check(self.principal.id)
+        try:
+            parsed = parse_client_message(data, max_bytes=lim.max_ws_message_bytes)
+        except ProtocolError as e:
             if wait > 0:
                 err = self.state.limiter.api_error(wait)
-                self.error(err.code, err.message, _rid(parsed))
-                continue
-            try:
-                self.handle(parsed)
-            except ProtocolError as e:
+                self.error(err.code, err.message, e.request_id)
+            else:
                 self.error(e.code.value, e.message, e.request_id)
-            except ApiError as e:
-                self.error(e.code, e.message, _rid(parsed))
-            except AuthError as e:
-                self.error(e.code, e.message, _rid(parsed))
+            return
+        if wait > 0:
+            err = self.state.limiter.api_error(wait)
+            self.error(err.code, err.message, _rid(parsed))
+            return
+        try:
+            self.handle(parsed)
+        except ProtocolError as e:
+            self.error(e.code.value, e.message, e.request_id)
+        except ApiError as e:
+            self.error(e.code, e.message, _rid(parsed))
+        except AuthError as e:
+            self.error(e.code, e.message, _rid(parsed))
 
     def handle(self, m: ClientMessage) -> None:
         st = self.state
@@ -329,47 +250,179 @@ class Session:
         self.state.control.set_emotion(m.character, req, done)
 
 
+class Session(SessionBase):
+    """One ASGI socket (``/v1/stream`` or ``/v1/control`` on the HTTP port): its outbox,
+    its stream connection, its requests."""
+
+    conn: StreamConnection | None
+
+    def __init__(
+        self, state: ServiceState, ws: WebSocket, principal: Principal, kind: str, fmt: Format
+    ) -> None:
+        super().__init__(state, principal, kind, fmt)
+        self.ws = ws
+        lim = state.settings.limits
+        self.outbox = Outbox(WsPeer(ws), max_messages=lim.control_queue_messages)
+        self.transport: Any = ws.scope.get(TRANSPORT_KEY)
+        self._closing: asyncio.Task[None] | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    async def run(self) -> None:
+        st = self.state
+        st.sessions.add(self)
+        self._tune_socket()
+        self.conn = st.fanout.connect(self.outbox, self.fmt)
+        self.send(self.encode(st.hello(self.id)))
+        self.send(self.encode(st.schema_message))
+        self.conn.sync_table()
+        self.outbox.start()
+        try:
+            await self._receive_loop()
+        finally:
+            if self._closing is None:
+                self._detach()
+                await self.outbox.stop()
+            else:
+                await asyncio.shield(self._closing)
+            st.sessions.discard(self)
+
+    def _tune_socket(self) -> None:
+        size = self.state.settings.limits.stream_send_buffer_bytes
+        if self.transport is None or size <= 0:
+            return
+        sock = self.transport.get_extra_info("socket")
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
+        except (OSError, AttributeError):  # not a TCP socket (tests, other servers)
+            pass
+
+    def _detach(self) -> None:
+        if self.conn is not None:
+            self.state.fanout.disconnect(self.conn)
+
+    def close(self, code: ErrorCode, reason: str, ws_code: int) -> asyncio.Task[None]:
+        """Close with ``bye`` and a close frame (idempotent; returns the closing task)."""
+        if self._closing is None:
+            self._closing = asyncio.get_running_loop().create_task(
+                self._close(code, reason, ws_code)
+            )
+        return self._closing
+
+    async def _close(self, code: ErrorCode, reason: str, ws_code: int) -> None:
+        self._detach()
+        slow = code is ErrorCode.TOO_SLOW
+        if not slow:
+            await self.outbox.flush(timeout=1.0)
+        await self.outbox.stop()
+        # A stalled peer gets as long as the drop limit to read what is queued and the bye.
+        wait = max(2.0, self.state.settings.limits.slow_subscriber_seconds) if slow else 2.0
+        try:
+            async with asyncio.timeout(wait):
+                msg = self.encode(bye(code, reason))
+                peer = WsPeer(self.ws)
+                await (peer.send_text(msg) if isinstance(msg, str) else peer.send_bytes(msg))
+                # The close reason repeats the bye code (SPEC.md, 1).
+                await self.ws.send(
+                    {"type": "websocket.close", "code": ws_code, "reason": code.value}
+                )
+        except TimeoutError:
+            if self.transport is not None:
+                self.transport.abort()
+        except Exception:  # the peer is gone already
+            pass
+
+    def send(self, msg: str | bytes) -> None:
+        try:
+            self.outbox.send(msg)
+        except Overflow:
+            self.state.metrics.subscribers_dropped.inc(1.0, "queue_overflow")
+            self.close(
+                ErrorCode.TOO_SLOW,
+                f"more than {self.outbox.max_messages} messages are waiting: the client is "
+                "not reading",
+                CLOSE_POLICY,
+            )
+
+    # ------------------------------------------------------------------ receiving
+    async def _receive_loop(self) -> None:
+        while True:
+            msg = await self.ws.receive()
+            if msg["type"] == "websocket.disconnect":
+                return
+            data = msg.get("text")
+            if data is None:
+                data = msg.get("bytes")
+            if data is None or self._closing is not None:
+                continue
+            self.receive(data)
+
+
 def _rid(m: ClientMessage) -> str | int | None:
     return getattr(m, "request_id", None) if not isinstance(m, Ping | Pong) else m.id
 
 
-async def serve_socket(state: ServiceState, ws: WebSocket, kind: str) -> None:
-    """Authenticate, accept, and run a session until the socket closes."""
-    scope = KeyScope.STREAM if kind == "stream" else KeyScope.CONTROL
-    client = ws.client.host if ws.client else None
-    fmt_arg = ws.query_params.get("format", "json")
+@dataclasses.dataclass(frozen=True)
+class Refusal:
+    """Why a socket is refused: the ``error`` code and message, and the ``bye`` code."""
+
+    code: str
+    message: str
+    bye_code: ErrorCode
+
+    def messages(self, fmt: Format) -> list[str | bytes]:
+        """The ``error`` and ``bye`` messages to send before closing."""
+        return [
+            encode_server_message(m, fmt)
+            for m in (_error(self.code, self.message, None), bye(self.bye_code, self.message))
+        ]
+
+    @property
+    def close_code(self) -> int:
+        return CLOSE_NORMAL if self.bye_code is ErrorCode.SHUTTING_DOWN else CLOSE_POLICY
+
+
+def admit(
+    state: ServiceState,
+    kind: str,
+    headers: Mapping[str, str],
+    query: Mapping[str, str],
+    client: str | None,
+) -> tuple[Principal, Format] | tuple[Refusal, Format]:
+    """Check a new socket of either endpoint (``kind`` "stream" or "control"): the
+    ``format`` query parameter, the key and its scope, shutdown, the connection limit.
+    Returns the principal and the control-message format, or the refusal."""
+    fmt_arg = query.get("format", "json")
     fmt: Format = "msgpack" if fmt_arg == "msgpack" else "json"
-
-    async def refuse(code: str, message: str, bye_code: ErrorCode) -> None:
-        await ws.accept()
-        state.metrics.errors.inc(1.0, code)
-        for msg in (_error(code, message, None), bye(bye_code, message)):
-            data = encode_server_message(msg, fmt)
-            await (ws.send_text(data) if isinstance(data, str) else ws.send_bytes(data))
-        await ws.close(
-            CLOSE_NORMAL if bye_code is ErrorCode.SHUTTING_DOWN else CLOSE_POLICY, bye_code.value
-        )
-
     if fmt_arg not in ("json", "msgpack"):
         msg = f"the query parameter format must be 'json' or 'msgpack', got {fmt_arg[:40]!r}"
-        await refuse(ErrorCode.INVALID_FIELD.value, msg, ErrorCode.POLICY)
-        return
+        return Refusal(ErrorCode.INVALID_FIELD.value, msg, ErrorCode.POLICY), fmt
+    scope = KeyScope.STREAM if kind == "stream" else KeyScope.CONTROL
     try:
-        principal = state.auth.authenticate(ws.headers, ws.query_params.get("key"), client)
+        principal = state.auth.authenticate(headers, query.get("key"), client)
         state.auth.require(principal, scope, f"/v1/{kind}")
     except AuthError as e:
         code = ErrorCode.UNAUTHORIZED if e.status == 401 else ErrorCode.FORBIDDEN
-        await refuse(e.code, e.message, code)
-        return
+        return Refusal(e.code, e.message, code), fmt
     if state.closing:
-        await refuse(
+        return Refusal(
             ErrorCode.SHUTTING_DOWN.value, "the server is shutting down", ErrorCode.SHUTTING_DOWN
-        )
-        return
+        ), fmt
     limit = state.settings.limits.max_stream_connections
     if len(state.sessions) >= limit:
         msg = f"the server holds its maximum of {limit} sockets; try again later"
-        await refuse(ErrorCode.LIMIT_EXCEEDED.value, msg, ErrorCode.LIMIT_EXCEEDED)
-        return
+        return Refusal(ErrorCode.LIMIT_EXCEEDED.value, msg, ErrorCode.LIMIT_EXCEEDED), fmt
+    return principal, fmt
+
+
+async def serve_socket(state: ServiceState, ws: WebSocket, kind: str) -> None:
+    """Authenticate, accept, and run a session until the socket closes."""
+    client = ws.client.host if ws.client else None
+    principal, fmt = admit(state, kind, ws.headers, ws.query_params, client)
     await ws.accept()
+    if isinstance(principal, Refusal):
+        state.metrics.errors.inc(1.0, principal.code)
+        for data in principal.messages(fmt):
+            await (ws.send_text(data) if isinstance(data, str) else ws.send_bytes(data))
+        await ws.close(principal.close_code, principal.bye_code.value)
+        return
     await Session(state, ws, principal, kind, fmt).run()

@@ -30,14 +30,14 @@ from .auth import Authenticator, RateLimiter
 from .characters import Roster
 from .clock import ServerClock
 from .control import Control
-from .fanout import Fanout, StreamConnection
+from .fanout import BroadcastConnection, Fanout, StreamConnection
 from .host import EngineHost
 from .metrics import Metrics
 from .settings import Settings
 from .ticker import Ticker
 
 if TYPE_CHECKING:
-    from .sockets import Session
+    from .sockets import SessionBase
 
 log = logging.getLogger("posecast.service")
 
@@ -144,6 +144,7 @@ class ServiceState:
             settings.limits.max_subscriptions_per_connection,
             self._drop,
             clock=self.clock.now,
+            write_limit=settings.limits.stream_write_limit_bytes,
         )
         self.control = Control(
             self.host,
@@ -156,7 +157,9 @@ class ServiceState:
             settings.tick_rate,
         )
         self.ticker = Ticker(settings.tick_rate, self._tick, self.metrics, stamp=self.clock.at)
-        self.sessions: set[Session] = set()
+        self.sessions: set[SessionBase] = set()
+        #: Port of the broadcast stream endpoint once it listens (None: off).
+        self.stream_port: int | None = None
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="posecast-step")
         self._session_ids = 0
         self.tasks: set[asyncio.Task[Any]] = set()
@@ -233,7 +236,9 @@ class ServiceState:
         task.add_done_callback(self.tasks.discard)
         return task
 
-    def _drop(self, conn: StreamConnection, code: ErrorCode, reason: str) -> None:
+    def _drop(
+        self, conn: StreamConnection | BroadcastConnection, code: ErrorCode, reason: str
+    ) -> None:
         for s in self.sessions:
             if s.conn is conn:
                 self.spawn(s.close(code, reason, 1008))  # policy violation (SPEC.md, 1)
@@ -245,7 +250,7 @@ class ServiceState:
 
     def hello(self, session: str) -> dict[str, Any]:
         lim = self.settings.limits
-        return hello_message(
+        msg = hello_message(
             server_name=self.settings.server_name,
             server_version=__version__,
             tick_rate=self.settings.tick_rate,
@@ -260,6 +265,9 @@ class ServiceState:
                 "slow_subscriber_seconds": lim.slow_subscriber_seconds,
             },
         )
+        if self.stream_port is not None:
+            msg["stream_port"] = self.stream_port  # the broadcast endpoint (SPEC.md, 1)
+        return msg
 
     def health(self) -> dict[str, Any]:
         return {
@@ -280,4 +288,5 @@ class ServiceState:
                 "synthetic": bool(self.db.synthetic),
             },
             "bml": self.realizer is not None,
+            "stream_port": self.stream_port,
         }
