@@ -40,8 +40,21 @@ Two estimators (``MODES``):
   ``m_f + C_f^T c``. As ``noise -> 0`` this is the conditional mean of the free joints
   given the held ones. It is linear in ``x`` like the scaling filter:
   ``y = m + (x - m) M`` with the ``(48, 48)`` matrix ``map_matrix``, so it costs the
-  same per frame. Measured on held-out Bandai styles (``tests/test_pcafilter.py``) it
-  recovers the dependent joints clearly better than truncation, with the arms exact.
+  same per frame.
+
+Measured on ``../shared/mocap`` (``tests/test_pcafilter.py``; the basis as ``dbbuild``
+fits it, gesture frames balanced per source family): each of the 15 Bandai styles held
+out of the fit, its gesture frames' spine, neck and clavicles put at neutral and
+estimated, the mean error falls from 7.05 deg (neutral) to 5.92 deg with "scale" (16%,
+the keyed arm joints move 1.8 deg) and to 5.21 deg with "map" (26%, arms exact). Where
+to use which: "map" estimates *absolute* postures like the database's, extrapolating
+linearly; on postures far from the data it moves the free joints a lot. The canonical
+neutral posture (arms hanging, identity everywhere) gets clavicles of ~21 deg (ACCAD's
+retargeted clavicles sit ~30 deg from the canonical ones), and the procedural lexicon's
+neck and clavicles move up to 18-24 deg. So the realizer keeps the paper's filter (it
+moves the neutral posture 3.4 deg, the lexicon's trunk 1-11 deg); "map" is for motion
+close to the data, e.g. motion capture whose spine was lost (``posecast naturalize
+--mode map``).
 
 ``scale_matrix`` gives the scaling filter as the same kind of matrix, and
 ``apply_matrix`` applies either to whole poses.
