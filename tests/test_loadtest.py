@@ -14,8 +14,13 @@ from posecast_client.loadgen import LoadConfig, check_loopback, missed_targets, 
 
 
 @pytest.fixture(scope="module")
-def report(serve: Any) -> tuple[dict[str, Any], int]:
-    srv = serve("--tick-rate", "30")
+def load_server(serve: Any) -> Any:
+    return serve("--tick-rate", "30")
+
+
+@pytest.fixture(scope="module")
+def report(load_server: Any) -> tuple[dict[str, Any], int]:
+    srv = load_server
     cmd = [sys.executable, "-m", "posecast.cli", "loadtest", "--url", srv.url,
            "--characters", "20", "--subscribers", "5", "--select", "0", "--processes", "2",
            "--dialogue-managers", "1", "--bml-rate", "2", "--emotion-rate", "1",
@@ -66,6 +71,29 @@ def test_targets_are_checked(report: tuple[dict[str, Any], int]) -> None:
     assert missed_targets(r, target_fps=1.0, target_p99_ms=1e6) == []
     missed = missed_targets(r, target_fps=1000.0, target_p99_ms=1e-6)
     assert len(missed) == 2 and "frames per second" in missed[0] and "p99" in missed[1]
+
+
+def test_broadcast_port(load_server: Any) -> None:
+    """``--broadcast``: the subscribers read the broadcast stream port; every one gets
+    (nearly) every frame, and the server counts what they count."""
+    srv = load_server
+    cmd = [sys.executable, "-m", "posecast.cli", "loadtest", "--url", srv.url, "--broadcast",
+           "--characters", "10", "--subscribers", "20", "--processes", "1",
+           "--dialogue-managers", "0", "--seconds", "4", "--server-pid", str(srv.proc.pid),
+           "--json"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.stdout, done.stderr
+    r = json.loads(done.stdout)
+    assert r["errors"] == [] and r["subscribers_connected"] == 20
+    assert r["config"]["broadcast"] is True
+    fps = r["frames_per_second_per_subscriber"]
+    assert 0.8 * r["tick_rate_achieved"] <= fps["min"] <= fps["max"] <= 31
+    assert r["latency_ms"]["count"] >= 20 * 4 * 20
+    assert 10 * (25 * 6 + 12) < r["bytes_per_frame"] < 10 * 212
+    # the subscribers received what the server sent in the window (its metrics are read a
+    # few ticks off the window's edges)
+    sent = r["server"]["frames_sent_total"]
+    assert abs(r["latency_ms"]["count"] + r["dropped_frames"] - sent) <= 0.1 * sent, (r, sent)
 
 
 def test_loopback_only_and_bad_configs() -> None:

@@ -8,11 +8,15 @@ The main process creates the characters (REST), starts ``processes`` subscriber 
 (``multiprocessing``, spawn) and one process for the dialogue managers, waits for them
 and merges their reports:
 
-* a **subscriber** is one raw WebSocket on ``/v1/stream`` that subscribes (all characters,
-  or ``select`` of them) and reads frames until the deadline, looking only at the header:
-  frame number (gaps are dropped frames), the server timestamp (latency = receipt time -
-  timestamp, both on this machine's clock) and size; it does no numpy decoding, so the
-  figures are the server's and the network's, not the client's;
+* a **subscriber** is one raw WebSocket on ``/v1/stream`` (the HTTP port's, or with
+  ``broadcast`` the broadcast stream port's, found in ``/v1/health``) that subscribes (all
+  characters, or ``select`` of them) and reads frames until the deadline, looking only at
+  the header: frame number (gaps are dropped frames), the server timestamp (latency =
+  receipt time - timestamp, both on this machine's clock) and size. It is a minimal
+  RFC 6455 client on an asyncio protocol (:class:`HeaderReader`: handshake, unmasked server
+  frames parsed in place, pings answered, no decoding), a few microseconds per frame, so
+  that a thousand of them can share the server's machine and the figures are the
+  server's and the network's, not the client's;
 * a **dialogue manager** is one ``/v1/control`` socket that sends BML gesture blocks to
   random characters at ``bml_rate`` per second and emotion changes at ``emotion_rate``,
   and times each block from sending to its ``start`` and ``stroke`` feedback.
@@ -25,23 +29,26 @@ must name 127.0.0.0/8, ``localhost`` or ``[::1]``.
 from __future__ import annotations
 
 import asyncio
+import base64
+import hashlib
 import ipaddress
 import json
 import multiprocessing as mp
 import os
 import random
 import re
+import struct
 import time
+from collections.abc import Coroutine
 from dataclasses import asdict, dataclass, field
-from typing import Any
-from urllib.parse import urlsplit
+from typing import Any, TypeVar, cast
+from urllib.parse import quote, urlsplit
 
 import numpy as np
 
 from posecast_protocol.client_messages import Bml, Emotion, Subscribe, encode_client_message
-from posecast_protocol.frames import Encoding, read_frame_header
+from posecast_protocol.frames import Encoding
 from posecast_protocol.server_messages import parse_server_message
-from posecast_protocol.wire import BinaryKind, binary_kind
 
 #: Seconds a client process may take beyond the run before it is stopped.
 GRACE = 20.0
@@ -67,6 +74,8 @@ class LoadConfig:
         lexeme: the gesture of the BML blocks.
         server_pid: process id of the server, for CPU and memory (psutil).
         seed: seeds which characters are selected and gestured.
+        broadcast: subscribe on the broadcast stream port (``stream_port`` of
+            ``/v1/health``) instead of the HTTP port's ``/v1/stream``.
     """
 
     url: str
@@ -84,6 +93,7 @@ class LoadConfig:
     lexeme: str = "beat"
     server_pid: int | None = None
     seed: int = 0
+    broadcast: bool = False
 
     def check(self) -> None:
         """Raises ValueError for a bad configuration (names the field)."""
@@ -120,75 +130,269 @@ def character_ids(n: int) -> list[str]:
 def _ws_url(url: str, endpoint: str, key: str | None) -> str:
     parts = urlsplit(url)
     scheme = "wss" if parts.scheme in ("https", "wss") else "ws"
-    q = f"?key={key}" if key else ""
+    q = f"?key={quote(key, safe='')}" if key else ""
     return f"{scheme}://{parts.netloc}{parts.path.rstrip('/')}/v1/{endpoint}{q}"
 
 
 # --------------------------------------------------------------------------- subscribers
-async def _subscriber(
-    cfg: LoadConfig, ids: list[str], t_start: float, t_end: float, rng: random.Random
-) -> dict[str, Any]:
-    from websockets.asyncio.client import connect
+_WS_GUID = b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
+_FRAME = struct.Struct("<Qd")  # frame_number, timestamp at offset 8 of a pose frame
 
+
+def _client_frame(opcode: int, payload: bytes) -> bytes:
+    """One masked client-to-server WebSocket frame (FIN set)."""
+    n = len(payload)
+    if n < 126:
+        head = bytes((0x80 | opcode, 0x80 | n))
+    elif n < 1 << 16:
+        head = bytes((0x80 | opcode, 0x80 | 126)) + n.to_bytes(2, "big")
+    else:
+        head = bytes((0x80 | opcode, 0x80 | 127)) + n.to_bytes(8, "big")
+    mask = os.urandom(4)
+    keys = (mask * (n // 4 + 1))[:n]
+    body = (int.from_bytes(payload, "little") ^ int.from_bytes(keys, "little")).to_bytes(
+        n, "little"
+    )
+    return head + mask + body
+
+
+class HeaderReader(asyncio.Protocol):
+    """A minimal WebSocket client that reads pose frames' headers only.
+
+    It performs the opening handshake (RFC 6455, 4.1, checking ``Sec-WebSocket-Accept``),
+    parses the server's (unmasked) frames in place, answers pings and the closing
+    handshake, and hands on: control messages (text, or msgpack binary) to ``messages``;
+    for each pose frame, ``(frame_number, timestamp, nbytes, received_at)`` to
+    ``on_frame``. Nothing is decoded beyond the 16 header bytes it needs.
+    """
+
+    def __init__(self, host: str, path: str, on_frame: Any) -> None:
+        self.host = host
+        self.path = path
+        self.on_frame = on_frame
+        self.key = base64.b64encode(os.urandom(16))
+        self.buf = bytearray()
+        self.open = False
+        self.transport: asyncio.Transport | None = None
+        loop = asyncio.get_running_loop()
+        self.opened: asyncio.Future[None] = loop.create_future()
+        self.closed: asyncio.Future[None] = loop.create_future()
+        self.messages: asyncio.Queue[str | bytes] = asyncio.Queue()
+        self.close_code: int | None = None
+        self.close_reason = ""
+        self._frag_op = 0
+        self._frag = bytearray()
+
+    # the asyncio protocol
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = cast(asyncio.Transport, transport)  # uvloop's is no subclass
+        self.transport.write(
+            f"GET {self.path} HTTP/1.1\r\nHost: {self.host}\r\nUpgrade: websocket\r\n"
+            f"Connection: Upgrade\r\nSec-WebSocket-Key: {self.key.decode()}\r\n"
+            "Sec-WebSocket-Version: 13\r\n\r\n".encode()
+        )
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.opened.done():
+            self.opened.set_exception(ConnectionError(f"connection lost in the handshake: {exc}"))
+        if not self.closed.done():
+            self.closed.set_result(None)
+
+    def data_received(self, data: bytes) -> None:
+        now = time.time()
+        buf = self.buf
+        buf += data
+        if not self.open and not self._handshake():
+            return
+        pos, n = 0, len(buf)
+        while n - pos >= 2:
+            b0, b1 = buf[pos], buf[pos + 1]
+            length, head = b1 & 0x7F, 2
+            if length == 126:
+                if n - pos < 4:
+                    break
+                length, head = int.from_bytes(buf[pos + 2 : pos + 4], "big"), 4
+            elif length == 127:
+                if n - pos < 10:
+                    break
+                length, head = int.from_bytes(buf[pos + 2 : pos + 10], "big"), 10
+            if n - pos < head + length:
+                break
+            start = pos + head
+            pos = start + length
+            if b1 & 0x80:
+                self._fail(1002, "the server masked a frame")
+                return
+            opcode = b0 & 0x0F
+            if (
+                opcode == 2
+                and b0 & 0x80
+                and length >= 40
+                and buf[start] == 0x50
+                and buf[start + 1] == 0x43
+                and buf[start + 2] == 1
+            ):
+                number, stamp = _FRAME.unpack_from(buf, start + 8)
+                self.on_frame(number, stamp, length, now)
+            else:
+                self._other(opcode, bool(b0 & 0x80), bytes(buf[start:pos]), now)
+        if pos:
+            del buf[:pos]
+
+    # helpers
+    def _handshake(self) -> bool:
+        end = self.buf.find(b"\r\n\r\n")
+        if end < 0:
+            if len(self.buf) > 65536:
+                self._fail(1002, "no end of the handshake response")
+            return False
+        head = bytes(self.buf[:end]).decode("latin-1").split("\r\n")
+        del self.buf[: end + 4]
+        fields = {k.strip().lower(): v.strip() for k, _, v in (h.partition(":") for h in head[1:])}
+        want = base64.b64encode(hashlib.sha1(self.key + _WS_GUID).digest()).decode()
+        if not head[0].startswith("HTTP/1.1 101") or fields.get("sec-websocket-accept") != want:
+            self.opened.set_exception(ConnectionError(f"handshake refused: {head[0]}"))
+            assert self.transport is not None
+            self.transport.close()
+            return False
+        self.open = True
+        self.opened.set_result(None)
+        return True
+
+    def _other(self, opcode: int, fin: bool, payload: bytes, now: float) -> None:
+        if opcode == 0:  # continuation
+            self._frag += payload
+            if not fin:
+                return
+            opcode, payload = self._frag_op, bytes(self._frag)
+            self._frag.clear()
+        elif opcode in (1, 2) and not fin:
+            self._frag_op, self._frag = opcode, bytearray(payload)
+            return
+        if opcode == 1:
+            self.messages.put_nowait(payload.decode())
+        elif opcode == 2:
+            if payload[:3] == b"PC\x01" and len(payload) >= 40:  # a fragmented pose frame
+                number, stamp = _FRAME.unpack_from(payload, 8)
+                self.on_frame(number, stamp, len(payload), now)
+            else:
+                self.messages.put_nowait(payload)
+        elif opcode == 8:
+            if len(payload) >= 2:
+                self.close_code = int.from_bytes(payload[:2], "big")
+                self.close_reason = payload[2:].decode(errors="replace")
+            self._send_close(payload[:2])
+        elif opcode == 9:
+            self.send(10, payload)
+
+    def send(self, opcode: int, payload: bytes) -> None:
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.write(_client_frame(opcode, payload))
+
+    def send_text(self, text: str) -> None:
+        self.send(1, text.encode())
+
+    def _send_close(self, code: bytes = b"\x03\xe8") -> None:
+        self.send(8, code)
+        if self.transport is not None:
+            self.transport.close()
+
+    def _fail(self, code: int, reason: str) -> None:
+        self.close_code, self.close_reason = code, reason
+        self._send_close(code.to_bytes(2, "big"))
+
+    async def close(self) -> None:
+        """Start the closing handshake and wait (briefly) for the connection to end."""
+        self._send_close()
+        try:
+            async with asyncio.timeout(5):
+                await asyncio.shield(self.closed)
+        except TimeoutError:
+            if self.transport is not None:
+                self.transport.abort()
+
+
+async def _subscriber(
+    cfg: LoadConfig,
+    stream_url: str,
+    ids: list[str],
+    t_start: float,
+    t_end: float,
+    rng: random.Random,
+) -> dict[str, Any]:
     out: dict[str, Any] = {"frames": 0, "gaps": 0, "missing": 0, "bytes": 0, "errors": [],
                            "latency": [], "first": None, "last": None, "t_first": None,
-                           "t_last": None, "closed": None}  # fmt: skip
+                           "t_last": None, "closed": None, "warnings": 0}  # fmt: skip
+    lat: list[float] = out["latency"]
+    prev: list[int | None] = [None]
+
+    def on_frame(number: int, stamp: float, nbytes: int, now: float) -> None:
+        p = prev[0]
+        prev[0] = number
+        if now < t_start or now > t_end:  # outside the measured window
+            return
+        out["frames"] += 1
+        out["bytes"] += nbytes
+        lat.append(now - stamp)
+        if out["first"] is None:
+            out["first"], out["t_first"] = number, now
+        out["last"], out["t_last"] = number, now
+        if p is not None and number != p + 1:
+            out["gaps"] += 1
+            out["missing"] += max(number - p - 1, 0)
+
+    reader: HeaderReader | None = None
     try:
-        async with connect(_ws_url(cfg.url, "stream", cfg.key), max_size=None,
-                           compression=None, open_timeout=30, max_queue=256) as ws:  # fmt: skip
-            async with asyncio.timeout(30):
-                while True:  # hello, schema, characters ...
-                    msg = await ws.recv()
-                    if isinstance(msg, str) and parse_server_message(msg)["type"] == "schema":
-                        break
-            sel: Any = "all" if not cfg.select else tuple(rng.sample(ids, cfg.select))
-            await _subscribe(ws, Subscribe(sel, 1, Encoding(cfg.encoding), None, False, "s1"),
-                             t_start, out)  # fmt: skip
-            prev = None
-            lat = out["latency"]
-            while True:
-                left = t_end - time.time()
-                if left <= 0:
+        parts = urlsplit(stream_url)
+        loop = asyncio.get_running_loop()
+        path = parts.path + (f"?{parts.query}" if parts.query else "")
+        async with asyncio.timeout(30):
+            _, reader = await loop.create_connection(
+                lambda: HeaderReader(parts.netloc, path, on_frame),
+                parts.hostname or "127.0.0.1",
+                parts.port or 80,
+            )
+            await reader.opened
+            while True:  # hello, schema, characters ...
+                msg = await reader.messages.get()
+                if isinstance(msg, str) and parse_server_message(msg)["type"] == "schema":
                     break
-                try:
-                    async with asyncio.timeout(left):
-                        data = await ws.recv()
-                except TimeoutError:
-                    break
-                now = time.time()
-                if not isinstance(data, bytes) or binary_kind(data) is not BinaryKind.POSE_FRAME:
-                    if isinstance(data, str) and '"error"' in data:
-                        out["errors"].append(data[:300])
-                    continue
-                h = read_frame_header(data)
-                if now < t_start:  # before the measured window (subscribing, warming)
-                    prev = h.frame_number
-                    continue
-                out["frames"] += 1
-                out["bytes"] += len(data)
-                lat.append(now - h.timestamp)
-                if out["first"] is None:
-                    out["first"], out["t_first"] = h.frame_number, now
-                out["last"], out["t_last"] = h.frame_number, now
-                if prev is not None and h.frame_number != prev + 1:
-                    out["gaps"] += 1
-                    out["missing"] += max(h.frame_number - prev - 1, 0)
-                prev = h.frame_number
+        sel: Any = "all" if not cfg.select else tuple(rng.sample(ids, cfg.select))
+        await _subscribe(reader, Subscribe(sel, 1, Encoding(cfg.encoding), None, False, "s1"),
+                         t_start, out)  # fmt: skip
+        try:
+            async with asyncio.timeout(max(0.0, t_end - time.time())):
+                await asyncio.shield(reader.closed)
+        except TimeoutError:
+            pass
+        if reader.closed.done():
+            out["closed"] = [reader.close_code, reader.close_reason]
+        while not reader.messages.empty():
+            m = reader.messages.get_nowait()
+            if isinstance(m, str) and '"error"' in m:
+                out["errors"].append(m[:300])
+            elif isinstance(m, str) and '"warning"' in m:
+                out["warnings"] += 1
     except Exception as e:  # a failed connection is a measured error, not a crash
         out["errors"].append(f"{type(e).__name__}: {e}"[:300])
-    out["latency"] = np.asarray(out["latency"], np.float64)
+    finally:
+        if reader is not None:
+            await reader.close()
+    out["latency"] = np.asarray(lat, np.float64)
     return out
 
 
-async def _subscribe(ws: Any, sub: Subscribe, t_start: float, out: dict[str, Any]) -> None:
+async def _subscribe(reader: HeaderReader, sub: Subscribe, t_start: float,
+                     out: dict[str, Any]) -> None:  # fmt: skip
     """Send ``sub`` until the server says ``subscribed``; a ``rate_limited`` answer is
     retried after a random pause (many subscribers share one key's request budget)."""
     text = encode_client_message(sub)
-    await ws.send(text)
+    assert isinstance(text, str)
+    reader.send_text(text)
     retries = 0
     while True:
         async with asyncio.timeout(max(30.0, t_start - time.time() + 30.0)):
-            msg = await ws.recv()
+            msg = await reader.messages.get()
         if not isinstance(msg, str):
             continue
         m = parse_server_message(msg)
@@ -198,23 +402,35 @@ async def _subscribe(ws: Any, sub: Subscribe, t_start: float, out: dict[str, Any
         if m.get("type") == "error" and m.get("code") == "rate_limited" and retries < 500:
             retries += 1
             await asyncio.sleep(0.05 + 0.3 * random.random())
-            await ws.send(text)
+            reader.send_text(text)
         elif m.get("type") == "error":
             raise RuntimeError(f"subscribe refused: {m.get('code')}: {m.get('message')}")
 
 
-def _subscriber_process(cfg: LoadConfig, n: int, index: int, t_start: float, t_end: float,
-                        queue: Any) -> None:  # fmt: skip
+_T = TypeVar("_T")
+
+
+def _run(coro: Coroutine[Any, Any, _T]) -> _T:
+    """Run on uvloop when it is installed (cheaper per message), else asyncio's loop."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(coro)
+    return uvloop.run(coro)
+
+
+def _subscriber_process(cfg: LoadConfig, stream_url: str, n: int, index: int, t_start: float,
+                        t_end: float, queue: Any) -> None:  # fmt: skip
     async def main() -> list[dict[str, Any]]:
         rng = random.Random(cfg.seed * 7919 + index)
         ids = character_ids(cfg.characters)
         return list(await asyncio.gather(
-            *(_subscriber(cfg, ids, t_start, t_end, random.Random(rng.random()))
+            *(_subscriber(cfg, stream_url, ids, t_start, t_end, random.Random(rng.random()))
               for _ in range(n))))  # fmt: skip
 
     c0 = time.process_time()
     try:
-        reps = asyncio.run(main())
+        reps = _run(main())
     except Exception as e:
         reps = [{"errors": [f"process: {e}"], "frames": 0}]
     # this process's CPU seconds, for the report (the clients share the server's machine)
@@ -419,6 +635,17 @@ def run_load(cfg: LoadConfig) -> LoadResult:
     health = httpx.get(cfg.url.rstrip("/") + "/v1/health", headers=_headers(cfg.key),
                        timeout=30.0).json()  # fmt: skip
     tick_rate = health.get("tick_rate")
+    stream_url = _ws_url(cfg.url, "stream", cfg.key)
+    if cfg.broadcast:
+        port = health.get("stream_port")
+        if port is None:
+            raise ValueError("the server has no broadcast stream (its stream_port is off)")
+        parts = urlsplit(stream_url)
+        host = parts.hostname or "127.0.0.1"
+        host = f"[{host}]" if ":" in host else host
+        stream_url = f"{parts.scheme}://{host}:{port}/v1/stream" + (
+            f"?{parts.query}" if parts.query else ""
+        )
     if cfg.create:
         errors += asyncio.run(_create(cfg, ids))
     proc = None
@@ -444,8 +671,8 @@ def run_load(cfg: LoadConfig) -> LoadResult:
            for i in range(cfg.processes)]  # fmt: skip
     for i, n in enumerate(per):
         if n:
-            procs.append(ctx.Process(target=_subscriber_process,
-                                     args=(cfg, n, i, t_start, t_end, queue)))  # fmt: skip
+            args = (cfg, stream_url, n, i, t_start, t_end, queue)
+            procs.append(ctx.Process(target=_subscriber_process, args=args))
     if cfg.dialogue_managers:
         procs.append(ctx.Process(target=_manager_process, args=(cfg, t_start, t_end, queue)))
     for p in procs:

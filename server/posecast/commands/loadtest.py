@@ -41,6 +41,9 @@ def register(sub: Any) -> None:
     p.add_argument("--processes", type=int, default=default_processes(),
                    help="subscriber processes (default: CPU count, at most 8)")  # fmt: skip
     p.add_argument("--encoding", default="q16", choices=["q16", "f32", "pca"])
+    p.add_argument("--broadcast", action="store_true",
+                   help="subscribe on the server's broadcast stream port (stream_port in "
+                   "/v1/health) instead of the HTTP port's /v1/stream")  # fmt: skip
     p.add_argument(
         "--no-create",
         action="store_true",
@@ -64,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         select=args.select, dialogue_managers=args.dialogue_managers, bml_rate=args.bml_rate,
         emotion_rate=args.emotion_rate, seconds=args.seconds, processes=args.processes,
         encoding=args.encoding, create=not args.no_create, lexeme=args.lexeme,
-        server_pid=args.server_pid, seed=args.seed,
+        server_pid=args.server_pid, seed=args.seed, broadcast=args.broadcast,
     )  # fmt: skip
     try:
         cfg.check()
@@ -98,7 +101,8 @@ def summary(r: dict[str, Any]) -> str:
     )
     lines = [
         f"{c['characters']} characters, {c['subscribers']} subscribers "
-        f"({'all' if not c['select'] else c['select']} each, {c['encoding']}), "
+        f"({'all' if not c['select'] else c['select']} each, {c['encoding']}"
+        f"{', broadcast port' if c.get('broadcast') else ''}), "
         f"{c['dialogue_managers']} dialogue managers x {c['bml_rate']} BML/s, {r['seconds']} s",
         f"tick rate {r['tick_rate_achieved'] or float('nan'):.2f} Hz "
         f"(server {r['tick_rate_expected']} Hz)",
