@@ -285,21 +285,26 @@ def encode_frame(
     bad = ~ok
     any_bad = bool(bad.any())
     for name, arr in (("root_positions", root), ("rotations_wxyz", q), ("world_positions", wp)):
-        # the whole-array test is cheap; only on failure look at valid rows alone
-        if arr is not None and not np.isfinite(arr).all() and not np.isfinite(arr[ok]).all():
+        # the whole-array sum is finite when every value is (one pass, no temporary); only
+        # when it is not (a non-finite value, or an overflow) look at valid rows alone
+        if arr is None:
+            continue
+        with np.errstate(over="ignore", invalid="ignore"):
+            total = np.sum(arr)
+        if not np.isfinite(total) and not np.isfinite(arr[ok]).all():
             raise ValueError(f"{name} holds non-finite values for valid characters")
     if any_bad:
         root = np.where(ok[:, None], root, 0.0)
         q = np.where(ok[:, None, None], q, np.array([1.0, 0.0, 0.0, 0.0]))
         if wp is not None:
             wp = np.where(ok[:, None, None], wp, 0.0)
-    sections: dict[str, NDArray[Any]] = {"root": root}
+    sections: dict[str, NDArray[Any] | _Q16Rotations] = {"root": root}
     kk = 0
     basis_id = 0
     if enc is Encoding.F32:
         sections["rotations"] = q  # reordered to x, y, z, w by _pack
     elif enc is Encoding.Q16:
-        sections["rotations"] = quat.pack_planes(quat.planes_from_wxyz(q))
+        sections["rotations"] = _Q16Rotations(q)  # packed straight into the frame buffer
     else:
         planes = quat.planes_from_wxyz(q)  # (4, N * J) float32 x, y, z, w
         if pca is None:
@@ -337,6 +342,13 @@ def encode_frame(
     )
 
 
+@dataclass(frozen=True)
+class _Q16Rotations:
+    """The q16 rotation section before packing: ``q (N, J, 4)`` w, x, y, z."""
+
+    q: NDArray[Any]
+
+
 def encode_pose_frame(frame: PoseFrame) -> bytes:
     """Encode a decoded :class:`PoseFrame` again; for every golden vector the bytes equal
     the original. A ``pca`` frame is written from its ``pca_coefficients`` and
@@ -357,7 +369,7 @@ def encode_pose_frame(frame: PoseFrame) -> bytes:
     if frame.pca_coefficients is None or frame.root_heading is None:
         raise ValueError("a pca PoseFrame needs pca_coefficients and root_heading")
     ok = frame.valid
-    sections: dict[str, NDArray[Any]] = {
+    sections: dict[str, NDArray[Any] | _Q16Rotations] = {
         "root": np.where(ok[:, None], frame.root_positions, 0.0).astype("<f4")
     }
     coeffs = np.where(ok[:, None], frame.pca_coefficients.astype(np.float64), 0.0)
@@ -411,7 +423,7 @@ def _pack(
     joints: int,
     k: int,
     basis_id: int,
-    sections: dict[str, NDArray[Any]],
+    sections: dict[str, NDArray[Any] | _Q16Rotations],
 ) -> bytes:
     """Write header and sections into one buffer; each array is cast as it is copied."""
     n = idx.shape[0]
@@ -465,7 +477,9 @@ def _pack(
         elif name == "rotations" and enc is Encoding.F32:
             dtype = "<f4"
         dest = buf[off : off + size].view(dtype)
-        if name == "rotations" and enc is Encoding.F32:
+        if isinstance(arr, _Q16Rotations):
+            quat.pack_wxyz(arr.q, out=dest.reshape(-1, 3))
+        elif name == "rotations" and enc is Encoding.F32:
             # arr is (N, J, 4) w, x, y, z: reorder to x, y, z, w while casting
             d4 = dest.reshape(arr.shape)
             d4[..., :3] = arr[..., 1:]

@@ -122,12 +122,95 @@ def planes_from_wxyz(q: ArrayLike) -> NDArray[np.float32]:
     return p
 
 
+#: Quaternions per block of the q16 packer: a block's planes and temporaries stay in the
+#: CPU's L2 cache.
+PACK_BLOCK = 16384
+#: ``t = v + _ROUND2_MAGIC`` (float32, ``|v| < 2**23``) rounds ``v`` to the nearest even
+#: integer, i.e. ``2 * rint(v / 2)`` with ties to even as ``np.rint``: float32 values in
+#: [2**24, 2**25) are spaced 2 apart. ``t - _ROUND2_MAGIC + 32768`` is then exact.
+_ROUND2_MAGIC = np.float32(1.5 * 2**24)
+_WORD_OFFSET = np.float32(_ROUND2_MAGIC - 32768)
+
+
 def pack_planes(p: NDArray[np.float32]) -> NDArray[np.uint16]:
     """Smallest-three words ``(M, 3)`` uint16 of unit quaternions given as planes ``(4, M)``.
 
-    The format is :func:`pack_smallest_three`'s. Branch-free (masks as 0/1 factors) and in
-    place, because this runs every tick for every joint of every character: about 40
-    passes over M float32. Inputs must be unit quaternions; they are not renormalized.
+    The format is :func:`pack_smallest_three`'s. Inputs must be unit quaternions; they are
+    not renormalized. Runs block by block (``PACK_BLOCK``), see :func:`pack_wxyz`.
+    """
+    m = p.shape[1]
+    out = np.empty((m, 3), dtype=np.uint16)
+    rest = [a + _pack_block(p[:, a : a + PACK_BLOCK], out[a : a + PACK_BLOCK])
+            for a in range(0, m, PACK_BLOCK)]  # fmt: skip
+    idx = np.concatenate(rest) if rest else np.zeros(0, np.int64)
+    if idx.size:
+        out[idx] = _pack_general(np.take(p, idx, axis=1))
+    return out
+
+
+def pack_wxyz(q: ArrayLike, out: NDArray[np.uint16] | None = None) -> NDArray[np.uint16]:
+    """Smallest-three words ``(M, 3)`` uint16 of unit quaternions ``(..., 4)`` in the
+    engine's **w, x, y, z** order (``M`` = all but the last axis), cast to float32;
+    written into ``out (M, 3)`` if given (e.g. a view of a frame buffer).
+
+    The same words as ``pack_planes(planes_from_wxyz(q))``, bit for bit, faster: blocks of
+    ``PACK_BLOCK`` quaternions are turned into planes and packed while they are in cache
+    by a short path that is exact where ``|w|`` is the largest component (most joint
+    rotations: any turn of less than 90 degrees); the other quaternions of the whole
+    array then go through the general branch-free packer at once.
+    """
+    f = np.asarray(q).reshape(-1, 4)
+    m = f.shape[0]
+    if out is None:
+        out = np.empty((m, 3), dtype=np.uint16)
+    elif out.shape != (m, 3) or out.dtype.kind != "u" or out.dtype.itemsize != 2:
+        raise ValueError(f"out must be a ({m}, 3) uint16 array, got {out.shape} {out.dtype}")
+    planes = np.empty((4, min(m, PACK_BLOCK)), dtype=np.float32)
+    rest = []
+    for a in range(0, m, PACK_BLOCK):
+        b = min(a + PACK_BLOCK, m)
+        p = planes[:, : b - a]
+        src = f[a:b]
+        p[0], p[1], p[2], p[3] = src[:, 1], src[:, 2], src[:, 3], src[:, 0]
+        rest.append(a + _pack_block(p, out[a:b]))
+    idx = np.concatenate(rest) if rest else np.zeros(0, np.int64)
+    if idx.size:
+        out[idx] = _pack_general(planes_from_wxyz(f[idx]))
+    return out
+
+
+def _pack_block(p: NDArray[np.float32], out: NDArray[np.uint16]) -> NDArray[np.int64]:
+    """Pack the planes ``p (4, m)`` x, y, z, w into ``out (m, 3)`` where ``|w|`` is
+    strictly the largest component; returns the indices of the other quaternions (their
+    words in ``out`` are not valid yet: see :func:`_pack_general`).
+
+    With the index i = 3 (bits 0 and 1 set) the kept components are x, y, z as they are:
+    ``copysign(2 * scale, w)`` makes w positive (and doubles, exactly), adding
+    ``_ROUND2_MAGIC`` rounds, subtracting ``_WORD_OFFSET`` offsets (all exact), then the
+    index bits are added to words 0 and 1.
+    """
+    a = np.abs(p)
+    big = np.maximum(a[0], a[1])
+    np.maximum(big, a[2], out=big)
+    short = a[3] > big
+    s = np.copysign(2.0 * _Q16_SCALE_F32, p[3], out=big)
+    t = np.multiply(p[:3], s, out=a[:3])
+    t += _ROUND2_MAGIC
+    t -= _WORD_OFFSET
+    t[:2] += 1.0
+    rest = np.flatnonzero(~short)
+    if 4 * rest.size > p.shape[1]:  # mostly other quaternions: pack the whole block
+        out[:] = _pack_general(p)
+        return rest[:0]
+    for k in range(3):
+        out[:, k] = t[k]
+    return rest
+
+
+def _pack_general(p: NDArray[np.float32]) -> NDArray[np.uint16]:
+    """Smallest-three words ``(M, 3)`` of planes ``(4, M)``, any largest component.
+
+    Branch-free (masks as 0/1 factors) and in place: about 40 passes over M float32.
     """
     x, y, z, w = p
     a = np.abs(p)
