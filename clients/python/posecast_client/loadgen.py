@@ -193,7 +193,7 @@ class HeaderReader(asyncio.Protocol):
         )
 
     def connection_lost(self, exc: Exception | None) -> None:
-        if not self.opened.done():
+        if not self.opened.done():  # (done also when a timeout cancelled the wait)
             self.opened.set_exception(ConnectionError(f"connection lost in the handshake: {exc}"))
         if not self.closed.done():
             self.closed.set_result(None)
@@ -251,12 +251,14 @@ class HeaderReader(asyncio.Protocol):
         fields = {k.strip().lower(): v.strip() for k, _, v in (h.partition(":") for h in head[1:])}
         want = base64.b64encode(hashlib.sha1(self.key + _WS_GUID).digest()).decode()
         if not head[0].startswith("HTTP/1.1 101") or fields.get("sec-websocket-accept") != want:
-            self.opened.set_exception(ConnectionError(f"handshake refused: {head[0]}"))
+            if not self.opened.done():
+                self.opened.set_exception(ConnectionError(f"handshake refused: {head[0]}"))
             assert self.transport is not None
             self.transport.close()
             return False
         self.open = True
-        self.opened.set_result(None)
+        if not self.opened.done():
+            self.opened.set_result(None)
         return True
 
     def _other(self, opcode: int, fin: bool, payload: bytes, now: float) -> None:

@@ -45,6 +45,8 @@ log = logging.getLogger("posecast.broadcast")
 
 #: The one path the broadcast port serves.
 PATH = "/v1/stream"
+#: Pending connections the listening socket queues (as uvicorn's default).
+LISTEN_BACKLOG = 2048
 
 
 def stream_port_for(settings: Settings) -> int | None:
@@ -77,7 +79,7 @@ def bind_stream_socket(settings: Settings) -> socket.socket | None:
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind(addr)
-        sock.listen(2048)
+        sock.listen(LISTEN_BACKLOG)
     except OSError as e:
         sock.close()
         raise OSError(e.errno, f"broadcast stream port {port}: {e.strerror}") from None
@@ -185,6 +187,9 @@ class BroadcastServer:
             write_limit=lim.stream_write_limit_bytes,
             server_header=f"posecast/{__version__}",
             logger=log,
+            # create_server listens again, with a backlog of 100 unless told: a thousand
+            # subscribers connecting at once would overflow it (dropped SYNs, resets).
+            backlog=LISTEN_BACKLOG,
         )
         self.state.stream_port = self.port
 

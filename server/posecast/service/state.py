@@ -241,7 +241,11 @@ class ServiceState:
     ) -> None:
         for s in self.sessions:
             if s.conn is conn:
-                self.spawn(s.close(code, reason, 1008))  # policy violation (SPEC.md, 1)
+                # close() starts its own task (a Task, not a coroutine: spawning it raised
+                # TypeError out of the tick); keep a reference until it is done.
+                task = s.close(code, reason, 1008)  # policy violation (SPEC.md, 1)
+                self.tasks.add(task)
+                task.add_done_callback(self.tasks.discard)
                 return
 
     def next_session_id(self) -> str:
