@@ -227,6 +227,15 @@ class Crowd:
         self.heading = np.zeros(n)
         k = self.lib.noise_components.shape[0]
         self.noise_phase = np.zeros((n, k))
+        # Per-slot caches of the coefficients: noise amplitudes follow the profile; style
+        # weights are recomputed only where the emotion or the posture weight changed
+        # (NaN: never computed).
+        self.noise_amp = np.zeros((n, k))
+        s = self.lib.style_points.shape[0]
+        self.style_w = np.zeros((n, s), np.float32)
+        self.style_emotion = np.full((n, 2), np.nan)
+        self.style_strength = np.full(n, np.nan)
+        self._coef_buf = np.zeros((0, s + k), np.float32)
         self.feet = FootState.empty(n)
         self.last_rot = np.zeros((n, NUM_JOINTS, 4), np.float32)
         self.last_rot[..., 0] = 1.0
@@ -251,7 +260,8 @@ class Crowd:
             b = np.zeros(n, dtype=a.dtype)
             b[: a.shape[0]] = a
             setattr(self, name, b)
-        for name in ("emotion", "emotion_target", "position", "noise_phase", "last_rot"):
+        for name in ("emotion", "emotion_target", "position", "noise_phase", "last_rot",
+                     "noise_amp", "style_w", "style_emotion", "style_strength"):  # fmt: skip
             a = getattr(self, name)
             b = np.zeros((n, *a.shape[1:]), dtype=a.dtype)
             b[: a.shape[0]] = a
@@ -294,6 +304,7 @@ class Crowd:
         self.heading[s] = heading
         self.lod[s] = lod
         self.noise_phase[s] = rng.uniform(0.0, 1.0e4, size=self.noise_phase.shape[1])
+        self.style_emotion[s] = np.nan
         self.last_clip[s] = -1
         self.forced_target[s] = -1
         self._start_initial_rest(s, tick)
@@ -313,6 +324,9 @@ class Crowd:
     def set_profile(self, slot: int, profile: Profile) -> None:
         self.profiles[slot] = profile
         self.params.set(slot, profile)
+        self.noise_amp[slot] = K.noise_amplitudes(
+            self.lib.noise_std, self.params.noise_amp[slot : slot + 1], np.ones(1, bool)
+        )[0]
         if profile.performers:
             mask = np.isin(np.asarray(self.db.clip_performers), list(profile.performers))
             if not mask.any():
@@ -583,25 +597,28 @@ class Crowd:
             max(1, tick - self.last_tick) / self.tick_rate  # fmt: skip
         self.last_tick = tick
         idx = np.flatnonzero(self.active)
+        n = idx.size
+        # Per-slot arrays are read as views where the slots are 0 .. n - 1 (the usual case:
+        # slots are reused lowest first), else gathered.
+        rows: slice | NDArray[np.int64] = slice(0, n) if n == 0 or idx[-1] == n - 1 else idx
         # 1. Decisions, only where a rest or a clip ended.
-        due = idx[self.next_event[idx] <= tick]
+        due = idx[self.next_event[rows] <= tick]
         if due.size:
             self._decide(due, tick)
 
         # 2. Emotion smoothing toward the targets.
-        tau = self.params.tau[idx]
+        tau = self.params.tau[rows]
         k = np.where(tau > 0, 1.0 - np.exp(-dt / np.maximum(tau, 1e-9)), 1.0)
-        emotion = self.emotion[idx]
-        emotion += k[:, None] * (self.emotion_target[idx] - emotion)
-        self.emotion[idx] = emotion
+        emotion = self.emotion[rows]
+        emotion += k[:, None] * (self.emotion_target[rows] - emotion)
+        self.emotion[rows] = emotion
 
         # 3. Coefficients over the basis: emotional resting-posture weights, then Perlin
         # noise on the principal components (only for characters with level of detail 0).
-        coef = self._coefficients(idx, tick, emotion)
+        coef = self._coefficients(idx, rows, tick, emotion)
         ov = self._overlay_rows(idx, overlay)
 
         # 4. Poses, chunk by chunk: one matrix product, then the element-wise pipeline.
-        n = idx.size
         out = K.Output.empty(n)
         state = K.State(self.cur, self.prev, self.blend_start, self.blend_ticks, self.heading,
                         self.position, self.feet, self.last_rot)  # fmt: skip
@@ -615,28 +632,50 @@ class Crowd:
         return Poses(tick, idx, out.root_pos, out.rotations, out.expmap, out.feet)
 
     def _coefficients(
-        self, idx: NDArray[np.int64], tick: int, emotion: NDArray[np.float64]
+        self,
+        idx: NDArray[np.int64],
+        rows: slice | NDArray[np.int64],
+        tick: int,
+        emotion: NDArray[np.float64],
     ) -> NDArray[np.float32]:
-        """``(n, S + K)`` float32 coefficients of each character over ``self.basis``."""
+        """``(n, S + K)`` float32 coefficients of the characters ``idx (n,)`` (per-slot
+        arrays indexed by ``rows``: ``idx`` or the same slots as a slice) over
+        ``self.basis``; ``emotion (n, 2)`` their emotions now. A view of a buffer reused
+        by the next tick."""
         lib = self.lib
+        n = idx.size
         s = lib.style_points.shape[0]
         kn = lib.noise_components.shape[0]
-        coef = np.zeros((idx.size, s + kn), np.float32)
+        if self._coef_buf.shape[0] < n:
+            self._coef_buf = np.zeros((self.capacity, s + kn), np.float32)
+        coef = self._coef_buf[:n]
         if s:
-            coef[:, :s] = K.style_weights(emotion, lib.style_points, self.params.emo_posture[idx])
-        near = (self.lod[idx] == 0) & (self.params.noise_amp[idx] > 0)
+            strength = self.params.emo_posture[rows]
+            seen = self.style_emotion[rows]
+            stale = (seen[:, 0] != emotion[:, 0]) | (seen[:, 1] != emotion[:, 1])
+            stale |= self.style_strength[rows] != strength
+            if stale.any():
+                redo = idx[stale]
+                self.style_w[redo] = K.style_weights(emotion[stale], lib.style_points,
+                                                     strength[stale])  # fmt: skip
+                self.style_emotion[redo] = emotion[stale]
+                self.style_strength[redo] = strength[stale]
+            coef[:, :s] = self.style_w[rows]
+        near = (self.lod[rows] == 0) & (self.params.noise_amp[rows] > 0)
         if kn and near.any():
-            rows = idx if near.all() else idx[near]
-            amp = K.noise_amplitudes(lib.noise_std, self.params.noise_amp[rows],
-                                     np.ones(rows.size, bool))  # fmt: skip
-            noise = np.empty((rows.size, kn), np.float32)
+            everyone = bool(near.all())
+            sel = rows if everyone else idx[near]
+            noise = np.empty((n if everyone else int(near.sum()), kn), np.float32)
             self.kernels.noise_coefficients(tick / self.tick_rate, lib.noise_freq,
-                                            self.params.noise_speed[rows],
-                                            self.noise_phase[rows], amp, noise)  # fmt: skip
-            if near.all():
+                                            self.params.noise_speed[sel], self.noise_phase[sel],
+                                            self.noise_amp[sel], noise)  # fmt: skip
+            if everyone:
                 coef[:, s:] = noise
             else:
+                coef[:, s:] = 0.0
                 coef[near, s:] = noise
+        elif kn:
+            coef[:, s:] = 0.0
         return coef
 
     @staticmethod
