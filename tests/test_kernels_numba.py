@@ -1,0 +1,102 @@
+"""The vectorized numba pose kernel: chunk splitting, the branch-free maths against numpy,
+and the model constants read at every call (numba's on-disk cache cannot freeze them)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from posecast.engine import ik
+from posecast.engine import kernels as K
+from posecast.engine import kernels_numba as KN
+from posecast.engine import rotations as R
+from posecast.engine.crowd import Crowd, Poses
+from posecast.engine.library import IdleLibrary, build_library
+from posecast.engine.motiondb import MotionDB
+from posecast.engine.profile import Profile
+
+
+@pytest.fixture(scope="module")
+def lib(starter_db: MotionDB) -> IdleLibrary:
+    return build_library(starter_db)
+
+
+def _run(db: MotionDB, lib: IdleLibrary, backend: str, n: int, ticks: int) -> list[Poses]:
+    c = Crowd(db, library=lib, backend=backend, capacity=n)
+    rng = np.random.default_rng(11)
+    for i in range(n):
+        e = rng.uniform(-0.8, 0.8, size=2)
+        c.add(i, Profile(blend_time=0.3 + 0.1 * (i % 5)), emotion=(e[0], e[1]),
+              position=(0.7 * i, 0.0, 0.0), heading=0.3 * i)  # fmt: skip
+    return [c.step(t) for t in range(1, ticks + 1)]
+
+
+def _assert_same(a: list[Poses], b: list[Poses]) -> None:
+    for pa, pb in zip(a, b, strict=True):
+        dq = np.abs(pa.rotations - pb.rotations)
+        assert np.minimum(dq, np.abs(pa.rotations + pb.rotations)).max() < 2e-6, pa.tick
+        np.testing.assert_allclose(pa.expmap, pb.expmap, atol=4e-6)
+        np.testing.assert_allclose(pa.root_pos, pb.root_pos, atol=4e-6)
+        np.testing.assert_allclose(pa.feet, pb.feet, atol=4e-6)
+
+
+def test_chunks_bigger_than_the_compiled_rows_are_split(
+    starter_db: MotionDB, lib: IdleLibrary, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a crowd of 1,300 in one chunk: the kernel runs it as 1,024 + 276 (and leg blocks
+    # of 256), with cross-fades and planted feet in both parts
+    monkeypatch.setattr(K, "CHUNK", 4096)
+    ref = _run(starter_db, lib, "numpy", 1300, 40)
+    fast = _run(starter_db, lib, "numba", 1300, 40)
+    _assert_same(ref, fast)
+    assert KN.ROWS < 1300
+
+
+def test_model_constants_are_read_at_every_call(
+    starter_db: MotionDB, lib: IdleLibrary, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    base = _run(starter_db, lib, "numba", 24, 120)
+    monkeypatch.setattr(ik, "SOFT_REACH", 0.9)
+    monkeypatch.setattr(ik, "POLE_FORWARD", 0.4)
+    monkeypatch.setattr(ik, "_OFF", ik._OFF * 1.05)
+    monkeypatch.setattr(K, "MAX_REACH", 0.97)
+    monkeypatch.setattr(K, "RELOCK_DISTANCE", 0.05)
+    monkeypatch.setattr(K, "IK_RAMP", 0.1)
+    p, legs = KN.model_constants(0.5)
+    assert p[:5].tolist() == [0.9, 0.4, 0.97, 0.05, 5.0]
+    np.testing.assert_array_equal(p[5:].reshape(2, 3, 3), ik._OFF)
+    np.testing.assert_array_equal(legs, ik.LEG_JOINTS)
+    ref = _run(starter_db, lib, "numpy", 24, 120)
+    fast = _run(starter_db, lib, "numba", 24, 120)
+    _assert_same(ref, fast)
+    # the changed constants matter: the legs and feet moved
+    moved = max(float(np.abs(a.feet - b.feet).max()) for a, b in zip(base, fast, strict=True))
+    assert moved > 1e-3
+
+
+def test_branch_free_maths_matches_numpy() -> None:
+    rng = np.random.default_rng(6)
+    x = np.concatenate([-np.geomspace(1e-12, 700.0, 3000), [0.0, -1e-300, -745.0, -1e4]])
+    got = np.array([KN._exp_neg(float(v)) for v in x])
+    want = np.exp(np.maximum(x, -700.0))
+    np.testing.assert_allclose(got, want, rtol=4e-16, atol=0.0)
+    assert KN._exp_neg(3.0) == 1.0  # clamped to [-700, 0]
+    q = R.quat_from_expmap(rng.normal(0, 1.2, (2000, 3)))
+    q[:4] = [[1, 0, 0, 0], [-1, 0, 0, 0], [0, 1, 0, 0], [np.cos(1e-8), np.sin(1e-8), 0, 0]]
+    e = np.array([KN._expmap_from_quat(*map(float, v)) for v in q])
+    np.testing.assert_allclose(e, R.expmap_from_quat(q), atol=2e-15)
+    u, v = rng.normal(0, 1, (2, 2000, 3))
+    u[:3] = [[1, 0, 0], [0, 2, 0], [0.3, -0.2, 0.9]]
+    v[:3] = -u[:3]  # opposite: a half turn about an axis perpendicular to u
+    iu = 1.0 / np.linalg.norm(u, axis=1)
+    iv = 1.0 / np.linalg.norm(v, axis=1)
+    arc: Any = KN._arc
+    arcs = np.array([arc(*u[i], *v[i], iu[i], iv[i]) for i in range(u.shape[0])])
+    np.testing.assert_allclose(np.linalg.norm(arcs, axis=1), 1.0, atol=1e-15)
+    turned = R.quat_rotate(arcs, u * iu[:, None])
+    np.testing.assert_allclose(turned, v * iv[:, None], atol=1e-12)
+    np.testing.assert_allclose(arcs[3:], R.quat_between(u[3:], v[3:]), atol=1e-13)
+    assert math.isclose(abs(arcs[0, 0]), 0.0, abs_tol=1e-15)
