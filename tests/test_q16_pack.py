@@ -57,7 +57,7 @@ def test_pack_wxyz_edge_quaternions_and_rounding_ties() -> None:
         q = np.stack([np.full_like(v, lead), v, 0.5 * v, -0.3 * v], axis=1).astype(np.float32)
         np.testing.assert_array_equal(quat.pack_wxyz(q), _reference(q))
     assert quat.pack_wxyz(np.zeros((0, 4), np.float32)).shape == (0, 3)
-    with pytest.raises(ValueError, match=r"out must be a \(2, 3\) uint16 array"):
+    with pytest.raises(ValueError, match=r"out must be a C-contiguous \(2, 3\) uint16 array"):
         quat.pack_wxyz(edge[:2], out=np.zeros((2, 3), np.int32))
 
 

@@ -140,8 +140,8 @@ def pack_planes(p: NDArray[np.float32]) -> NDArray[np.uint16]:
     """
     m = p.shape[1]
     out = np.empty((m, 3), dtype=np.uint16)
-    rest = [a + _pack_block(p[:, a : a + PACK_BLOCK], out[a : a + PACK_BLOCK])
-            for a in range(0, m, PACK_BLOCK)]  # fmt: skip
+    rest = [a + _pack_block(p[3, a : a + PACK_BLOCK], p[:3, a : a + PACK_BLOCK],
+                            out[a : a + PACK_BLOCK]) for a in range(0, m, PACK_BLOCK)]  # fmt: skip
     idx = np.concatenate(rest) if rest else np.zeros(0, np.int64)
     if idx.size:
         out[idx] = _pack_general(np.take(p, idx, axis=1))
@@ -163,47 +163,64 @@ def pack_wxyz(q: ArrayLike, out: NDArray[np.uint16] | None = None) -> NDArray[np
     m = f.shape[0]
     if out is None:
         out = np.empty((m, 3), dtype=np.uint16)
-    elif out.shape != (m, 3) or out.dtype.kind != "u" or out.dtype.itemsize != 2:
-        raise ValueError(f"out must be a ({m}, 3) uint16 array, got {out.shape} {out.dtype}")
-    planes = np.empty((4, min(m, PACK_BLOCK)), dtype=np.float32)
+    elif (out.shape != (m, 3) or out.dtype.kind != "u" or out.dtype.itemsize != 2
+          or not out.flags.c_contiguous):  # fmt: skip
+        raise ValueError(f"out must be a C-contiguous ({m}, 3) uint16 array, got "
+                         f"{out.shape} {out.dtype}")  # fmt: skip
+    planes = np.empty((4, min(m, PACK_BLOCK)), dtype=np.float32)  # w, x, y, z
     rest = []
     for a in range(0, m, PACK_BLOCK):
         b = min(a + PACK_BLOCK, m)
         p = planes[:, : b - a]
-        src = f[a:b]
-        p[0], p[1], p[2], p[3] = src[:, 1], src[:, 2], src[:, 3], src[:, 0]
-        rest.append(a + _pack_block(p, out[a:b]))
+        np.copyto(p, f[a:b].T)
+        rest.append(a + _pack_block(p[0], p[1:], out[a:b]))
     idx = np.concatenate(rest) if rest else np.zeros(0, np.int64)
     if idx.size:
-        out[idx] = _pack_general(planes_from_wxyz(f[idx]))
+        # gather and scatter whole quaternions and word triples as single items
+        fc = np.ascontiguousarray(f)
+        sub = _items(fc)[idx].view(fc.dtype).reshape(-1, 4)
+        _items(out)[idx] = _items(_pack_general(planes_from_wxyz(sub)))
     return out
 
 
-def _pack_block(p: NDArray[np.float32], out: NDArray[np.uint16]) -> NDArray[np.int64]:
-    """Pack the planes ``p (4, m)`` x, y, z, w into ``out (m, 3)`` where ``|w|`` is
-    strictly the largest component; returns the indices of the other quaternions (their
-    words in ``out`` are not valid yet: see :func:`_pack_general`).
+def _items(a: NDArray[Any]) -> NDArray[Any]:
+    """``(M,)`` view of a C-contiguous ``(M, k)`` array, one opaque item per row."""
+    return a.view(np.dtype((np.void, a.shape[1] * a.itemsize))).reshape(-1)
+
+
+_SIGN_BIT = np.uint32(0x80000000)
+_SCALE2_BITS = (2.0 * _Q16_SCALE_F32).view(np.uint32)
+
+
+def _pack_block(
+    w: NDArray[np.float32], xyz: NDArray[np.float32], out: NDArray[np.uint16]
+) -> NDArray[np.int64]:
+    """Pack quaternions given as a plane ``w (m,)`` and planes ``xyz (3, m)`` into ``out
+    (m, 3)`` where ``|w|`` is strictly the largest component; returns the indices of the
+    other quaternions (their words in ``out`` are not valid yet: see
+    :func:`_pack_general`).
 
     With the index i = 3 (bits 0 and 1 set) the kept components are x, y, z as they are:
-    ``copysign(2 * scale, w)`` makes w positive (and doubles, exactly), adding
+    ``2 * scale`` with w's sign makes w positive (and doubles, exactly), adding
     ``_ROUND2_MAGIC`` rounds, subtracting ``_WORD_OFFSET`` offsets (all exact), then the
     index bits are added to words 0 and 1.
     """
-    a = np.abs(p)
+    a = np.abs(xyz)
     big = np.maximum(a[0], a[1])
     np.maximum(big, a[2], out=big)
-    short = a[3] > big
-    s = np.copysign(2.0 * _Q16_SCALE_F32, p[3], out=big)
-    t = np.multiply(p[:3], s, out=a[:3])
+    rest = np.flatnonzero(np.abs(w) <= big)
+    bits = np.bitwise_and(w.view(np.uint32), _SIGN_BIT, out=big.view(np.uint32))
+    bits |= _SCALE2_BITS
+    t = np.multiply(xyz, bits.view(np.float32), out=a)
     t += _ROUND2_MAGIC
     t -= _WORD_OFFSET
     t[:2] += 1.0
-    rest = np.flatnonzero(~short)
-    if 4 * rest.size > p.shape[1]:  # mostly other quaternions: pack the whole block
-        out[:] = _pack_general(p)
+    if 4 * rest.size > w.shape[0]:  # mostly other quaternions: pack the whole block
+        out[:] = _pack_general(np.concatenate([xyz, w[None]]))
         return rest[:0]
+    words = t.astype(np.uint16)  # exact: integers in [0, 65535]
     for k in range(3):
-        out[:, k] = t[k]
+        out[:, k] = words[k]
     return rest
 
 
