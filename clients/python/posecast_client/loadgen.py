@@ -344,6 +344,7 @@ async def _subscriber(
             out["missing"] += max(number - p - 1, 0)
 
     reader: HeaderReader | None = None
+    phase = "connecting"
     try:
         parts = urlsplit(stream_url)
         loop = asyncio.get_running_loop()
@@ -354,14 +355,18 @@ async def _subscriber(
                 parts.hostname or "127.0.0.1",
                 parts.port or 80,
             )
+            phase = "opening handshake"
             await reader.opened
+            phase = "waiting for hello and schema"
             while True:  # hello, schema, characters ...
                 msg = await reader.messages.get()
                 if isinstance(msg, str) and parse_server_message(msg)["type"] == "schema":
                     break
         sel: Any = "all" if not cfg.select else tuple(rng.sample(ids, cfg.select))
+        phase = "subscribing"
         await _subscribe(reader, Subscribe(sel, 1, Encoding(cfg.encoding), None, False, "s1"),
                          t_start, out)  # fmt: skip
+        phase = "streaming"
         try:
             async with asyncio.timeout(max(0.0, t_end - time.time())):
                 await asyncio.shield(reader.closed)
@@ -376,7 +381,7 @@ async def _subscriber(
             elif isinstance(m, str) and '"warning"' in m:
                 out["warnings"] += 1
     except Exception as e:  # a failed connection is a measured error, not a crash
-        out["errors"].append(f"{type(e).__name__}: {e}"[:300])
+        out["errors"].append(f"{type(e).__name__} while {phase}: {e}"[:300])
     finally:
         if reader is not None:
             await reader.close()
