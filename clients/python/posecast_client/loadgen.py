@@ -349,7 +349,8 @@ async def _subscriber(
         parts = urlsplit(stream_url)
         loop = asyncio.get_running_loop()
         path = parts.path + (f"?{parts.query}" if parts.query else "")
-        async with asyncio.timeout(30):
+        # a thousand handshakes at once take the server a while: wait into the window
+        async with asyncio.timeout(max(30.0, t_start - time.time() + 30.0)):
             _, reader = await loop.create_connection(
                 lambda: HeaderReader(parts.netloc, path, on_frame),
                 parts.hostname or "127.0.0.1",

@@ -116,6 +116,7 @@ class Outbox:
         self.closed = True
         if self._task is not None and not self._task.done():
             self._task.cancel()
+        if self._task is not None:
             try:
                 await self._task
             except asyncio.CancelledError:
