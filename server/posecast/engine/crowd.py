@@ -227,15 +227,14 @@ class Crowd:
         self.heading = np.zeros(n)
         k = self.lib.noise_components.shape[0]
         self.noise_phase = np.zeros((n, k))
-        # Per-slot caches of the coefficients: noise amplitudes follow the profile; style
+        # Per-slot caches of the coefficients: noise amplitudes follow the profile; in
+        # ``coef`` (S style weights, then K noise coefficients, over ``self.basis``) style
         # weights are recomputed only where the emotion or the posture weight changed
-        # (NaN: never computed).
+        # since ``style_emotion``/``style_strength`` (NaN: never computed).
         self.noise_amp = np.zeros((n, k))
-        s = self.lib.style_points.shape[0]
-        self.style_w = np.zeros((n, s), np.float32)
+        self.coef = np.zeros((n, self.basis.shape[0]), np.float32)
         self.style_emotion = np.full((n, 2), np.nan)
         self.style_strength = np.full(n, np.nan)
-        self._coef_buf = np.zeros((0, s + k), np.float32)
         self.feet = FootState.empty(n)
         self.last_rot = np.zeros((n, NUM_JOINTS, 4), np.float32)
         self.last_rot[..., 0] = 1.0
@@ -261,7 +260,7 @@ class Crowd:
             b[: a.shape[0]] = a
             setattr(self, name, b)
         for name in ("emotion", "emotion_target", "position", "noise_phase", "last_rot",
-                     "noise_amp", "style_w", "style_emotion", "style_strength"):  # fmt: skip
+                     "noise_amp", "coef", "style_emotion", "style_strength"):  # fmt: skip
             a = getattr(self, name)
             b = np.zeros((n, *a.shape[1:]), dtype=a.dtype)
             b[: a.shape[0]] = a
@@ -640,15 +639,12 @@ class Crowd:
     ) -> NDArray[np.float32]:
         """``(n, S + K)`` float32 coefficients of the characters ``idx (n,)`` (per-slot
         arrays indexed by ``rows``: ``idx`` or the same slots as a slice) over
-        ``self.basis``; ``emotion (n, 2)`` their emotions now. A view of a buffer reused
-        by the next tick."""
+        ``self.basis``; ``emotion (n, 2)`` their emotions now. A view of ``self.coef``
+        where ``rows`` is a slice."""
         lib = self.lib
         n = idx.size
         s = lib.style_points.shape[0]
         kn = lib.noise_components.shape[0]
-        if self._coef_buf.shape[0] < n:
-            self._coef_buf = np.zeros((self.capacity, s + kn), np.float32)
-        coef = self._coef_buf[:n]
         if s:
             strength = self.params.emo_posture[rows]
             seen = self.style_emotion[rows]
@@ -656,11 +652,11 @@ class Crowd:
             stale |= self.style_strength[rows] != strength
             if stale.any():
                 redo = idx[stale]
-                self.style_w[redo] = K.style_weights(emotion[stale], lib.style_points,
-                                                     strength[stale])  # fmt: skip
+                self.coef[redo, :s] = K.style_weights(emotion[stale], lib.style_points,
+                                                      strength[stale])  # fmt: skip
                 self.style_emotion[redo] = emotion[stale]
                 self.style_strength[redo] = strength[stale]
-            coef[:, :s] = self.style_w[rows]
+        coef = self.coef[rows]
         near = (self.lod[rows] == 0) & (self.params.noise_amp[rows] > 0)
         if kn and near.any():
             everyone = bool(near.all())

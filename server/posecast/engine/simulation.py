@@ -178,7 +178,10 @@ class Simulation:
                 overlays.append(ov)
         overlay = _merge_overlays(overlays)
         poses = self.crowd.step(self.tick, overlay)
-        return TickResult(self.tick, poses, self._ids_by_slot[poses.slots], events)
+        n = poses.slots.size
+        dense = n == 0 or int(poses.slots[-1]) == n - 1  # slots 0 .. n - 1: copy a slice
+        ids = self._ids_by_slot[:n].copy() if dense else self._ids_by_slot[poses.slots]
+        return TickResult(self.tick, poses, ids, events)
 
 
 def _merge_overlays(overlays: list[Overlay]) -> Overlay | None:
