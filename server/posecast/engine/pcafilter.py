@@ -46,7 +46,10 @@ Measured on ``../shared/mocap`` (``tests/test_pcafilter.py``; the basis as ``dbb
 fits it, gesture frames balanced per source family): each of the 15 Bandai styles held
 out of the fit, its gesture frames' spine, neck and clavicles put at neutral and
 estimated, the mean error falls from 7.05 deg (neutral) to 5.92 deg with "scale" (16%,
-the keyed arm joints move 1.8 deg) and to 5.21 deg with "map" (26%, arms exact). Where
+the keyed arm joints move 1.8 deg) and to 5.21 deg with "map" (26%, arms exact). This
+holds within a skeleton family: ACCAD's conversation gestures estimated from a fit on
+Bandai's alone gain nothing (12.98 deg neutral, 13.19 scale, 13.38 map; ACCAD's
+retargeted trunk carries offsets of its own). Where
 to use which: "map" estimates *absolute* postures like the database's, extrapolating
 linearly; on postures far from the data it moves the free joints a lot. The canonical
 neutral posture (arms hanging, identity everywhere) gets clavicles of ~21 deg (ACCAD's
