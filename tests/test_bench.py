@@ -77,10 +77,10 @@ def test_encodings_meet_the_byte_targets(all_results: tuple[dict[str, Any], Path
 
 def test_bml_request_latency(all_results: tuple[dict[str, Any], Path]) -> None:
     bml = all_results[0]["bml"]
-    # The block starts at the next tick; its gesture fades in from weight 0 at that tick,
-    # so the pose changes one tick later.
+    # The block starts at the next tick, and its gesture's fade-in (rising from the request)
+    # already changes the pose there.
     assert bml["block_start_ticks"] == [1] * bml["trials"]
-    assert bml["first_affected_frame_ticks"] == [2] * bml["trials"]
+    assert bml["first_affected_frame_ticks"] == [1] * bml["trials"]
     assert len(bml["stroke_ticks"]) == bml["trials"]
     for got, want in zip(bml["stroke_ticks"], bml["scheduled_stroke_ticks"], strict=True):
         # the stroke is scheduled ``want`` ticks after the block's start (one tick after

@@ -12,6 +12,7 @@ from hypothesis.extra.numpy import arrays
 
 from posecast.engine import rotations as R
 from posecast.engine.gesture import (
+    FLAT_TOP,
     OP_MIRROR,
     OP_NONE,
     OP_SYM_FROM_R,
@@ -279,9 +280,12 @@ def test_real_gestures_phases(real: MotionDB) -> None:
     assert normal["respond"].mode == "LEFT_HAND"
     assert normal["byebye"].mode == "BOTH_HANDS"
     assert normal["bow"].mode == "BODY"
-    # a dynamic stroke is the hand-speed peak between ready and relax
+    # every stroke is the hand-speed peak of its stroke phase (the middle of a flat top,
+    # within FLAT_TOP of it), a dynamic one between ready and relax; the stroke phase is
+    # the peak's lobe: its ends are slower than the stroke
     for g in mocap:
         ph = detect_phases(g.expmap, g.fps, g.mode)
-        if ph.dynamic:
-            k = ph.sync
-            assert ph.speed[k[3]] >= ph.speed[k[2] : k[4] + 1].max() - 1e-12, g.name
+        k, v = ph.sync, ph.speed
+        assert v[k[3]] >= (1.0 - FLAT_TOP) * v[k[2] : k[4] + 1].max() - 1e-12, g.name
+        assert max(v[k[2]], v[k[4]]) < v[k[3]], g.name
+        assert k[1] <= k[2] and k[4] <= k[5], g.name

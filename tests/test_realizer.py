@@ -12,10 +12,10 @@ import pytest
 from posecast.engine import quality as Q
 from posecast.engine import rotations as R
 from posecast.engine.feedback import BlockEvent, PredictionEvent, SyncEvent, WarningEvent
-from posecast.engine.gesture import Lexicon, detect_phases, effector_positions
+from posecast.engine.gesture import Lexicon, effector_speed
 from posecast.engine.library import IdleLibrary, build_library
 from posecast.engine.motiondb import SYNC_POINTS, ClipKind, MotionDB, Posture, load
-from posecast.engine.realizer import Realizer
+from posecast.engine.realizer import Realizer, stroke_window
 from posecast.engine.schedule import MAX_SPEEDUP, Ref, Relation, Timing, solve
 from posecast.engine.simulation import Simulation
 from posecast.engine.skeleton import LOWER_MASK, UPPER_INDEX
@@ -400,57 +400,128 @@ def real(mocap_db: Path) -> MotionDB:
     return load(mocap_db)
 
 
-def _stroke_peak(poses: list[Any], eff: list[int], lo: int, hi: int) -> int:
-    x = np.stack([p.expmap[0] for p in poses]).astype(np.float64)
-    pos = effector_positions(x)[:, eff].reshape(len(poses), -1)
-    v = np.linalg.norm(np.gradient(pos, axis=0), axis=-1)
-    return lo + int(np.argmax(v[lo : hi + 1]))
+def _force_take(r: Realizer, i: int) -> None:
+    """Make the realizer's next gesture choice pick lexicon entry ``i`` (the take is
+    ``rng.integers(1 << 30)`` modulo the number of takes of its style)."""
+    g = r.lexicon.gestures[i]
+    for _ in range(256):
+        state = r.rng.bit_generator.state
+        v = int(r.rng.integers(1 << 30))
+        r.rng.bit_generator.state = state
+        if r.lexicon.select(g.lexeme, style=g.style, source=g.source, variant=v).a == i:
+            return
+        r.rng.integers(1 << 30)
+    raise AssertionError(f"cannot make the realizer pick {g.name}")
 
 
-def _stroke_error(db: MotionDB, lex: str, src: str, eff: list[int], t_stroke: float,
-                  weight: float) -> float | None:  # fmt: skip
-    """Ticks between the asked stroke time and the realized hand-speed peak of the stroke
-    phase (None for a gesture whose stroke is a held extreme, with no speed peak)."""
-    sim, r = make(db, seed=3)
-    res = r.submit(bml(f'<gesture id="g1" lexeme="{lex}" stroke="{t_stroke}" '
-                       f'posecast:source="{src}" posecast:style="normal" '
-                       f'posecast:upperWeight="{weight}"/>'))  # fmt: skip
-    assert res.accepted and not res.warnings, res.warnings
-    row = int(np.flatnonzero(r.layers.a["used"])[0])
-    g = next(x for i, x in enumerate(r.lexicon.gestures)
-             if r._offsets[i] == r.layers.a["off_a"][row])  # the take it chose  # fmt: skip
-    if not detect_phases(g.expmap, g.fps, g.mode).dynamic and src != "procedural":
-        return None
-    p = res.predictions[0].behaviors["g1"]
-    assert p["stroke"] == pytest.approx(t_stroke)
-    _, poses = run(sim, int((p["end"] + 0.2) * 30))
-    # poses[i] is tick i + 1, the block starts at tick 1: time t is poses index 30 t
-    lo = int(np.ceil(p["strokeStart"] * 30 - 1e-6))
-    hi = int(np.floor(p["strokeEnd"] * 30 + 1e-6))
-    got = _stroke_peak(poses, eff, lo, hi)
-    return float(got - t_stroke * 30)
+def _stroke_offsets(db: MotionDB, t_stroke: float, weight: float, seed: int = 3
+                    ) -> tuple[list[float], list[float]]:  # fmt: skip
+    """Every take of the lexicon asked to stroke at ``t_stroke`` s, one per character, over
+    idle at ``upperWeight=weight``, after 30 ticks of idle.
+
+    The measure: the output's effector speed (``gesture.effector_speed``: the performed
+    mode's wrist(s), or the face, relative to the pelvis) over the ticks of the scheduled
+    stroke phase (strokeStart to strokeEnd, as predicted), within it the stroke's own
+    window (``realizer.stroke_window``: with several strokes, up to the speed minima
+    towards its neighbours); the realized stroke is that window's fastest tick. Returns
+    per take (lexicon order) the realized minus the asked stroke tick, and the idle's own
+    share of that speed: ``(1 - weight)`` times the idle-only twin's largest effector
+    speed in the window over the output's stroke speed (idle motion that fast can move
+    the peak however the gesture is timed).
+    """
+    lib, lexicon = shared(db)
+    gestures = lexicon.gestures
+    sims = [Simulation(db, seed=seed, library=lib) for _ in range(2)]
+    for sim in sims:
+        for i in range(len(gestures)):
+            sim.add_character(f"c{i}", position=(1.5 * (i % 10), 0.0, 1.5 * (i // 10)))
+        for _ in range(30):
+            sim.step()
+    sim, twin = sims
+    r = Realizer(sim, lexicon=lexicon)
+    sim.layers.append(r)
+    rate = sim.tick_rate
+    t0 = sim.tick + 1
+    for i, g in enumerate(gestures):
+        _force_take(r, i)
+        res = r.submit(bml(f'<gesture id="g1" lexeme="{g.lexeme}" stroke="{t_stroke}" '
+                           f'posecast:source="{g.source}" posecast:style="{g.style}" '
+                           f'posecast:upperWeight="{weight}"/>', f"b{i}", f"c{i}"))  # fmt: skip
+        assert res.accepted and not res.warnings, (g.name, res.warnings)
+        assert res.predictions[0].behaviors["g1"]["stroke"] == pytest.approx(t_stroke)
+    end = max(r.schedule_of(f"b{i}")["g1"]["end"] for i in range(len(gestures)))
+    n = int(end * rate) + 2
+    out = np.stack([sim.step().poses.expmap for _ in range(n)]).astype(np.float64)
+    idle = np.stack([twin.step().poses.expmap for _ in range(n)]).astype(np.float64)
+    offsets, shares = [], []
+    for i, g in enumerate(gestures):
+        times = r.schedule_of(f"b{i}")["g1"]
+        strokes = np.array([t for k, t in times.items()
+                            if k == "stroke" or k.startswith("stroke:")]) * rate  # fmt: skip
+        lo = int(np.ceil(times["strokeStart"] * rate - 1e-6))  # out[k] is tick t0 + k
+        hi = int(np.floor(times["strokeEnd"] * rate + 1e-6))
+        ticks = np.arange(lo, hi + 1, dtype=np.float64)
+        v = effector_speed(out[lo : hi + 1, i], rate, g.mode)
+        a, b = stroke_window(v, ticks, t_stroke * rate, strokes)
+        k = a + int(np.argmax(v[a:b]))
+        offsets.append(float(ticks[k] - t_stroke * rate))
+        vi = effector_speed(idle[lo : hi + 1, i], rate, g.mode)[a:b]
+        shares.append(float((1.0 - weight) * vi.max() / v[k]))
+    assert t0 == 31
+    return offsets, shares
 
 
 def test_strokes_land_within_one_tick(real: MotionDB) -> None:
-    """Asked to stroke at t, the gesture's hand-speed peak in its stroke phase is within a
-    tick of t: procedural and motion capture, shifted earlier (lead-in compressed) and
-    later. The layer alone (upperWeight 1) for every gesture; over idle at the default
-    75% for the procedural beat (blending with idle moves the hands too, so a flat-topped
-    recorded peak may move by a tick or two: printed)."""
-    cases = [("BEAT", "procedural", [1]), ("bye", "mocap", [1]), ("guide", "mocap", [1]),
-             ("byebye", "mocap", [0, 1]), ("call", "mocap", [0, 1]),
-             ("respond", "mocap", [0])]  # fmt: skip
+    """Issue 4: asked to stroke at t, a gesture's hand-speed peak in its stroke phase is
+    within a tick of t (measure: ``_stroke_offsets``), for every take of every lexeme
+    (each motion-capture style, the procedural gestures), at a tick (1.7 s) and between
+    two (2.45 s: the best possible is half a tick). The layer alone (upperWeight 1): all
+    of them. Over idle at the default 75%, where the idle's own arm motion and posture
+    move the hands too, all procedural gestures and at least 95% of the takes; the rest
+    (recorded strokes with broad, flat speed lobes, idle moving fast) are printed."""
+    gestures = shared(real)[1].gestures
     report = []
-    for t_stroke in (0.9, 1.7, 2.45):
-        for lex, src, eff in cases:
-            err = _stroke_error(real, lex, src, eff, t_stroke, 1.0)
-            if err is not None:
-                assert abs(err) <= 1.0, (lex, src, t_stroke, err)
-            over = _stroke_error(real, lex, src, eff, t_stroke, 0.75)
-            report.append(f"{lex}@{t_stroke}: {err}/{over}")
-            if src == "procedural":
-                assert over is not None and abs(over) <= 1.0, (lex, t_stroke, over)
-    print("\nstroke error, ticks (layer alone / over idle at 0.75): " + ", ".join(report))
+    for t_stroke in (1.7, 2.45):
+        alone, _ = _stroke_offsets(real, t_stroke, 1.0)
+        bad = [(g.name, o) for g, o in zip(gestures, alone, strict=True) if abs(o) > 1.0]
+        assert not bad, (t_stroke, bad)
+        over, share = _stroke_offsets(real, t_stroke, 0.75)
+        late = [(g.name, o, round(s, 2)) for g, o, s in zip(gestures, over, share, strict=True)
+                if abs(o) > 1.0]  # fmt: skip
+        assert not [x for x in late if x[0].startswith("procedural/")], late
+        assert len(late) <= 0.05 * len(gestures), late
+        worst = max(abs(o) for o in alone)
+        report.append(f"t={t_stroke}: layer alone worst {worst:.1f} ticks; over idle "
+                      f"{len(gestures) - len(late)}/{len(gestures)} within a tick, the others "
+                      f"(take, ticks, idle share) {late}")  # fmt: skip
+        by_lexeme: dict[str, list[float]] = {}
+        for g, o in zip(gestures, over, strict=True):
+            by_lexeme.setdefault(g.lexeme, []).append(abs(o))
+        report.append("  over idle, worst per lexeme: " + ", ".join(
+            f"{k} {max(v):.1f}" for k, v in sorted(by_lexeme.items())))  # fmt: skip
+    print("\nstroke offsets (realized - asked hand-speed peak, ticks):\n" + "\n".join(report))
+
+
+def test_a_request_changes_the_next_tick(real: MotionDB) -> None:
+    """Issue 7: a block submitted between ticks k and k + 1 starts at k + 1, and the pose
+    at k + 1 already differs from a twin simulation's without it (the fade-in rises from
+    the request, so its first tick carries the gesture); the lower body stays identical."""
+    for lexeme, source in (("guide", "mocap"), ("BEAT", "procedural"), ("bow", "mocap")):
+        (a, ra), (b, _) = make(real, seed=4), make(real, seed=4)
+        run(a, 20)
+        run(b, 20)
+        res = ra.submit(bml(f'<gesture id="g1" lexeme="{lexeme}" '
+                            f'posecast:source="{source}"/>'))  # fmt: skip
+        assert res.accepted and res.start_tick == 21
+        x, y = a.step(), b.step()
+        assert x.tick == 21 and any(isinstance(e, BlockEvent) and e.kind == "start"
+                                    for e in x.events)  # fmt: skip
+        diff = np.abs(x.poses.expmap[0, UPPER_INDEX] - y.poses.expmap[0, UPPER_INDEX]).max()
+        assert diff > 1e-6, (lexeme, diff)
+        np.testing.assert_array_equal(x.poses.rotations[0, LOWER_MASK],
+                                      y.poses.rotations[0, LOWER_MASK])  # fmt: skip
+        # and it is a fade, not a jump: the first tick's change is small
+        assert diff < 0.05, (lexeme, diff)
 
 
 def test_gesture_over_idle_keeps_the_lower_body(real: MotionDB) -> None:

@@ -28,16 +28,30 @@ Phase detection (``detect_phases``), on the clip's own frames
 4. ``ready`` is the first frame where ``d`` reaches ``ARRIVE`` (60%) of its maximum, and
    ``relax`` the last such frame: the hand has arrived in, and is about to leave, the
    gesture space. ``start`` and ``end`` are the clip's first and last frame.
-5. Stroke candidates are the local speed maxima strictly between ready and relax whose
-   motion runs mostly across the gesture space: the radial speed ``|d'(t)|`` is at most
+5. The stroke is a hand-speed peak and the stroke phase its speed lobe, so that
+   ``stroke`` is the fastest frame of [strokeStart, strokeEnd] (up to a flat top, 6.)
+   and the realized stroke can be measured as that window's hand-speed peak. Stroke
+   candidates are the local speed maxima strictly between ready and relax whose motion
+   runs mostly across the gesture space: the radial speed ``|d'(t)|`` is at most
    ``TANGENTIAL`` (half) of the speed, so the tail of the preparation and the start of
-   the retraction do not count. If the highest candidate reaches ``DYNAMIC`` (30%) of
-   the clip's peak speed, the stroke is dynamic (a wave, a beat): ``stroke`` is that
-   hand-speed peak, ``strokeStart`` / ``strokeEnd`` are where the speed falls below
-   ``STROKE_EDGE`` (half) of it, or has a local minimum, on either side (kept within
-   [ready, relax]), so the stroke is the fastest frame of the stroke phase. Otherwise
-   the stroke is a held extreme (a bow, a raised hand): ``stroke`` is the frame of
-   largest ``d``, ``strokeStart`` = ready and ``strokeEnd`` = relax.
+   the retraction do not count; and that stand out of their lobe (6.): both its ends at
+   most ``1 - PROMINENCE`` (80%) of the peak, so a ripple on the preparation's tail is
+   not a stroke. If the highest candidate reaches ``DYNAMIC`` (30%) of the clip's peak
+   speed, the stroke is *dynamic* (a wave, a beat). A repeated movement (waving: several
+   cycles of nearly equal speed) has no single highest peak worth the name (which cycle
+   wins is noise), so ``stroke`` is the *first* candidate reaching ``REPEAT`` (90%) of
+   the highest. Otherwise the stroke is the movement into a *held* extreme (a bow, a
+   raised hand): ``stroke`` is the highest speed peak before the frame of largest ``d``
+   (the fastest frame of the bend or the raise), and the hold at the extreme is the
+   post-stroke hold up to relax. (No speed peak before it at all: the frame of largest
+   ``d``, with strokeStart = ready and strokeEnd = relax.)
+6. ``strokeStart`` / ``strokeEnd`` are where the speed falls below ``STROKE_EDGE``
+   (half) of the stroke's peak, or has a local minimum, on either side of it (a dynamic
+   stroke kept within [ready, relax]). On a flat-topped lobe (neighbouring frames within
+   ``FLAT_TOP`` (3%) of the peak) the highest frame is noise: the stroke is the middle
+   of that run of frames. A held stroke's lobe may start before the 60% arrival:
+   ``ready`` is then ``strokeStart`` (there is no separate preparation), and ``relax``
+   at least ``strokeEnd``.
 
 Modifiers: *stretch* (the realizer warps each phase linearly between sync points),
 *scale* (``scale_amplitude``: exp maps times a factor, about the neutral posture), *flip*
@@ -72,12 +86,15 @@ from .procedural import KeyedGesture, procedural_gestures
 from .skeleton import CANONICAL, MIRROR_INDEX, NUM_JOINTS, UPPER_MASK
 
 __all__ = [
+    "EFFECTORS",
+    "FLAT_TOP",
     "HAND_MODES",
     "Choice",
     "Gesture",
     "Lexicon",
     "UnknownLexeme",
     "detect_phases",
+    "effector_speed",
     "lexicon_entries",
     "mirror",
     "normalize_lexeme",
@@ -105,6 +122,12 @@ DYNAMIC = 0.3
 TANGENTIAL = 0.5
 #: Speed share (of the stroke's peak) bounding the stroke phase.
 STROKE_EDGE = 0.5
+#: Repeated strokes: the first candidate peak reaching this share of the highest one.
+REPEAT = 0.9
+#: A lobe's frames within this share of its peak speed form its flat top.
+FLAT_TOP = 0.03
+#: A dynamic stroke's peak exceeds both ends of its lobe by this share of its speed.
+PROMINENCE = 0.2
 #: Combination priority of joints a gesture does not key but fills (PCA filter).
 DEPENDENT_PRIORITY = 0.1
 #: Combination priority of the trunk (spine, neck, head) of a motion-capture gesture, so
@@ -255,6 +278,42 @@ def _smooth(v: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.convolve(padded, k, mode="valid")
 
 
+#: Effector rows of ``effector_positions`` per mode.
+EFFECTORS: dict[str, tuple[int, ...]] = {
+    "LEFT_HAND": (0,), "RIGHT_HAND": (1,), "BOTH_HANDS": (0, 1), "HEAD": (2,), "BODY": (2,),
+}  # fmt: skip
+
+
+def effector_speed(expmap: ArrayLike, fps: float, mode: str) -> NDArray[np.float64]:
+    """``(F,)`` float64 smoothed speed (m/s) of a mode's effectors over poses ``(F, 25, 3)``.
+
+    The effectors of ``mode`` (``EFFECTORS``: the wrist(s), or the face for "HEAD" and
+    "BODY") relative to the pelvis (``effector_positions``); the speed is the norm of
+    their stacked velocities (``np.gradient``: central differences, one-sided at the two
+    ends, times ``fps``), smoothed with a 5-tap binomial filter (edges padded). This is
+    the hand speed of ``detect_phases`` and of the stroke-timing measurement: F >= 2.
+    """
+    e = np.asarray(expmap, dtype=np.float64)
+    if e.ndim != 3 or e.shape[1:] != (NUM_JOINTS, 3) or e.shape[0] < 2:
+        raise ValueError(f"expmap must have shape (F >= 2, {NUM_JOINTS}, 3), got {e.shape}")
+    if mode not in EFFECTORS:
+        raise ValueError(f"mode must be one of {', '.join(EFFECTORS)}, got {mode!r}")
+    p = effector_positions(e)[:, list(EFFECTORS[mode])].reshape(e.shape[0], -1)
+    return _smooth(np.linalg.norm(np.gradient(p, axis=0), axis=-1) * fps)
+
+
+def _lobe(v: NDArray[np.float64], minima: NDArray[np.bool_], k: int, a: int, b: int
+          ) -> tuple[int, int]:  # fmt: skip
+    """Frames ``(s0, s1)`` bounding the speed lobe of the peak ``k`` within ``[a, b]``: the
+    nearest frames on either side where the speed is below ``STROKE_EDGE`` of ``v[k]`` or
+    has a local minimum (``minima``), else ``a`` / ``b``."""
+    below = (v < STROKE_EDGE * v[k]) | minima
+    before = np.flatnonzero(below[a:k])
+    after = np.flatnonzero(below[k : b + 1])
+    return (a + int(before[-1]) if before.size else a,
+            k + int(after[0]) if after.size else b)  # fmt: skip
+
+
 def detect_phases(expmap: ArrayLike, fps: float, mode: str | None = None) -> Phases:
     """Sync points of a gesture clip from hand speed (see the module docstring).
 
@@ -283,9 +342,7 @@ def detect_phases(expmap: ArrayLike, fps: float, mode: str | None = None) -> Pha
             mode = "BOTH_HANDS"
         else:
             mode = "LEFT_HAND" if path[0] > path[1] else "RIGHT_HAND"
-    eff = {"LEFT_HAND": [0], "RIGHT_HAND": [1], "BOTH_HANDS": [0, 1], "HEAD": [2],
-           "BODY": [2]}[mode]  # fmt: skip
-    p = pos[:, eff].reshape(nf, -1)
+    p = pos[:, list(EFFECTORS[mode])].reshape(nf, -1)
     d = np.linalg.norm(p - p[:1], axis=-1)
     v = _smooth(np.linalg.norm(np.gradient(p, axis=0), axis=-1) * fps)
     last = nf - 1
@@ -296,27 +353,42 @@ def detect_phases(expmap: ArrayLike, fps: float, mode: str | None = None) -> Pha
         return Phases(sync, mode, v, d, False)
     arrived = np.flatnonzero(d >= ARRIVE * dmax)
     ready, relax = int(arrived[0]), int(arrived[-1])
+    # local maxima and minima of the speed (interior frames)
+    hi = np.zeros(nf, dtype=bool)
+    hi[1:-1] = (v[1:-1] >= v[:-2]) & (v[1:-1] > v[2:])
+    lo = np.zeros(nf, dtype=bool)
+    lo[1:-1] = (v[1:-1] <= v[:-2]) & (v[1:-1] <= v[2:])
     # Local speed maxima strictly inside [ready, relax] (not the tail of the preparation).
     i = np.arange(max(ready, 1), min(relax + 1, last))
     radial = np.abs(_smooth(np.gradient(d) * fps))
-    peaks = i[(v[i] >= v[i - 1]) & (v[i] > v[i + 1]) & (radial[i] <= TANGENTIAL * v[i])]
-    k = int(peaks[np.argmax(v[peaks])]) if peaks.size else ready
-    dynamic = bool(peaks.size and v[k] >= DYNAMIC * v.max())
+    peaks = i[hi[i] & (radial[i] <= TANGENTIAL * v[i])]
+    # ... that stand out of their lobe (not a ripple on the preparation's tail)
+    peaks = np.array([q for q in peaks.tolist()
+                      if max(v[list(_lobe(v, lo, q, ready, relax))]) <= (1.0 - PROMINENCE) * v[q]],
+                     dtype=np.int64)  # fmt: skip
+    dynamic = bool(peaks.size and v[peaks].max() >= DYNAMIC * v.max())
     if dynamic:
-        # bounded by the half-speed crossings, or by the nearest speed minima before and
-        # after the peak when the speed does not fall that far (so the peak is the
-        # fastest frame of the stroke phase)
-        lo = np.zeros(nf, dtype=bool)
-        lo[1:-1] = (v[1:-1] <= v[:-2]) & (v[1:-1] <= v[2:])
-        below = (v < STROKE_EDGE * v[k]) | lo
-        before = np.flatnonzero(below[ready:k])
-        after = np.flatnonzero(below[k : relax + 1])
-        s0 = ready + int(before[-1]) if before.size else ready
-        s1 = k + int(after[0]) if after.size else relax
-        stroke = k
+        k = int(peaks[np.argmax(v[peaks] >= REPEAT * v[peaks].max())])
+        a, b = ready, relax
     else:
-        stroke = ready + int(np.argmax(d[ready : relax + 1]))
-        s0, s1 = ready, relax
+        # the movement into the held extreme: the fastest peak before the largest d
+        x = int(np.argmax(d))
+        before_x = np.flatnonzero(hi[: x + 1])
+        if before_x.size == 0:
+            stroke = ready + int(np.argmax(d[ready : relax + 1]))
+            sync = np.array([0, ready, ready, stroke, relax, relax, last], dtype=np.int64)
+            return Phases(np.maximum.accumulate(sync), mode, v, d, False)
+        k = int(before_x[np.argmax(v[before_x])])
+        a, b = 0, last
+    s0, s1 = _lobe(v, lo, k, a, b)
+    # a flat top (the run of frames around k within FLAT_TOP of its speed): its middle
+    t0 = t1 = k
+    while t0 > s0 and v[t0 - 1] >= (1.0 - FLAT_TOP) * v[k]:
+        t0 -= 1
+    while t1 < s1 and v[t1 + 1] >= (1.0 - FLAT_TOP) * v[k]:
+        t1 += 1
+    stroke = (t0 + t1) // 2
+    ready, relax = min(ready, s0), max(relax, s1)
     sync = np.array([0, ready, s0, stroke, s1, relax, last], dtype=np.int64)
     return Phases(np.maximum.accumulate(sync), mode, v, d, dynamic)
 

@@ -14,8 +14,8 @@ tick for all rows at once with array operations:
 3. filter: rows with a filter get ``pcafilter``'s upper-body scaling (additive rows the
    filter of their offset from neutral, ``x -> x C^T S C``, so they add nothing at rest);
    protected joints get their unfiltered rotation back;
-4. weights: activation ``a`` = smoothstep fades (in after the start, out before the end,
-   out after an interruption), ``w_j = a * W_j`` with the row's base weight per joint
+4. weights: activation ``a`` = smoothstep fades (in, out before the end, out after an
+   interruption), ``w_j = a * W_j`` with the row's base weight per joint
    (0 for the lower body: 100% idle; ``upperWeight`` = 0.75 for the joints it drives; 1
    for protected joints);
 5. combine per character: *base* rows (gestures, pointing, gaze) as a priority-weighted
@@ -26,6 +26,15 @@ tick for all rows at once with array operations:
 
 The result is one ``crowd.Overlay`` for the characters with running rows: the crowd then
 computes ``idle + w (g - idle)`` per joint, before foot IK.
+
+Fade-in timing: a row's fade-in starts at its ``fade_start`` tick (the realizer puts it up
+to one fade before the behaviour's start when the block leaves room, the clip holding its
+first frame meanwhile, so that the gesture moves at full weight and the fade does not add
+hand speed to its stroke). The fade rises over the ``fade_in + 1`` ticks from the tick
+*before* ``fade_start``, when the request arrived: ``a = smoothstep((tick - fade_start +
+1) / (fade_in + 1))``, so the row's first tick already carries it (weight ``smoothstep(1 /
+(fade_in + 1))``, 1% for a 15-tick fade) and a request changes the stream at the next
+tick, not one later.
 """
 
 from __future__ import annotations
@@ -136,6 +145,8 @@ class RowSpec:
         alpha: blend weight of clip b.
         t_start, t_end: first and last tick of the behaviour (float ticks).
         fade_in, fade_out: fade lengths, ticks.
+        fade_start: first tick of the fade-in (<= ``t_start``; before it the clip holds
+            its first frame), None for ``t_start``.
         scale: amplitude factor about neutral.
         mode_op: ``gesture.OP_*``.
         filter_scales: ``(K,)`` PCA filter scales, or None for no filter.
@@ -165,6 +176,7 @@ class RowSpec:
     weight: NDArray[np.float32]
     additive: bool = False
     persistent: bool = False
+    fade_start: float | None = None
 
 
 def _smoothstep(x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -178,6 +190,7 @@ _FIELDS: dict[str, tuple[tuple[int, ...], Any, Any]] = {
     "off_a": ((), np.int64, 0), "len_a": ((), np.int64, 1), "fps_a": ((), np.float64, 30.0),
     "off_b": ((), np.int64, 0), "len_b": ((), np.int64, 1), "fps_b": ((), np.float64, 30.0),
     "alpha": ((), np.float64, 0.0), "t0": ((), np.float64, 0.0), "t1": ((), np.float64, 0.0),
+    "tin": ((), np.float64, 0.0),
     "fin": ((), np.float64, 0.0), "fout": ((), np.float64, 0.0),
     "tint": ((), np.float64, np.inf), "fint": ((), np.float64, 1.0),
     "scale": ((), np.float64, 1.0), "op": ((), np.int64, 0), "filt": ((), bool, False),
@@ -245,6 +258,10 @@ class GestureLayers:
         a["off_b"][r], a["len_b"][r], a["fps_b"][r] = spec.clip_b
         a["alpha"][r] = spec.alpha
         a["t0"][r], a["t1"][r] = spec.t_start, spec.t_end
+        tin = spec.t_start if spec.fade_start is None else spec.fade_start
+        if not tin <= spec.t_start:
+            raise ValueError(f"fade_start {tin} is after t_start {spec.t_start}")
+        a["tin"][r] = tin
         a["fin"][r], a["fout"][r] = spec.fade_in, spec.fade_out
         a["scale"][r], a["op"][r] = spec.scale, spec.mode_op
         a["filt"][r] = spec.filter_scales is not None
@@ -300,10 +317,11 @@ class GestureLayers:
                     col[r] = remap[int(col[r])]
 
     # ------------------------------------------------------------------ sampling
-    def _warp(self, kt: NDArray[np.float64], ku: NDArray[np.float64], tick: float
-              ) -> NDArray[np.float64]:  # fmt: skip
+    def _warp(self, kt: NDArray[np.float64], ku: NDArray[np.float64],
+              tick: float | NDArray[np.float64]) -> NDArray[np.float64]:  # fmt: skip
         rows = np.arange(kt.shape[0])
-        j = np.clip(np.sum(kt <= tick, axis=1) - 1, 0, KNOTS - 2)
+        tick = np.asarray(tick, dtype=np.float64)
+        j = np.clip(np.sum(kt <= tick[..., None], axis=1) - 1, 0, KNOTS - 2)
         t0, t1 = kt[rows, j], kt[rows, j + 1]
         span = t1 - t0
         frac = np.clip(np.where(span > 1e-12, (tick - t0) / np.where(span > 1e-12, span, 1.0),
@@ -320,21 +338,26 @@ class GestureLayers:
         x1 = self.bank.frames[off + i1].astype(np.float64)
         return x0 + w * (x1 - x0)
 
-    def activation(self, rows: NDArray[np.int64], tick: float) -> NDArray[np.float64]:
-        """``(m,)`` fade activation of ``rows`` at ``tick``, in [0, 1]."""
+    def activation(self, rows: NDArray[np.int64], tick: float | NDArray[np.float64]
+                   ) -> NDArray[np.float64]:  # fmt: skip
+        """``(m,)`` fade activation of ``rows`` at ``tick`` (a float, or ``(m,)`` one per
+        row), in [0, 1]."""
         a = self.a
         fin = a["fin"][rows]
         fout = a["fout"][rows]
-        up = np.where(fin > 0, _smoothstep((tick - a["t0"][rows]) / np.maximum(fin, 1e-9)), 1.0)
+        up = np.where(fin > 0, _smoothstep((tick - a["tin"][rows] + 1.0) / (fin + 1.0)), 1.0)
         down = np.where(fout > 0, _smoothstep((a["t1"][rows] - tick) / np.maximum(fout, 1e-9)),
                         1.0)  # fmt: skip
         down = np.where(a["persistent"][rows], 1.0, down)
         cut = _smoothstep((a["tint"][rows] + a["fint"][rows] - tick) / a["fint"][rows])
         return np.minimum(np.minimum(up, down), cut)
 
-    def poses(self, rows: NDArray[np.int64], tick: float) -> NDArray[np.float64]:
-        """``(m, 25, 3)`` filtered, modified poses of ``rows`` at ``tick``."""
+    def poses(self, rows: NDArray[np.int64], tick: float | NDArray[np.float64]
+              ) -> NDArray[np.float64]:  # fmt: skip
+        """``(m, 25, 3)`` filtered, modified poses of ``rows`` at ``tick`` (a float, or
+        ``(m,)`` one per row: a row repeated at several ticks)."""
         a = self.a
+        tick = np.asarray(tick, dtype=np.float64)
         kt = a["kt"][rows]
         xa = self._frames(self._warp(kt, a["ka"][rows], tick), a["off_a"][rows],
                           a["len_a"][rows], a["fps_a"][rows])  # fmt: skip
@@ -342,7 +365,8 @@ class GestureLayers:
         blend = np.flatnonzero(alpha > 0)
         if blend.size:
             rb = rows[blend]
-            xb = self._frames(self._warp(kt[blend], a["kb"][rb], tick), a["off_b"][rb],
+            tb = tick if tick.ndim == 0 else tick[blend]
+            xb = self._frames(self._warp(kt[blend], a["kb"][rb], tb), a["off_b"][rb],
                               a["len_b"][rb], a["fps_b"][rb])  # fmt: skip
             xa[blend] += alpha[blend, None, None] * (xb - xa[blend])
         x = apply_mode_ops(xa, a["op"][rows]) * a["scale"][rows, None, None]
@@ -370,7 +394,7 @@ class GestureLayers:
         a = self.a
         end = np.where(a["persistent"], np.inf, a["t1"])
         stop = np.minimum(end, a["tint"] + a["fint"])
-        rows = np.flatnonzero(a["used"] & (a["t0"] <= tick) & (tick <= stop))
+        rows = np.flatnonzero(a["used"] & (a["tin"] <= tick) & (tick <= stop))
         if rows.size == 0:
             return None
         rows = rows[np.argsort(a["slot"][rows], kind="stable")]

@@ -19,10 +19,15 @@ NO_SUCH_TARGET.
 
 Timing and composition
 ----------------------
-A block starts at the next tick (or a later given one). MERGE runs it alongside others;
-APPEND starts it after every unfinished block of its characters has ended; REPLACE
-interrupts those blocks at its start (each of their layers fades out over its fade time,
-their remaining sync points are not sent, their blockProgress end is, with
+A block starts at the next tick (or a later given one), and changes the pose there: a
+behaviour's fade-in rises from the tick before its first (``layers``), and ends at its
+start when the block leaves room before it (the clip holding its first frame), so the
+fade adds no hand speed to an early stroke. Each gesture's stroke phase is aligned so that
+its hand-speed peak over idle lands on the scheduled stroke (``Realizer._align_stroke``).
+MERGE runs it alongside others; APPEND starts it after every unfinished block of its
+characters has ended; REPLACE interrupts those blocks at its start (each of their layers
+fades out over its fade time, their remaining sync points are not sent, their
+blockProgress end is, with
 ``interrupted=True``, at the interruption; a block still waiting to start gets only that
 end). ``schedule.solve`` places every sync point; a reference to another
 block's behaviour (``bml1:g1:stroke``) uses that block's schedule (running, or among the
@@ -58,6 +63,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from . import rotations as R
 from .behaviors import (
     BehaviorBuilder,
     Motion,
@@ -77,7 +83,16 @@ from .feedback import (
     SyncRefLike,
     WarningEvent,
 )
-from .gesture import Gesture, Lexicon, mode_joint_map, side_mask
+from .gesture import (
+    OP_MIRROR,
+    OP_SYM_FROM_L,
+    OP_SYM_FROM_R,
+    Gesture,
+    Lexicon,
+    effector_speed,
+    mode_joint_map,
+    side_mask,
+)
 from .layers import GestureLayers, RowSpec
 from .motiondb import MotionDB
 from .pcafilter import FilterSpec
@@ -99,6 +114,7 @@ __all__ = [
     "SubmitResult",
     "SyncEvent",
     "WarningEvent",
+    "stroke_window",
 ]
 
 #: Default per-request settings (section 5 of the paper).
@@ -108,6 +124,10 @@ FADE = 0.5
 SPEECH_RATE = 14.0
 #: Finished blocks kept for references from later blocks.
 HISTORY = 256
+#: Stroke alignment (``Realizer._align_stroke``): moves of the stroke phase tried, and
+#: the predicted peak's distance from the stroke's tick that needs none (ticks).
+STROKE_TRIES = 3
+STROKE_TOLERANCE = 0.25
 
 
 @dataclass
@@ -499,6 +519,8 @@ class Realizer:
         cb = ca if m.b is m.a else self._clip(m.b, m.dynamic)
         t_start, t_end = float(kt[0]), float(kt[-1])
         fade = min(s.fade * rate, 0.5 * (t_end - t_start))
+        # the fade-in ends at the behaviour's start when the block leaves room before it
+        fade_start = t_start - min(fade, max(t_start - blk.t0, 0.0))
         keyed = mode_joint_map(m.mode_op, m.keyed)  # the mask and priorities follow a mirror
         prio = mode_joint_map(m.mode_op, m.priority)
         driven = UPPER_MASK if m.filtered else (keyed & UPPER_MASK)
@@ -512,19 +534,102 @@ class Realizer:
         if str(p.beh.type) in ("gaze", "gazeShift", "headDirectionShift"):
             old = self._persistent.pop(char, None)
             if old is not None and self.layers.a["used"][old]:
-                self.layers.interrupt(old, t_start, max(fade, 1.0))
+                self.layers.interrupt(old, fade_start, max(fade, 1.0))
         spec = RowSpec(
             slot=slot, knots_t=kt, knots_a=m.clip_a, knots_b=m.clip_b, clip_a=ca, clip_b=cb,
             alpha=m.alpha, t_start=t_start, t_end=t_end, fade_in=fade,
             fade_out=0.0 if persistent else fade, scale=m.scale, mode_op=m.mode_op,
             filter_scales=filt, keep=keep, priority=prio, weight=w.astype(np.float32),
-            additive=m.additive, persistent=persistent,
+            additive=m.additive, persistent=persistent, fade_start=fade_start,
         )  # fmt: skip
         row = self.layers.add(spec)
+        self._align_stroke(row, m, slot)
         self._row_block[row] = blk.id
         if persistent:
             self._persistent[char] = row
         return row
+
+    def _align_stroke(self, row: int, m: Motion, slot: int) -> None:
+        """Move a row's stroke phase so that the hand-speed peak of the *blended* output
+        lands on the stroke's tick.
+
+        ``detect_phases`` puts a stroke at the clip's own hand-speed peak, but over idle the
+        character performs ``base + w (x - base)`` per joint (``crowd``), and the hand's
+        speed under that blend (another arm geometry, part of the idle posture, a fade, a
+        compressed preparation next to the stroke phase) can peak elsewhere on a
+        flat-topped speed lobe: one to six ticks away for some recorded gestures. So at
+        submission the row is sampled at the integer ticks of its scheduled stroke phase,
+        blended at its weights and fade with the character's current pose
+        (``crowd.last_rot``: the idle posture changes little over a stroke), and the
+        speed of the performed mode's effectors (``gesture.effector_speed`` over those
+        ticks, in the stroke's own window ``stroke_window``: the measure of the
+        stroke-timing test) is searched for its peak, ``o`` ticks from the stroke (to a
+        fraction of a tick: the vertex of the parabola through the fastest tick and its
+        neighbours, so that a stroke between two ticks lands between them). If ``|o| >
+        STROKE_TOLERANCE`` the stroke phase's knots (strokeStart .. strokeEnd, extra
+        strokes included) move by ``-o`` ticks, at most half the length of the phases
+        before and after it, which are scaled to make room (the stroke phase keeps its
+        natural speed), and the phase is measured again: up to ``STROKE_TRIES`` moves, the
+        best kept. The feedback keeps the scheduled times. What remains is the idle's own
+        motion after the submission (a fast idle arm movement, a posture change) on a
+        broad, flat-topped lobe. Cost: one FK of the stroke phase's ticks per try.
+        """
+        names = m.names
+        if not {"strokeStart", "stroke", "strokeEnd"} <= set(names):
+            return
+        n = len(names)
+        i0, ik, i1 = (names.index(x) for x in ("strokeStart", "stroke", "strokeEnd"))
+        lay = self.layers
+        kt = lay.a["kt"][row, :n].copy()
+        ts = float(kt[ik])
+        strokes = np.array([kt[i] for i, nm in enumerate(names)
+                            if nm == "stroke" or nm.startswith("stroke:")])  # fmt: skip
+        ticks = np.arange(math.ceil(kt[i0] - 1e-9), math.floor(kt[i1] + 1e-9) + 1,
+                          dtype=np.float64)  # fmt: skip
+        if ticks.size < 3:
+            return
+        rows = np.full(ticks.size, row, dtype=np.int64)
+        sim = self._require_sim()
+        base = R.expmap_from_quat(sim.crowd.last_rot[slot].astype(np.float64))
+        mode = _performed_mode(m)
+        weight = lay.a["w"][row]
+
+        def offset() -> float:
+            x = lay.poses(rows, ticks)
+            w = lay.activation(rows, ticks)[:, None] * weight
+            v = effector_speed(base + w[:, :, None] * (x - base), sim.tick_rate, mode)
+            a, b = stroke_window(v, ticks, ts, strokes)
+            i = a + int(np.argmax(v[a:b]))
+            return float(ticks[i] - ts + _vertex(v, i))
+
+        left, right = 0.5 * (kt[i0] - kt[0]), 0.5 * (kt[-1] - kt[i1])
+
+        def shifted(shift: float) -> NDArray[np.float64]:
+            new = kt.copy()
+            new[i0 : i1 + 1] += shift
+            if i0 > 0:  # the phases before: [kt0, kt[i0]] scaled onto [kt0, kt[i0] + shift]
+                f = (kt[1:i0] - kt[0]) / max(kt[i0] - kt[0], 1e-12)
+                new[1:i0] = kt[0] + f * (new[i0] - kt[0])
+            if i1 < n - 1:
+                f = (kt[-1] - kt[i1 + 1 : -1]) / max(kt[-1] - kt[i1], 1e-12)
+                new[i1 + 1 : -1] = kt[-1] - f * (kt[-1] - new[i1])
+            return new
+
+        o = offset()
+        best, best_kt, total = abs(o), kt, 0.0
+        for _ in range(STROKE_TRIES):
+            if abs(o) <= STROKE_TOLERANCE:
+                break
+            step = float(np.clip(total - o, -left, right))
+            if abs(step - total) < 1e-6:
+                break
+            total = step
+            cand = shifted(total)
+            lay.a["kt"][row, :n] = cand
+            o = offset()
+            if abs(o) < best:
+                best, best_kt = abs(o), cand
+        lay.a["kt"][row, :n] = best_kt
 
     def _remove_row(self, row: int) -> None:
         self.layers.remove(row)
@@ -613,6 +718,59 @@ class Realizer:
             raise RuntimeError("the realizer has no simulation: Realizer(sim), attach(sim) "
                                "or add it to sim.layers and step once")  # fmt: skip
         return self.sim
+
+
+def stroke_window(speed: NDArray[np.float64], ticks: NDArray[np.float64], stroke: float,
+                  strokes: NDArray[np.float64]) -> tuple[int, int]:  # fmt: skip
+    """The part ``[a, b)`` of a stroke phase that belongs to one of its strokes.
+
+    ``speed (n,)`` effector speed at ``ticks (n,)`` (the stroke phase, strokeStart to
+    strokeEnd), ``stroke`` the stroke's tick, ``strokes`` the ticks of all strokes of the
+    behaviour (``stroke``, ``stroke:2``...). With one stroke, the whole phase; with
+    several, towards each neighbouring stroke the window ends at the nearest local
+    minimum of the speed between the two (the boundary of the stroke's own speed lobe),
+    or at the slowest tick between them if the speed has no minimum there.
+    """
+    n = ticks.size
+    low = np.zeros(n, dtype=bool)
+    low[1:-1] = (speed[1:-1] <= speed[:-2]) & (speed[1:-1] <= speed[2:])
+    a, b = 0, n
+    prev = strokes[strokes < stroke - 1e-9]
+    nxt = strokes[strokes > stroke + 1e-9]
+    if prev.size:
+        sel = np.flatnonzero((ticks >= prev.max()) & (ticks <= stroke))
+        if sel.size:
+            m = sel[low[sel]]
+            a = int(m[-1]) if m.size else int(sel[np.argmin(speed[sel])])
+    if nxt.size:
+        sel = np.flatnonzero((ticks >= stroke) & (ticks <= nxt.min()))
+        if sel.size:
+            m = sel[low[sel]]
+            b = (int(m[0]) if m.size else int(sel[np.argmin(speed[sel])])) + 1
+    return a, max(b, a + 1)
+
+
+def _vertex(v: NDArray[np.float64], i: int) -> float:
+    """Sub-sample offset in [-0.5, 0.5] of the vertex of the parabola through ``v[i - 1 :
+    i + 2]`` (0 at either end of ``v`` or for a flat top)."""
+    if i == 0 or i == v.size - 1:
+        return 0.0
+    a, b, c = float(v[i - 1]), float(v[i]), float(v[i + 1])
+    den = a - 2.0 * b + c
+    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < -1e-12 else 0.0
+
+
+def _performed_mode(m: Motion) -> str:
+    """The mode a motion is performed in (its effectors), after mirror / symmetrise /
+    dropping a side."""
+    mode = str(m.a.mode)
+    if m.mode_op == OP_MIRROR:
+        mode = {"LEFT_HAND": "RIGHT_HAND", "RIGHT_HAND": "LEFT_HAND"}.get(mode, mode)
+    elif m.mode_op in (OP_SYM_FROM_L, OP_SYM_FROM_R):
+        mode = "BOTH_HANDS"
+    if m.drop_side and mode == "BOTH_HANDS":
+        mode = "RIGHT_HAND" if m.drop_side == "l" else "LEFT_HAND"
+    return mode if mode in ("LEFT_HAND", "RIGHT_HAND", "BOTH_HANDS", "HEAD", "BODY") else "BODY"
 
 
 def _stiff(names: tuple[str, ...]) -> tuple[bool, ...] | None:
