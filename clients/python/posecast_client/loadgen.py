@@ -563,6 +563,9 @@ class LoadResult:
     subscribers_connected: int
     clients_cpu_seconds: float
     notes: list[str] = field(default_factory=list)
+    #: Seconds from the window's start to each subscriber's first frame (p50, max), e.g.
+    #: slow handshakes; frames/s per subscriber count from there.
+    first_frame_after_s: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -729,7 +732,10 @@ def run_load(cfg: LoadConfig) -> LoadResult:
         errors += m.get("errors", [])
     lat = np.concatenate([s["latency"] for s in subs if len(s.get("latency", []))]
                          or [np.zeros(0)]) * 1e3  # fmt: skip
-    fps = [s["frames"] / cfg.seconds for s in subs]
+    # frames per second while subscribed in the window (a late joiner's wait for its
+    # handshake is reported as first_frame_after_s, not averaged in)
+    fps = [s["frames"] / max(t_end - max(t_start, s.get("t_first") or t_start), 1e-3)
+           for s in subs]  # fmt: skip
     rates = [(s["last"] - s["first"]) / (s["t_last"] - s["t_first"]) for s in subs
              if s.get("first") is not None and s["t_last"] > s["t_first"]]  # fmt: skip
     ticks = _delta(m0, m1, "posecast_ticks_total")
@@ -790,7 +796,15 @@ def run_load(cfg: LoadConfig) -> LoadResult:
         server=server,
         subscribers_connected=sum(1 for s in subs if s.get("frames", 0) > 0),
         clients_cpu_seconds=float(sum(x.get("process_cpu_s", 0.0) for x in subs + mgr)),
+        first_frame_after_s=_first_frames(subs, t_start),
     )
+
+
+def _first_frames(subs: list[dict[str, Any]], t_start: float) -> dict[str, float]:
+    late = np.asarray([s["t_first"] - t_start for s in subs if s.get("t_first") is not None])
+    if late.size == 0:
+        return {}
+    return {"p50": float(np.median(late)), "max": float(late.max())}
 
 
 def _delta(m0: dict[str, float], m1: dict[str, float], name: str) -> float | None:
