@@ -4,10 +4,11 @@ A character's *motion program* is a pair of tracks that reference database frame
 clip now playing and the one it is fading out of — plus the time of its next decision.
 It never holds motion data. Each tick, ``Crowd.step``:
 
-1. runs decisions (Python, per character) only for characters whose rest or clip just
-   ended: pick the next balance shift from the current resting posture, filtered by the
-   emotion's target intervals with a neutral fallback (section 3.3.1), or a supplemental
-   idle; or start a rest whose length follows equation 2;
+1. runs decisions only for characters whose rest or clip just ended, all of a tick's at
+   once (boolean masks over the database's idle clips, ``decisions``): pick the next
+   balance shift from the current resting posture, filtered by the emotion's target
+   intervals with a neutral fallback (section 3.3.1), or a supplemental idle; or start a
+   rest whose length follows equation 2 (each character's own generator draws);
 2. for all characters at once: samples both tracks from the shared arrays, aligns each clip
    to where the character stands (heading from the root, position from the feet), cross-
    fades in exponential-map space, adds emotional resting-posture offsets and Perlin noise
