@@ -21,7 +21,9 @@ from websockets.asyncio.client import connect as ws_connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from posecast.service.broadcast import stream_port_for
+from posecast.service.metrics import Metrics
 from posecast.service.settings import Settings
+from posecast.service.ticker import Ticker
 from posecast_client import Region, connect
 from posecast_protocol import parse_server_message
 
@@ -47,6 +49,36 @@ def test_stream_port_setting() -> None:
         stream_port_for(Settings(port=65535))
     with pytest.raises(ValueError, match="stream_port"):
         Settings(stream_port=-2)
+
+
+def test_a_late_ticker_still_lets_the_loop_run() -> None:
+    """Every tick blocks for two periods (an overloaded step): the ticker is always late,
+    yet the loop still serves other tasks between ticks (handshakes, reads, HTTP), so a
+    thousand subscribers can connect to a server that is behind."""
+    metrics = Metrics()
+    ticks: list[float] = []
+    holder: list[Ticker] = []
+
+    async def tick(stamp: float) -> None:
+        ticks.append(stamp)
+        time.sleep(0.02)
+        if len(ticks) >= 30:
+            holder[0]._stop.set()  # ends the ticker even if nothing else ever runs
+
+    async def run() -> int:
+        t = Ticker(100.0, tick, metrics, stamp=lambda m: m)
+        holder.append(t)
+        t.start()
+        beats = 0
+        while not t._stop.is_set():
+            await asyncio.sleep(0)
+            beats += 1
+        await t.stop()
+        return beats
+
+    beats = asyncio.run(run())
+    assert len(ticks) == 30 and metrics.ticks_skipped.get() >= 25
+    assert beats >= 28, beats  # another task ran between (nearly) every two ticks
 
 
 def test_frames_identical_to_the_http_ports(service: RunningServer) -> None:

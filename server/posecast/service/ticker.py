@@ -5,7 +5,8 @@ so sleeping late never accumulates drift (aiortc's pacing, not uvicorn's sleep l
 When a tick starts a whole period or more after its deadline, the deadlines that passed
 are skipped and counted: the ticker runs the newest due tick at once and never bursts to
 catch up. Skipped deadlines do not advance the engine: frame numbers stay consecutive and
-the animation runs slower than real time while the machine is overloaded.
+the animation runs slower than real time while the machine is overloaded. A late tick still
+yields to the event loop once before it runs, so sockets and HTTP are served in between.
 """
 
 from __future__ import annotations
@@ -78,6 +79,13 @@ class Ticker:
                     break
                 except TimeoutError:
                     pass
+            else:
+                # Late: still let the loop run once (accept connections, read sockets,
+                # answer HTTP) before this tick, or a ticker that stays behind would hold
+                # the loop for good (the tick itself does not suspend).
+                await asyncio.sleep(0)
+                if self._stop.is_set():
+                    break
             now = self.clock()
             behind = math.floor((now - deadline) / period)
             if behind >= 1:
