@@ -78,9 +78,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from . import rotations as R
 from .emotion import STYLES
-from .kinematics import fk_canonical
 from .motiondb import SYNC_POINTS, ClipKind, MotionDB
 from .procedural import KeyedGesture, procedural_gestures
 from .skeleton import CANONICAL, MIRROR_INDEX, NUM_JOINTS, UPPER_MASK
@@ -257,25 +255,79 @@ FACE_OFFSET = np.array([0.0, 0.10, 0.10])
 FACE_OFFSET.setflags(write=False)
 
 
+def _chain(*ends: str) -> NDArray[np.int64]:
+    """Joints on the paths from the root's children to ``ends``, parents first."""
+    par = CANONICAL.parents
+    out: set[int] = set()
+    for name in ends:
+        j = _J[name]
+        while j > 0:
+            out.add(int(j))
+            j = int(par[j])
+    return np.array(sorted(out), dtype=np.int64)  # canonical order: parents first
+
+
+#: The joints that place the wrists and the head (forward kinematics of just these).
+_EFFECTOR_CHAIN = _chain("l_radiocarpal", "r_radiocarpal", "skullbase")
+
+
 def effector_positions(expmap: ArrayLike) -> NDArray[np.float64]:
     """Left wrist, right wrist and face positions ``(..., 3, 3)`` relative to the pelvis.
 
     ``expmap (..., 25, 3)``; the root is put at the origin with no rotation, so only the
-    upper body's own motion moves the effectors. Metres.
+    upper body's own motion moves the effectors. Metres. Forward kinematics with rotation
+    matrices along the three chains only (``fk_canonical``'s positions of those joints).
     """
     e = np.asarray(expmap, dtype=np.float64)
-    q = R.quat_from_expmap(e)
-    q[..., 0, :] = np.array([1.0, 0.0, 0.0, 0.0])
-    g, p = fk_canonical(np.zeros((*e.shape[:-2], 3)), q)
-    head = p[..., _J["skullbase"], :] + R.quat_rotate(g[..., _J["skullbase"], :], FACE_OFFSET)
-    return np.stack([p[..., _J["l_radiocarpal"], :], p[..., _J["r_radiocarpal"], :], head],
-                    axis=-2)  # fmt: skip
+    if e.ndim < 2 or e.shape[-2:] != (NUM_JOINTS, 3):
+        raise ValueError(f"expmap must have shape (..., {NUM_JOINTS}, 3), got {e.shape}")
+    lead = e.shape[:-2]
+    m = _rodrigues(e[..., _EFFECTOR_CHAIN, :])  # (..., c, 3, 3)
+    rot: dict[int, NDArray[np.float64]] = {0: np.broadcast_to(np.eye(3), (*lead, 3, 3))}
+    pos: dict[int, NDArray[np.float64]] = {0: np.zeros((*lead, 3))}
+    for c, j in enumerate(_EFFECTOR_CHAIN.tolist()):
+        par = int(CANONICAL.parents[j])
+        pos[j] = pos[par] + (rot[par] @ _OFFSETS[j])[..., 0]
+        rot[j] = rot[par] @ m[..., c, :, :]
+    sk = _J["skullbase"]
+    head = pos[sk] + (rot[sk] @ FACE_OFFSET[:, None])[..., 0]
+    return np.stack([pos[_J["l_radiocarpal"]], pos[_J["r_radiocarpal"]], head], axis=-2)
+
+
+#: Joint offsets as column vectors ``(25, 3, 1)``.
+_OFFSETS = CANONICAL.offsets.astype(np.float64)[:, :, None]
+
+
+def _rodrigues(r: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation matrices ``(..., 3, 3)`` (acting on column vectors) of exp maps ``(..., 3)``:
+    ``I cos t + (sin t / t) [r]x + ((1 - cos t) / t^2) r r^T`` with ``t = |r|``."""
+    t2 = np.sum(r * r, axis=-1)
+    t = np.sqrt(t2)
+    small = t < 1e-6
+    ts = np.where(small, 1.0, t)
+    a = np.where(small, 1.0 - t2 / 6.0, np.sin(ts) / ts)
+    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
+    c = 1.0 - b * t2  # cos t
+    x, y, z = r[..., 0], r[..., 1], r[..., 2]
+    out = np.empty((*r.shape[:-1], 3, 3))
+    out[..., 0, 0] = c + b * x * x
+    out[..., 0, 1] = b * x * y - a * z
+    out[..., 0, 2] = b * x * z + a * y
+    out[..., 1, 0] = b * x * y + a * z
+    out[..., 1, 1] = c + b * y * y
+    out[..., 1, 2] = b * y * z - a * x
+    out[..., 2, 0] = b * x * z - a * y
+    out[..., 2, 1] = b * y * z + a * x
+    out[..., 2, 2] = c + b * z * z
+    return out
 
 
 def _smooth(v: NDArray[np.float64]) -> NDArray[np.float64]:
-    k = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
-    padded = np.pad(v, 2, mode="edge")
-    return np.convolve(padded, k, mode="valid")
+    """5-tap binomial filter along the last axis, edges padded."""
+    n = v.shape[-1]
+    pad = np.pad(v, [(0, 0)] * (v.ndim - 1) + [(2, 2)], mode="edge")
+    return (pad[..., 0:n] + 4.0 * pad[..., 1 : n + 1] + 6.0 * pad[..., 2 : n + 2]
+            + 4.0 * pad[..., 3 : n + 3] + pad[..., 4 : n + 4]) / 16.0  # fmt: skip
 
 
 #: Effector rows of ``effector_positions`` per mode.
@@ -284,22 +336,39 @@ EFFECTORS: dict[str, tuple[int, ...]] = {
 }  # fmt: skip
 
 
-def effector_speed(expmap: ArrayLike, fps: float, mode: str) -> NDArray[np.float64]:
-    """``(F,)`` float64 smoothed speed (m/s) of a mode's effectors over poses ``(F, 25, 3)``.
+def effector_speed(expmap: ArrayLike, fps: float, mode: str | Sequence[str]
+                   ) -> NDArray[np.float64]:  # fmt: skip
+    """``(..., F)`` float64 smoothed speed (m/s) of a mode's effectors over poses
+    ``(..., F, 25, 3)``.
 
     The effectors of ``mode`` (``EFFECTORS``: the wrist(s), or the face for "HEAD" and
     "BODY") relative to the pelvis (``effector_positions``); the speed is the norm of
-    their stacked velocities (``np.gradient``: central differences, one-sided at the two
-    ends, times ``fps``), smoothed with a 5-tap binomial filter (edges padded). This is
-    the hand speed of ``detect_phases`` and of the stroke-timing measurement: F >= 2.
+    their stacked velocities (``np.gradient`` along the frames: central differences,
+    one-sided at the two ends, times ``fps``), smoothed with a 5-tap binomial filter
+    (edges padded). This is the hand speed of ``detect_phases`` and of the stroke-timing
+    measurement. F >= 2; ``mode`` one for all, or one per leading row for ``(R, F, 25,
+    3)`` poses.
     """
     e = np.asarray(expmap, dtype=np.float64)
-    if e.ndim != 3 or e.shape[1:] != (NUM_JOINTS, 3) or e.shape[0] < 2:
-        raise ValueError(f"expmap must have shape (F >= 2, {NUM_JOINTS}, 3), got {e.shape}")
-    if mode not in EFFECTORS:
-        raise ValueError(f"mode must be one of {', '.join(EFFECTORS)}, got {mode!r}")
-    p = effector_positions(e)[:, list(EFFECTORS[mode])].reshape(e.shape[0], -1)
-    return _smooth(np.linalg.norm(np.gradient(p, axis=0), axis=-1) * fps)
+    if e.ndim < 3 or e.shape[-2:] != (NUM_JOINTS, 3) or e.shape[-3] < 2:
+        raise ValueError(f"expmap must have shape (..., F >= 2, {NUM_JOINTS}, 3), got {e.shape}")
+    modes = [mode] if isinstance(mode, str) else list(mode)
+    bad = [m for m in modes if m not in EFFECTORS]
+    if bad:
+        raise ValueError(f"mode must be one of {', '.join(EFFECTORS)}, got {bad[0]!r}")
+    use = np.zeros((len(modes), 3))
+    for i, m in enumerate(modes):
+        use[i, list(EFFECTORS[m])] = 1.0
+    if not isinstance(mode, str):
+        if e.ndim != 4 or e.shape[0] != len(modes):
+            raise ValueError(f"one mode per row needs poses (R={len(modes)}, F, 25, 3), "
+                             f"got {e.shape}")  # fmt: skip
+        use = use[:, None, :]  # (R, 1, 3)
+    else:
+        use = use[0]
+    vel = np.gradient(effector_positions(e), axis=-3)  # (..., F, 3, 3)
+    v = np.sqrt(np.sum(use * np.sum(vel * vel, axis=-1), axis=-1)) * fps
+    return _smooth(v)
 
 
 def _lobe(v: NDArray[np.float64], minima: NDArray[np.bool_], k: int, a: int, b: int

@@ -23,7 +23,7 @@ A block starts at the next tick (or a later given one), and changes the pose the
 behaviour's fade-in rises from the tick before its first (``layers``), and ends at its
 start when the block leaves room before it (the clip holding its first frame), so the
 fade adds no hand speed to an early stroke. Each gesture's stroke phase is aligned so that
-its hand-speed peak over idle lands on the scheduled stroke (``Realizer._align_stroke``).
+its hand-speed peak over idle lands on the scheduled stroke (``Realizer._align_strokes``).
 MERGE runs it alongside others; APPEND starts it after every unfinished block of its
 characters has ended; REPLACE interrupts those blocks at its start (each of their layers
 fades out over its fade time, their remaining sync points are not sent, their
@@ -124,7 +124,7 @@ FADE = 0.5
 SPEECH_RATE = 14.0
 #: Finished blocks kept for references from later blocks.
 HISTORY = 256
-#: Stroke alignment (``Realizer._align_stroke``): moves of the stroke phase tried, and
+#: Stroke alignment (``Realizer._align_strokes``): moves of the stroke phase tried, and
 #: the predicted peak's distance from the stroke's tick that needs none (ticks).
 STROKE_TRIES = 3
 STROKE_TOLERANCE = 0.25
@@ -491,9 +491,12 @@ class Realizer:
                 self._push(tick, -1, t, order[name], ("action", (blk.id, fn, name)))
                 if name == "relax":
                     blk.restores.append(fn)
+        made = []
         for c, m in p.motions.items():
             row = self._add_row(p, m, c, blk, times, rate)
             blk.rows.append(row)
+            made.append((row, m, self._require_sim().get(c).slot))
+        self._align_strokes(made)
 
     def _clip(self, g: Gesture | KeyedGesture, dynamic: bool) -> tuple[int, int, float]:
         if not dynamic:
@@ -543,14 +546,13 @@ class Realizer:
             additive=m.additive, persistent=persistent, fade_start=fade_start,
         )  # fmt: skip
         row = self.layers.add(spec)
-        self._align_stroke(row, m, slot)
         self._row_block[row] = blk.id
         if persistent:
             self._persistent[char] = row
         return row
 
-    def _align_stroke(self, row: int, m: Motion, slot: int) -> None:
-        """Move a row's stroke phase so that the hand-speed peak of the *blended* output
+    def _align_strokes(self, made: list[tuple[int, Motion, int]]) -> None:
+        """Move each new row's stroke phase so that the hand-speed peak of the *blended* output
         lands on the stroke's tick.
 
         ``detect_phases`` puts a stroke at the clip's own hand-speed peak, but over idle the
@@ -570,37 +572,56 @@ class Realizer:
         strokes included) move by ``-o`` ticks, at most half the length of the phases
         before and after it, which are scaled to make room (the stroke phase keeps its
         natural speed), and the phase is measured again: up to ``STROKE_TRIES`` moves, the
-        best kept. The feedback keeps the scheduled times. What remains is the idle's own
-        motion after the submission (a fast idle arm movement, a posture change) on a
-        broad, flat-topped lobe. Cost: one FK of the stroke phase's ticks per try.
+        best kept. The feedback keeps the scheduled times. The rows of one behaviour
+        (several characters, same knots) are measured together, one batch per try. What
+        remains is the idle's own motion after the submission (a fast idle arm movement,
+        a posture change) on a broad, flat-topped lobe. Cost: one batched forward
+        kinematics of the stroke phase's ticks per try.
         """
-        names = m.names
-        if not {"strokeStart", "stroke", "strokeEnd"} <= set(names):
-            return
+        groups: dict[tuple[Any, ...], list[tuple[int, Motion, int]]] = {}
+        for row, m, slot in made:
+            if {"strokeStart", "stroke", "strokeEnd"} <= set(m.names):
+                kt = self.layers.a["kt"][row, : len(m.names)]
+                groups.setdefault((m.names, kt.tobytes()), []).append((row, m, slot))
+        for items in groups.values():
+            self._align_group(items)
+
+    def _align_group(self, items: list[tuple[int, Motion, int]]) -> None:
+        """``_align_strokes`` for rows with the same knot names and ticks."""
+        names = items[0][1].names
         n = len(names)
         i0, ik, i1 = (names.index(x) for x in ("strokeStart", "stroke", "strokeEnd"))
         lay = self.layers
-        kt = lay.a["kt"][row, :n].copy()
+        sim = self._require_sim()
+        rows = np.array([it[0] for it in items], dtype=np.int64)
+        kt = lay.a["kt"][rows[0], :n].copy()
         ts = float(kt[ik])
         strokes = np.array([kt[i] for i, nm in enumerate(names)
                             if nm == "stroke" or nm.startswith("stroke:")])  # fmt: skip
         ticks = np.arange(math.ceil(kt[i0] - 1e-9), math.floor(kt[i1] + 1e-9) + 1,
                           dtype=np.float64)  # fmt: skip
-        if ticks.size < 3:
+        nt = ticks.size
+        if nt < 3:
             return
-        rows = np.full(ticks.size, row, dtype=np.int64)
-        sim = self._require_sim()
-        base = R.expmap_from_quat(sim.crowd.last_rot[slot].astype(np.float64))
-        mode = _performed_mode(m)
-        weight = lay.a["w"][row]
+        slots = np.array([it[2] for it in items], dtype=np.int64)
+        base_all = R.expmap_from_quat(sim.crowd.last_rot[slots].astype(np.float64))
+        modes = [_performed_mode(it[1]) for it in items]
 
-        def offset() -> float:
-            x = lay.poses(rows, ticks)
-            w = lay.activation(rows, ticks)[:, None] * weight
-            v = effector_speed(base + w[:, :, None] * (x - base), sim.tick_rate, mode)
-            a, b = stroke_window(v, ticks, ts, strokes)
-            i = a + int(np.argmax(v[a:b]))
-            return float(ticks[i] - ts + _vertex(v, i))
+        def offsets(sel: NDArray[np.int64]) -> NDArray[np.float64]:
+            rr = np.repeat(rows[sel], nt)
+            tt = np.tile(ticks, sel.size)
+            x = lay.poses(rr, tt).reshape(sel.size, nt, NUM_JOINTS, 3)
+            w = (lay.activation(rr, tt).reshape(sel.size, nt, 1)
+                 * lay.a["w"][rows[sel]][:, None, :])  # fmt: skip
+            base = base_all[sel][:, None]
+            v = effector_speed(base + w[..., None] * (x - base), sim.tick_rate,
+                               [modes[i] for i in sel.tolist()])  # fmt: skip
+            out = np.empty(sel.size)
+            for q in range(sel.size):
+                a, b = stroke_window(v[q], ticks, ts, strokes)
+                i = a + int(np.argmax(v[q, a:b]))
+                out[q] = ticks[i] - ts + _vertex(v[q], i)
+            return out
 
         left, right = 0.5 * (kt[i0] - kt[0]), 0.5 * (kt[-1] - kt[i1])
 
@@ -615,21 +636,26 @@ class Realizer:
                 new[i1 + 1 : -1] = kt[-1] - f * (kt[-1] - new[i1])
             return new
 
-        o = offset()
-        best, best_kt, total = abs(o), kt, 0.0
+        everyone = np.arange(rows.size)
+        o = offsets(everyone)
+        best = np.abs(o)
+        best_shift = np.zeros(rows.size)
+        total = np.zeros(rows.size)
         for _ in range(STROKE_TRIES):
-            if abs(o) <= STROKE_TOLERANCE:
+            step = np.clip(total - o, -left, right)
+            sel = np.flatnonzero((np.abs(o) > STROKE_TOLERANCE) & (np.abs(step - total) > 1e-6))
+            if sel.size == 0:
                 break
-            step = float(np.clip(total - o, -left, right))
-            if abs(step - total) < 1e-6:
-                break
-            total = step
-            cand = shifted(total)
-            lay.a["kt"][row, :n] = cand
-            o = offset()
-            if abs(o) < best:
-                best, best_kt = abs(o), cand
-        lay.a["kt"][row, :n] = best_kt
+            total[sel] = step[sel]
+            for q in sel.tolist():
+                lay.a["kt"][rows[q], :n] = shifted(float(total[q]))
+            o = np.full(rows.size, 0.0)
+            o[sel] = offsets(sel)
+            better = sel[np.abs(o[sel]) < best[sel]]
+            best[better] = np.abs(o[better])
+            best_shift[better] = total[better]  # rows outside sel have o = 0: settled
+        for q in range(rows.size):
+            lay.a["kt"][rows[q], :n] = shifted(float(best_shift[q])) if best_shift[q] else kt
 
     def _remove_row(self, row: int) -> None:
         self.layers.remove(row)
