@@ -257,6 +257,41 @@ def test_batched_equals_one_by_one(starter_db: MotionDB) -> None:
             np.testing.assert_allclose(p_all.expmap[i], p_one.expmap[0], atol=1e-5)
 
 
+def test_one_row_per_character_fast_path_equals_the_combination(starter_db: MotionDB) -> None:
+    """``GestureLayers.sample`` skips the per-character combination when every character
+    has one row; a second, zero-weight row on each character forces the combination and
+    must not change the overlay (base, filtered, mirrored and additive rows)."""
+    from posecast.engine.layers import RowSpec
+
+    sim, r = make(starter_db, "alice", "bob", "carol")
+    r.submit(bml('<gesture id="g1" lexeme="wave" posecast:source="starter"/>', "b1", "alice"))
+    r.submit(bml('<gesture id="g1" lexeme="shrug" posecast:source="procedural" '
+                 'mode="LEFT_HAND"/>', "b2", "bob"))  # fmt: skip
+    r.submit(bml('<head id="h1" lexeme="NOD" repetition="2"/>', "b3", "carol"))
+    run(sim, 20)
+    lay = r.layers
+    fast = lay.sample(sim.tick)
+    assert fast is not None and fast.slots.size == 3
+    a = lay.a
+    for row in np.flatnonzero(a["used"]).tolist():
+        lay.add(RowSpec(
+            slot=int(a["slot"][row]), knots_t=a["kt"][row], knots_a=a["ka"][row],
+            knots_b=a["kb"][row], clip_a=(int(a["off_a"][row]), int(a["len_a"][row]),
+                                          float(a["fps_a"][row])),
+            clip_b=(int(a["off_b"][row]), int(a["len_b"][row]), float(a["fps_b"][row])),
+            alpha=0.0, t_start=float(a["t0"][row]), t_end=float(a["t1"][row]), fade_in=0.0,
+            fade_out=0.0, scale=1.0, mode_op=0, filter_scales=None,
+            keep=np.zeros(25, bool), priority=np.ones(25, np.float32),
+            weight=np.zeros(25, np.float32), additive=bool(a["additive"][row]),
+        ))  # fmt: skip
+    slow = lay.sample(sim.tick)
+    assert slow is not None
+    np.testing.assert_array_equal(slow.slots, fast.slots)
+    np.testing.assert_allclose(slow.weight, fast.weight, atol=1e-12)
+    counted = fast.weight > 0
+    np.testing.assert_allclose(slow.expmap[counted], fast.expmap[counted], atol=1e-6)
+
+
 def test_several_characters_share_sync_points(starter_db: MotionDB) -> None:
     sim, r = make(starter_db, "alice", "bob")
     res = r.submit(bml('<gesture id="g1" lexeme="BOW" posecast:character="alice"/>'

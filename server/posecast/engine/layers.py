@@ -375,17 +375,22 @@ class GestureLayers:
             rf = rows[filt]
             up = x[filt, _UP].reshape(filt.size, UPPER_DIM)
             # base rows: mean + (x - mean) M; additive rows (offsets from neutral): x M
-            beta = np.where(a["additive"][rf], 0.0, 1.0)[:, None]
+            addf = a["additive"][rf]
+            beta = np.where(addf, 0.0, 1.0)[:, None] if addf.any() else 1.0
             dev = up - beta * self._mean
-            y = np.empty_like(up)
             fid = a["fid"][rf]
-            for f in np.unique(fid):
-                sel = fid == f
-                y[sel] = dev[sel] @ self._filters[int(f)]
+            if np.all(fid == fid[0]):  # one filter for all (the default): one product
+                y = dev @ self._filters[int(fid[0])]
+            else:
+                y = np.empty_like(up)
+                for f in np.unique(fid):
+                    sel = fid == f
+                    y[sel] = dev[sel] @ self._filters[int(f)]
             y += beta * self._mean
             keep = a["keep"][rf][:, _UP]
-            y3 = np.where(keep[:, :, None], up.reshape(filt.size, -1, 3),
-                          y.reshape(filt.size, -1, 3))  # fmt: skip
+            y3 = y.reshape(filt.size, -1, 3)
+            if keep.any():
+                y3 = np.where(keep[:, :, None], up.reshape(filt.size, -1, 3), y3)
             x[filt, _UP] = y3
         return x
 
@@ -401,6 +406,14 @@ class GestureLayers:
         x = self.poses(rows, float(tick))
         w = self.activation(rows, float(tick))[:, None] * a["w"][rows]  # (m, J)
         slots = a["slot"][rows]
+        add = a["additive"][rows]
+        if slots.size < 2 or not np.any(slots[1:] == slots[:-1]):
+            # one row per character (the common case): the combination below reduces to
+            # g = x where the row counts (w p > 0 for a base row, w > 0 for an additive
+            # one) and 0 elsewhere, with weight w
+            counts = np.where(add[:, None], w, w * a["prio"][rows]) > 0
+            g1 = np.where(counts[:, :, None], x, 0.0)
+            return Overlay(slots.astype(np.int64), g1.astype(np.float32), np.clip(w, 0.0, 1.0))
         uniq, starts, inv = np.unique(slots, return_index=True, return_inverse=True)
         # Rows grouped per character as a dense (characters, rows per character, ...)
         # block: sums and maxima over axis 1 (faster than ufunc.reduceat on 3-d arrays).
@@ -412,7 +425,6 @@ class GestureLayers:
             d[inv, rank] = v
             return d
 
-        add = a["additive"][rows]
         wb = np.where(add[:, None], 0.0, w)
         wa = np.where(add[:, None], w, 0.0)
         wp = wb * a["prio"][rows]
