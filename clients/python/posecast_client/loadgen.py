@@ -672,9 +672,10 @@ def run_load(cfg: LoadConfig) -> LoadResult:
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     # Time for every process to start and connect before the measured window opens.
-    # (Subscribing is a request: at the default 100 requests per second per key, 1,000
-    # subscribers need ~10 s.)
-    setup = 3.0 + 0.012 * cfg.subscribers
+    # (Spawning a process and importing numpy took up to ~5.5 s on the 2 shared vCPUs at
+    # load 7; subscribing is a request: at the default 100 requests per second per key,
+    # 1,000 subscribers need ~10 s.)
+    setup = 6.0 + 0.012 * cfg.subscribers
     t_start = time.time() + setup
     t_end = t_start + cfg.seconds
     procs = []

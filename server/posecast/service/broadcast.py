@@ -25,7 +25,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import socket
-from typing import Any
 from urllib.parse import parse_qsl, urlsplit
 
 from websockets.asyncio.server import Server, ServerConnection, serve
@@ -34,8 +33,10 @@ from websockets.http11 import Request, Response
 
 from posecast_protocol.errors import ErrorCode
 from posecast_protocol.server_messages import bye
+from posecast_protocol.wire import Format
 
 from .. import __version__
+from .auth import Principal
 from .fanout import BroadcastConnection
 from .settings import Settings
 from .sockets import Refusal, SessionBase, admit
@@ -92,7 +93,9 @@ class BroadcastSession(SessionBase):
 
     conn: BroadcastConnection | None
 
-    def __init__(self, state: ServiceState, ws: ServerConnection, principal: Any, fmt: Any) -> None:
+    def __init__(
+        self, state: ServiceState, ws: ServerConnection, principal: Principal, fmt: Format
+    ) -> None:
         super().__init__(state, principal, "stream", fmt)
         self.ws = ws
         self._closing: asyncio.Task[None] | None = None
