@@ -122,8 +122,8 @@ def planes_from_wxyz(q: ArrayLike) -> NDArray[np.float32]:
     return p
 
 
-#: Quaternions per block of the q16 packer: a block's planes and temporaries stay in the
-#: CPU's L2 cache.
+#: Most quaternions per block of the q16 packer: a block's planes and temporaries stay in
+#: the CPU's L2 cache (blocks are of equal size, see ``_block_size``).
 PACK_BLOCK = 16384
 #: ``t = v + _ROUND2_MAGIC`` (float32, ``|v| < 2**23``) rounds ``v`` to the nearest even
 #: integer, i.e. ``2 * rint(v / 2)`` with ties to even as ``np.rint``: float32 values in
@@ -140,8 +140,9 @@ def pack_planes(p: NDArray[np.float32]) -> NDArray[np.uint16]:
     """
     m = p.shape[1]
     out = np.empty((m, 3), dtype=np.uint16)
-    rest = [a + _pack_block(p[3, a : a + PACK_BLOCK], p[:3, a : a + PACK_BLOCK],
-                            out[a : a + PACK_BLOCK]) for a in range(0, m, PACK_BLOCK)]  # fmt: skip
+    bs = _block_size(m)
+    rest = [a + _pack_block(p[3, a : a + bs], p[:3, a : a + bs], out[a : a + bs])
+            for a in range(0, m, bs)]  # fmt: skip
     idx = np.concatenate(rest) if rest else np.zeros(0, np.int64)
     if idx.size:
         out[idx] = _pack_general(np.take(p, idx, axis=1))
@@ -167,10 +168,11 @@ def pack_wxyz(q: ArrayLike, out: NDArray[np.uint16] | None = None) -> NDArray[np
           or not out.flags.c_contiguous):  # fmt: skip
         raise ValueError(f"out must be a C-contiguous ({m}, 3) uint16 array, got "
                          f"{out.shape} {out.dtype}")  # fmt: skip
-    planes = np.empty((4, min(m, PACK_BLOCK)), dtype=np.float32)  # w, x, y, z
+    bs = _block_size(m)
+    planes = np.empty((4, bs), dtype=np.float32)  # w, x, y, z
     rest = []
-    for a in range(0, m, PACK_BLOCK):
-        b = min(a + PACK_BLOCK, m)
+    for a in range(0, m, bs):
+        b = min(a + bs, m)
         p = planes[:, : b - a]
         np.copyto(p, f[a:b].T)
         rest.append(a + _pack_block(p[0], p[1:], out[a:b]))
@@ -186,6 +188,13 @@ def pack_wxyz(q: ArrayLike, out: NDArray[np.uint16] | None = None) -> NDArray[np
 def _items(a: NDArray[Any]) -> NDArray[Any]:
     """``(M,)`` view of a C-contiguous ``(M, k)`` array, one opaque item per row."""
     return a.view(np.dtype((np.void, a.shape[1] * a.itemsize))).reshape(-1)
+
+
+def _block_size(m: int) -> int:
+    """Quaternions per block for ``m`` in all: the fewest blocks of at most ``PACK_BLOCK``,
+    of equal size (no small last block: every block costs a few dozen numpy calls)."""
+    blocks = max(1, -(-m // PACK_BLOCK))
+    return max(1, -(-m // blocks))
 
 
 _SIGN_BIT = np.uint32(0x80000000)
