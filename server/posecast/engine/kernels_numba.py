@@ -21,9 +21,11 @@ chunks) and keeps every intermediate in per-thread scratch arrays reused between
 
 The vectorized loops are branch-free (both sides computed, then selected), call no libm
 function (sines and cosines: fdlibm's kernels after a Cody-Waite reduction; arc tangents:
-Cephes' rational function; ``exp``: a Remez polynomial times a power of two), and read and
-write only rows of one scratch array at compile-time constant distances, so that LLVM
-vectorizes them without run-time alias checks. Arithmetic is float64 (loads from the float32
+Cephes' rational function; ``exp``: a Remez polynomial times a power of two) and inline all
+their helpers (``forceinline``), so that LLVM vectorizes them (4 float64 lanes, AVX2/AVX-512
+``ymm`` registers). The track and leg stages read and write only rows of one scratch array,
+at compile-time constant distances (no run-time alias checks), whose stride is 64 bytes off
+a multiple of 4 KiB (no cache-set conflicts). Arithmetic is float64 (loads from the float32
 database, stores to float32 outputs).
 
 Model constants (``ik.SOFT_REACH``, ``ik.POLE_FORWARD``, the leg joints and their offsets,
