@@ -126,18 +126,7 @@ class BroadcastSession(SessionBase):
             st.sessions.discard(self)
 
     def _tune_socket(self) -> None:
-        size = self.state.settings.limits.stream_send_buffer_bytes
-        sock = self.ws.transport.get_extra_info("socket")
-        if size <= 0 or sock is None:
-            return
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
-        except (OSError, AttributeError):
-            pass
-
-    def _detach(self) -> None:
-        if self.conn is not None:
-            self.state.fanout.disconnect(self.conn)
+        self._set_send_buffer(self.ws.transport)
 
     def close(self, code: ErrorCode, reason: str, ws_code: int) -> asyncio.Task[None]:
         """Close with ``bye`` and a close frame (idempotent; returns the closing task)."""

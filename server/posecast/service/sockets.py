@@ -132,6 +132,23 @@ class SessionBase:
         self.state.metrics.errors.inc(1.0, code)
         self.send(self.encode(_error(code, message, request_id)))
 
+    def _set_send_buffer(self, transport: Any) -> None:
+        """Set the kernel send buffer of ``transport``'s socket to
+        ``limits.stream_send_buffer_bytes`` (0 or no socket: leave it)."""
+        size = self.state.settings.limits.stream_send_buffer_bytes
+        sock = None if transport is None else transport.get_extra_info("socket")
+        if size <= 0 or sock is None:
+            return
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
+        except (OSError, AttributeError):  # not a TCP socket (tests, other servers)
+            pass
+
+    def _detach(self) -> None:
+        """Take the connection out of the fan-out (no more frames)."""
+        if self.conn is not None:
+            self.state.fanout.disconnect(self.conn)
+
     def receive(self, data: str | bytes) -> None:
         """Handle one client message (text or binary); every failure is answered."""
         lim = self.state.settings.limits
@@ -287,18 +304,7 @@ class Session(SessionBase):
             st.sessions.discard(self)
 
     def _tune_socket(self) -> None:
-        size = self.state.settings.limits.stream_send_buffer_bytes
-        if self.transport is None or size <= 0:
-            return
-        sock = self.transport.get_extra_info("socket")
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, size)
-        except (OSError, AttributeError):  # not a TCP socket (tests, other servers)
-            pass
-
-    def _detach(self) -> None:
-        if self.conn is not None:
-            self.state.fanout.disconnect(self.conn)
+        self._set_send_buffer(self.transport)
 
     def close(self, code: ErrorCode, reason: str, ws_code: int) -> asyncio.Task[None]:
         """Close with ``bye`` and a close frame (idempotent; returns the closing task)."""
