@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
             blk = blocks[due[k][1]]
             res = realizer.submit(blk, character_id=None if blk.character_ids else "agent")
             if res.accepted:
-                ends.append(max(p.global_end for p in res.predictions))
+                ends.append(max((p.global_end or 0.0 for p in res.predictions), default=0.0))
             k += 1
         if ticks is not None and sim.tick >= ticks:
             break

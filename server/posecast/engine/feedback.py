@@ -3,14 +3,18 @@
 The engine does not import ``posecast.formats`` (it is pure numpy), so a parsed block is
 read through the protocols below (``formats.bmltypes.BMLBlock`` and its behaviours fit
 them; typed behaviour fields such as ``lexeme`` are read with ``getattr``), and feedback
-events are engine dataclasses with the fields of ``formats.bmlfeedback``'s, converted by
-``formats.bmlevents.to_feedback``. Times are seconds; ``tick`` is the engine tick.
+events are the dataclasses below, which ``formats.bmlfeedback`` writes as BML 1.0 XML and
+JSON (under their BML names: blockProgress, syncPointProgress, warningFeedback,
+predictionFeedback). Times are seconds; ``tick`` is the engine tick. Every event checks its
+fields when it is made (finite times, a tick >= 0, a known blockProgress kind) and raises
+ValueError otherwise.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 __all__ = [
@@ -97,9 +101,36 @@ class BlockLike(Protocol):
 
 
 # --------------------------------------------------------------------------- output
+def _finite(value: float, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{what} must be a finite number of seconds, got {value!r}")
+    return float(value)
+
+
+def _check_progress(time: float, global_time: float, tick: int, wall_time: float | None) -> None:
+    _finite(time, "time")
+    _finite(global_time, "global_time")
+    if isinstance(tick, bool) or not isinstance(tick, int) or tick < 0:
+        raise ValueError(f"tick must be an integer >= 0, got {tick!r}")
+    if wall_time is not None:
+        _finite(wall_time, "wall_time")
+
+
 @dataclass(frozen=True)
 class BlockEvent:
-    """blockProgress: ``kind`` "start" or "end"; times in seconds (see the module docstring)."""
+    """blockProgress: a block started or ended.
+
+    Attributes:
+        block_id: the block.
+        kind: "start" or "end".
+        character_id: the character it concerns (None: the only one).
+        time: seconds since the block's start (0 at its start).
+        global_time: engine time, seconds.
+        tick: engine tick number.
+        wall_time: POSIX time, seconds, when known (the service fills it in).
+        interrupted: an end that came from interrupting the block (BML 1.0 has no form of
+            its own for it: the JSON form says ``"interrupted": true``).
+    """
 
     block_id: str
     kind: str
@@ -109,6 +140,11 @@ class BlockEvent:
     tick: int
     wall_time: float | None = None
     interrupted: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("start", "end"):
+            raise ValueError(f"blockProgress kind must be 'start' or 'end', got {self.kind!r}")
+        _check_progress(self.time, self.global_time, self.tick, self.wall_time)
 
 
 @dataclass(frozen=True)
@@ -124,6 +160,9 @@ class SyncEvent:
     tick: int
     wall_time: float | None = None
 
+    def __post_init__(self) -> None:
+        _check_progress(self.time, self.global_time, self.tick, self.wall_time)
+
 
 @dataclass(frozen=True)
 class WarningEvent:
@@ -137,14 +176,32 @@ class WarningEvent:
 
 @dataclass(frozen=True)
 class PredictionEvent:
-    """predictionFeedback: ``behaviors[id][sync]`` seconds after the block's start."""
+    """predictionFeedback: scheduled times of a block's behaviours.
+
+    Attributes:
+        block_id: the block.
+        character_id: the character.
+        behaviors: behaviour id -> {sync point or speech mark: seconds after block start}.
+        behavior_types: behaviour id -> BML element name ("gesture", "speech", ...);
+            required for the XML form, which names each behaviour's element.
+        global_start, global_end: the block's predicted start and end, engine time, seconds.
+    """
 
     block_id: str
     character_id: str | None
     behaviors: dict[str, dict[str, float]]
-    behavior_types: dict[str, str]
-    global_start: float
-    global_end: float
+    behavior_types: dict[str, str] = field(default_factory=dict)
+    global_start: float | None = None
+    global_end: float | None = None
+
+    def __post_init__(self) -> None:
+        for beh, syncs in self.behaviors.items():
+            for name, t in syncs.items():
+                _finite(t, f"predicted time of {beh}:{name}")
+        for what in ("global_start", "global_end"):
+            v = getattr(self, what)
+            if v is not None:
+                _finite(v, what)
 
 
 FeedbackEvent = BlockEvent | SyncEvent | WarningEvent | PredictionEvent

@@ -1,11 +1,8 @@
-"""The realizer's feedback events as BML 1.0 feedback (``bmlfeedback``), XML and JSON.
+"""Realizer feedback events as BML 1.0 feedback, XML and JSON.
 
-``posecast.engine.realizer`` does not import ``formats`` (the engine is pure numpy), so it
-emits its own event dataclasses (``engine.feedback``) with the fields of ``bmlfeedback``'s;
-``to_feedback`` maps one onto the other, ``event_to_json`` / ``event_to_xml`` go all the
-way. An
-interrupted block's end (``BlockEvent.interrupted``) has no BML 1.0 form of its own: it is
-a blockProgress end, and the JSON form says ``"interrupted": true``.
+The realizer's events (``posecast.engine.feedback``) are the feedback events of
+``bmlfeedback`` (the same classes under their BML names); this module keeps the names the
+service and the offline tools use, and adds the wall time the service stamps on progress.
 """
 
 from __future__ import annotations
@@ -14,44 +11,21 @@ import dataclasses
 from typing import Any
 
 from ..engine.feedback import BlockEvent, PredictionEvent, SyncEvent, WarningEvent
-from .bmlfeedback import (
-    BlockProgress,
-    Feedback,
-    PredictionFeedback,
-    SyncPointProgress,
-    WarningFeedback,
-    feedback_to_json,
-    feedback_to_xml,
-)
+from .bmlfeedback import Feedback, feedback_to_json, feedback_to_xml
 
 __all__ = ["event_to_json", "event_to_xml", "to_feedback", "with_wall_time"]
 
 
 def to_feedback(event: Any) -> Feedback:
-    """The ``bmlfeedback`` event of a realizer event. Raises TypeError for anything else."""
-    if isinstance(event, BlockEvent):
-        return BlockProgress(event.block_id, event.kind, event.character_id, event.time,
-                             event.global_time, event.tick, event.wall_time)  # fmt: skip
-    if isinstance(event, SyncEvent):
-        return SyncPointProgress(event.block_id, event.behavior_id, event.sync,
-                                 event.character_id, event.time, event.global_time,
-                                 event.tick, event.wall_time)  # fmt: skip
-    if isinstance(event, WarningEvent):
-        return WarningFeedback(event.id, event.type, event.description, event.character_id)
-    if isinstance(event, PredictionEvent):
-        return PredictionFeedback(event.block_id, event.character_id, event.behaviors,
-                                  event.behavior_types, event.global_start,
-                                  event.global_end)  # fmt: skip
+    """``event`` as a feedback event. Raises TypeError when it is not a realizer event."""
+    if isinstance(event, BlockEvent | SyncEvent | WarningEvent | PredictionEvent):
+        return event
     raise TypeError(f"not a realizer feedback event: {type(event).__name__}")
 
 
 def event_to_json(event: Any) -> dict[str, Any]:
-    """JSON object of a realizer event (``bmlfeedback.feedback_to_json`` plus
-    ``"interrupted": true`` on an interrupted block's end)."""
-    out = feedback_to_json(to_feedback(event))
-    if isinstance(event, BlockEvent) and event.interrupted:
-        out["interrupted"] = True
-    return out
+    """JSON object of a realizer event (``bmlfeedback.feedback_to_json``)."""
+    return feedback_to_json(to_feedback(event))
 
 
 def event_to_xml(event: Any) -> str:

@@ -23,17 +23,25 @@ JSON: one object per event with ``"feedback"`` naming the kind (``blockProgress`
 ``syncPointProgress``, ``warningFeedback``, ``predictionFeedback``) and camelCase keys
 (``blockId``, ``behaviorId``, ``sync``, ``characterId``, ``time``, ``globalTime``, ``tick``,
 ``wallTime``; ``type`` and ``description`` for warnings; ``globalStart``, ``globalEnd``,
-``behaviors``, ``behaviorTypes`` for predictions). ``characterId`` is left out when None.
+``behaviors``, ``behaviorTypes`` for predictions; ``"interrupted": true`` on the end of an
+interrupted block). ``characterId`` is left out when None.
+
+The event classes are ``posecast.engine.feedback``'s (``BlockEvent``, ``SyncEvent``,
+``WarningEvent``, ``PredictionEvent``), named here as BML names them.
 """
 
 from __future__ import annotations
 
-import math
 import re
-from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 from xml.sax.saxutils import escape, quoteattr
+
+# The events are the engine's (it may not import formats); these are their BML names.
+from ..engine.feedback import BlockEvent as BlockProgress
+from ..engine.feedback import PredictionEvent as PredictionFeedback
+from ..engine.feedback import SyncEvent as SyncPointProgress
+from ..engine.feedback import WarningEvent as WarningFeedback
 
 BML_NS = "http://www.bml-initiative.org/bml/bml-1.0"
 POSECAST_NS = "http://posecast.dev/bml"
@@ -49,111 +57,6 @@ class WarningType(StrEnum):
     CUSTOM_BEHAVIOUR_NOT_SUPPORTED = "CUSTOM_BEHAVIOUR_NOT_SUPPORTED"
     CUSTOM_ATTRIBUTE_NOT_SUPPORTED = "CUSTOM_ATTRIBUTE_NOT_SUPPORTED"
     CANNOT_CREATE_BEHAVIOR = "CANNOT_CREATE_BEHAVIOR"
-
-
-def _finite(value: float, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{what} must be a finite number of seconds, got {value!r}")
-    return float(value)
-
-
-def _tick(value: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-        raise ValueError(f"tick must be an integer >= 0, got {value!r}")
-    return value
-
-
-@dataclass(frozen=True)
-class BlockProgress:
-    """A block started or ended.
-
-    Attributes:
-        block_id: the block.
-        kind: "start" or "end".
-        character_id: the character it concerns (None: the only one).
-        time: seconds since the block's start (0 at its start).
-        global_time: engine time, seconds.
-        tick: engine tick number.
-        wall_time: POSIX time, seconds, when known.
-    """
-
-    block_id: str
-    kind: str
-    character_id: str | None
-    time: float
-    global_time: float
-    tick: int
-    wall_time: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.kind not in ("start", "end"):
-            raise ValueError(f"blockProgress kind must be 'start' or 'end', got {self.kind!r}")
-        _finite(self.time, "time")
-        _finite(self.global_time, "global_time")
-        _tick(self.tick)
-        if self.wall_time is not None:
-            _finite(self.wall_time, "wall_time")
-
-
-@dataclass(frozen=True)
-class SyncPointProgress:
-    """A behaviour reached one of its sync points. Times as in ``BlockProgress``."""
-
-    block_id: str
-    behavior_id: str
-    sync: str
-    character_id: str | None
-    time: float
-    global_time: float
-    tick: int
-    wall_time: float | None = None
-
-    def __post_init__(self) -> None:
-        _finite(self.time, "time")
-        _finite(self.global_time, "global_time")
-        _tick(self.tick)
-        if self.wall_time is not None:
-            _finite(self.wall_time, "wall_time")
-
-
-@dataclass(frozen=True)
-class WarningFeedback:
-    """A warning: ``id`` is ``block`` or ``block:behaviour``; ``type`` a ``WarningType``."""
-
-    id: str
-    type: str
-    description: str
-    character_id: str | None = None
-
-
-@dataclass(frozen=True)
-class PredictionFeedback:
-    """Scheduled times of a block's behaviours.
-
-    Attributes:
-        block_id: the block.
-        character_id: the character.
-        behaviors: behaviour id -> {sync point or speech mark: seconds after block start}.
-        behavior_types: behaviour id -> BML element name ("gesture", "speech", ...);
-            required for the XML form, which names each behaviour's element.
-        global_start, global_end: the block's predicted start and end, engine time, seconds.
-    """
-
-    block_id: str
-    character_id: str | None
-    behaviors: dict[str, dict[str, float]]
-    behavior_types: dict[str, str] = field(default_factory=dict)
-    global_start: float | None = None
-    global_end: float | None = None
-
-    def __post_init__(self) -> None:
-        for beh, syncs in self.behaviors.items():
-            for name, t in syncs.items():
-                _finite(t, f"predicted time of {beh}:{name}")
-        for what in ("global_start", "global_end"):
-            v = getattr(self, what)
-            if v is not None:
-                _finite(v, what)
 
 
 Feedback = BlockProgress | SyncPointProgress | WarningFeedback | PredictionFeedback
@@ -296,6 +199,8 @@ def feedback_to_json(event: Feedback) -> dict[str, Any]:
         out.update(time=float(event.time), globalTime=float(event.global_time), tick=event.tick)
         if event.wall_time is not None:
             out["wallTime"] = float(event.wall_time)
+        if isinstance(event, BlockProgress) and event.interrupted:
+            out["interrupted"] = True
         return out
     if isinstance(event, WarningFeedback):
         return _with_char(
