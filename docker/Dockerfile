@@ -22,7 +22,7 @@ RUN pip install --no-cache-dir '.[usd]'
 # Inside a container the daemon must bind all interfaces; API keys are then required
 # (POSECAST_API_KEYS='{"KEY": ["admin"]}').
 ENV POSECAST_HOST=0.0.0.0 POSECAST_PORT=8765
-EXPOSE 8765
+EXPOSE 8765 8766
 USER nobody
 ENTRYPOINT ["posecast"]
 CMD ["serve", "--demo"]

@@ -6,7 +6,8 @@ services:
       context: ..
       dockerfile: docker/Dockerfile
     ports:
-      - "8765:8765"
+      - "8765:8765"   # HTTP API, control and stream sockets, viewer
+      - "8766:8766"   # broadcast stream port (HTTP port + 1)
     environment:
       POSECAST_API_KEYS: ${POSECAST_API_KEYS:?set POSECAST_API_KEYS, e.g. {"KEY": ["admin"]}}
       POSECAST_TICK_RATE: "30"
