@@ -118,7 +118,7 @@ class Event:
 
 
 @dataclass
-class _Params:
+class _Params(K.SlotArrays):
     """Profile parameters as per-slot arrays."""
 
     pause_min: NDArray[np.float64]
@@ -138,13 +138,6 @@ class _Params:
     def empty(cls, n: int) -> _Params:
         return cls(*(np.zeros(n, dtype=bool if f == "adapt" else np.float64)
                      for f in cls.__dataclass_fields__))  # fmt: skip
-
-    def grow(self, n: int) -> None:
-        for name in self.__dataclass_fields__:
-            a = getattr(self, name)
-            b = np.zeros(n, dtype=a.dtype)
-            b[: a.shape[0]] = a
-            setattr(self, name, b)
 
     def set(self, slot: int, p: Profile) -> None:
         self.pause_min[slot] = p.pause_min

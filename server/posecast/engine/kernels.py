@@ -60,8 +60,27 @@ STYLE_SIGMA = 0.35
 BACKENDS = ("auto", "numpy", "numba")
 
 
+class SlotArrays:
+    """Mixin of dataclasses whose every field is an array indexed by slot on axis 0."""
+
+    __dataclass_fields__: dict[str, Any]
+
+    def grow(self, n: int) -> None:
+        """Reallocate every array with ``n`` slots, keeping the rows there are (zeros after)."""
+        for name in self.__dataclass_fields__:
+            a = getattr(self, name)
+            b = np.zeros((n, *a.shape[1:]), dtype=a.dtype)
+            b[: a.shape[0]] = a
+            setattr(self, name, b)
+
+    def copy_rows(self, dst: int, src: SlotArrays) -> None:
+        """Copy slot ``dst`` of every array from ``src`` (same fields)."""
+        for name in self.__dataclass_fields__:
+            getattr(self, name)[dst] = getattr(src, name)[dst]
+
+
 @dataclass
-class Tracks:
+class Tracks(SlotArrays):
     """One motion track per slot (see ``crowd``): a clip played from ``pos0`` at ``t0``.
 
     Attributes (``C`` = capacity):
@@ -87,20 +106,9 @@ class Tracks:
             np.zeros(n), np.zeros((n, 3)),
         )  # fmt: skip
 
-    def grow(self, n: int) -> None:
-        for name in ("clip", "pos0", "t0", "rate", "yaw", "off"):
-            a = getattr(self, name)
-            b = np.zeros((n, *a.shape[1:]), dtype=a.dtype)
-            b[: a.shape[0]] = a
-            setattr(self, name, b)
-
-    def copy_rows(self, dst: int, src: Tracks) -> None:
-        for name in ("clip", "pos0", "t0", "rate", "yaw", "off"):
-            getattr(self, name)[dst] = getattr(src, name)[dst]
-
 
 @dataclass
-class FootState:
+class FootState(SlotArrays):
     """Foot planting state per slot.
 
     Attributes:
@@ -121,13 +129,6 @@ class FootState:
     def empty(cls, n: int) -> FootState:
         return cls(np.zeros((n, 2, 3)), np.zeros((n, 2), bool), np.zeros((n, 2)),
                    np.zeros((n, 2, 3)), np.zeros(n))  # fmt: skip
-
-    def grow(self, n: int) -> None:
-        for name in self.__dataclass_fields__:
-            a = getattr(self, name)
-            b = np.zeros((n, *a.shape[1:]), dtype=a.dtype)
-            b[: a.shape[0]] = a
-            setattr(self, name, b)
 
 
 @dataclass
