@@ -100,3 +100,38 @@ def test_branch_free_maths_matches_numpy() -> None:
     np.testing.assert_allclose(turned, v * iv[:, None], atol=1e-12)
     np.testing.assert_allclose(arcs[3:], R.quat_between(u[3:], v[3:]), atol=1e-13)
     assert math.isclose(abs(arcs[0, 0]), 0.0, abs_tol=1e-15)
+
+
+def test_kernel_q16_words_are_the_protocol_packers(starter_db: MotionDB, lib: IdleLibrary) -> None:
+    """The words the kernel writes beside its rotations are ``pack_wxyz``'s, bit for bit,
+    and a frame built from them has the same bytes as one packed by the protocol."""
+    from posecast_protocol import encode_frame
+    from posecast_protocol.quaternions import pack_wxyz
+
+    poses = _run(starter_db, lib, "numba", 300, 30)
+    for p in poses:
+        assert p.q16 is not None and p.q16.shape == (300, p.rotations.shape[1], 3)
+        np.testing.assert_array_equal(p.q16.reshape(-1, 3), pack_wxyz(p.rotations))
+    p = poses[-1]
+    assert encode_frame(7, 1.5, 2, p.slots, p.root_pos, p.rotations, rotations_q16=p.q16) == \
+        encode_frame(7, 1.5, 2, p.slots, p.root_pos, p.rotations)  # fmt: skip
+    assert _run(starter_db, lib, "numpy", 3, 2)[-1].q16 is None
+
+
+def test_pack_q16_edge_quaternions() -> None:
+    """Ties between the largest components, negative and signed-zero components, half
+    turns, rounding ties: the compiled packer's words are the protocol packer's."""
+    from posecast_protocol.quaternions import Q16_STEPS, pack_wxyz
+
+    h = math.sqrt(0.5)
+    vals = [0.0, -0.0, 1.0, -1.0, 0.5, -0.5, h, -h]
+    grid = np.array(np.meshgrid(vals, vals, vals, vals, indexing="ij")).reshape(4, -1).T
+    unit = grid[np.abs(np.linalg.norm(grid, axis=1) - 1.0) < 1e-6]
+    rng = np.random.default_rng(3)
+    rand = rng.normal(size=(50_000, 4)) * [4.0, 1.0, 1.0, 1.0]
+    rand /= np.linalg.norm(rand, axis=1, keepdims=True)
+    v = (np.arange(-16383, 16383) + 0.5) / (Q16_STEPS * np.sqrt(2.0))
+    ties = np.stack([np.full_like(v, -0.8), v, 0.5 * v, -0.3 * v], axis=1)
+    for q in (unit, rand, ties, rand[:, [1, 0, 3, 2]]):
+        q = q.astype(np.float32)[:, None, :]
+        np.testing.assert_array_equal(KN.pack_q16(q).reshape(-1, 3), pack_wxyz(q))

@@ -92,3 +92,28 @@ def test_encode_frame_finite_check_without_warnings() -> None:
         encode_frame(1, 0.0, 0, [0, 1], bad, q)
     # an invalid character may hold anything
     encode_frame(1, 0.0, 0, [0, 1], bad, q, valid=[True, False])
+
+
+def test_encode_frame_takes_prepacked_words() -> None:
+    rng = np.random.default_rng(4)
+    q = _unit(rng, (5, 3))
+    root = rng.normal(size=(5, 3)).astype(np.float32)
+    words = quat.pack_wxyz(q).reshape(5, 3, 3)
+    assert encode_frame(1, 0.0, 0, np.arange(5), root, q, rotations_q16=words) == \
+        encode_frame(1, 0.0, 0, np.arange(5), root, q)  # fmt: skip
+    # the words are written as given (a compiled packer's), not recomputed
+    other = np.zeros_like(words)
+    f = decode_frame(encode_frame(1, 0.0, 0, np.arange(5), root, q, rotations_q16=other))
+    np.testing.assert_array_equal(f.rotations[..., 0], 0.0)
+    # an invalid character is sent as the identity: the words are packed again
+    valid = [True, False, True, True, True]
+    assert encode_frame(1, 0.0, 0, np.arange(5), root, q, valid=valid, rotations_q16=other) \
+        == encode_frame(1, 0.0, 0, np.arange(5), root, q, valid=valid)  # fmt: skip
+    with pytest.raises(ValueError, match=r"rotations_q16 must have shape \(5, 3, 3\)"):
+        encode_frame(1, 0.0, 0, np.arange(5), root, q, rotations_q16=words[:4])
+    with pytest.raises(ValueError, match="rotations_q16 must be uint16, got dtype int32"):
+        encode_frame(1, 0.0, 0, np.arange(5), root, q, rotations_q16=words.astype(np.int32))
+    bad = q.copy()
+    bad[2, 1, 0] = np.nan  # the rotations are still checked
+    with pytest.raises(ValueError, match="rotations_wxyz holds non-finite values"):
+        encode_frame(1, 0.0, 0, np.arange(5), root, bad, rotations_q16=words)

@@ -247,6 +247,7 @@ def encode_frame(
     valid: ArrayLike | None = None,
     world_positions: ArrayLike | None = None,
     subscription: int = 0,
+    rotations_q16: ArrayLike | None = None,
 ) -> bytes:
     """Encode one pose frame of N characters (SPEC.md, "Pose frames").
 
@@ -265,6 +266,11 @@ def encode_frame(
             valid); such characters are sent as zero positions and identity rotations.
         world_positions: ``(N, J, 3)`` world joint positions in metres, sent when given.
         subscription: the subscription number written in the header (0..65535).
+        rotations_q16: ``(N, J, 3)`` uint16, ``rotations_wxyz`` already packed as q16
+            words (what :func:`quaternions.pack_wxyz` gives, e.g. from a compiled packer);
+            ``"q16"`` only. Written as they are (not checked against the rotations, which
+            are still checked for finite values); ignored when some character is not
+            valid (the rotations are packed then).
 
     Returns:
         The frame's bytes. Raises ``ValueError`` for wrong shapes, out-of-range header
@@ -303,6 +309,11 @@ def encode_frame(
     basis_id = 0
     if enc is Encoding.F32:
         sections["rotations"] = q  # reordered to x, y, z, w by _pack
+    elif enc is Encoding.Q16 and rotations_q16 is not None and not any_bad:
+        words = _as(rotations_q16, (n, j, 3), "rotations_q16")
+        if words.dtype != np.uint16:
+            raise ValueError(f"rotations_q16 must be uint16, got dtype {words.dtype}")
+        sections["rotations"] = words
     elif enc is Encoding.Q16:
         sections["rotations"] = _Q16Rotations(q)  # packed straight into the frame buffer
     else:

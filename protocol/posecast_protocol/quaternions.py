@@ -236,7 +236,7 @@ def _pack_block(
 def _pack_general(p: NDArray[np.float32]) -> NDArray[np.uint16]:
     """Smallest-three words ``(M, 3)`` of planes ``(4, M)``, any largest component.
 
-    Branch-free (masks as 0/1 factors) and in place: about 40 passes over M float32.
+    Branch-free (masked copies) and in place: about 40 passes over M float32.
     """
     x, y, z, w = p
     a = np.abs(p)
@@ -247,15 +247,14 @@ def _pack_general(p: NDArray[np.float32]) -> NDArray[np.uint16]:
     v23 = np.maximum(az, aw, out=az)
     top = v23 > v01  # i in {2, 3}
     b0 = hi01 ^ (top & (hi01 ^ hi23))  # bit 0 of i
-    lo = np.subtract(y, x, out=ax)
-    lo *= hi01
-    lo += x
-    big = np.subtract(w, z, out=ay)
-    big *= hi23
-    big += z
-    big -= lo
-    big *= top
-    big += lo  # q_i, signed
+    # selections are copies (a blend u + keep * (v - u) would round: v's exact value is
+    # what the format quantizes)
+    big = ax
+    np.copyto(big, x)
+    np.copyto(big, y, where=hi01)
+    np.copyto(ay, z)
+    np.copyto(ay, w, where=hi23)
+    np.copyto(big, ay, where=top)  # q_i, signed
     s = np.multiply(np.signbit(big), -2.0 * _Q16_SCALE_F32, out=aw)
     s += _Q16_SCALE_F32  # Q16 scale times the sign that makes q_i positive
     out = np.empty((p.shape[1], 3), dtype=np.uint16)
@@ -264,9 +263,8 @@ def _pack_general(p: NDArray[np.float32]) -> NDArray[np.uint16]:
     for k, (u, v, keep, bit) in enumerate(
         ((x, y, ~(b0 | top), b0), (y, z, ~top, top), (z, w, ~(b0 & top), None))
     ):
-        np.subtract(v, u, out=c)
-        c *= keep
-        c += u
+        np.copyto(c, u)
+        np.copyto(c, v, where=keep)
         c *= s
         np.rint(c, out=c)
         c *= 2.0

@@ -370,7 +370,8 @@ def bench_engine(
     def full() -> None:
         r = sim.step()
         p = r.poses
-        last[0] = encode_frame(r.tick, time.time(), 0, p.slots, p.root_pos, p.rotations)
+        last[0] = encode_frame(r.tick, time.time(), 0, p.slots, p.root_pos, p.rotations,
+                               rotations_q16=p.q16)  # fmt: skip
 
     with _one_blas_thread():
         t_full = time_batches(full, seconds, guess)
@@ -458,7 +459,8 @@ def bench_baseline(
         ts = time.time()
         for c in crowds:
             p = c.step(tick[0])
-            encode_frame(tick[0], ts, 0, p.slots, p.root_pos, p.rotations)
+            encode_frame(tick[0], ts, 0, p.slots, p.root_pos, p.rotations,
+                         rotations_q16=p.q16)  # fmt: skip
 
     t0 = time.perf_counter()
     for _ in range(warm_ticks):

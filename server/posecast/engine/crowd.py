@@ -92,6 +92,9 @@ class Poses:
         expmap: ``(N, J, 3)`` float32 the same rotations in character space as exp maps
             (the root's without the scene heading), the space blending happens in.
         feet: ``(N, 2, 3)`` float32 left/right ankle positions in the scene, metres.
+        q16: ``(N, J, 3)`` uint16 ``rotations`` as q16 words (protocol SPEC 4.3, what
+            ``posecast_protocol.quaternions.pack_wxyz`` gives), or None where the
+            backend does not pack them (numpy).
     """
 
     tick: int
@@ -100,6 +103,7 @@ class Poses:
     rotations: NDArray[np.float32]
     expmap: NDArray[np.float32]
     feet: NDArray[np.float32]
+    q16: NDArray[np.uint16] | None = None
 
 
 @dataclass
@@ -612,7 +616,7 @@ class Crowd:
         ov = self._overlay_rows(idx, overlay)
 
         # 4. Poses, chunk by chunk: one matrix product, then the element-wise pipeline.
-        out = K.Output.empty(n)
+        out = K.Output.empty(n, q16=self.kernels.packs_q16)
         state = K.State(self.cur, self.prev, self.blend_start, self.blend_ticks, self.heading,
                         self.position, self.feet, self.last_rot)  # fmt: skip
         with _blas_single_thread():
@@ -622,7 +626,7 @@ class Crowd:
                 delta = np.matmul(coef[a:b], self.basis, out=buf[: b - a])
                 self.kernels.pose_chunk(state, self.frames, idx[a:b], tick, dt, delta,
                                         _rows(ov, a, b), out.rows(a, b))  # fmt: skip
-        return Poses(tick, idx, out.root_pos, out.rotations, out.expmap, out.feet)
+        return Poses(tick, idx, out.root_pos, out.rotations, out.expmap, out.feet, out.q16)
 
     def _coefficients(
         self,

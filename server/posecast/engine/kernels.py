@@ -171,23 +171,27 @@ class Output:
     """The outputs of a tick (or chunk views of them), float32.
 
     ``root_pos (n, 3)``, ``rotations (n, J, 4)``, ``expmap (n, J, 3)``, ``feet (n, 2, 3)``:
-    as in ``crowd.Poses``.
+    as in ``crowd.Poses``; ``q16 (n, J, 3)`` uint16 or None: ``rotations`` as q16 words
+    (protocol SPEC 4.3), written by backends that pack (``Backend.packs_q16``).
     """
 
     root_pos: NDArray[np.float32]
     rotations: NDArray[np.float32]
     expmap: NDArray[np.float32]
     feet: NDArray[np.float32]
+    q16: NDArray[np.uint16] | None = None
 
     @classmethod
-    def empty(cls, n: int) -> Output:
+    def empty(cls, n: int, q16: bool = False) -> Output:
         return cls(
             np.empty((n, 3), np.float32), np.empty((n, NUM_JOINTS, 4), np.float32),
             np.empty((n, NUM_JOINTS, 3), np.float32), np.empty((n, 2, 3), np.float32),
+            np.empty((n, NUM_JOINTS, 3), np.uint16) if q16 else None,
         )  # fmt: skip
 
     def rows(self, a: int, b: int) -> Output:
-        return Output(self.root_pos[a:b], self.rotations[a:b], self.expmap[a:b], self.feet[a:b])
+        return Output(self.root_pos[a:b], self.rotations[a:b], self.expmap[a:b], self.feet[a:b],
+                      None if self.q16 is None else self.q16[a:b])  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -416,11 +420,13 @@ def _plant_feet(
 @dataclass(frozen=True)
 class Backend:
     """A pose pipeline implementation: ``name`` and its ``pose_chunk`` and
-    ``noise_coefficients`` (same signatures as this module's)."""
+    ``noise_coefficients`` (same signatures as this module's); ``packs_q16``: its
+    ``pose_chunk`` fills ``Output.q16`` when the output has it."""
 
     name: str
     pose_chunk: Callable[..., None]
     noise_coefficients: Callable[..., None]
+    packs_q16: bool = False
 
 
 NUMPY = Backend("numpy", pose_chunk, noise_coefficients)

@@ -651,6 +651,50 @@ _P_SOFT_REACH, _P_POLE_FORWARD, _P_MAX_REACH, _P_RELOCK, _P_RAMP, _P_OFF = 0, 1,
 _P_SIZE = 5 + 18
 
 
+# --------------------------------------------------------------------------- q16 words
+_Q16_SCALE_F64 = float(np.float32(16383 * math.sqrt(2.0)))  # posecast_protocol.quaternions
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")  # no fastmath: exact float32 rounding
+def _pack_q16(q: NDArray[np.float32], o: NDArray[np.uint16], r0: int, r1: int) -> None:
+    """Smallest-three words (protocol SPEC 4.3) of rows ``r0 .. r1-1`` of the unit
+    quaternions ``q (n, 4 J)`` float32 w, x, y, z into ``o (n, 3 J)``: bit for bit the
+    words of ``posecast_protocol.quaternions.pack_wxyz``. The largest magnitude (ties to
+    the lowest index of x, y, z, w) is dropped, the sign making it positive applied to the
+    other three, each stored as ``2 rint(v * 16383 sqrt 2) + 32768`` (float32 arithmetic)
+    plus the index bits (bit 0 of i in word 0, bit 1 in word 1)."""
+    s_pos = np.float32(_Q16_SCALE_F64)
+    s_neg = np.float32(-_Q16_SCALE_F64)
+    two, off, one, zero = np.float32(2.0), np.float32(32768.0), np.float32(1.0), np.float32(0.0)
+    for r in range(r0, r1):
+        for k in range(q.shape[1] // 4):
+            w, x, y, z = q[r, 4 * k], q[r, 4 * k + 1], q[r, 4 * k + 2], q[r, 4 * k + 3]
+            ax, ay, az, aw = abs(x), abs(y), abs(z), abs(w)
+            hi01 = ay > ax
+            hi23 = aw > az
+            top = max(az, aw) > max(ax, ay)
+            b0 = hi23 if top else hi01
+            big = (w if hi23 else z) if top else (y if hi01 else x)
+            s = s_neg if math.copysign(one, big) < zero else s_pos
+            # kept components: (y|x) where i == 0, (z|y) where i < 2, (w|z) where i < 3
+            u0 = x if (b0 | top) else y
+            u1 = y if top else z
+            u2 = z if (b0 & top) else w
+            o[r, 3 * k] = np.uint16(two * np.rint(u0 * s) + off + (one if b0 else zero))
+            o[r, 3 * k + 1] = np.uint16(two * np.rint(u1 * s) + off + (one if top else zero))
+            o[r, 3 * k + 2] = np.uint16(two * np.rint(u2 * s) + off)
+
+
+def pack_q16(q: NDArray[Any]) -> NDArray[np.uint16]:
+    """``(n, J, 4)`` w, x, y, z unit quaternions (cast to float32) -> ``(n, J, 3)`` uint16
+    q16 words, as the pose kernel writes them into ``Output.q16``."""
+    f = np.ascontiguousarray(q, np.float32)
+    n, j = f.shape[0], f.shape[1]
+    out = np.empty((n, j, 3), np.uint16)
+    _pack_q16(f.reshape(n, 4 * j), out.reshape(n, 3 * j), 0, n)
+    return out
+
+
 # --------------------------------------------------------------------------- the chunk
 @_jit
 def _pose_chunk(
@@ -672,9 +716,9 @@ def _pose_chunk(
     ov_row: NDArray[np.int64], ov_exp: NDArray[np.float32], ov_w: NDArray[np.float32],
     # model constants and leg joints
     P: NDArray[np.float64], legs: NDArray[np.int64],
-    # outputs (o_rot (n, 4J), o_exp (n, 3J))
+    # outputs (o_rot (n, 4J), o_exp (n, 3J), o_q16 (n, 3J))
     o_root: NDArray[np.float32], o_rot: NDArray[np.float32], o_exp: NDArray[np.float32],
-    o_feet: NDArray[np.float32],
+    o_feet: NDArray[np.float32], o_q16: NDArray[np.uint16],
     # scratch (see _scratch)
     E: NDArray[np.float64], Q: NDArray[np.float64], T: NDArray[np.float64],
     PE: NDArray[np.float64], CE: NDArray[np.float64], WJ: NDArray[np.float64],
@@ -802,6 +846,7 @@ def _pose_chunk(
             for c in range(3):
                 o_root[ii, c] = S[(_S_OROOT + c) * _B + i]
             f_yaw[s] = S[_S_YAW * _B + i]
+        _pack_q16(o_rot, o_q16, b0, b0 + n)
 
 
 # --------------------------------------------------------------------------- noise
@@ -897,6 +942,7 @@ def pose_chunk(
     expmap = _flat(fr.expmap)
     last_rot = _flat(st.last_rot)
     o_rot, o_exp = _flat(out.rotations), _flat(out.expmap)
+    o_q16 = _flat(out.q16) if out.q16 is not None else _no_q16(n)
     scratch = _scratch(expmap.shape[1] // 3)
     for a in range(0, n, ROWS):
         b = min(a + ROWS, n)
@@ -908,7 +954,7 @@ def pose_chunk(
             f.lock, f.locked, f.weight, f.last, f.last_root_yaw, last_rot,
             slots[a:b], int(tick), delta[a:b], _NO_ROW[: b - a] if ov is None else row[a:b],
             g, w, consts, legs,
-            out.root_pos[a:b], o_rot[a:b], o_exp[a:b], out.feet[a:b], *scratch,
+            out.root_pos[a:b], o_rot[a:b], o_exp[a:b], out.feet[a:b], o_q16[a:b], *scratch,
         )  # fmt: skip
 
 
@@ -929,6 +975,14 @@ def _scratch(nj: int) -> tuple[NDArray[Any], ...]:
         )  # fmt: skip
         _local.buf = buf
     return buf
+
+
+def _no_q16(n: int) -> NDArray[np.uint16]:
+    """Scratch q16 words of ``n`` rows (an ``Output`` without ``q16``)."""
+    buf = getattr(_local, "q16", None)
+    if buf is None or buf.shape[0] < n:
+        buf = _local.q16 = np.empty((max(n, ROWS), 3 * NUM_JOINTS), np.uint16)
+    return buf[:n]
 
 
 _NO_ROW = np.full(ROWS, -1, np.int64)
@@ -963,4 +1017,4 @@ def _warm_up() -> None:
 
 
 _warm_up()
-BACKEND = K.Backend("numba", pose_chunk, noise_coefficients)
+BACKEND = K.Backend("numba", pose_chunk, noise_coefficients, packs_q16=True)

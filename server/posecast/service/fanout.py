@@ -442,6 +442,7 @@ class Fanout:
                 rows = self._id_rows(group, rows_of)
             else:
                 rows = _area_rows(sel, out.root_pos)
+            words = out.rotations_q16 if spec.encoding is Encoding.Q16 else None
             wp = None
             if spec.world_positions:
                 if world is None:
@@ -455,6 +456,7 @@ class Fanout:
                 out.root_pos[rows],
                 out.rotations[rows],
                 spec.encoding,
+                rotations_q16=words[rows] if words is not None else None,
                 pca=self.basis if spec.encoding is Encoding.PCA else None,
                 k=spec.k or None,
                 world_positions=wp,

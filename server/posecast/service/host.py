@@ -74,6 +74,8 @@ class TickOutput:
         ids: ``(N,)`` object array of character ids, same order.
         root_pos: ``(N, 3)`` float32 root positions in the scene, metres.
         rotations: ``(N, J, 4)`` float32 local joint rotations, w, x, y, z.
+        rotations_q16: ``(N, J, 3)`` uint16 the same as q16 words, or None (the engine's
+            backend does not pack them).
         events: the tick's engine events (BML feedback from the realizer).
         table_delta: the table change this tick made, or None.
         step_seconds: wall time of the engine step.
@@ -86,6 +88,7 @@ class TickOutput:
     ids: NDArray[np.object_]
     root_pos: NDArray[np.float32]
     rotations: NDArray[np.float32]
+    rotations_q16: NDArray[np.uint16] | None
     events: list[Any]
     table_delta: TableDelta | None
     step_seconds: float
@@ -285,6 +288,7 @@ class EngineHost:
             ids=res.ids,
             root_pos=res.poses.root_pos,
             rotations=res.poses.rotations,
+            rotations_q16=res.poses.q16,
             events=res.events,
             table_delta=delta,
             step_seconds=time.perf_counter() - t0,
