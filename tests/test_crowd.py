@@ -184,3 +184,25 @@ def test_remove_and_reuse_slots(starter_db: MotionDB, lib: IdleLibrary) -> None:
     with pytest.raises(KeyError):
         crowd.set_lod(42, 1)
     assert Posture(int(crowd.category[0])) in (Posture.LEFT, Posture.RIGHT, Posture.BOTH)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_last_expmap_is_the_last_output(starter_db: MotionDB, lib: IdleLibrary,
+                                        backend: str) -> None:  # fmt: skip
+    """``last_expmap``: the last tick's character-space exp maps; a character added since
+    (in a free or a reused slot) is at its first database frame."""
+    crowd = Crowd(starter_db, library=lib, backend=backend, capacity=4)
+    slots = np.array([crowd.add(i) for i in range(4)])
+    first = crowd.last_expmap(slots)
+    np.testing.assert_array_equal(first, starter_db.expmap[crowd.spawn_frame[slots]])
+    p = run(crowd, 20)[-1]
+    np.testing.assert_array_equal(crowd.last_expmap(slots[::-1]), p.expmap[::-1])
+    crowd.remove(int(slots[2]))
+    reused = crowd.add(77)
+    assert reused == slots[2]
+    got = crowd.last_expmap(slots)
+    np.testing.assert_array_equal(got[[0, 1, 3]], p.expmap[[0, 1, 3]])
+    np.testing.assert_array_equal(got[2], starter_db.expmap[crowd.spawn_frame[reused]])
+    assert not np.array_equal(got[2], p.expmap[2])
+    p = crowd.step(21)
+    np.testing.assert_array_equal(crowd.last_expmap(slots), p.expmap)

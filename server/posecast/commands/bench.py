@@ -592,8 +592,7 @@ def pipeline_counts(
     nbytes = {
         "database_frames": 2 * frame * (1 + fading),
         "state": 8 * (9 + 2 + 1 + 3) + 2 * 8 * (6 + 2 + 6) + 2 + 8 + 8 * 20 + 8 * noise_pcs,
-        "outputs": 4 * (j * 4 + j * 3 + 3 + 6),
-        "last_rotations": 4 * j * 4,
+        "outputs": 4 * (j * 4 + j * 3 + 3 + 6) + 2 * 3 * j,  # + the q16 words
     }
     return {
         "flops": float(sum(flops.values())),

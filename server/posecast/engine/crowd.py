@@ -38,7 +38,6 @@ from .kernels import IK_RAMP, MAX_REACH, RELOCK_DISTANCE, FootState, Tracks
 from .library import IdleLibrary, build_library
 from .motiondb import MotionDB, Posture
 from .profile import Profile
-from .skeleton import NUM_JOINTS
 
 __all__ = [
     "IK_RAMP", "MAX_FADE_SPEED", "MAX_REACH", "RELOCK_DISTANCE", "Crowd", "Event", "Overlay",
@@ -234,8 +233,10 @@ class Crowd:
         self.style_emotion = np.full((n, 2), np.nan)
         self.style_strength = np.full(n, np.nan)
         self.feet = FootState.empty(n)
-        self.last_rot = np.zeros((n, NUM_JOINTS, 4), np.float32)
-        self.last_rot[..., 0] = 1.0
+        # the database frame a character was added on (its pose until its first step)
+        self.spawn_frame = np.zeros(n, np.int64)
+        self.last_poses: Poses | None = None
+        self._fresh: set[int] = set()  # slots added since the last step
         self.profiles: list[Profile | None] = [None] * n
         self.rngs: list[np.random.Generator | None] = [None] * n
         self.clip_masks: list[NDArray[np.bool_] | None] = [None] * n
@@ -252,12 +253,13 @@ class Crowd:
     def _grow(self) -> None:
         n = self.capacity * 2
         for name in ("active", "phase", "category", "blend_start", "blend_ticks",
-                     "next_event", "last_clip", "lod", "heading", "forced_target"):  # fmt: skip
+                     "next_event", "last_clip", "lod", "heading", "forced_target",
+                     "spawn_frame"):  # fmt: skip
             a = getattr(self, name)
             b = np.zeros(n, dtype=a.dtype)
             b[: a.shape[0]] = a
             setattr(self, name, b)
-        for name in ("emotion", "emotion_target", "position", "noise_phase", "last_rot",
+        for name in ("emotion", "emotion_target", "position", "noise_phase",
                      "noise_amp", "coef", "style_emotion", "style_strength"):  # fmt: skip
             a = getattr(self, name)
             b = np.zeros((n, *a.shape[1:]), dtype=a.dtype)
@@ -411,7 +413,8 @@ class Crowd:
         self.feet.locked[s] = False
         self.feet.weight[s] = 0.0
         self.feet.last[s] = _rot_y(np.float64(yaw), feet) + off
-        self.last_rot[s] = self.db.rotations[f]
+        self.spawn_frame[s] = f
+        self._fresh.add(s)
         self.feet.last_root_yaw[s] = 0.0
         self.blend_start[s] = tick
         self.blend_ticks[s] = 0
@@ -618,7 +621,7 @@ class Crowd:
         # 4. Poses, chunk by chunk: one matrix product, then the element-wise pipeline.
         out = K.Output.empty(n, q16=self.kernels.packs_q16)
         state = K.State(self.cur, self.prev, self.blend_start, self.blend_ticks, self.heading,
-                        self.position, self.feet, self.last_rot)  # fmt: skip
+                        self.position, self.feet)  # fmt: skip
         with _blas_single_thread():
             buf = np.empty((min(n, K.CHUNK), self.basis.shape[1]), np.float32)
             for a in range(0, n, K.CHUNK):
@@ -626,7 +629,25 @@ class Crowd:
                 delta = np.matmul(coef[a:b], self.basis, out=buf[: b - a])
                 self.kernels.pose_chunk(state, self.frames, idx[a:b], tick, dt, delta,
                                         _rows(ov, a, b), out.rows(a, b))  # fmt: skip
-        return Poses(tick, idx, out.root_pos, out.rotations, out.expmap, out.feet, out.q16)
+        self.last_poses = Poses(tick, idx, out.root_pos, out.rotations, out.expmap, out.feet,
+                                out.q16)  # fmt: skip
+        self._fresh.clear()
+        return self.last_poses
+
+    def last_expmap(self, slots: NDArray[np.int64]) -> NDArray[np.float32]:
+        """``(n, J, 3)`` float32 exp maps of the characters in ``slots (n,)`` at their last
+        output (``Poses.expmap``: character space, the root's without the scene heading);
+        a character added since the last step: its first database frame."""
+        slots = np.asarray(slots, np.int64)
+        out = self.db.expmap[self.spawn_frame[slots]].astype(np.float32)
+        p = self.last_poses
+        if p is not None and p.slots.size and slots.size:
+            at = np.minimum(np.searchsorted(p.slots, slots), p.slots.size - 1)
+            seen = p.slots[at] == slots
+            if self._fresh:  # a reused slot's last pose is its former character's
+                seen &= ~np.isin(slots, np.fromiter(self._fresh, np.int64))
+            out[seen] = p.expmap[at[seen]]
+        return out
 
     def _coefficients(
         self,

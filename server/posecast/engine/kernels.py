@@ -136,9 +136,7 @@ class State:
     """What ``pose_chunk`` reads and updates of the crowd, by slot (capacity ``C``).
 
     ``blend_start``/``blend_ticks`` ``(C,)`` int64 (cross-fade start tick and length);
-    ``heading`` ``(C,)`` float64 radians; ``position`` ``(C, 3)`` float64 metres;
-    ``last_rot`` ``(C, J, 4)`` float32 local rotations of the last output (before the
-    scene heading), read by decisions (cross-fade length).
+    ``heading`` ``(C,)`` float64 radians; ``position`` ``(C, 3)`` float64 metres.
     """
 
     cur: Tracks
@@ -148,7 +146,6 @@ class State:
     heading: NDArray[np.float64]
     position: NDArray[np.float64]
     feet: FootState
-    last_rot: NDArray[np.float32]
 
 
 @dataclass(frozen=True)
@@ -323,7 +320,7 @@ def pose_chunk(
     out: Output,
 ) -> None:
     """Poses of the characters in ``slots (n,)`` at ``tick`` into ``out``; updates the foot
-    state and ``last_rot``. ``dt`` seconds since the last tick; ``delta (n, 3 + 3J)``."""
+    state. ``dt`` seconds since the last tick; ``delta (n, 3 + 3J)``."""
     n = slots.size
     root, exp, contact = sample(fr, st.cur, slots, tick)
     prog = (tick - st.blend_start[slots]) / np.maximum(st.blend_ticks[slots], 1)
@@ -355,7 +352,6 @@ def pose_chunk(
     quats = R.quat_from_expmap(exp)
     legs = _plant_feet(st.feet, slots, root, quats, contact, dt)
 
-    st.last_rot[slots] = quats
     head = st.heading[slots]
     pos = st.position[slots]
     out.root_pos[:] = _rot_y(head, root) + pos

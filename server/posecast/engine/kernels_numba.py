@@ -3,21 +3,25 @@
 The same stages as the numpy reference (``kernels.pose_chunk``, whose docstring lists them),
 arranged so that the arithmetic runs in SIMD registers, several characters (or joints) per
 instruction. ``pose_chunk`` takes at most ``ROWS`` characters at a time (it splits bigger
-chunks) and keeps every intermediate in per-thread scratch arrays reused between calls:
+chunks). The exp maps and rotations are built in place in the outputs (``o_exp``,
+``o_rot``: float32, as the reference keeps them); other intermediates live in per-thread
+scratch arrays reused between calls:
 
 1. *gather* (a loop over characters): each track's two database frames are lerped into the
-   chunk's exp maps ``E`` (float64, one row of ``3 J`` per character); roots, track yaws and
-   the root joint's exp map go to structure-of-arrays rows ``T`` (one row per quantity,
-   characters along it). Cross-fading characters (about one in ten) are listed, and their
-   previous track sampled into the rows after the current ones;
+   character's exp map row of ``o_exp``; roots, track yaws and the root joint's exp map go
+   to structure-of-arrays rows ``T`` (one row per quantity, characters along it).
+   Cross-fading characters (about one in ten) are listed, and their previous track
+   sampled into ``PE`` (float64) and the ``T`` rows after the current ones;
 2. *tracks* (vectorized over the tracks): clip -> character space, the root joint's yaw;
 3. *fade* (vectorized over every joint of every fading character): slerp and the exp map
    nearest the incoming clip's;
 4. offsets, posture noise and the gesture overlay (per character, 3 J-wide loops);
-5. exp maps -> quaternions (vectorized over every joint of the chunk);
+5. exp maps -> quaternions, ``o_exp`` -> ``o_rot`` (vectorized over every joint of the
+   chunk, float64 arithmetic);
 6. legs, in blocks of ``BLOCK`` characters: a gather into structure-of-arrays rows ``S``,
    three vectorized loops (forward kinematics and foot planting; two-joint IK of both legs;
-   the scene and the outputs), a scatter to the outputs and the foot state.
+   the scene and the outputs), a scatter of the leg joints, the root and the foot state;
+   then the block's rotations as q16 words (``o_q16``, exactly the protocol's packer).
 
 The vectorized loops are branch-free (both sides computed, then selected), call no libm
 function (sines and cosines: fdlibm's kernels after a Cody-Waite reduction; arc tangents:
@@ -26,7 +30,8 @@ their helpers (``forceinline``), so that LLVM vectorizes them (4 float64 lanes, 
 ``ymm`` registers). The track and leg stages read and write only rows of one scratch array,
 at compile-time constant distances (no run-time alias checks), whose stride is 64 bytes off
 a multiple of 4 KiB (no cache-set conflicts). Arithmetic is float64 (loads from the float32
-database, stores to float32 outputs).
+database and exp maps, stores to float32 outputs); the exp-map lerp and offsets are
+float32, as in the reference.
 
 Model constants (``ik.SOFT_REACH``, ``ik.POLE_FORWARD``, the leg joints and their offsets,
 ``kernels.MAX_REACH``, ``RELOCK_DISTANCE``, ``IK_RAMP``) and the number of joints are passed
@@ -254,9 +259,10 @@ def _sample_track(
     expmap: NDArray[np.float32], root_pos: NDArray[np.float32], contacts: NDArray[np.bool_],
     clip_start: NDArray[np.int64], clip_stop: NDArray[np.int64],
     clip: int, pos0: float, t0: int, rate: float, tick: int,
-    e: NDArray[np.float64], eo: int, T: NDArray[np.float64], t: int,
+    e: NDArray[Any], eo: int, T: NDArray[np.float64], t: int,
 ) -> tuple[bool, bool]:  # fmt: skip
-    """One track: exp maps into ``e[eo : eo + 3 J]``, the clip-space root and the root
+    """One track: exp maps into ``e[eo : eo + 3 J]`` (float32 or float64: the lerp is
+    float32, as the reference's), the clip-space root and the root
     joint's exp map into track row ``t`` of ``T``; returns the foot contacts."""
     ne = expmap.shape[1]
     start = clip_start[clip]
@@ -362,10 +368,11 @@ def _fade(pe: NDArray[np.float64], ce: NDArray[np.float64], wj: NDArray[np.float
 
 # --------------------------------------------------------------------------- stage 5
 @_jit
-def _quats(e: NDArray[np.float64], q: NDArray[np.float64]) -> None:
-    """Exp maps ``e (3 m,)`` -> quaternions ``q (4 m,)``, flat; a loop that vectorizes."""
+def _quats(e: NDArray[np.float32], q: NDArray[np.float32]) -> None:
+    """Exp maps ``e (3 m,)`` float32 -> quaternions ``q (4 m,)`` float32, flat (float64
+    arithmetic); a loop that vectorizes."""
     for k in range(e.size // 3):
-        rx, ry, rz = e[3 * k], e[3 * k + 1], e[3 * k + 2]
+        rx, ry, rz = np.float64(e[3 * k]), np.float64(e[3 * k + 1]), np.float64(e[3 * k + 2])
         t2 = rx * rx + ry * ry + rz * rz
         th = math.sqrt(t2)
         sn, cs = _sin_cos(0.5 * th)
@@ -708,9 +715,9 @@ def _pose_chunk(
     p_rate: NDArray[np.float64], p_yaw: NDArray[np.float64], p_off: NDArray[np.float64],
     blend_start: NDArray[np.int64], blend_ticks: NDArray[np.int64],
     heading: NDArray[np.float64], position: NDArray[np.float64],
-    # feet; last_rot (C, 4J)
+    # feet
     f_lock: NDArray[np.float64], f_locked: NDArray[np.bool_], f_weight: NDArray[np.float64],
-    f_last: NDArray[np.float64], f_yaw: NDArray[np.float64], last_rot: NDArray[np.float32],
+    f_last: NDArray[np.float64], f_yaw: NDArray[np.float64],
     # this tick; ov_exp (M, 3J)
     slots: NDArray[np.int64], tick: int, delta: NDArray[np.float32],
     ov_row: NDArray[np.int64], ov_exp: NDArray[np.float32], ov_w: NDArray[np.float32],
@@ -720,20 +727,20 @@ def _pose_chunk(
     o_root: NDArray[np.float32], o_rot: NDArray[np.float32], o_exp: NDArray[np.float32],
     o_feet: NDArray[np.float32], o_q16: NDArray[np.uint16],
     # scratch (see _scratch)
-    E: NDArray[np.float64], Q: NDArray[np.float64], T: NDArray[np.float64],
-    PE: NDArray[np.float64], CE: NDArray[np.float64], WJ: NDArray[np.float64],
-    FI: NDArray[np.int64], FW: NDArray[np.float64], CON: NDArray[np.bool_],
+    T: NDArray[np.float64], PE: NDArray[np.float64], CE: NDArray[np.float64],
+    WJ: NDArray[np.float64], FI: NDArray[np.int64], FW: NDArray[np.float64],
+    CON: NDArray[np.bool_],
     S: NDArray[np.float64],
 ) -> None:  # fmt: skip
     m = slots.size
     nj = expmap.shape[1] // 3
-    ne, nq = 3 * nj, 4 * nj
-    # 1. sample the tracks; list the cross-fading characters
+    ne = 3 * nj
+    # 1. sample the tracks into the exp map outputs; list the cross-fading characters
     nf = 0
     for i in range(m):
         s = slots[i]
         c0, c1 = _sample_track(expmap, root_pos, contacts, clip_start, clip_stop, c_clip[s],
-                               c_pos0[s], c_t0[s], c_rate[s], tick, E, i * ne, T, i)  # fmt: skip
+                               c_pos0[s], c_t0[s], c_rate[s], tick, o_exp[i], 0, T, i)  # fmt: skip
         T[_T_YAW * _LT + i] = c_yaw[s]
         for c in range(3):
             T[(_T_OFF + c) * _LT + i] = c_off[s, c]
@@ -756,7 +763,7 @@ def _pose_chunk(
     _tracks(T, m + nf)
     for i in range(m):
         for c in range(3):
-            E[i * ne + c] = T[(_T_E + c) * _LT + i]
+            o_exp[i, c] = T[(_T_E + c) * _LT + i]
     for f in range(nf):
         i, w, t = FI[f], FW[f], m + f
         for c in range(3):
@@ -767,29 +774,31 @@ def _pose_chunk(
         for j in range(nj):
             WJ[f * nj + j] = wf
         for k in range(ne):
-            CE[f * ne + k] = E[i * ne + k]
+            CE[f * ne + k] = o_exp[i, k]
     # 3. cross-fades
     if nf:
         _fade(PE, CE, WJ, nf * nj)
         for f in range(nf):
             i = FI[f]
             for k in range(ne):
-                E[i * ne + k] = CE[f * ne + k]
+                o_exp[i, k] = CE[f * ne + k]
     # 4. offsets and noise, the gesture overlay
     for i in range(m):
         for c in range(3):
             T[(_T_R + c) * _LT + i] += delta[i, c]
-        for k in range(ne):
-            E[i * ne + k] += delta[i, 3 + k]
         r = ov_row[i]
-        if r >= 0:
+        if r < 0:
+            for k in range(ne):
+                o_exp[i, k] += delta[i, 3 + k]
+        else:
             for j in range(nj):
                 wj = ov_w[r, j]
                 for c in range(3):
                     k = 3 * j + c
-                    E[i * ne + k] += wj * (ov_exp[r, k] - E[i * ne + k])
+                    x = o_exp[i, k] + delta[i, 3 + k]
+                    o_exp[i, k] = x + wj * (ov_exp[r, k] - x)
     # 5. exp maps -> quaternions
-    _quats(E[: m * ne], Q[: m * nq])
+    _quats(o_exp.reshape(m * ne), o_rot.reshape(m * 4 * nj))
     # 6. legs, feet, the scene, block by block
     for b0 in range(0, m, BLOCK):
         n = min(BLOCK, m - b0)
@@ -797,12 +806,12 @@ def _pose_chunk(
             ii = b0 + i
             s = slots[ii]
             for c in range(4):
-                S[(_S_Q0 + c) * _B + i] = Q[ii * nq + c]
+                S[(_S_Q0 + c) * _B + i] = o_rot[ii, c]
             for leg in range(2):
                 for k in range(3):
-                    jq = ii * nq + 4 * legs[leg, k]
+                    jq = 4 * legs[leg, k]
                     for c in range(4):
-                        S[(_S_LQ + 12 * leg + 4 * k + c) * _B + i] = Q[jq + c]
+                        S[(_S_LQ + 12 * leg + 4 * k + c) * _B + i] = o_rot[ii, jq + c]
                 for c in range(3):
                     S[(_S_LOCK + 3 * leg + c) * _B + i] = f_lock[s, leg, c]
                     S[(_S_LAST + 3 * leg + c) * _B + i] = f_last[s, leg, c]
@@ -819,21 +828,13 @@ def _pose_chunk(
         for i in range(n):
             ii = b0 + i
             s = slots[ii]
-            for leg in range(2):
-                for k in range(3):
-                    jq = ii * nq + 4 * legs[leg, k]
-                    for c in range(4):
-                        Q[jq + c] = S[(_S_LQ + 12 * leg + 4 * k + c) * _B + i]
-            for k in range(nq):
-                v = np.float32(Q[ii * nq + k])
-                last_rot[s, k] = v
-                o_rot[ii, k] = v
             for c in range(4):
                 o_rot[ii, c] = S[(_S_OQ0 + c) * _B + i]
-            for k in range(ne):
-                o_exp[ii, k] = E[ii * ne + k]
             for leg in range(2):
                 for k in range(3):
+                    jq = 4 * legs[leg, k]
+                    for c in range(4):
+                        o_rot[ii, jq + c] = S[(_S_LQ + 12 * leg + 4 * k + c) * _B + i]
                     je = 3 * legs[leg, k]
                     for c in range(3):
                         o_exp[ii, je + c] = S[(_S_OEXP + 9 * leg + 3 * k + c) * _B + i]
@@ -940,7 +941,6 @@ def pose_chunk(
     consts, legs = model_constants(float(dt))
     delta = np.ascontiguousarray(delta, np.float32)
     expmap = _flat(fr.expmap)
-    last_rot = _flat(st.last_rot)
     o_rot, o_exp = _flat(out.rotations), _flat(out.expmap)
     o_q16 = _flat(out.q16) if out.q16 is not None else _no_q16(n)
     scratch = _scratch(expmap.shape[1] // 3)
@@ -951,7 +951,7 @@ def pose_chunk(
             c.clip, c.pos0, c.t0, c.rate, c.yaw, c.off,
             p.clip, p.pos0, p.t0, p.rate, p.yaw, p.off,
             st.blend_start, st.blend_ticks, st.heading, st.position,
-            f.lock, f.locked, f.weight, f.last, f.last_root_yaw, last_rot,
+            f.lock, f.locked, f.weight, f.last, f.last_root_yaw,
             slots[a:b], int(tick), delta[a:b], _NO_ROW[: b - a] if ov is None else row[a:b],
             g, w, consts, legs,
             out.root_pos[a:b], o_rot[a:b], o_exp[a:b], out.feet[a:b], o_q16[a:b], *scratch,
@@ -965,11 +965,10 @@ def _scratch(nj: int) -> tuple[NDArray[Any], ...]:
     """Per-thread scratch arrays for ``ROWS`` characters of ``nj`` joints, kept between
     calls (no allocation, no page faults in the tick)."""
     buf = getattr(_local, "buf", None)
-    if buf is None or buf[0].size != ROWS * 3 * nj:
-        ne, nq = 3 * nj, 4 * nj
+    if buf is None or buf[1].size != ROWS * 3 * nj:
+        ne = 3 * nj
         buf = (
-            np.zeros(ROWS * ne), np.zeros(ROWS * nq), np.zeros(_T_ROWS * _LT),
-            np.zeros(ROWS * ne), np.zeros(ROWS * ne), np.zeros(ROWS * nj),
+            np.zeros(_T_ROWS * _LT), np.zeros(ROWS * ne), np.zeros(ROWS * ne), np.zeros(ROWS * nj),
             np.zeros(ROWS, np.int64), np.zeros(ROWS), np.zeros((ROWS, 2), np.bool_),
             np.zeros(_S_ROWS * _B),
         )  # fmt: skip
@@ -1002,8 +1001,8 @@ def _warm_up() -> None:
               frames.clip_stop):  # fmt: skip
         a.setflags(write=False)
     st = K.State(K.Tracks.empty(1), K.Tracks.empty(1), np.zeros(1, np.int64),
-                 np.ones(1, np.int64), np.zeros(1), np.zeros((1, 3)), K.FootState.empty(1),
-                 np.zeros((1, nj, 4), np.float32))  # fmt: skip
+                 np.ones(1, np.int64), np.zeros(1), np.zeros((1, 3)),
+                 K.FootState.empty(1))  # fmt: skip
     st.blend_start[0] = 1  # a cross-fade runs: compile that path too
     slots = np.zeros(1, np.int64)
     delta = np.zeros((1, 3 + 3 * nj), np.float32)

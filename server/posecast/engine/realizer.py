@@ -562,7 +562,7 @@ class Realizer:
         flat-topped speed lobe: one to six ticks away for some recorded gestures. So at
         submission the row is sampled at the integer ticks of its scheduled stroke phase,
         blended at its weights and fade with the character's current pose
-        (``crowd.last_rot``: the idle posture changes little over a stroke), and the
+        (``crowd.last_expmap``: the idle posture changes little over a stroke), and the
         speed of the performed mode's effectors (``gesture.effector_speed`` over those
         ticks, in the stroke's own window ``stroke_window``: the measure of the
         stroke-timing test) is searched for its peak, ``o`` ticks from the stroke (to a
@@ -604,7 +604,9 @@ class Realizer:
         if nt < 3:
             return
         slots = np.array([it[2] for it in items], dtype=np.int64)
-        base_all = R.expmap_from_quat(sim.crowd.last_rot[slots].astype(np.float64))
+        # the exp maps of the rotations, angles in [0, pi] (the blend's branch)
+        last = sim.crowd.last_expmap(slots).astype(np.float64)
+        base_all = R.expmap_from_quat(R.quat_from_expmap(last))
         modes = [_performed_mode(it[1]) for it in items]
 
         def offsets(sel: NDArray[np.int64]) -> NDArray[np.float64]:
