@@ -48,7 +48,7 @@ class TickResult:
 
     tick: int
     poses: Poses
-    ids: NDArray[np.object_]  # (N,) character ids, in the order of poses.slots
+    ids: NDArray[np.object_]  # (N,) character ids, in the order of poses.slots (read-only)
     events: list[Any]
 
 
@@ -79,6 +79,8 @@ class Simulation:
         self.characters: dict[str, CharacterInfo] = {}
         self._slot_ids: dict[int, str] = {}
         self._ids_by_slot = np.empty(0, dtype=object)
+        # the last tick's ids and slots: reused while no character came or went
+        self._ids: tuple[NDArray[np.int64], NDArray[np.object_]] | None = None
         self.layers: list[LayerProvider] = []
         self._pending: list[Callable[[], None]] = []
 
@@ -114,6 +116,7 @@ class Simulation:
             grown[: self._ids_by_slot.size] = self._ids_by_slot
             self._ids_by_slot = grown
         self._ids_by_slot[slot] = char_id
+        self._ids = None
         return info
 
     def get(self, char_id: str) -> CharacterInfo:
@@ -128,6 +131,7 @@ class Simulation:
         del self.characters[char_id]
         del self._slot_ids[info.slot]
         self._ids_by_slot[info.slot] = None
+        self._ids = None
 
     def id_of_slot(self, slot: int) -> str:
         return self._slot_ids[slot]
@@ -178,10 +182,20 @@ class Simulation:
                 overlays.append(ov)
         overlay = _merge_overlays(overlays)
         poses = self.crowd.step(self.tick, overlay)
-        n = poses.slots.size
-        dense = n == 0 or int(poses.slots[-1]) == n - 1  # slots 0 .. n - 1: copy a slice
-        ids = self._ids_by_slot[:n].copy() if dense else self._ids_by_slot[poses.slots]
-        return TickResult(self.tick, poses, ids, events)
+        return TickResult(self.tick, poses, self._ids_of(poses.slots), events)
+
+    def _ids_of(self, slots: NDArray[np.int64]) -> NDArray[np.object_]:
+        """``(N,)`` read-only object array, the ids of the characters in ``slots (N,)``;
+        the last tick's array while the slots and their ids are unchanged (copying 10,000
+        references costs ~0.1 ms a tick)."""
+        if self._ids is not None and np.array_equal(self._ids[0], slots):
+            return self._ids[1]
+        n = slots.size
+        dense = n == 0 or int(slots[-1]) == n - 1  # slots 0 .. n - 1: copy a slice
+        ids = self._ids_by_slot[:n].copy() if dense else self._ids_by_slot[slots]
+        ids.setflags(write=False)
+        self._ids = (slots.copy(), ids)
+        return ids
 
 
 def _merge_overlays(overlays: list[Overlay]) -> Overlay | None:
