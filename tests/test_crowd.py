@@ -164,6 +164,41 @@ def test_emotion_is_smoothed_and_clamped(starter_db: MotionDB, lib: IdleLibrary)
     np.testing.assert_allclose(crowd.emotion[s], [0.6, 0.8], atol=1e-3)
 
 
+def test_emotion_smoothing_settles_bit_for_bit(starter_db: MotionDB, lib: IdleLibrary) -> None:
+    """Smoothing skips the emotions a step would leave as they are, and resumes when the
+    target, the profile or the step size changes: the emotions stay those of the plain
+    per-tick formula, bit for bit."""
+    crowd = Crowd(starter_db, library=lib)
+    tau = np.array([0.1, 0.0, 0.05])
+    slots = [crowd.add(i, Profile(emotion_tau=float(t)), emotion=(0.2, -0.1)) for i, t in
+             enumerate(tau)]  # fmt: skip
+    want = crowd.emotion[slots].copy()
+    target = want.copy()
+    tick = 0
+    for step in range(320):
+        if step in (5, 200):
+            s = 0 if step == 5 else 2
+            target[s] = (0.7, 0.4) if step == 5 else (-0.3, 0.6)
+            crowd.set_emotion(slots[s], *target[s])
+            crowd.set_emotion(slots[1], *target[s][::-1])
+            target[1] = target[s][::-1]
+        if step == 260:
+            tau[2] = 0.2
+            crowd.set_profile(slots[2], Profile(emotion_tau=0.2))
+            assert not crowd.settled[slots[2]]
+        skip = 2 if step in (150, 151, 300) else 1
+        tick += skip
+        crowd.step(tick)
+        k = np.where(tau > 0, 1.0 - np.exp(-(skip / crowd.tick_rate) / np.maximum(tau, 1e-9)), 1.0)
+        want = want + k[:, None] * (target - want)
+        np.testing.assert_array_equal(crowd.emotion[slots], want)
+        if step in (5, 200):
+            assert not crowd.settled[slots].all()
+        if step in (149, 199, 259):  # long after the last change: every emotion settled
+            assert crowd.settled[slots].all()
+    np.testing.assert_allclose(crowd.emotion[slots], target, atol=1e-12)
+
+
 def test_profile_validation() -> None:
     with pytest.raises(ValueError, match="alpha must be >= 1"):
         Profile(alpha=0.5)

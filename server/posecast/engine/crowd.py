@@ -218,6 +218,13 @@ class Crowd:
         self.forced_target = np.full(n, -1, np.int8)
         self.emotion = np.zeros((n, 2))
         self.emotion_target = np.zeros((n, 2))
+        # Smoothing settles: True where the last step left the emotion as it was (at its
+        # target, or as near as float64 steps get) with its style weights up to date, so
+        # that the next step would change nothing until the target, the profile or dt
+        # changes (those clear it); ``_all_settled``: every slot is.
+        self.settled = np.zeros(n, bool)
+        self._all_settled = False
+        self._settled_dt: float | None = None
         self.params = _Params.empty(n)
         self.lod = np.zeros(n, np.int8)
         self.position = np.zeros((n, 3))
@@ -254,7 +261,7 @@ class Crowd:
         n = self.capacity * 2
         for name in ("active", "phase", "category", "blend_start", "blend_ticks",
                      "next_event", "last_clip", "lod", "heading", "forced_target",
-                     "spawn_frame"):  # fmt: skip
+                     "spawn_frame", "settled"):  # fmt: skip
             a = getattr(self, name)
             b = np.zeros(n, dtype=a.dtype)
             b[: a.shape[0]] = a
@@ -304,6 +311,7 @@ class Crowd:
         self.lod[s] = lod
         self.noise_phase[s] = rng.uniform(0.0, 1.0e4, size=self.noise_phase.shape[1])
         self.style_emotion[s] = np.nan
+        self._unsettle(s)
         self.last_clip[s] = -1
         self.forced_target[s] = -1
         self._start_initial_rest(s, tick)
@@ -323,6 +331,7 @@ class Crowd:
     def set_profile(self, slot: int, profile: Profile) -> None:
         self.profiles[slot] = profile
         self.params.set(slot, profile)
+        self._unsettle(slot)
         self.noise_amp[slot] = K.noise_amplitudes(
             self.lib.noise_std, self.params.noise_amp[slot : slot + 1], np.ones(1, bool)
         )[0]
@@ -345,6 +354,11 @@ class Crowd:
         self.emotion_target[slot] = e
         if immediate:
             self.emotion[slot] = e
+        self._unsettle(slot)
+
+    def _unsettle(self, slot: int) -> None:
+        self.settled[slot] = False
+        self._all_settled = False
 
     def set_pause_adaptation(self, slot: int, on: bool) -> None:
         """Switch equation 2 on or off (e.g. off while the character speaks)."""
@@ -606,16 +620,12 @@ class Crowd:
         if due.size:
             self._decide(due, tick)
 
-        # 2. Emotion smoothing toward the targets.
-        tau = self.params.tau[rows]
-        k = np.where(tau > 0, 1.0 - np.exp(-dt / np.maximum(tau, 1e-9)), 1.0)
-        emotion = self.emotion[rows]
-        emotion += k[:, None] * (self.emotion_target[rows] - emotion)
-        self.emotion[rows] = emotion
+        # 2. Emotion smoothing toward the targets, where it is not settled.
+        moving = self._smooth_emotions(idx, rows, dt)
 
         # 3. Coefficients over the basis: emotional resting-posture weights, then Perlin
         # noise on the principal components (only for characters with level of detail 0).
-        coef = self._coefficients(idx, rows, tick, emotion)
+        coef = self._coefficients(idx, rows, tick, moving)
         ov = self._overlay_rows(idx, overlay)
 
         # 4. Poses, chunk by chunk: one matrix product, then the element-wise pipeline.
@@ -649,28 +659,54 @@ class Crowd:
             out[seen] = p.expmap[at[seen]]
         return out
 
+    def _smooth_emotions(
+        self, idx: NDArray[np.int64], rows: slice | NDArray[np.int64], dt: float
+    ) -> NDArray[np.int64]:
+        """One step of every unsettled emotion of the characters ``idx (n,)`` (per-slot
+        arrays indexed by ``rows``) toward its target, ``dt`` seconds (``Profile.
+        emotion_tau``); returns ``(m,)`` the slots it stepped, ascending."""
+        if dt != self._settled_dt:  # another step size: any emotion may move again
+            self._settled_dt = dt
+            self.settled[:] = False
+            self._all_settled = False
+        if self._all_settled:
+            return np.zeros(0, np.int64)
+        moving = idx[~self.settled[rows]]
+        tau = self.params.tau[moving]
+        k = np.where(tau > 0, 1.0 - np.exp(-dt / np.maximum(tau, 1e-9)), 1.0)
+        emotion = self.emotion[moving]
+        stepped = emotion + k[:, None] * (self.emotion_target[moving] - emotion)
+        self.emotion[moving] = stepped
+        # bit for bit (a zero's sign too): the next step's inputs would be these
+        still = (stepped.view(np.int64) == emotion.view(np.int64)).all(axis=1)
+        self.settled[moving] = still
+        self._all_settled = bool(still.all())
+        return moving
+
     def _coefficients(
         self,
         idx: NDArray[np.int64],
         rows: slice | NDArray[np.int64],
         tick: int,
-        emotion: NDArray[np.float64],
+        check: NDArray[np.int64],
     ) -> NDArray[np.float32]:
         """``(n, S + K)`` float32 coefficients of the characters ``idx (n,)`` (per-slot
         arrays indexed by ``rows``: ``idx`` or the same slots as a slice) over
-        ``self.basis``; ``emotion (n, 2)`` their emotions now. A view of ``self.coef``
-        where ``rows`` is a slice."""
+        ``self.basis``; style weights are checked only for ``check (m,)`` (slots,
+        ascending: those whose emotion or profile may have changed since the last tick,
+        the others' are up to date). A view of ``self.coef`` where ``rows`` is a slice."""
         lib = self.lib
         n = idx.size
         s = lib.style_points.shape[0]
         kn = lib.noise_components.shape[0]
-        if s:
-            strength = self.params.emo_posture[rows]
-            seen = self.style_emotion[rows]
+        if s and check.size:
+            strength = self.params.emo_posture[check]
+            emotion = self.emotion[check]
+            seen = self.style_emotion[check]
             stale = (seen[:, 0] != emotion[:, 0]) | (seen[:, 1] != emotion[:, 1])
-            stale |= self.style_strength[rows] != strength
+            stale |= self.style_strength[check] != strength
             if stale.any():
-                redo = idx[stale]
+                redo = check[stale]
                 self.coef[redo, :s] = K.style_weights(emotion[stale], lib.style_points,
                                                       strength[stale])  # fmt: skip
                 self.style_emotion[redo] = emotion[stale]
