@@ -135,3 +135,21 @@ def test_pack_q16_edge_quaternions() -> None:
     for q in (unit, rand, ties, rand[:, [1, 0, 3, 2]]):
         q = q.astype(np.float32)[:, None, :]
         np.testing.assert_array_equal(KN.pack_q16(q).reshape(-1, 3), pack_wxyz(q))
+
+
+def test_wide_vectors_respects_the_users_choice(monkeypatch: pytest.MonkeyPatch) -> None:
+    import numba
+    from llvmlite import binding as ll
+
+    monkeypatch.setattr(numba.config, "CPU_FEATURES", "+avx2")
+    assert KN._wide_vectors() is None and numba.config.CPU_FEATURES == "+avx2"
+    monkeypatch.setattr(numba.config, "CPU_FEATURES", None)
+    monkeypatch.setenv("POSECAST_NUMBA_WIDE", "0")
+    assert KN._wide_vectors() is None and numba.config.CPU_FEATURES is None
+    monkeypatch.delenv("POSECAST_NUMBA_WIDE")
+    host = ll.get_host_cpu_features().flatten()
+    got = KN._wide_vectors()
+    if "+avx512f" in host.split(","):
+        assert got == host + ",-prefer-256-bit" == numba.config.CPU_FEATURES
+    else:
+        assert got is None and numba.config.CPU_FEATURES is None

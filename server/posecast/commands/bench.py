@@ -227,7 +227,11 @@ def machine_info() -> dict[str, Any]:
     try:
         import numba
 
+        from ..engine import kernels_numba
+
         info["numba"] = numba.__version__
+        # 512-bit vectors on AVX-512 CPUs (kernels_numba._wide_vectors)
+        info["numba_wide_vectors"] = kernels_numba.WIDE_VECTORS is not None
     except ImportError:
         info["numba"] = None
     try:

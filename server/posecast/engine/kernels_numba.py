@@ -46,6 +46,7 @@ extra).
 from __future__ import annotations
 
 import math
+import os
 import threading
 from typing import Any
 
@@ -71,6 +72,30 @@ _TWO_OVER_PI = 6.36619772367581382433e-01
 _LN2_HI = 6.93147180369123816490e-01
 _LN2_LO = 1.90821492927058770002e-10
 _INV_LN2 = 1.44269504088896338700e00
+
+
+def _wide_vectors() -> str | None:
+    """Let LLVM vectorize with 512-bit registers where the CPU has AVX-512: its default
+    tuning for these CPUs prefers 256-bit vectors, and the kernels' long element-wise loops
+    run ~20% faster with 8 float64 lanes (measured on the benchmark machine, BENCHMARKS.md).
+    Sets numba's CPU feature string (``numba.config.CPU_FEATURES``, read when numba first
+    compiles) to the host's plus ``-prefer-256-bit``, unless the user has set one
+    (``NUMBA_CPU_FEATURES``) or ``POSECAST_NUMBA_WIDE=0``. Returns the string set, or None.
+    Numba's cache keys on the feature string: code compiled either way is never mixed up.
+    """
+    config: Any = nb.config
+    if config.CPU_FEATURES is not None or os.environ.get("POSECAST_NUMBA_WIDE") == "0":
+        return None
+    from llvmlite import binding as ll
+
+    features = ll.get_host_cpu_features().flatten()
+    if "+avx512f" not in features.split(","):
+        return None
+    config.CPU_FEATURES = features + ",-prefer-256-bit"
+    return str(config.CPU_FEATURES)
+
+
+WIDE_VECTORS = _wide_vectors()
 
 _FLAGS = {"contract", "arcp", "nsz"}  # fused multiply-adds, no reassociation, NaN-safe
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy", fastmath=_FLAGS)
@@ -337,19 +362,22 @@ def _fade(pe: NDArray[np.float64], ce: NDArray[np.float64], wj: NDArray[np.float
         wa = 1.0 - w if small else wa
         wb = w if small else wb
         qw, qx, qy, qz = wa * aw + wb * bw, wa * ax + wb * bx, wa * ay + wb * by, wa * az + wb * bz
-        n2 = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        ok = n2 > 0
-        inv_n = 1.0 / n2
-        qw = qw * inv_n if ok else 1.0
-        qx = qx * inv_n if ok else 0.0
-        qy = qy * inv_n if ok else 0.0
-        qz = qz * inv_n if ok else 0.0
-        rx, ry, rz = _expmap_from_quat(qw, qx, qy, qz)
+        # (unit already: the slerp of unit quaternions; the reference's renormalisation
+        # moves it by an ulp.) Its exp map (``_expmap_from_quat``), keeping the angle
+        # ``th`` and the axis ``u`` for the nearest equivalent below.
+        neg = qw < 0.0
+        qw, qx, qy, qz = (-qw if neg else qw), (-qx if neg else qx), (-qy if neg else qy), \
+            (-qz if neg else qz)  # fmt: skip
+        qw = min(qw, 1.0)
+        sx = math.sqrt(qx * qx + qy * qy + qz * qz)
+        th = 2.0 * _atan2_pos(sx, qw)
+        isx = 1.0 / sx
+        kf = th * isx
+        kf = 2.0 / max(qw, 1e-12) if sx < 1e-6 else kf
+        rx, ry, rz = qx * kf, qy * kf, qz * kf
         # nearest equivalent of r to the incoming clip's exp map
-        th = math.sqrt(rx * rx + ry * ry + rz * rz)
         turn = th > 1e-9
-        ith = 1.0 / th
-        ux, uy, uz = rx * ith, ry * ith, rz * ith
+        ux, uy, uz = qx * isx, qy * isx, qz * isx
         dbest = (rx - ref0) ** 2 + (ry - ref1) ** 2 + (rz - ref2) ** 2
         t = th - _TWO_PI
         cx, cy, cz = ux * t, uy * t, uz * t
