@@ -102,9 +102,10 @@ def test_solve_legs_ankles_are_where_forward_kinematics_puts_them() -> None:
     assert LEG_JOINTS.shape == (2, 3)
 
 
-def test_compiled_noise_equals_the_reference() -> None:
+@pytest.mark.parametrize("n", [64, 2500])  # 2,500: more than one block of the scratch
+def test_compiled_noise_equals_the_reference(n: int) -> None:
     rng = np.random.default_rng(1)
-    n, k = 64, 12
+    k = 12
     freq = (0.25 * np.sqrt(np.arange(1, k + 1))).astype(np.float32)
     speed = rng.uniform(0.5, 2.0, n)
     phase = rng.uniform(0, 1e4, (n, k))
@@ -117,6 +118,10 @@ def test_compiled_noise_equals_the_reference() -> None:
         np.testing.assert_array_equal(ref, fast)
         x = t * freq.astype(np.float64)[None] * speed[:, None] + phase
         np.testing.assert_allclose(ref, (fractal1d(x) * amp).astype(np.float32))
+    strided = np.zeros((n, k + 3), np.float32)[:, 1 : k + 1]  # not contiguous
+    KN.noise_coefficients(1.7, freq, speed, phase, amp, strided)
+    K.noise_coefficients(1.7, freq, speed, phase, amp, ref)
+    np.testing.assert_array_equal(strided, ref)
 
 
 def test_compiled_sin_cos_and_quaternions_match_numpy() -> None:

@@ -879,36 +879,53 @@ def _pose_chunk(
 
 
 # --------------------------------------------------------------------------- noise
-@_jit
+@_inline
 def _gradient(i: int) -> float:
-    """``noise._hash_gradient`` of one lattice point (splitmix64 finaliser)."""
+    """``noise._hash_gradient`` of one lattice point (splitmix64 finaliser; the top 53
+    bits are exact as an int64, whose conversion vectorizes)."""
     z = np.uint64(i) + np.uint64(0x9E3779B97F4A7C15)
     z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
     z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
     z = z ^ (z >> np.uint64(31))
-    return np.float64(z >> np.uint64(11)) * (2.0 / 2.0**53) - 1.0
+    return np.float64(np.int64(z >> np.uint64(11))) * (2.0 / 2.0**53) - 1.0
 
 
-@_jit
+@_inline
 def _perlin(x: float) -> float:
     i0 = math.floor(x)
     f = x - i0
-    i = int(i0)
+    i = np.int64(i0)
     fade = f * f * f * (f * (f * 6.0 - 15.0) + 10.0)
-    return (1.0 - fade) * (_gradient(i) * f) + fade * (_gradient(i + 1) * (f - 1.0))
+    g0, g1 = _gradient(i), _gradient(i + 1)  # type: ignore[arg-type]
+    return (1.0 - fade) * (g0 * f) + fade * (g1 * (f - 1.0))
 
 
 @_jit
 def _noise(
     t: float, freq: NDArray[np.float32], speed: NDArray[np.float64],
     phase: NDArray[np.float64], amp: NDArray[np.float64], out: NDArray[np.float32],
+    X: NDArray[np.float64],
 ) -> None:  # fmt: skip
-    for i in range(out.shape[0]):
-        for k in range(out.shape[1]):
-            x = t * np.float64(freq[k]) * speed[i] + phase[i, k]
-            # two octaves (see noise.fractal1d)
+    """``out (n, K)``: two octaves of Perlin noise per character and component (see
+    ``noise.fractal1d``), in blocks of ``X.size // K`` characters: the noise times
+    ``t * freq * speed`` into the scratch ``X``, then one flat loop over the block's
+    (character, component) pairs that vectorizes (the hash is 64-bit integer arithmetic:
+    AVX-512's ``vpmullq``). Bit for bit the numpy reference's values."""
+    n, kn = out.shape
+    of = out.reshape(n * kn)
+    pf = phase.reshape(n * kn)
+    af = amp.reshape(n * kn)
+    rows = X.size // kn
+    for a in range(0, n, rows):
+        b = min(a + rows, n)
+        for i in range(a, b):
+            for k in range(kn):
+                X[(i - a) * kn + k] = t * np.float64(freq[k]) * speed[i]
+        m0 = a * kn
+        for m in range((b - a) * kn):
+            x = X[m] + pf[m0 + m]
             v = _perlin(x) + 0.5 * _perlin(x * 2.0 + 1013.0)
-            out[i, k] = v * amp[i, k]
+            of[m0 + m] = v * af[m0 + m]
 
 
 def noise_coefficients(
@@ -920,8 +937,17 @@ def noise_coefficients(
     out: NDArray[np.float32],
 ) -> None:
     """``kernels.noise_coefficients``, compiled."""
+    if out.size == 0:
+        return
+    kn = out.shape[1]
+    x = getattr(_local, "noise", None)
+    if x is None or x.size != ROWS * kn:
+        x = _local.noise = np.empty(ROWS * kn)
+    o = out if out.flags.c_contiguous else np.empty(out.shape, np.float32)
     _noise(float(t), np.ascontiguousarray(freq, np.float32), np.ascontiguousarray(speed),
-           np.ascontiguousarray(phase), np.ascontiguousarray(amp), out)  # fmt: skip
+           np.ascontiguousarray(phase), np.ascontiguousarray(amp), o, x)  # fmt: skip
+    if o is not out:
+        out[...] = o
 
 
 # --------------------------------------------------------------------------- entry point
