@@ -578,7 +578,7 @@ def pipeline_counts(
     """
     j = NUM_JOINTS
     sample = 2 * 3 * j + 9 + 8 + 30 + 40 + 28 + 30 + 40  # lerp, root, yaw, root quat
-    fade_joint = 2 * 40 + 7 + 20 + 3 * 30 + 12 + 12 + 40 + 30
+    fade_joint = 2 * 40 + 7 + 20 + 3 * 30 + 12 + 40 + 30  # (no renormalisation)
     flops = {
         "coefficients": styles * 8 + 20 + near * noise_pcs * 2 * 25,
         "matmul": 2 * (styles + noise_pcs) * (3 + 3 * j),
@@ -591,6 +591,8 @@ def pipeline_counts(
         "foot_planting": 2 * 20 + 2 * 30,
         "two_joint_ik": 2 * 300,
         "scene_outputs": 38 + 24 + 28 + 60 + 6 * 40,
+        # abs x4, 3 compares, 3 products, 3 roundings, 3 multiply-adds per quaternion
+        "q16_words": j * 16,
     }
     frame = 4 * (3 * j + 3) + 2  # float32 exp maps and root, contacts
     nbytes = {
