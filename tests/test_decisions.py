@@ -10,11 +10,24 @@ import numpy as np
 import pytest
 
 from posecast.engine.crowd import MAX_JUNCTION_GAP, Crowd
-from posecast.engine.decisions import DecisionTables, gap_from_frames, gap_rows, kth_true, prefer
-from posecast.engine.emotion_select import eligible_transitions, select_transition
+from posecast.engine.decisions import (
+    CandidatePools,
+    ColumnWords,
+    DecisionTables,
+    any_rows,
+    count_rows,
+    gap_from_frames,
+    gap_rows,
+    kth_true,
+    pack_rows,
+    prefer,
+    prefer_rows,
+    unpack_rows,
+)  # fmt: skip
+from posecast.engine.emotion_select import eligible_transitions, eligible_words, select_transition
 from posecast.engine.library import IdleLibrary, build_library
 from posecast.engine.motiondb import MotionDB, load
-from posecast.engine.profile import PRESETS
+from posecast.engine.profile import PRESETS, Profile
 
 
 @pytest.fixture(scope="module")
@@ -81,6 +94,67 @@ def test_kth_true_and_prefer() -> None:
     np.testing.assert_array_equal(prefer(one, np.zeros_like(one)), one)
 
 
+def test_bit_rows_are_the_boolean_rows() -> None:
+    rng = np.random.default_rng(3)
+    for i in (1, 63, 64, 65, 160):
+        m = rng.random((9, i)) < rng.uniform(0.0, 0.2, (9, 1))
+        m[0] = False
+        m[1, : min(2, i)] = True
+        words = pack_rows(m)
+        assert words.dtype == np.uint64 and words.shape == (9, -(-i // 64))
+        np.testing.assert_array_equal(unpack_rows(words, i), m)
+        np.testing.assert_array_equal(count_rows(words), m.sum(axis=1))
+        np.testing.assert_array_equal(any_rows(words), m.any(axis=1))
+        sub = m & (rng.random(m.shape) < 0.5)
+        np.testing.assert_array_equal(unpack_rows(prefer_rows(words, pack_rows(sub)), i),
+                                      prefer(m, sub))  # fmt: skip
+        some = np.flatnonzero(m.any(axis=1))
+        k = np.array([rng.integers(c) for c in m[some].sum(axis=1)], np.int64)
+        want = [np.flatnonzero(m[r])[kk] for r, kk in zip(some, k, strict=True)]
+        np.testing.assert_array_equal(kth_true(unpack_rows(words[some], i), k), want)
+
+
+def test_candidate_pools_hold_each_masks_columns(db: MotionDB, lib: IdleLibrary) -> None:
+    t = lib.decisions
+    pools = CandidatePools(t)
+    trans = ~t.supplemental
+    perf = np.asarray(db.clip_performers)[t.clips]
+    masks = [np.ones(t.num_columns, bool), *(perf == p for p in sorted(set(perf)))]
+    rows = [pools.row_of(None if r == 0 else m) for r, m in enumerate(masks)]
+    assert rows == list(range(len(masks)))
+    assert pools.row_of(masks[1].copy()) == 1  # the same mask again: the same row
+    for row, allowed in zip(rows, masks, strict=True):
+        supp = allowed & t.supplemental
+        np.testing.assert_array_equal(unpack_rows(pools.supplemental[row : row + 1],
+                                                  t.num_columns)[0], supp)  # fmt: skip
+        assert pools.has_supplemental[row] == supp.any()
+        assert pools.has_shift[row] == (allowed & trans).any()
+        shifts = unpack_rows(pools.shifts[row], t.num_columns)
+        to = unpack_rows(pools.shifts_to[row].reshape(12, -1), t.num_columns).reshape(4, 3, -1)
+        for p in range(-1, 3):
+            start = allowed & trans & (t.start == p)
+            np.testing.assert_array_equal(shifts[p + 1], start if start.any() else allowed & trans)
+            for q in range(3):
+                np.testing.assert_array_equal(to[p + 1, q], start & (t.end == q))
+                assert pools.has_shift_to[row, p + 1, q] == (start & (t.end == q)).any()
+
+
+def test_column_words_look_up_the_interval_tests(lib: IdleLibrary) -> None:
+    """The bounds' look-up tables admit exactly the columns the float32 comparisons do,
+    on the bounds themselves too; a NaN bound admits nothing."""
+    t = lib.decisions
+    iv = np.array(t.intervals, np.float32)
+    iv[3, 1] = np.nan
+    words = ColumnWords.build(iv, t.neutral, t.performer, len(t.performers))
+    rng = np.random.default_rng(4)
+    values = np.concatenate([rng.uniform(-1.2, 1.2, 200).astype(np.float32), t.intervals.ravel()])
+    for b, side in enumerate(("right", "left", "right", "left")):
+        j = np.searchsorted(words.bounds[b], values, side=side)
+        want = iv[:, b] <= values[:, None] if b % 2 == 0 else values[:, None] <= iv[:, b]
+        np.testing.assert_array_equal(unpack_rows(words.within[b, j], t.num_columns), want)
+    assert not unpack_rows(words.within[1], t.num_columns)[:, 3].any()
+
+
 def test_eligible_transitions_equal_select_transition(db: MotionDB, lib: IdleLibrary) -> None:
     """Random candidate sets, emotions (some on interval bounds), performers and clips to
     avoid: drawing the k-th eligible clip is what select_transition draws."""
@@ -102,6 +176,9 @@ def test_eligible_transitions_equal_select_transition(db: MotionDB, lib: IdleLib
     pool, matched = eligible_transitions(cands, emotion, t.intervals, t.neutral, t.performer,
                                          t.clip_performer[held], avoid)  # fmt: skip
     assert 0.1 < matched.mean() < 0.95
+    words, same = eligible_words(pack_rows(cands), emotion, t.words, t.clip_performer[held], avoid)
+    np.testing.assert_array_equal(unpack_rows(words, t.num_columns), pool)
+    np.testing.assert_array_equal(same, matched)
     seeds = rng.integers(0, 2**31, n)
     for r in range(n):
         a, b = np.random.default_rng(seeds[r]), np.random.default_rng(seeds[r])
@@ -119,6 +196,26 @@ def test_eligible_transitions_reject_an_empty_row(lib: IdleLibrary) -> None:
     with pytest.raises(ValueError, match="no candidate clips to choose from"):
         eligible_transitions(cands, np.zeros((2, 2)), t.intervals, t.neutral, t.performer,
                              np.zeros(2, np.int64), np.full(2, -1))  # fmt: skip
+
+
+def test_a_profile_without_balance_shifts_is_refused(db: MotionDB, lib: IdleLibrary) -> None:
+    """Performers who recorded clips but no balance shift: adding such a character or
+    giving one that profile fails and changes nothing (no half-added character)."""
+    t = lib.decisions
+    trans = {t.performers[p] for p in t.performer[~t.supplemental]}
+    none = sorted(set(db.clip_performers) - trans)[0]
+    crowd = Crowd(db, library=lib, capacity=2)
+    s = crowd.add(1)
+    with pytest.raises(ValueError, match=f"no balance shifts recorded by {none}"):
+        crowd.add(2, Profile(performers=(none,)))
+    assert crowd.num_characters == 1
+    with pytest.raises(ValueError, match=f"no balance shifts recorded by {none}"):
+        crowd.set_profile(s, Profile(performers=(none,)))
+    assert crowd.profiles[s] == Profile() and crowd.clip_masks[s] is None
+    with pytest.raises(ValueError, match="no clips recorded by nobody"):
+        crowd.set_profile(s, Profile(performers=("nobody",)))
+    for tick in range(1, 200):  # still steps
+        crowd.step(tick)
 
 
 def test_decisions_follow_the_rules_on_real_data(db: MotionDB, lib: IdleLibrary) -> None:

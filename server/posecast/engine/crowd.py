@@ -26,14 +26,22 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
 from . import kernels as K
-from .decisions import gap_rows, kth_true, prefer
-from .emotion_select import eligible_transitions
+from .decisions import (
+    CandidatePools,
+    count_rows,
+    gap_rows,
+    kth_true,
+    pack_rows,
+    prefer_rows,
+    unpack_rows,
+)
+from .emotion_select import eligible_words
 from .kernels import IK_RAMP, MAX_REACH, RELOCK_DISTANCE, FootState, Tracks
 from .library import IdleLibrary, build_library
 from .motiondb import MotionDB, Posture
@@ -49,6 +57,9 @@ class Phase(IntEnum):
     REST = 0
     SHIFT = 1
     SUPPLEMENTAL = 2
+
+
+_REST = int(Phase.REST)  # numpy compares plain ints several times faster than IntEnums
 
 
 #: Largest joint rotation (radians, joints below the root) between the current pose and a
@@ -247,6 +258,11 @@ class Crowd:
         self.profiles: list[Profile | None] = [None] * n
         self.rngs: list[np.random.Generator | None] = [None] * n
         self.clip_masks: list[NDArray[np.bool_] | None] = [None] * n
+        # each slot's row of candidate columns (its clip mask's, see decisions)
+        self._pools = CandidatePools(self.lib.decisions)
+        self.mask_row = np.zeros(n, np.int64)
+        # the junction-compatible columns (``MAX_JUNCTION_GAP``) from each idle clip's end
+        self._compatible = pack_rows(self.lib.decisions.gap <= MAX_JUNCTION_GAP)
         self.last_tick: int | None = None
 
     # ------------------------------------------------------------------ management
@@ -261,7 +277,7 @@ class Crowd:
         n = self.capacity * 2
         for name in ("active", "phase", "category", "blend_start", "blend_ticks",
                      "next_event", "last_clip", "lod", "heading", "forced_target",
-                     "spawn_frame", "settled"):  # fmt: skip
+                     "spawn_frame", "settled", "mask_row"):  # fmt: skip
             a = getattr(self, name)
             b = np.zeros(n, dtype=a.dtype)
             b[: a.shape[0]] = a
@@ -301,8 +317,8 @@ class Crowd:
         s = int(free[0])
         rng = np.random.default_rng(seed)
         self.rngs[s] = rng
-        self.active[s] = True
         self.set_profile(s, profile or Profile())
+        self.active[s] = True
         e = _clamp_disc(np.asarray(emotion, dtype=np.float64))
         self.emotion[s] = e
         self.emotion_target[s] = e
@@ -329,22 +345,31 @@ class Crowd:
             raise KeyError(f"no character in slot {slot}")
 
     def set_profile(self, slot: int, profile: Profile) -> None:
+        """Give the character in ``slot`` ``profile`` (nothing changes if it is refused).
+
+        Raises:
+            ValueError: ``profile.performers`` recorded no clip, or no balance shift.
+        """
+        mask, row = None, 0
+        if profile.performers:
+            who = ", ".join(profile.performers)
+            mask = np.isin(np.asarray(self.db.clip_performers), list(profile.performers))
+            if not mask.any():
+                raise ValueError(
+                    f"no clips recorded by {who}; known performers: "
+                    f"{', '.join(sorted(set(self.db.clip_performers)))}"
+                )
+            row = self._pools.row_of(mask[self.lib.decisions.clips])
+            if not self._pools.has_shift[row]:
+                raise ValueError(f"no balance shifts recorded by {who}")
         self.profiles[slot] = profile
         self.params.set(slot, profile)
         self._unsettle(slot)
         self.noise_amp[slot] = K.noise_amplitudes(
             self.lib.noise_std, self.params.noise_amp[slot : slot + 1], np.ones(1, bool)
         )[0]
-        if profile.performers:
-            mask = np.isin(np.asarray(self.db.clip_performers), list(profile.performers))
-            if not mask.any():
-                raise ValueError(
-                    f"no clips recorded by {', '.join(profile.performers)}; known performers: "
-                    f"{', '.join(sorted(set(self.db.clip_performers)))}"
-                )
-            self.clip_masks[slot] = mask
-        else:
-            self.clip_masks[slot] = None
+        self.clip_masks[slot] = mask
+        self.mask_row[slot] = row
 
     def set_emotion(self, slot: int, evaluation: float, activation: float, *,
                     immediate: bool = False) -> None:  # fmt: skip
@@ -400,6 +425,10 @@ class Crowd:
         assert rng is not None
         return rng
 
+    def _generators(self) -> list[np.random.Generator]:
+        """``rngs`` for indexing by the slots of active characters (never None there)."""
+        return cast("list[np.random.Generator]", self.rngs)
+
     def _start_initial_rest(self, s: int, tick: int) -> None:
         rng = self._rng(s)
         pool = np.concatenate(self.lib.transitions_from)
@@ -439,7 +468,7 @@ class Crowd:
         """Decisions of the characters ``due (D,)`` (slots, ascending) whose rest or clip
         ends at ``tick``, all at once; events are recorded in slot order."""
         first = len(self.events)
-        resting = self.phase[due] == Phase.REST
+        resting = self.phase[due] == _REST
         ends = due[~resting]
         if ends.size:
             clips = self.cur.clip[ends]
@@ -461,7 +490,8 @@ class Crowd:
         (one draw from each character's generator); ``clips (R,)`` the clips held."""
         p = self.params
         # Generator.random() draws the same number as uniform(0.0, 1.0), faster.
-        u = np.array([self._rng(s).random() for s in slots.tolist()])
+        rngs = self._generators()
+        u = np.array([rngs[s].random() for s in slots.tolist()])
         fixed = p.pause_offset[slots]
         adapted = (p.alpha[slots] - self.emotion[slots, 1]) * p.beta[slots] * fixed
         offset = np.where(p.adapt[slots], adapted, fixed)
@@ -480,59 +510,64 @@ class Crowd:
         profile's probability) or a balance shift out of its resting posture, chosen by the
         rules of ``select_transition`` among the clips compatible with its pose
         (``MAX_JUNCTION_GAP``), avoiding the clip just played. Vectorized over characters as
-        boolean ``(R, I)`` masks over the idle clips (``decisions.DecisionTables``); each
-        character's generator draws what the one-character rules would draw."""
+        ``(R, W)`` bit rows over the idle clips (``decisions``), both pools of every row
+        built before the draws; each character's generator draws what the one-character
+        rules would draw, in the same order."""
         t = self.lib.decisions
+        pools = self._pools
         n = slots.size
-        rows = np.arange(n)
-        allowed = np.ones((n, t.num_columns), bool)
-        for r, s in enumerate(slots.tolist()):
-            mask = self.clip_masks[s]
-            if mask is not None:
-                allowed[r] = mask[t.clips]
-        cat = self.category[slots].astype(np.int64)
+        m = self.mask_row[slots]
+        at = self.category[slots].astype(np.int64) + 1  # index of the resting posture
         forced = self.forced_target[slots].astype(np.int64)
-        reached = (forced >= 0) & (forced == cat)
-        forced[reached] = -1
-        self.forced_target[slots[reached]] = -1
-        supp = allowed & t.supplemental
-        rngs = [self._rng(s) for s in slots.tolist()]
-        u = np.full(n, np.inf)
-        for r in np.flatnonzero((forced < 0) & supp.any(axis=1)).tolist():
-            u[r] = rngs[r].random()  # the same number as uniform()
-        is_supp = u < self.params.supp_rate[slots]
-        shift = ~is_supp
+        self.forced_target[slots] = -1  # a requested shift is served (or met) now
+        wants = (forced >= 0) & (forced != at - 1)
+        cands = pools.shifts[m, at]
+        if wants.any():  # toward the requested posture, where a shift goes there
+            w = np.flatnonzero(wants)
+            w = w[pools.has_shift_to[m[w], at[w], forced[w]]]
+            cands[w] = pools.shifts_to[m[w], at[w], forced[w]]
+        draw = ~wants & pools.has_supplemental[m]
 
         held = self.cur.clip[slots]
-        frames = self.frames.clip_start[held] + np.rint(self._track_pos(self.cur, slots, tick))
-        gaps = gap_rows(t, self._rotations, held, frames.astype(np.int64))
-        compatible = gaps <= MAX_JUNCTION_GAP
-
-        trans = allowed & ~t.supplemental
-        cands = trans & (t.start == cat[:, None])
-        wants = forced >= 0
-        if wants.any():
-            to_target = cands & (t.end == forced[:, None])
-            cands = np.where((wants & to_target.any(axis=1))[:, None], to_target, cands)
-            self.forced_target[slots[wants]] = -1
-        # no shift out of this posture: any shift will do
-        cands = np.where(cands.any(axis=1)[:, None], cands, trans)
-        pool = np.where(is_supp[:, None], supp, cands)
-        pool = prefer(pool, pool & compatible)
-        matched = np.ones(n, bool)
-        if shift.any():
-            last = self.last_clip[slots[shift]]
-            avoid = np.where(last >= 0, t.column[np.maximum(last, 0)], -1)
-            pool[shift], matched[shift] = eligible_transitions(
-                pool[shift], self.emotion[slots[shift]], t.intervals, t.neutral,
-                t.performer, t.clip_performer[held[shift]], avoid,
-            )  # fmt: skip
-        counts = pool.sum(axis=1).tolist()
-        k = np.array([rng.integers(c) for rng, c in zip(rngs, counts, strict=True)], np.int64)
-        col = kth_true(pool, k)
-        clips = t.clips[col]
+        pos = self._track_pos(self.cur, slots, tick)
+        frames = (self.frames.clip_start[held] + np.rint(pos)).astype(np.int64)
+        col = t.column[held]
+        gaps: NDArray[np.float64] | None = None
+        if ((col >= 0) & (t.last_frame[col] == frames)).all():
+            compatible = self._compatible[col]  # each holds its clip's last frame
+        else:
+            gaps = gap_rows(t, self._rotations, held, frames)
+            compatible = pack_rows(gaps <= MAX_JUNCTION_GAP)
+        supp = pools.supplemental[m]
+        supp = prefer_rows(supp, supp & compatible)
+        last = self.last_clip[slots]
+        avoid = np.where(last >= 0, t.column[np.maximum(last, 0)], -1)
+        shift, matched = eligible_words(prefer_rows(cands, cands & compatible),
+                                        self.emotion[slots], t.words, t.clip_performer[held],
+                                        avoid)  # fmt: skip
+        # One pass over the characters: a supplemental idle with the profile's
+        # probability (where one is allowed and no shift was requested), then one clip
+        # drawn uniformly from the pool that won.
+        rngs = self._generators()
+        chosen: list[bool] = []
+        k: list[int] = []
+        for s, d, rate, ns, nt in zip(slots.tolist(), draw.tolist(),
+                                      self.params.supp_rate[slots].tolist(),
+                                      count_rows(supp).tolist(), count_rows(shift).tolist(),
+                                      strict=True):  # fmt: skip
+            rng = rngs[s]
+            sup = d and rng.random() < rate  # random(): the same number as uniform()
+            chosen.append(sup)
+            k.append(rng.integers(ns if sup else nt))
+        is_supp = np.array(chosen, bool)
+        rows = np.arange(n)
+        pool = unpack_rows(np.where(is_supp[:, None], supp, shift), t.num_columns)
+        chosen_col = kth_true(pool, np.array(k, np.int64))
+        matched |= is_supp
+        clips = t.clips[chosen_col]
         self.phase[slots] = np.where(is_supp, int(Phase.SUPPLEMENTAL), int(Phase.SHIFT))
-        self._start_clips(slots, tick, clips, gaps[rows, col])
+        gap = t.gap[col, chosen_col] if gaps is None else gaps[rows, chosen_col]
+        self._start_clips(slots, tick, clips, gap, pos)
         self.last_clip[slots] = clips
         if self.record_events:
             emo = self.emotion[slots].tolist()
@@ -545,14 +580,14 @@ class Crowd:
                 ))  # fmt: skip
 
     def _start_clips(self, slots: NDArray[np.int64], tick: int, clips: NDArray[np.int64],
-                     gap: NDArray[np.float64]) -> None:  # fmt: skip
+                     gap: NDArray[np.float64], pos: NDArray[np.float64]) -> None:  # fmt: skip
         """Fade ``slots (R,)`` from whatever plays now into ``clips (R,)``, aligned to where
         each character stands; ``gap (R,)`` radians, the junction gap from the pose now to
-        each clip's first frame (see ``MAX_JUNCTION_GAP``)."""
+        each clip's first frame (see ``MAX_JUNCTION_GAP``); ``pos (R,)`` the current
+        track's position now (``_track_pos``)."""
         cur, prev, fs = self.cur, self.prev, self.feet
         # The outgoing track keeps playing (clamped at its end) during the fade.
-        pos = self._track_pos(cur, slots, tick)
-        for name in ("clip", "pos0", "t0", "rate", "yaw", "off"):
+        for name in ("clip", "rate", "yaw", "off"):
             getattr(prev, name)[slots] = getattr(cur, name)[slots]
         prev.pos0[slots] = pos
         prev.t0[slots] = tick
@@ -562,8 +597,8 @@ class Crowd:
         # heading is used instead.
         h = np.where(fs.locked[slots][:, :, None], fs.lock[slots], fs.last[slots])  # (R, 2, 3)
         tf = self.lib.foot_pos[f0].astype(np.float64)
-        dhx, dhz = h[:, 0, 0] - h[:, 1, 0], h[:, 0, 2] - h[:, 1, 2]
-        dtx, dtz = tf[:, 0, 0] - tf[:, 1, 0], tf[:, 0, 2] - tf[:, 1, 2]
+        dh, dt = h[:, 0] - h[:, 1], tf[:, 0] - tf[:, 1]  # (R, 3) left - right
+        dhx, dhz, dtx, dtz = dh[:, 0], dh[:, 2], dt[:, 0], dt[:, 2]
         yaw = fs.last_root_yaw[slots] - self.lib.root_yaw[f0].astype(np.float64)
         feet_yaw = np.arctan2(dtz, dtx) - np.arctan2(dhz, dhx)
         d = feet_yaw - yaw
@@ -574,16 +609,18 @@ class Crowd:
         )
         yaw = np.where(trust, feet_yaw, yaw)
         c, sn = np.cos(yaw), np.sin(yaw)
-        tx, tz = (tf[:, 0, 0] + tf[:, 1, 0]) / 2, (tf[:, 0, 2] + tf[:, 1, 2]) / 2
-        mx, mz = (h[:, 0, 0] + h[:, 1, 0]) / 2, (h[:, 0, 2] + h[:, 1, 2]) / 2
+        mt, mh = (tf[:, 0] + tf[:, 1]) / 2, (h[:, 0] + h[:, 1]) / 2  # (R, 3) midpoints
+        tx, tz, mx, mz = mt[:, 0], mt[:, 2], mh[:, 0], mh[:, 2]
         rate = self.params.speed[slots] * self.db.fps / self.tick_rate
         cur.clip[slots] = clips
         cur.pos0[slots] = 0.0
         cur.t0[slots] = tick
         cur.rate[slots] = rate
         cur.yaw[slots] = yaw
-        cur.off[slots] = np.stack([mx - (c * tx + sn * tz), np.zeros(slots.size),
-                                   mz - (-sn * tx + c * tz)], axis=1)  # fmt: skip
+        off = np.zeros((slots.size, 3))
+        off[:, 0] = mx - (c * tx + sn * tz)
+        off[:, 2] = mz - (-sn * tx + c * tz)
+        cur.off[slots] = off
         self.blend_start[slots] = tick
         # Fade for the profile's blend time, longer when the poses differ a lot, so that
         # no joint turns faster than MAX_FADE_SPEED (the smoothstep's peak slope is 1.5).

@@ -2,18 +2,19 @@
 
 ``select_transition`` applies the rules to one character's candidate list;
 ``eligible_transitions`` applies the same rules to many characters at once, each row a
-boolean mask over the same clips (the crowd's batched decisions); drawing uniformly among
-a row's eligible clips then gives what ``select_transition`` would.
+boolean mask over the same clips, and ``eligible_words`` to bit rows (``decisions``: the
+crowd's batched decisions); drawing uniformly among a row's eligible clips then gives what
+``select_transition`` would.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .decisions import prefer
+from .decisions import ColumnWords, any_rows, pack_rows, prefer_rows, unpack_rows
 from .motiondb import MotionDB
 
 
@@ -94,16 +95,44 @@ def eligible_transitions(
     """
     if candidates.shape[0] == 0:
         return candidates.copy(), np.zeros(0, bool)
-    if not candidates.any(axis=1).all():
+    perf = np.asarray(performer, np.int64)
+    cur = np.asarray(current_performer, np.int64)
+    ids = int(max(perf.max(initial=0), cur.max(initial=0))) + 1
+    words = ColumnWords.build(intervals, neutral, perf, ids)
+    pool, matched = eligible_words(pack_rows(candidates), emotion, words, cur, avoid)
+    return unpack_rows(pool, candidates.shape[1]), matched
+
+
+def eligible_words(
+    candidates: NDArray[np.uint64],
+    emotion: NDArray[Any],
+    words: ColumnWords,
+    current_performer: NDArray[np.int64],
+    avoid: NDArray[np.int64],
+) -> tuple[NDArray[np.uint64], NDArray[np.bool_]]:
+    """``eligible_transitions`` on bit rows: ``candidates (R, W)`` uint64 and the pool
+    returned (``decisions.pack_rows``), the clips' facts in ``words``; ``emotion (R, 2)``,
+    ``current_performer (R,)`` ids and ``avoid (R,)`` columns (-1: none) as there.
+
+    Raises:
+        ValueError: a row of ``candidates`` is empty.
+    """
+    if candidates.shape[0] == 0:
+        return candidates.copy(), np.zeros(0, bool)
+    if not any_rows(candidates).all():
         raise ValueError("no candidate clips to choose from")
-    iv = np.asarray(intervals, np.float32)
+    # the target interval contains the emotion (compared in float32, as
+    # interval_contains does): four look-ups of the columns each bound admits
     e = np.asarray(emotion, np.float64).astype(np.float32)
-    ee, ea = e[:, 0:1], e[:, 1:2]
-    inside = candidates & (iv[:, 0] <= ee) & (ee <= iv[:, 1]) & (iv[:, 2] <= ea) & (ea <= iv[:, 3])
-    matched: NDArray[np.bool_] = np.asarray(inside.any(axis=1))
-    neut: NDArray[np.bool_] = candidates & neutral
-    fallback = np.where(np.asarray(neut.any(axis=1))[:, None], neut, candidates)
+    inside = candidates.copy()
+    sides: tuple[Literal["left", "right"], ...] = ("right", "left", "right", "left")
+    for b, side in enumerate(sides):
+        j = np.searchsorted(words.bounds[b], e[:, b // 2], side=side)
+        inside &= words.within[b, j]
+    matched = any_rows(inside)
+    neut = candidates & words.neutral
+    fallback = np.where(any_rows(neut)[:, None], neut, candidates)
     pool = np.where(matched[:, None], inside, fallback)
-    pool = prefer(pool, pool & (performer == current_performer[:, None]))
-    cols = np.arange(pool.shape[1])
-    return prefer(pool, pool & (cols != avoid[:, None])), matched
+    pool = prefer_rows(pool, pool & words.performer[current_performer])
+    none = words.other_than.shape[0] - 1
+    return prefer_rows(pool, pool & words.other_than[np.where(avoid >= 0, avoid, none)]), matched
