@@ -109,6 +109,31 @@ def test_level_of_detail_switches_noise_off(starter_db: MotionDB, lib: IdleLibra
                for a, b in zip(rf, rn, strict=True)) > 1e-3  # fmt: skip
 
 
+def test_membership_lod_and_profile_changes_reach_the_next_tick(
+    starter_db: MotionDB, lib: IdleLibrary
+) -> None:
+    """The tick reuses its slot list and noise rows until a character comes or goes or
+    its level of detail or profile changes; each change shows at the next tick."""
+    crowd = Crowd(starter_db, library=lib)
+    a, b = crowd.add(1), crowd.add(2)
+    s = lib.style_points.shape[0]
+    p1, p2 = crowd.step(1), crowd.step(2)
+    assert p2.slots is p1.slots and not p1.slots.flags.writeable
+    assert (crowd.coef[[a, b], s:] != 0).all()
+    crowd.set_lod(a, 1)
+    crowd.step(3)
+    assert (crowd.coef[a, s:] == 0).all() and (crowd.coef[b, s:] != 0).all()
+    crowd.set_profile(b, Profile(noise_amplitude=0.0))
+    crowd.set_lod(a, 0)
+    crowd.step(4)
+    assert (crowd.coef[a, s:] != 0).all() and (crowd.coef[b, s:] == 0).all()
+    c = crowd.add(3)
+    p5 = crowd.step(5)
+    assert list(p5.slots) == [a, b, c] and (crowd.coef[c, s:] != 0).all()
+    crowd.remove(a)
+    assert list(crowd.step(6).slots) == [b, c]
+
+
 def test_rest_is_alive_but_feet_stay_planted(starter_db: MotionDB, lib: IdleLibrary) -> None:
     crowd = Crowd(starter_db, library=lib)
     crowd.add(11, Profile(pause_min=30.0, pause_offset=0.0))

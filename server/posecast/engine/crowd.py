@@ -95,7 +95,8 @@ class Poses:
 
     Attributes:
         tick: the tick number.
-        slots: ``(N,)`` int64 slots of the characters, ascending.
+        slots: ``(N,)`` int64 slots of the characters, ascending (read-only: the same
+            array every tick while no character comes or goes).
         root_pos: ``(N, 3)`` float32 root positions in the scene, metres.
         rotations: ``(N, J, 4)`` float32 local joint rotations (w, x, y, z); the root's
             includes the character's heading.
@@ -263,6 +264,8 @@ class Crowd:
         self.mask_row = np.zeros(n, np.int64)
         # the junction-compatible columns (``MAX_JUNCTION_GAP``) from each idle clip's end
         self._compatible = pack_rows(self.lib.decisions.gap <= MAX_JUNCTION_GAP)
+        self._layout_cache: tuple[NDArray[np.int64], NDArray[np.bool_], bool, bool] | None
+        self._layout_cache = None
         self.last_tick: int | None = None
 
     # ------------------------------------------------------------------ management
@@ -319,6 +322,7 @@ class Crowd:
         self.rngs[s] = rng
         self.set_profile(s, profile or Profile())
         self.active[s] = True
+        self._relayout()
         e = _clamp_disc(np.asarray(emotion, dtype=np.float64))
         self.emotion[s] = e
         self.emotion_target[s] = e
@@ -339,6 +343,7 @@ class Crowd:
         self.profiles[slot] = None
         self.rngs[slot] = None
         self.clip_masks[slot] = None
+        self._relayout()
 
     def _check(self, slot: int) -> None:
         if not (0 <= slot < self.capacity and self.active[slot]):
@@ -370,6 +375,7 @@ class Crowd:
         )[0]
         self.clip_masks[slot] = mask
         self.mask_row[slot] = row
+        self._relayout()
 
     def set_emotion(self, slot: int, evaluation: float, activation: float, *,
                     immediate: bool = False) -> None:  # fmt: skip
@@ -380,6 +386,22 @@ class Crowd:
         if immediate:
             self.emotion[slot] = e
         self._unsettle(slot)
+
+    def _relayout(self) -> None:
+        """Forget what ``_layout`` keeps (a character came or went, or its profile or level
+        of detail changed)."""
+        self._layout_cache = None
+
+    def _layout(self) -> tuple[NDArray[np.int64], NDArray[np.bool_], bool, bool]:
+        """``(idx, near, any, all)``: the active slots ``(n,)`` ascending (read-only) and
+        which of them get posture noise ``(n,)`` bool (level of detail 0, a noise
+        amplitude), kept until ``_relayout``."""
+        if self._layout_cache is None:
+            idx = np.flatnonzero(self.active)
+            idx.setflags(write=False)
+            near = (self.lod[idx] == 0) & (self.params.noise_amp[idx] > 0)
+            self._layout_cache = (idx, near, bool(near.any()), bool(near.all()))
+        return self._layout_cache
 
     def _unsettle(self, slot: int) -> None:
         self.settled[slot] = False
@@ -394,6 +416,7 @@ class Crowd:
         """Level of detail: 0 = full (posture noise on), >= 1 = far away (noise off)."""
         self._check(slot)
         self.lod[slot] = lod
+        self._relayout()
 
     def set_placement(self, slot: int, position: tuple[float, float, float] | None = None,
                       heading: float | None = None) -> None:  # fmt: skip
@@ -647,7 +670,7 @@ class Crowd:
         dt = 1.0 / self.tick_rate if self.last_tick is None else \
             max(1, tick - self.last_tick) / self.tick_rate  # fmt: skip
         self.last_tick = tick
-        idx = np.flatnonzero(self.active)
+        idx = self._layout()[0]
         n = idx.size
         # Per-slot arrays are read as views where the slots are 0 .. n - 1 (the usual case:
         # slots are reused lowest first), else gathered.
@@ -749,9 +772,8 @@ class Crowd:
                 self.style_emotion[redo] = emotion[stale]
                 self.style_strength[redo] = strength[stale]
         coef = self.coef[rows]
-        near = (self.lod[rows] == 0) & (self.params.noise_amp[rows] > 0)
-        if kn and near.any():
-            everyone = bool(near.all())
+        _, near, anyone, everyone = self._layout()
+        if kn and anyone:
             sel = rows if everyone else idx[near]
             noise = np.empty((n if everyone else int(near.sum()), kn), np.float32)
             self.kernels.noise_coefficients(tick / self.tick_rate, lib.noise_freq,

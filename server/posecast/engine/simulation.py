@@ -188,13 +188,14 @@ class Simulation:
         """``(N,)`` read-only object array, the ids of the characters in ``slots (N,)``;
         the last tick's array while the slots and their ids are unchanged (copying 10,000
         references costs ~0.1 ms a tick)."""
-        if self._ids is not None and np.array_equal(self._ids[0], slots):
-            return self._ids[1]
+        last = self._ids
+        if last is not None and (last[0] is slots or np.array_equal(last[0], slots)):
+            return last[1]
         n = slots.size
         dense = n == 0 or int(slots[-1]) == n - 1  # slots 0 .. n - 1: copy a slice
         ids = self._ids_by_slot[:n].copy() if dense else self._ids_by_slot[slots]
         ids.setflags(write=False)
-        self._ids = (slots.copy(), ids)
+        self._ids = (slots if not slots.flags.writeable else slots.copy(), ids)
         return ids
 
 
