@@ -1,5 +1,6 @@
 """``posecast loadtest`` against a real ``posecast serve`` (20 characters, 5 subscribers,
-5 s): the report's shape and consistency, targets, and refused configurations."""
+5 s): the report's shape and consistency, the window opening once every client is set
+up, targets, and refused configurations."""
 
 from __future__ import annotations
 
@@ -40,6 +41,12 @@ def test_every_subscriber_gets_the_stream(report: tuple[dict[str, Any], int]) ->
     assert 20 < r["tick_rate_achieved"] <= 31
     fps = r["frames_per_second_per_subscriber"]
     assert 0 < fps["min"] <= fps["mean"] <= fps["max"] <= 31
+    # the window opened once every client was set up: each subscriber received frames
+    # from its start, at the tick rate
+    assert r["clients_ready"] == 5 + 1 and r["clients_gave_up"] == 0
+    assert 0 < r["setup_s"] < 60 and r["config"]["setup_timeout"] == 120
+    assert r["first_frame_after_s"]["max"] < 0.5
+    assert fps["min"] >= 0.8 * r["tick_rate_achieved"]
     lat = r["latency_ms"]
     assert lat["count"] >= 5 * 5 * 20
     assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
@@ -96,6 +103,37 @@ def test_broadcast_port(load_server: Any) -> None:
     assert abs(r["latency_ms"]["count"] + r["dropped_frames"] - sent) <= 0.1 * sent, (r, sent)
 
 
+def test_a_set_up_that_does_not_finish_fails_clearly(load_server: Any) -> None:
+    """No client process can start and connect in 50 ms: exit 2 naming what was ready,
+    and the characters created for the run are gone."""
+    import httpx
+
+    srv = load_server
+    cmd = [sys.executable, "-m", "posecast.cli", "loadtest", "--url", srv.url,
+           "--characters", "3", "--subscribers", "2", "--processes", "1",
+           "--dialogue-managers", "1", "--seconds", "1", "--setup-timeout", "0.05"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, (done.stdout, done.stderr)
+    assert "not set up within 0.05 s: 0 of 3 ready (2 subscribers, 1 dialogue managers)" in (
+        done.stderr
+    ), done.stderr
+    listed = httpx.get(srv.url + "/v1/characters", timeout=30).json()
+    assert not [c for c in listed["characters"] if c["id"].startswith("load-")]
+
+
+def test_clients_that_give_up_do_not_hold_the_window(load_server: Any) -> None:
+    """Subscribers refused by the server (characters that do not exist) give up during
+    the set-up: the window opens at once and their errors are reported."""
+    cmd = [sys.executable, "-m", "posecast.cli", "loadtest", "--url", load_server.url,
+           "--characters", "3", "--select", "2", "--no-create", "--subscribers", "2",
+           "--processes", "1", "--dialogue-managers", "0", "--seconds", "1", "--json"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    r = json.loads(done.stdout)
+    assert r["clients_ready"] == 0 and r["clients_gave_up"] == 2 and r["setup_s"] < 60
+    assert r["subscribers_connected"] == 0 and len(r["errors"]) == 2
+    assert all("while subscribing" in e and "unknown_character" in e for e in r["errors"])
+
+
 def test_loopback_only_and_bad_configs() -> None:
     check_loopback("http://127.0.0.1:8765")
     check_loopback("http://localhost:1")
@@ -107,6 +145,8 @@ def test_loopback_only_and_bad_configs() -> None:
         LoadConfig("http://127.0.0.1:1", characters=5, select=6).check()
     with pytest.raises(ValueError, match="seconds must be"):
         run_load(LoadConfig("http://127.0.0.1:1", seconds=0))
+    with pytest.raises(ValueError, match="setup_timeout must be"):
+        LoadConfig("http://127.0.0.1:1", setup_timeout=0).check()
     done = subprocess.run([sys.executable, "-m", "posecast.cli", "loadtest", "--url",
                            "http://10.1.2.3:80", "--seconds", "1"], capture_output=True,
                           text=True, timeout=60)  # fmt: skip

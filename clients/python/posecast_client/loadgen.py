@@ -5,8 +5,11 @@ several client processes, for a bounded time, and what they measured.
                                  subscribers=50, seconds=10))
 
 The main process creates the characters (REST), starts ``processes`` subscriber processes
-(``multiprocessing``, spawn) and one process for the dialogue managers, waits for them
-and merges their reports:
+(``multiprocessing``, spawn) and one process for the dialogue managers, and opens the
+measured window once every client is set up: each subscriber subscribed and receiving
+frames, each dialogue manager connected and greeted (or failed: its error is reported).
+A set-up that does not finish within ``setup_timeout`` seconds raises ``SetupError``
+naming how many clients were ready. Then it waits for the reports and merges them:
 
 * a **subscriber** is one raw WebSocket on ``/v1/stream`` (the HTTP port's, or with
   ``broadcast`` the broadcast stream port's, found in ``/v1/health``) that subscribes (all
@@ -52,6 +55,12 @@ from posecast_protocol.server_messages import parse_server_message
 
 #: Seconds a client process may take beyond the run before it is stopped.
 GRACE = 20.0
+#: Seconds between the window's opening and its start (the clients poll for it).
+LEAD = 0.2
+
+
+class SetupError(RuntimeError):
+    """The clients were not all set up (connected and receiving) within the timeout."""
 
 
 @dataclass(frozen=True)
@@ -76,6 +85,8 @@ class LoadConfig:
         seed: seeds which characters are selected and gestured.
         broadcast: subscribe on the broadcast stream port (``stream_port`` of
             ``/v1/health``) instead of the HTTP port's ``/v1/stream``.
+        setup_timeout: seconds the client processes may take to start and every client to
+            be ready before the run fails (``SetupError``).
     """
 
     url: str
@@ -94,6 +105,7 @@ class LoadConfig:
     server_pid: int | None = None
     seed: int = 0
     broadcast: bool = False
+    setup_timeout: float = 120.0
 
     def check(self) -> None:
         """Raises ValueError for a bad configuration (names the field)."""
@@ -107,6 +119,8 @@ class LoadConfig:
             raise ValueError("dialogue_managers, bml_rate and emotion_rate must be >= 0")
         if not 0 < self.seconds <= 3600:
             raise ValueError(f"seconds must be in (0, 3600], got {self.seconds}")
+        if not 0 < self.setup_timeout <= 3600:
+            raise ValueError(f"setup_timeout must be in (0, 3600], got {self.setup_timeout}")
         Encoding(self.encoding)
 
 
@@ -132,6 +146,62 @@ def _ws_url(url: str, endpoint: str, key: str | None) -> str:
     scheme = "wss" if parts.scheme in ("https", "wss") else "ws"
     q = f"?key={quote(key, safe='')}" if key else ""
     return f"{scheme}://{parts.netloc}{parts.path.rstrip('/')}/v1/{endpoint}{q}"
+
+
+# --------------------------------------------------------------------------- set-up
+class _Window:
+    """The measured window as a client process sees it: unknown (``start`` and ``end``
+    infinite) until the main process opens it (``go`` set, ``bounds`` = start, end Unix
+    seconds); ``watch`` polls for that and then sets ``known``."""
+
+    def __init__(self, go: Any, bounds: Any) -> None:
+        self.go, self.bounds = go, bounds
+        self.start = self.end = float("inf")
+        self.known = asyncio.Event()
+
+    async def watch(self) -> None:
+        while not self.go.is_set():
+            await asyncio.sleep(0.01)
+        self.start, self.end = float(self.bounds[0]), float(self.bounds[1])
+        self.known.set()
+
+
+class _Ready:
+    """Tells the main process, once per client, that it is set up (``ok``) or gave up."""
+
+    def __init__(self, queue: Any) -> None:
+        self.queue = queue
+        self.sent = 0
+
+    def client(self) -> Any:
+        said = [False]
+
+        def tell(ok: bool) -> None:
+            if not said[0]:
+                said[0] = True
+                self.sent += 1
+                self.queue.put(("setup", ok, None))
+
+        return tell
+
+    def rest_failed(self, clients: int) -> None:
+        """The clients of this process that said nothing (the process failed) gave up."""
+        for _ in range(clients - self.sent):
+            self.queue.put(("setup", False, None))
+        self.sent = clients
+
+
+async def _until(*aws: Any) -> None:
+    """Wait until the first of ``aws`` (coroutines, tasks or futures) is done; the tasks
+    started here for coroutines are cancelled, tasks and futures passed in left as they
+    are."""
+    tasks = [asyncio.ensure_future(a) for a in aws]
+    try:
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for a, t in zip(aws, tasks, strict=True):
+            if t is not a:
+                t.cancel()
 
 
 # --------------------------------------------------------------------------- subscribers
@@ -318,10 +388,12 @@ async def _subscriber(
     cfg: LoadConfig,
     stream_url: str,
     ids: list[str],
-    t_start: float,
-    t_end: float,
+    win: _Window,
     rng: random.Random,
+    ready: Any,
 ) -> dict[str, Any]:
+    """One subscriber: set up (``ready(True)`` at its first frame, ``ready(False)`` if it
+    fails before), then measure the frames inside ``win``."""
     out: dict[str, Any] = {"frames": 0, "gaps": 0, "missing": 0, "bytes": 0, "errors": [],
                            "latency": [], "first": None, "last": None, "t_first": None,
                            "t_last": None, "closed": None, "warnings": 0}  # fmt: skip
@@ -331,7 +403,9 @@ async def _subscriber(
     def on_frame(number: int, stamp: float, nbytes: int, now: float) -> None:
         p = prev[0]
         prev[0] = number
-        if now < t_start or now > t_end:  # outside the measured window
+        if p is None:
+            ready(True)  # subscribed and receiving
+        if now < win.start or now > win.end:  # outside the measured window
             return
         out["frames"] += 1
         out["bytes"] += nbytes
@@ -349,8 +423,8 @@ async def _subscriber(
         parts = urlsplit(stream_url)
         loop = asyncio.get_running_loop()
         path = parts.path + (f"?{parts.query}" if parts.query else "")
-        # a thousand handshakes at once take the server a while: wait into the window
-        async with asyncio.timeout(max(30.0, t_start - time.time() + 30.0)):
+        # a thousand handshakes at once take the server a while
+        async with asyncio.timeout(cfg.setup_timeout):
             _, reader = await loop.create_connection(
                 lambda: HeaderReader(parts.netloc, path, on_frame),
                 parts.hostname or "127.0.0.1",
@@ -363,16 +437,20 @@ async def _subscriber(
                 msg = await reader.messages.get()
                 if isinstance(msg, str) and parse_server_message(msg)["type"] == "schema":
                     break
-        sel: Any = "all" if not cfg.select else tuple(rng.sample(ids, cfg.select))
-        phase = "subscribing"
-        await _subscribe(reader, Subscribe(sel, 1, Encoding(cfg.encoding), None, False, "s1"),
-                         t_start, out)  # fmt: skip
+            sel: Any = "all" if not cfg.select else tuple(rng.sample(ids, cfg.select))
+            phase = "subscribing"
+            await _subscribe(reader, Subscribe(sel, 1, Encoding(cfg.encoding), None, False,
+                                               "s1"), out)  # fmt: skip
+        phase = "waiting for the window"  # (the main process gives up after the set-up time)
+        async with asyncio.timeout(cfg.setup_timeout + GRACE):
+            await _until(win.known.wait(), asyncio.shield(reader.closed))
         phase = "streaming"
-        try:
-            async with asyncio.timeout(max(0.0, t_end - time.time())):
-                await asyncio.shield(reader.closed)
-        except TimeoutError:
-            pass
+        if win.known.is_set():
+            try:
+                async with asyncio.timeout(max(0.0, win.end - time.time())):
+                    await asyncio.shield(reader.closed)
+            except TimeoutError:
+                pass
         if reader.closed.done():
             out["closed"] = [reader.close_code, reader.close_reason]
         while not reader.messages.empty():
@@ -384,14 +462,14 @@ async def _subscriber(
     except Exception as e:  # a failed connection is a measured error, not a crash
         out["errors"].append(f"{type(e).__name__} while {phase}: {e}"[:300])
     finally:
+        ready(False)  # (nothing if it was ready)
         if reader is not None:
             await reader.close()
     out["latency"] = np.asarray(lat, np.float64)
     return out
 
 
-async def _subscribe(reader: HeaderReader, sub: Subscribe, t_start: float,
-                     out: dict[str, Any]) -> None:  # fmt: skip
+async def _subscribe(reader: HeaderReader, sub: Subscribe, out: dict[str, Any]) -> None:
     """Send ``sub`` until the server says ``subscribed``; a ``rate_limited`` answer is
     retried after a random pause (many subscribers share one key's request budget)."""
     text = encode_client_message(sub)
@@ -399,8 +477,7 @@ async def _subscribe(reader: HeaderReader, sub: Subscribe, t_start: float,
     reader.send_text(text)
     retries = 0
     while True:
-        async with asyncio.timeout(max(30.0, t_start - time.time() + 30.0)):
-            msg = await reader.messages.get()
+        msg = await reader.messages.get()
         if not isinstance(msg, str):
             continue
         m = parse_server_message(msg)
@@ -427,27 +504,37 @@ def _run(coro: Coroutine[Any, Any, _T]) -> _T:
     return uvloop.run(coro)
 
 
-def _subscriber_process(cfg: LoadConfig, stream_url: str, n: int, index: int, t_start: float,
-                        t_end: float, queue: Any) -> None:  # fmt: skip
+def _subscriber_process(cfg: LoadConfig, stream_url: str, n: int, index: int, go: Any,
+                        bounds: Any, queue: Any) -> None:  # fmt: skip
+    said = _Ready(queue)
+
     async def main() -> list[dict[str, Any]]:
         rng = random.Random(cfg.seed * 7919 + index)
         ids = character_ids(cfg.characters)
-        return list(await asyncio.gather(
-            *(_subscriber(cfg, stream_url, ids, t_start, t_end, random.Random(rng.random()))
-              for _ in range(n))))  # fmt: skip
+        win = _Window(go, bounds)
+        watch = asyncio.get_running_loop().create_task(win.watch())
+        try:
+            return list(await asyncio.gather(
+                *(_subscriber(cfg, stream_url, ids, win, random.Random(rng.random()),
+                              said.client()) for _ in range(n))))  # fmt: skip
+        finally:
+            watch.cancel()
 
     c0 = time.process_time()
     try:
         reps = _run(main())
     except Exception as e:
         reps = [{"errors": [f"process: {e}"], "frames": 0}]
+    said.rest_failed(n)
     # this process's CPU seconds, for the report (the clients share the server's machine)
     reps[0]["process_cpu_s"] = time.process_time() - c0
     queue.put(("subscribers", index, reps))
 
 
 # --------------------------------------------------------------------------- dialogue
-async def _manager(cfg: LoadConfig, index: int, t_start: float, t_end: float) -> dict[str, Any]:
+async def _manager(cfg: LoadConfig, index: int, win: _Window, ready: Any) -> dict[str, Any]:
+    """One dialogue manager: set up (``ready(True)`` at the server's first message,
+    ``ready(False)`` if it fails before), then send inside ``win``."""
     from websockets.asyncio.client import connect
 
     rng = random.Random(cfg.seed * 104729 + index)
@@ -458,10 +545,11 @@ async def _manager(cfg: LoadConfig, index: int, t_start: float, t_end: float) ->
                            "start": [], "stroke": [], "warnings": 0}  # fmt: skip
     try:
         async with connect(_ws_url(cfg.url, "control", cfg.key), max_size=None,
-                           compression=None, open_timeout=30) as ws:  # fmt: skip
+                           compression=None, open_timeout=cfg.setup_timeout) as ws:  # fmt: skip
 
             async def reader() -> None:
                 async for msg in ws:
+                    ready(True)  # connected and greeted (hello)
                     if isinstance(msg, bytes):
                         continue
                     m = parse_server_message(msg)
@@ -475,7 +563,10 @@ async def _manager(cfg: LoadConfig, index: int, t_start: float, t_end: float) ->
                         _on_feedback(m, sent, out)
 
             task = asyncio.get_running_loop().create_task(reader())
-            await asyncio.sleep(max(0.0, t_start - time.time()))
+            async with asyncio.timeout(cfg.setup_timeout + GRACE):
+                await _until(win.known.wait(), task)
+            await asyncio.sleep(max(0.0, win.start - time.time()) if win.known.is_set() else 0)
+            t_end = win.end
             n = 0
             next_bml = next_emo = time.time()
             while time.time() < t_end and not task.done():
@@ -506,6 +597,8 @@ async def _manager(cfg: LoadConfig, index: int, t_start: float, t_end: float) ->
             await asyncio.gather(task, return_exceptions=True)
     except Exception as e:
         out["errors"].append(f"{type(e).__name__}: {e}"[:300])
+    finally:
+        ready(False)  # (nothing if it was ready)
     return out
 
 
@@ -525,19 +618,24 @@ def _on_feedback(m: dict[str, Any], sent: dict[str, float], out: dict[str, Any])
         out["warnings"] += 1
 
 
-def _manager_process(cfg: LoadConfig, t_start: float, t_end: float, queue: Any) -> None:
+def _manager_process(cfg: LoadConfig, go: Any, bounds: Any, queue: Any) -> None:
+    said = _Ready(queue)
+
     async def main() -> list[dict[str, Any]]:
-        return list(
-            await asyncio.gather(
-                *(_manager(cfg, i, t_start, t_end) for i in range(cfg.dialogue_managers))
-            )
-        )
+        win = _Window(go, bounds)
+        watch = asyncio.get_running_loop().create_task(win.watch())
+        try:
+            return list(await asyncio.gather(*(_manager(cfg, i, win, said.client())
+                                               for i in range(cfg.dialogue_managers))))  # fmt: skip
+        finally:
+            watch.cancel()
 
     c0 = time.process_time()
     try:
         reps = asyncio.run(main())
     except Exception as e:
         reps = [{"errors": [f"process: {e}"]}]
+    said.rest_failed(cfg.dialogue_managers)
     if reps:
         reps[0]["process_cpu_s"] = time.process_time() - c0
     queue.put(("managers", 0, reps))
@@ -563,9 +661,17 @@ class LoadResult:
     subscribers_connected: int
     clients_cpu_seconds: float
     notes: list[str] = field(default_factory=list)
-    #: Seconds from the window's start to each subscriber's first frame (p50, max), e.g.
-    #: slow handshakes; frames/s per subscriber count from there.
+    #: Seconds from the window's start to each subscriber's first frame in it (p50, max);
+    #: frames/s per subscriber count from there (every subscriber that did not give up
+    #: receives frames before the window opens).
     first_frame_after_s: dict[str, float] = field(default_factory=dict)
+    #: Seconds from starting the client processes to the window's start (the window opens
+    #: when every client is set up or gave up).
+    setup_s: float = 0.0
+    #: Clients (subscribers and dialogue managers) set up before the window, and those
+    #: that gave up (their errors are in ``errors``).
+    clients_ready: int = 0
+    clients_gave_up: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -671,26 +777,34 @@ def run_load(cfg: LoadConfig) -> LoadResult:
             proc = None
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    # Time for every process to start and connect before the measured window opens.
-    # (Spawning a process and importing numpy took up to ~5.5 s on the 2 shared vCPUs at
-    # load 7; subscribing is a request: at the default 100 requests per second per key,
-    # 1,000 subscribers need ~10 s.)
-    setup = 6.0 + 0.012 * cfg.subscribers
-    t_start = time.time() + setup
-    t_end = t_start + cfg.seconds
+    go, bounds = ctx.Event(), ctx.Array("d", 2)  # the window, once every client is ready
     procs = []
     per = [cfg.subscribers // cfg.processes + (1 if i < cfg.subscribers % cfg.processes else 0)
            for i in range(cfg.processes)]  # fmt: skip
     for i, n in enumerate(per):
         if n:
-            args = (cfg, stream_url, n, i, t_start, t_end, queue)
+            args = (cfg, stream_url, n, i, go, bounds, queue)
             procs.append(ctx.Process(target=_subscriber_process, args=args))
     if cfg.dialogue_managers:
-        procs.append(ctx.Process(target=_manager_process, args=(cfg, t_start, t_end, queue)))
+        procs.append(ctx.Process(target=_manager_process, args=(cfg, go, bounds, queue)))
+    t_setup = time.time()
     for p in procs:
         p.daemon = True
         p.start()
-    m0: dict[str, float] = {}
+    reports: dict[str, list[dict[str, Any]]] = {"subscribers": [], "managers": []}
+    try:
+        ready, gave_up, ended = _await_setup(cfg, queue, reports)
+    except SetupError:
+        for p in procs:
+            p.terminate()
+        if cfg.create:
+            asyncio.run(_create(cfg, ids, delete=True))
+        raise
+    t_start = time.time() + LEAD
+    t_end = t_start + cfg.seconds
+    bounds[0], bounds[1] = t_start, t_end
+    go.set()
+    setup_s = t_start - t_setup
     time.sleep(max(0.0, t_start - time.time()))
     m0 = _metrics(cfg)
     w0 = time.time()
@@ -706,14 +820,15 @@ def run_load(cfg: LoadConfig) -> LoadResult:
                 proc = None
     m1 = _metrics(cfg)
     w1 = time.time()
-    reports: dict[str, list[dict[str, Any]]] = {"subscribers": [], "managers": []}
-    expected = len(procs)
+    expected = len(procs) - ended
     deadline = t_end + GRACE + 5.0
     while expected and time.time() < deadline:
         try:
             kind, _, rep = queue.get(timeout=max(0.1, deadline - time.time()))
         except Exception:
             break
+        if kind == "setup":  # (a late word from a client that gave up)
+            continue
         reports[kind].extend(rep)
         expected -= 1
     for p in procs:
@@ -798,7 +913,46 @@ def run_load(cfg: LoadConfig) -> LoadResult:
         subscribers_connected=sum(1 for s in subs if s.get("frames", 0) > 0),
         clients_cpu_seconds=float(sum(x.get("process_cpu_s", 0.0) for x in subs + mgr)),
         first_frame_after_s=_first_frames(subs, t_start),
+        setup_s=setup_s,
+        clients_ready=ready,
+        clients_gave_up=gave_up,
     )
+
+
+def _await_setup(
+    cfg: LoadConfig, queue: Any, reports: dict[str, list[dict[str, Any]]]
+) -> tuple[int, int, int]:
+    """Wait until every client said it is set up or gave up; returns ``(ready, gave_up,
+    ended)``, ``ended`` the processes that ended meanwhile (their reports are added to
+    ``reports``).
+
+    Raises:
+        SetupError: not every client said so within ``cfg.setup_timeout`` seconds.
+    """
+    clients = cfg.subscribers + cfg.dialogue_managers
+    ready = gave_up = early = 0
+    deadline = time.time() + cfg.setup_timeout
+    while ready + gave_up < clients:
+        left = deadline - time.time()
+        if left <= 0:
+            firsts = [e for r in reports["subscribers"] + reports["managers"]
+                      for e in r.get("errors", [])][:3]  # fmt: skip
+            raise SetupError(
+                f"the clients were not set up within {cfg.setup_timeout:g} s: {ready} of "
+                f"{clients} ready ({cfg.subscribers} subscribers, {cfg.dialogue_managers} "
+                f"dialogue managers), {gave_up} gave up"
+                + (f"; first errors: {'; '.join(firsts)}" if firsts else "")
+            )
+        try:
+            msg = queue.get(timeout=min(0.5, left))
+        except Exception:  # queue.Empty
+            continue
+        if msg[0] == "setup":
+            ready, gave_up = ready + bool(msg[1]), gave_up + (not msg[1])
+        else:  # a process that ended already (all its clients gave up)
+            reports[msg[0]].extend(msg[2])
+            early += 1
+    return ready, gave_up, early
 
 
 def _first_frames(subs: list[dict[str, Any]], t_start: float) -> dict[str, float]:

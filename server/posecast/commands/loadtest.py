@@ -1,11 +1,13 @@
 """``posecast loadtest``: a crowd load generator against a running server (loopback only).
 
 C characters, S subscribers (several client processes), D dialogue managers posting B BML
-blocks per second and emotion changes, for T seconds; reports the achieved tick rate,
+blocks per second and emotion changes, for T seconds from the moment every subscriber
+receives frames and every dialogue manager is connected; reports the achieved tick rate,
 frames per second per subscriber, frame latency (p50/p99/max), BML-to-stroke latency,
-dropped frames, errors, and the server's CPU and memory (``--server-pid``). Exits 1 when
-a given target (``--target-fps``, ``--target-p99-ms``) is missed, 2 on bad arguments.
-The work is done by ``posecast_client.loadgen``.
+dropped frames, errors, the set-up time, and the server's CPU and memory
+(``--server-pid``). Exits 1 when a given target (``--target-fps``, ``--target-p99-ms``) is
+missed, 2 on bad arguments, an unreachable server or a set-up that did not finish within
+``--setup-timeout`` seconds. The work is done by ``posecast_client.loadgen``.
 """
 
 from __future__ import annotations
@@ -15,7 +17,13 @@ import json
 import sys
 from typing import Any
 
-from posecast_client.loadgen import LoadConfig, default_processes, missed_targets, run_load
+from posecast_client.loadgen import (
+    LoadConfig,
+    SetupError,
+    default_processes,
+    missed_targets,
+    run_load,
+)
 
 
 def register(sub: Any) -> None:
@@ -53,6 +61,10 @@ def register(sub: Any) -> None:
     p.add_argument("--server-pid", type=int, default=None,
                    help="the server's process id, for its CPU and memory (psutil)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--setup-timeout", type=float, default=120.0,
+                   help="seconds for every subscriber to receive frames and every dialogue "
+                   "manager to connect before the measured window; exit 2 if they do not "
+                   "(default 120)")  # fmt: skip
     p.add_argument("--target-fps", type=float, default=None,
                    help="exit 1 if a subscriber received fewer frames per second")  # fmt: skip
     p.add_argument("--target-p99-ms", type=float, default=None,
@@ -68,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
         emotion_rate=args.emotion_rate, seconds=args.seconds, processes=args.processes,
         encoding=args.encoding, create=not args.no_create, lexeme=args.lexeme,
         server_pid=args.server_pid, seed=args.seed, broadcast=args.broadcast,
+        setup_timeout=args.setup_timeout,
     )  # fmt: skip
     try:
         cfg.check()
@@ -78,6 +91,9 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         result = run_load(cfg)
+    except SetupError as e:
+        print(f"posecast loadtest: error: {e}", file=sys.stderr)
+        return 2
     except (OSError, httpx.HTTPError, ValueError) as e:
         print(f"posecast loadtest: error: cannot reach {args.url}: {e}", file=sys.stderr)
         return 2
@@ -116,6 +132,8 @@ def summary(r: dict[str, Any]) -> str:
         f"p50 {bml['to_start_ms'].get('p50', float('nan')):.1f} ms, to stroke p50 "
         f"{bml['to_stroke_ms'].get('p50', float('nan')):.1f} ms",
         "server: " + (", ".join(f"{k} {v:.1f}" for k, v in srv.items()) or "n/a (--server-pid)"),
+        f"set-up {r['setup_s']:.1f} s: {r['clients_ready']} clients ready, "
+        f"{r['clients_gave_up']} gave up",
         f"client processes: {r['clients_cpu_seconds']:.1f} CPU seconds (set-up included)",
         f"errors: {len(r['errors'])}" + (f" (first: {r['errors'][0]})" if r["errors"] else ""),
     ]
