@@ -129,11 +129,17 @@ def test_compiled_sin_cos_and_quaternions_match_numpy() -> None:
     sc = np.array([KN._sin_cos(float(v)) for v in x])
     np.testing.assert_allclose(sc[:, 0], np.sin(x), atol=4e-16 * 64)
     np.testing.assert_allclose(sc[:, 1], np.cos(x), atol=4e-16 * 64)
-    e = np.random.default_rng(2).normal(0, 1.5, (5000, 3))
-    e[:5] = [[0, 0, 0], [1e-6, 0, 0], [0, 3.0, 0], [0, 0, 2 * np.pi], [7.0, -2.0, 1.0]]
-    q = np.empty((e.shape[0], 4))
+    # the float32 sine and cosine of the quaternion stage: within 2 float32 ulp
+    x32 = x.astype(np.float32)
+    sc32 = np.array([KN._sin_cos_f32(v) for v in x32])
+    want = np.stack([np.sin(x32.astype(np.float64)), np.cos(x32.astype(np.float64))], axis=1)
+    np.testing.assert_allclose(sc32, want, atol=2.5e-7)
+    e = np.random.default_rng(2).normal(0, 1.5, (5000, 3)).astype(np.float32)
+    e[:6] = [[0, 0, 0], [1e-6, 0, 0], [0, 3.0, 0], [0, 0, 2 * np.pi], [7.0, -2.0, 1.0],
+             [0, 9e-4, 0]]  # fmt: skip
+    q = np.empty((e.shape[0], 4), np.float32)
     KN._quats(e.reshape(-1), q.reshape(-1))
-    np.testing.assert_allclose(q, R.quat_from_expmap(e), atol=1e-14)
+    np.testing.assert_allclose(q, R.quat_from_expmap(e.astype(np.float64)), atol=6e-7)
 
 
 def test_style_weights_are_the_normalised_gaussian_kernel() -> None:

@@ -17,7 +17,7 @@ scratch arrays reused between calls:
    nearest the incoming clip's;
 4. offsets, posture noise and the gesture overlay (per character, 3 J-wide loops);
 5. exp maps -> quaternions, ``o_exp`` -> ``o_rot`` (vectorized over every joint of the
-   chunk, float64 arithmetic);
+   chunk, float32 arithmetic);
 6. legs, in blocks of ``BLOCK`` characters: a gather into structure-of-arrays rows ``S``,
    three vectorized loops (forward kinematics and foot planting; two-joint IK of both legs;
    the scene and the outputs), a scatter of the leg joints, the root and the foot state;
@@ -395,21 +395,51 @@ def _fade(pe: NDArray[np.float64], ce: NDArray[np.float64], wj: NDArray[np.float
 
 
 # --------------------------------------------------------------------------- stage 5
+# pi / 2 in three float32 parts (Cephes' DP1..3 times 2): k * part is exact for |k| < 2**15
+_PIO2_1F = np.float32(1.5703125)
+_PIO2_2F = np.float32(4.837512969970703125e-4)
+_PIO2_3F = np.float32(7.54978995489188216e-8)
+_TWO_OVER_PI_F = np.float32(_TWO_OVER_PI)
+
+
+@_inline
+def _sin_cos_f32(x: np.float32) -> tuple[np.float32, np.float32]:
+    """sin and cos of a float32 ``x`` (|x| up to ~100), branch-free, float32 arithmetic:
+    Cody-Waite reduction by pi / 2 in three parts, then Cephes' ``sinf``/``cosf``
+    polynomials (within ~2 ulp of float32)."""
+    f = np.float32
+    k = np.rint(x * _TWO_OVER_PI_F)
+    r = ((x - k * _PIO2_1F) - k * _PIO2_2F) - k * _PIO2_3F
+    z = r * r
+    s = r + r * z * (f(-1.6666654611e-1) + z * (f(8.3321608736e-3) + z * f(-1.9515295891e-4)))
+    c = f(1.0) - f(0.5) * z + z * z * (f(4.166664568298827e-2)
+                                       + z * (f(-1.388731625493765e-3)
+                                              + z * f(2.443315711809948e-5)))  # fmt: skip
+    q = np.int32(k)
+    sn = c if q & 1 else s
+    cs = s if q & 1 else c
+    sn = -sn if q & 2 else sn
+    cs = -cs if (q + 1) & 2 else cs
+    return sn, cs
+
+
 @_jit
 def _quats(e: NDArray[np.float32], q: NDArray[np.float32]) -> None:
-    """Exp maps ``e (3 m,)`` float32 -> quaternions ``q (4 m,)`` float32, flat (float64
-    arithmetic); a loop that vectorizes."""
+    """Exp maps ``e (3 m,)`` float32 -> quaternions ``q (4 m,)`` float32, flat; float32
+    arithmetic (16 lanes of AVX-512; within ~5e-7 of the float64 result, the outputs'
+    precision); a loop that vectorizes."""
+    f = np.float32
     for k in range(e.size // 3):
-        rx, ry, rz = np.float64(e[3 * k]), np.float64(e[3 * k + 1]), np.float64(e[3 * k + 2])
+        rx, ry, rz = e[3 * k], e[3 * k + 1], e[3 * k + 2]
         t2 = rx * rx + ry * ry + rz * rz
-        th = math.sqrt(t2)
-        sn, cs = _sin_cos(0.5 * th)
-        f = sn / th
-        f = 0.5 - t2 / 48.0 if th < 1e-4 else f
+        th = f(math.sqrt(t2))
+        sn, cs = _sin_cos_f32(f(0.5) * th)
+        g = sn / th
+        g = f(0.5) - t2 / f(48.0) if th < f(1e-3) else g
         q[4 * k] = cs
-        q[4 * k + 1] = rx * f
-        q[4 * k + 2] = ry * f
-        q[4 * k + 3] = rz * f
+        q[4 * k + 1] = rx * g
+        q[4 * k + 2] = ry * g
+        q[4 * k + 3] = rz * g
 
 
 # --------------------------------------------------------------------------- stage 6
