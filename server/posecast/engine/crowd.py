@@ -18,7 +18,8 @@ It never holds motion data. Each tick, ``Crowd.step``:
 Spaces: *clip space* is a database clip's own world; *character space* is the character's
 own frame (it starts facing +Z with its feet around the origin); the *scene* places each
 character at ``position`` with ``heading`` (radians about +Y). The tick number is the only
-clock; randomness comes from one seeded ``np.random.Generator`` per character.
+clock; randomness comes from one seeded ``np.random.Generator`` per character, whose
+state ``streams`` keeps so that a tick draws for all its characters at once.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,6 +47,7 @@ from .kernels import IK_RAMP, MAX_REACH, RELOCK_DISTANCE, FootState, Tracks
 from .library import IdleLibrary, build_library
 from .motiondb import MotionDB, Posture
 from .profile import Profile
+from .streams import Streams
 
 __all__ = [
     "IK_RAMP", "MAX_FADE_SPEED", "MAX_REACH", "RELOCK_DISTANCE", "Crowd", "Event", "Overlay",
@@ -257,7 +259,8 @@ class Crowd:
         self.last_poses: Poses | None = None
         self._fresh: set[int] = set()  # slots added since the last step
         self.profiles: list[Profile | None] = [None] * n
-        self.rngs: list[np.random.Generator | None] = [None] * n
+        # each character's generator (np.random.default_rng(seed)) as per-slot state
+        self.streams = Streams.empty(n)
         self.clip_masks: list[NDArray[np.bool_] | None] = [None] * n
         # each slot's row of candidate columns (its clip mask's, see decisions)
         self._pools = CandidatePools(self.lib.decisions)
@@ -295,9 +298,9 @@ class Crowd:
         self.prev.grow(n)
         self.params.grow(n)
         self.feet.grow(n)
+        self.streams.grow(n)
         pad = n - self.capacity
         self.profiles += [None] * pad
-        self.rngs += [None] * pad
         self.clip_masks += [None] * pad
         self.capacity = n
 
@@ -319,7 +322,6 @@ class Crowd:
             free = np.flatnonzero(~self.active)
         s = int(free[0])
         rng = np.random.default_rng(seed)
-        self.rngs[s] = rng
         self.set_profile(s, profile or Profile())
         self.active[s] = True
         self._relayout()
@@ -334,14 +336,13 @@ class Crowd:
         self._unsettle(s)
         self.last_clip[s] = -1
         self.forced_target[s] = -1
-        self._start_initial_rest(s, tick)
+        self._start_initial_rest(s, tick, rng)
         return s
 
     def remove(self, slot: int) -> None:
         self._check(slot)
         self.active[slot] = False
         self.profiles[slot] = None
-        self.rngs[slot] = None
         self.clip_masks[slot] = None
         self._relayout()
 
@@ -443,17 +444,14 @@ class Crowd:
                 self.next_event[slot] = min(int(self.next_event[slot]), tick)
 
     # ------------------------------------------------------------------ decisions
-    def _rng(self, s: int) -> np.random.Generator:
-        rng = self.rngs[s]
-        assert rng is not None
-        return rng
+    def generator(self, slot: int) -> np.random.Generator:
+        """A copy of the character's generator in its current state (``streams``)."""
+        self._check(slot)
+        return self.streams.generator(slot)
 
-    def _generators(self) -> list[np.random.Generator]:
-        """``rngs`` for indexing by the slots of active characters (never None there)."""
-        return cast("list[np.random.Generator]", self.rngs)
-
-    def _start_initial_rest(self, s: int, tick: int) -> None:
-        rng = self._rng(s)
+    def _start_initial_rest(self, s: int, tick: int, rng: np.random.Generator) -> None:
+        """Start ``s`` resting at the end of a balance shift drawn with ``rng`` (its new
+        generator, which ``streams`` takes over for the rest's length and later draws)."""
         pool = np.concatenate(self.lib.transitions_from)
         if self.clip_masks[s] is not None:
             mask = self.clip_masks[s]
@@ -484,6 +482,7 @@ class Crowd:
         self.feet.last_root_yaw[s] = 0.0
         self.blend_start[s] = tick
         self.blend_ticks[s] = 0
+        self.streams.load(s, rng)
         one = np.array([s], np.int64)
         self._begin_rests(one, tick, self.cur.clip[one], record=False)
 
@@ -512,9 +511,7 @@ class Crowd:
         """Start a rest of ``slots (R,)`` at ``tick``, its length drawn from equation 2
         (one draw from each character's generator); ``clips (R,)`` the clips held."""
         p = self.params
-        # Generator.random() draws the same number as uniform(0.0, 1.0), faster.
-        rngs = self._generators()
-        u = np.array([rngs[s].random() for s in slots.tolist()])
+        u = self.streams.random(slots)  # each generator's random(): its uniform(0.0, 1.0)
         fixed = p.pause_offset[slots]
         adapted = (p.alpha[slots] - self.emotion[slots, 1]) * p.beta[slots] * fixed
         offset = np.where(p.adapt[slots], adapted, fixed)
@@ -568,24 +565,18 @@ class Crowd:
         shift, matched = eligible_words(prefer_rows(cands, cands & compatible),
                                         self.emotion[slots], t.words, t.clip_performer[held],
                                         avoid)  # fmt: skip
-        # One pass over the characters: a supplemental idle with the profile's
-        # probability (where one is allowed and no shift was requested), then one clip
-        # drawn uniformly from the pool that won.
-        rngs = self._generators()
-        chosen: list[bool] = []
-        k: list[int] = []
-        for s, d, rate, ns, nt in zip(slots.tolist(), draw.tolist(),
-                                      self.params.supp_rate[slots].tolist(),
-                                      count_rows(supp).tolist(), count_rows(shift).tolist(),
-                                      strict=True):  # fmt: skip
-            rng = rngs[s]
-            sup = d and rng.random() < rate  # random(): the same number as uniform()
-            chosen.append(sup)
-            k.append(rng.integers(ns if sup else nt))
-        is_supp = np.array(chosen, bool)
+        # Each character draws a supplemental idle with the profile's probability (where
+        # one is allowed and no shift was requested: random(), the same number as
+        # uniform()), then one clip uniformly from the pool that won (integers()).
+        is_supp = np.zeros(n, bool)
+        d = np.flatnonzero(draw)
+        if d.size:
+            is_supp[d] = self.streams.random(slots[d]) < self.params.supp_rate[slots[d]]
+        pool_words = np.where(is_supp[:, None], supp, shift)
+        k = self.streams.integers(slots, count_rows(pool_words))
         rows = np.arange(n)
-        pool = unpack_rows(np.where(is_supp[:, None], supp, shift), t.num_columns)
-        chosen_col = kth_true(pool, np.array(k, np.int64))
+        pool = unpack_rows(pool_words, t.num_columns)
+        chosen_col = kth_true(pool, k)
         matched |= is_supp
         clips = t.clips[chosen_col]
         self.phase[slots] = np.where(is_supp, int(Phase.SUPPLEMENTAL), int(Phase.SHIFT))
