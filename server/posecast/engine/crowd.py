@@ -541,7 +541,7 @@ class Crowd:
         forced = self.forced_target[slots].astype(np.int64)
         self.forced_target[slots] = -1  # a requested shift is served (or met) now
         wants = (forced >= 0) & (forced != at - 1)
-        cands = pools.shifts[m, at]
+        cands = pools.shifts.reshape(-1, pools.shifts.shape[-1]).take(4 * m + at, axis=0)
         if wants.any():  # toward the requested posture, where a shift goes there
             w = np.flatnonzero(wants)
             w = w[pools.has_shift_to[m[w], at[w], forced[w]]]
@@ -554,11 +554,11 @@ class Crowd:
         col = t.column[held]
         gaps: NDArray[np.float64] | None = None
         if ((col >= 0) & (t.last_frame[col] == frames)).all():
-            compatible = self._compatible[col]  # each holds its clip's last frame
+            compatible = self._compatible.take(col, axis=0)  # each holds its clip's last frame
         else:
             gaps = gap_rows(t, self._rotations, held, frames)
             compatible = pack_rows(gaps <= MAX_JUNCTION_GAP)
-        supp = pools.supplemental[m]
+        supp = pools.supplemental.take(m, axis=0)
         supp = prefer_rows(supp, supp & compatible)
         last = self.last_clip[slots]
         avoid = np.where(last >= 0, t.column[np.maximum(last, 0)], -1)

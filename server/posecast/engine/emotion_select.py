@@ -123,16 +123,17 @@ def eligible_words(
         raise ValueError("no candidate clips to choose from")
     # the target interval contains the emotion (compared in float32, as
     # interval_contains does): four look-ups of the columns each bound admits
-    e = np.asarray(emotion, np.float64).astype(np.float32)
+    e = np.asarray(emotion, np.float64).T.astype(np.float32)  # (2, R): rows of needles
     inside = candidates.copy()
     sides: tuple[Literal["left", "right"], ...] = ("right", "left", "right", "left")
     for b, side in enumerate(sides):
-        j = np.searchsorted(words.bounds[b], e[:, b // 2], side=side)
-        inside &= words.within[b, j]
+        j = np.searchsorted(words.bounds[b], e[b // 2], side=side)
+        inside &= words.within[b].take(j, axis=0)
     matched = any_rows(inside)
     neut = candidates & words.neutral
     fallback = np.where(any_rows(neut)[:, None], neut, candidates)
     pool = np.where(matched[:, None], inside, fallback)
-    pool = prefer_rows(pool, pool & words.performer[current_performer])
+    pool = prefer_rows(pool, pool & words.performer.take(current_performer, axis=0))
     none = words.other_than.shape[0] - 1
-    return prefer_rows(pool, pool & words.other_than[np.where(avoid >= 0, avoid, none)]), matched
+    other = words.other_than.take(np.where(avoid >= 0, avoid, none), axis=0)
+    return prefer_rows(pool, pool & other), matched
