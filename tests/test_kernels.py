@@ -112,8 +112,8 @@ def test_compiled_noise_equals_the_reference(n: int) -> None:
     amp = rng.uniform(0, 0.1, (n, k))
     ref = np.empty((n, k), np.float32)
     fast = np.empty((n, k), np.float32)
-    for t in (0.0, 1.7, 123.456):
-        K.noise_coefficients(t, freq, speed, phase, amp, ref)
+    for t in (0.0, 1.7, 123.456, *np.linspace(0.0, 900.0, 41)):  # any fused multiply-add
+        K.noise_coefficients(t, freq, speed, phase, amp, ref)  # would show somewhere
         KN.noise_coefficients(t, freq, speed, phase, amp, fast)
         np.testing.assert_array_equal(ref, fast)
         x = t * freq.astype(np.float64)[None] * speed[:, None] + phase

@@ -909,7 +909,13 @@ def _pose_chunk(
 
 
 # --------------------------------------------------------------------------- noise
-@_inline
+# The noise: numba-level inlining (not only LLVM's), so that the loop vectorizes as one
+# body; no fast-math flags: no fused multiply-adds, the reference's roundings exactly.
+_inline_ir = nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+_jit_exact = nb.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_inline_ir
 def _gradient(i: int) -> float:
     """``noise._hash_gradient`` of one lattice point (splitmix64 finaliser; the top 53
     bits are exact as an int64, whose conversion vectorizes)."""
@@ -920,7 +926,7 @@ def _gradient(i: int) -> float:
     return np.float64(np.int64(z >> np.uint64(11))) * (2.0 / 2.0**53) - 1.0
 
 
-@_inline
+@_inline_ir
 def _perlin(x: float) -> float:
     i0 = math.floor(x)
     f = x - i0
@@ -930,32 +936,27 @@ def _perlin(x: float) -> float:
     return (1.0 - fade) * (g0 * f) + fade * (g1 * (f - 1.0))
 
 
-@_jit
+@_jit_exact
 def _noise(
     t: float, freq: NDArray[np.float32], speed: NDArray[np.float64],
     phase: NDArray[np.float64], amp: NDArray[np.float64], out: NDArray[np.float32],
     X: NDArray[np.float64],
 ) -> None:  # fmt: skip
     """``out (n, K)``: two octaves of Perlin noise per character and component (see
-    ``noise.fractal1d``), in blocks of ``X.size // K`` characters: the noise times
-    ``t * freq * speed`` into the scratch ``X``, then one flat loop over the block's
-    (character, component) pairs that vectorizes (the hash is 64-bit integer arithmetic:
-    AVX-512's ``vpmullq``). Bit for bit the numpy reference's values."""
+    ``noise.fractal1d``): ``t * freq * speed`` into the scratch ``X (>= n K,)``, then one
+    flat loop over every (character, component) that vectorizes (the hash is 64-bit
+    integer arithmetic: AVX-512's ``vpmullq``). Bit for bit the numpy reference's values."""
     n, kn = out.shape
-    of = out.reshape(n * kn)
-    pf = phase.reshape(n * kn)
-    af = amp.reshape(n * kn)
-    rows = X.size // kn
-    for a in range(0, n, rows):
-        b = min(a + rows, n)
-        for i in range(a, b):
-            for k in range(kn):
-                X[(i - a) * kn + k] = t * np.float64(freq[k]) * speed[i]
-        m0 = a * kn
-        for m in range((b - a) * kn):
-            x = X[m] + pf[m0 + m]
-            v = _perlin(x) + 0.5 * _perlin(x * 2.0 + 1013.0)
-            of[m0 + m] = v * af[m0 + m]
+    of = out.ravel()
+    pf = phase.ravel()
+    af = amp.ravel()
+    for i in range(n):
+        for k in range(kn):
+            X[i * kn + k] = t * np.float64(freq[k]) * speed[i]
+    for m in range(n * kn):
+        x = X[m] + pf[m]
+        v = _perlin(x) + 0.5 * _perlin(x * 2.0 + 1013.0)
+        of[m] = v * af[m]
 
 
 def noise_coefficients(
@@ -969,10 +970,9 @@ def noise_coefficients(
     """``kernels.noise_coefficients``, compiled."""
     if out.size == 0:
         return
-    kn = out.shape[1]
     x = getattr(_local, "noise", None)
-    if x is None or x.size != ROWS * kn:
-        x = _local.noise = np.empty(ROWS * kn)
+    if x is None or x.size < out.size:
+        x = _local.noise = np.empty(max(out.size, ROWS * out.shape[1]))
     o = out if out.flags.c_contiguous else np.empty(out.shape, np.float32)
     _noise(float(t), np.ascontiguousarray(freq, np.float32), np.ascontiguousarray(speed),
            np.ascontiguousarray(phase), np.ascontiguousarray(amp), o, x)  # fmt: skip
