@@ -670,6 +670,19 @@ def bench_encode(env: Env, n: int = 1000, repeats: int = 30) -> dict[str, Any]:
             "frame_bytes": len(data),
             "one_character_frame_bytes": len(single),
         }
+    if p.q16 is not None:  # the server's path: the kernel packed the q16 words
+        words = p.q16
+
+        def packed() -> bytes:
+            return encode_frame(r.tick, 0.0, 0, p.slots, p.root_pos, p.rotations,
+                                rotations_q16=words)  # fmt: skip
+
+        data = packed()
+        out["q16_kernel_words"] = {
+            "us_per_character": min(_timed(packed) for _ in range(repeats)) / n * 1e6,
+            "bytes_per_character_frame": len(data) / n,
+            "frame_bytes": len(data),
+        }
     return out
 
 
@@ -680,6 +693,9 @@ def _run_encode(args: argparse.Namespace) -> int:
              f"{r[e]['bytes_per_character_frame']:.1f} bytes/character-frame "
              f"({r[e]['one_character_frame_bytes']} bytes for one character)"
              for e in ("q16", "f32", "pca")]  # fmt: skip
+    if "q16_kernel_words" in r:
+        lines.append(f"q16 with the kernel's words: "
+                     f"{r['q16_kernel_words']['us_per_character']:.3f} us/character")  # fmt: skip
     return _emit(args, r, lines)
 
 
@@ -916,6 +932,11 @@ def summary_table(r: dict[str, Any]) -> str:
         lines.append(f"| {k} | {enc[k]['us_per_character']:.3f} | "
                      f"{enc[k]['bytes_per_character_frame']:.1f} | "
                      f"{enc[k]['one_character_frame_bytes']} |")  # fmt: skip
+    if "q16_kernel_words" in enc:
+        w = enc["q16_kernel_words"]
+        lines.append(f"| q16, words from the kernel (the server's path) | "
+                     f"{w['us_per_character']:.3f} | "
+                     f"{w['bytes_per_character_frame']:.1f} | |")  # fmt: skip
     bml, mem, dbl = r["bml"], r["memory"], r["dbload"]
     lines += [
         "",
