@@ -102,9 +102,14 @@ class BlockLike(Protocol):
 
 # --------------------------------------------------------------------------- output
 def _finite(value: float, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{what} must be a finite number of seconds, got {value!r}")
-    return float(value)
+    kind = type(value)
+    if kind is float or kind is int:  # the realizer's own events: one check
+        if math.isfinite(value):
+            return float(value)
+    elif isinstance(value, int | float) and not isinstance(value, bool) \
+            and math.isfinite(value):  # fmt: skip
+        return float(value)
+    raise ValueError(f"{what} must be a finite number of seconds, got {value!r}")
 
 
 def _check_progress(time: float, global_time: float, tick: int, wall_time: float | None) -> None:
