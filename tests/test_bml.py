@@ -8,6 +8,7 @@ import re
 from typing import Any
 from xml.sax.saxutils import quoteattr
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -1295,3 +1296,17 @@ def test_warnings_become_feedback() -> None:
     )
     for fb in fbs:
         assert parse_xml(feedback_to_xml(fb)).get("type") == fb.type
+
+
+def test_feedback_events_check_their_times() -> None:
+    from posecast.engine.feedback import BlockEvent, SyncEvent
+
+    ok = BlockEvent("b", "start", None, np.float64(0.5), 2, 3)
+    assert ok.time == 0.5 and ok.global_time == 2
+    for bad in (float("nan"), float("inf"), True, "1", None, np.int64(1)):
+        with pytest.raises(ValueError, match="time must be a finite number of seconds"):
+            SyncEvent("b", "g", "stroke", None, bad, 1.0, 3)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="tick must be an integer >= 0"):
+        BlockEvent("b", "end", None, 0.0, 1.0, -1)
+    with pytest.raises(ValueError, match="blockProgress kind"):
+        BlockEvent("b", "middle", None, 0.0, 1.0, 1)
