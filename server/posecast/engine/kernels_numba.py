@@ -161,8 +161,14 @@ def _sin_cos(x: float) -> tuple[float, float]:
                              + z * (2.08757232129817482790e-09
                                     + z * -1.13596475577881948265e-11))))
     )  # fmt: skip
-    # quadrant k mod 4: swap on odd k; sin negated for k = 2, 3, cos for k = 1, 2
-    q = np.int64(k)
+    return _quadrant(np.int64(k), s, c)  # type: ignore[arg-type]
+
+
+@_inline
+def _quadrant(q: int, s: Any, c: Any) -> tuple[Any, Any]:
+    """sin and cos of ``x = q pi / 2 + r`` from ``s = sin r`` and ``c = cos r``: quadrant
+    ``q`` mod 4 swaps them on odd ``q``, negates the sine for 2, 3 and the cosine for 1, 2
+    (branch-free selects; float64 or float32)."""
     sn = c if q & 1 else s
     cs = s if q & 1 else c
     sn = -sn if q & 2 else sn
@@ -415,12 +421,7 @@ def _sin_cos_f32(x: np.float32) -> tuple[np.float32, np.float32]:
     c = f(1.0) - f(0.5) * z + z * z * (f(4.166664568298827e-2)
                                        + z * (f(-1.388731625493765e-3)
                                               + z * f(2.443315711809948e-5)))  # fmt: skip
-    q = np.int32(k)
-    sn = c if q & 1 else s
-    cs = s if q & 1 else c
-    sn = -sn if q & 2 else sn
-    cs = -cs if (q + 1) & 2 else cs
-    return sn, cs
+    return _quadrant(np.int32(k), s, c)  # type: ignore[arg-type]
 
 
 @_jit
