@@ -165,16 +165,31 @@ class Subscription:
 
 
 @dataclass(eq=False)
-class StreamConnection:
-    """A ``/v1/stream`` socket as the fan-out sees it."""
+class Peer:
+    """What the fan-out keeps of every pose-stream connection, on either endpoint.
 
-    outbox: Outbox
+    Attributes:
+        mirror: the fan-out's character table.
+        fmt: the format of its control messages.
+        subscriptions: its subscriptions by number.
+        table_version: the table version the peer holds (None: none sent yet).
+        pca_sent: the PCA basis was sent.
+        closing: why it is being closed, once it is.
+    """
+
     mirror: TableMirror
     fmt: Format = "json"
     subscriptions: dict[int, Subscription] = field(default_factory=dict)
     table_version: int | None = None
     pca_sent: bool = False
     closing: str | None = None
+
+
+@dataclass(eq=False)
+class StreamConnection(Peer):
+    """A ``/v1/stream`` socket as the fan-out sees it (``outbox``: its send queue)."""
+
+    outbox: Outbox = field(kw_only=True)
 
     def before_frame(self, version: int) -> list[str | bytes]:
         """Messages that bring the peer's table to ``version`` (run by the sender)."""
@@ -200,23 +215,16 @@ class StreamConnection:
 
 
 @dataclass(eq=False)
-class BroadcastConnection:
+class BroadcastConnection(Peer):
     """A connection of the broadcast stream port as the fan-out sees it.
 
     Attributes:
         ws: the ``websockets`` server connection.
-        fmt: the format of its control messages.
         frames_sent, frames_dropped: frames written, frames skipped (write buffer full).
         skipping_since: server-clock time of the first skip of the current run of skips.
     """
 
-    ws: Any
-    mirror: TableMirror
-    fmt: Format = "json"
-    subscriptions: dict[int, Subscription] = field(default_factory=dict)
-    table_version: int | None = None
-    pca_sent: bool = False
-    closing: str | None = None
+    ws: Any = field(kw_only=True)
     frames_sent: int = 0
     frames_dropped: int = 0
     skipping_since: float | None = None
@@ -297,7 +305,7 @@ class Fanout:
         """Register a connection writing through ``outbox`` (control messages in ``fmt``);
         its table starts unknown (the first frame, or
         :meth:`StreamConnection.sync_table`, sends the whole table)."""
-        conn = StreamConnection(outbox, self.mirror, fmt)
+        conn = StreamConnection(self.mirror, fmt, outbox=outbox)
         outbox.before_frame = conn.before_frame
         outbox.on_sent = self._on_sent
         self.connections.add(conn)
@@ -307,7 +315,7 @@ class Fanout:
     def connect_broadcast(self, ws: Any, fmt: Format = "json") -> BroadcastConnection:
         """Register a connection of the broadcast port (``ws``: a ``websockets`` server
         connection); its table starts unknown (:meth:`BroadcastConnection.sync_table`)."""
-        conn = BroadcastConnection(ws, self.mirror, fmt)
+        conn = BroadcastConnection(self.mirror, fmt, ws=ws)
         self.broadcast_connections.add(conn)
         self._count_connections()
         return conn
