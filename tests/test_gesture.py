@@ -21,10 +21,12 @@ from posecast.engine.gesture import (
     apply_mode_ops,
     detect_phases,
     effector_positions,
+    effector_speed,
     lexicon_entries,
     mirror,
     normalize_lexeme,
     scale_amplitude,
+    segment_speed,
     symmetrize,
 )
 from posecast.engine.kinematics import fk_canonical
@@ -203,6 +205,41 @@ def test_detect_phases_of_a_still_clip_and_bad_input() -> None:
     np.testing.assert_array_equal(ph.sync, [0, 6, 10, 15, 20, 24, 30])
     with pytest.raises(ValueError, match="expmap must have shape"):
         detect_phases(np.zeros((2, 25, 3)), 30.0)
+
+
+def test_segment_speed_is_effector_speed_of_each_run() -> None:
+    """Runs of different lengths in one batch give, bit for bit, each run's own speed:
+    ``np.gradient`` (one-sided at the run's ends), the norm over the mode's effectors,
+    and the 5-tap binomial smoothing padded at the run's ends, not at its neighbours."""
+    rng = np.random.default_rng(5)
+    lengths = [2, 3, 7, 4, 30]
+    modes = ["LEFT_HAND", "BOTH_HANDS", "HEAD", "RIGHT_HAND", "BODY"]
+    runs = [rng.normal(scale=0.4, size=(n, 25, 3)) for n in lengths]
+    v = segment_speed(np.concatenate(runs), 60.0, modes, lengths)
+    eff = {"LEFT_HAND": [0], "RIGHT_HAND": [1], "BOTH_HANDS": [0, 1], "HEAD": [2], "BODY": [2]}
+    start = 0
+    for e, n, mode in zip(runs, lengths, modes, strict=True):
+        own = effector_speed(e, 60.0, mode)
+        np.testing.assert_array_equal(v[start : start + n], own)
+        raw = _speed(e, 60.0, eff[mode])  # unsmoothed, from np.gradient
+        pad = np.pad(raw, 2, mode="edge")
+        np.testing.assert_allclose(own, np.convolve(pad, [1, 4, 6, 4, 1], "valid") / 16,
+                                   rtol=1e-12)  # fmt: skip
+        start += n
+    # one mode for all; and (R, F) poses through effector_speed
+    same = segment_speed(np.concatenate(runs), 60.0, "HEAD", lengths)
+    np.testing.assert_array_equal(same[2:5], effector_speed(runs[1], 60.0, "HEAD"))
+    grid = rng.normal(scale=0.4, size=(3, 6, 25, 3))
+    rows = effector_speed(grid, 30.0, ["LEFT_HAND", "HEAD", "BOTH_HANDS"])
+    np.testing.assert_array_equal(rows[1], effector_speed(grid[1], 30.0, "HEAD"))
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        segment_speed(np.zeros((5, 25, 3)), 30.0, "HEAD", [4, 1])
+    with pytest.raises(ValueError, match="M=6"):
+        segment_speed(np.zeros((5, 25, 3)), 30.0, "HEAD", [4, 2])
+    with pytest.raises(ValueError, match="one per run"):
+        segment_speed(np.zeros((6, 25, 3)), 30.0, ["HEAD"] * 3, [4, 2])
+    with pytest.raises(ValueError, match="mode must be one of"):
+        segment_speed(np.zeros((6, 25, 3)), 30.0, "FEET", [4, 2])
 
 
 # --------------------------------------------------------------------------- lexicon

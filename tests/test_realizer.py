@@ -537,6 +537,38 @@ def test_strokes_land_within_one_tick(real: MotionDB) -> None:
     print("\nstroke offsets (realized - asked hand-speed peak, ticks):\n" + "\n".join(report))
 
 
+def test_strokes_submitted_together_are_aligned_as_one_at_a_time(real: MotionDB) -> None:
+    """The stroke alignment runs at the next tick for every block submitted since the
+    last, in one batch over rows of different gestures and stroke-phase lengths: the
+    knots it gives equal those of aligning each block alone, and a row that is gone
+    before the tick (its character removed) is not aligned (its row is reused)."""
+    lexemes = ["beat", "bye", "byebye", "guide", "call"]  # several need a move here
+    chars = [f"c{i}" for i in range(len(lexemes))]
+    knots = []
+    for one_at_a_time in (False, True):
+        sim, r = make(real, *chars, "gone", seed=4)
+        run(sim, 20)
+        for i, (c, lx) in enumerate(zip(chars, lexemes, strict=True)):
+            res = r.submit(bml(f'<gesture id="g1" lexeme="{lx}" stroke="1.2"/>', f"b{i}", c))
+            assert res.accepted, res.warnings
+            if one_at_a_time:
+                r._align_strokes()
+        before = r.layers.a["kt"].copy()
+        used = np.flatnonzero(r.layers.a["used"])
+        assert used.size == len(lexemes)
+        run(sim, 1)
+        moved = np.flatnonzero((r.layers.a["kt"] != before).any(axis=1))
+        assert (moved.size == 0) == one_at_a_time  # batched: moved at the tick
+        knots.append(r.layers.a["kt"][used].copy())
+    np.testing.assert_allclose(knots[0], knots[1], rtol=0, atol=1e-9)
+    # a pending row whose character leaves before the tick is dropped, not aligned
+    r.submit(bml('<gesture id="g1" lexeme="beat" stroke="1.2"/>', "late", "gone"))
+    assert r._pending_align
+    sim.remove_character("gone")
+    run(sim, 1)
+    assert not r._pending_align and "late" not in r.active_blocks("gone")
+
+
 def test_a_request_changes_the_next_tick(real: MotionDB) -> None:
     """Issue 7: a block submitted between ticks k and k + 1 starts at k + 1, and the pose
     at k + 1 already differs from a twin simulation's without it (the fade-in rises from

@@ -17,7 +17,10 @@ How things are measured (also in ``BENCHMARKS.md``):
   for N characters in steady state (after a warm-up long enough for rests to end and
   balance shifts and cross-fades to run). *idle*: idle motion only. *gesture*: 30% of
   the characters always have a BML gesture block running (the realizer resubmits one
-  when a block ends; submission happens between ticks and is timed apart). *full*: idle
+  when a block ends). Submission happens between ticks and is timed apart
+  (``submit_us_per_block``, and spread over the ticks: ``submit_us_per_character_tick``);
+  the stroke alignment of the blocks submitted since the last tick runs at the start of
+  the next tick (``Realizer._align_strokes``) and is in the figure. *full*: idle
   plus encoding one ``q16`` frame of every character (``posecast_protocol.encode_frame``).
 * **Baseline.** The per-character loop: B single-character crowds (the numpy reference
   pipeline), each stepped and its one-character ``q16`` frame encoded in a Python loop,
@@ -399,13 +402,16 @@ def bench_engine(
             gest()
         sub0, cnt0 = driver.submit_seconds, driver.count
         with _one_blas_thread():
-            # submissions (the service does them on request, between ticks) are not timed
+            # submissions (the service does them on request, between ticks) are timed apart
             t_g = time_batches(gest, seconds, guess * 1.5, before=driver.submit_due)
         res["gesture"] = _per_char(t_g, n)
         res["gesture"]["gesturing"] = k
         res["gesture"]["blocks_submitted"] = driver.count - cnt0
         res["gesture"]["submit_us_per_block"] = (
             (driver.submit_seconds - sub0) / max(driver.count - cnt0, 1) * 1e6
+        )
+        res["gesture"]["submit_us_per_character_tick"] = (
+            (driver.submit_seconds - sub0) / (t_g["calls"] * n) * 1e6
         )
         active = sum(1 for c in driver.ids if c not in driver.due)
         res["gesture"]["active_share"] = active / n
@@ -505,6 +511,11 @@ def _engine_lines(r: dict[str, Any]) -> list[str]:
             m = r[mode]
             out.append(f"  {mode:8s} {m['us']:9.3f} us  (cpu {m['cpu_us']:.3f}, median "
                        f"{m['median_us']:.3f}; tick {m['tick_ms']:.2f} ms)")  # fmt: skip
+    if "gesture" in r:
+        g = r["gesture"]
+        out.append(f"  (gesture: {g['gesturing']} characters; submission between ticks "
+                   f"{g['submit_us_per_block']:.0f} us per block, "
+                   f"{g['submit_us_per_character_tick']:.3f} us per character-tick)")  # fmt: skip
     bl = r["baseline"]
     out.append(
         f"  baseline {bl['full']['us']:9.3f} us  (per-character loop of {bl['characters']}, "

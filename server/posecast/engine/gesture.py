@@ -97,6 +97,7 @@ __all__ = [
     "mirror",
     "normalize_lexeme",
     "scale_amplitude",
+    "segment_speed",
     "symmetrize",
 ]
 
@@ -347,28 +348,65 @@ def effector_speed(expmap: ArrayLike, fps: float, mode: str | Sequence[str]
     one-sided at the two ends, times ``fps``), smoothed with a 5-tap binomial filter
     (edges padded). This is the hand speed of ``detect_phases`` and of the stroke-timing
     measurement. F >= 2; ``mode`` one for all, or one per leading row for ``(R, F, 25,
-    3)`` poses.
+    3)`` poses. ``segment_speed`` is the same for runs of frames of different lengths.
     """
     e = np.asarray(expmap, dtype=np.float64)
     if e.ndim < 3 or e.shape[-2:] != (NUM_JOINTS, 3) or e.shape[-3] < 2:
         raise ValueError(f"expmap must have shape (..., F >= 2, {NUM_JOINTS}, 3), got {e.shape}")
-    modes = [mode] if isinstance(mode, str) else list(mode)
-    bad = [m for m in modes if m not in EFFECTORS]
-    if bad:
-        raise ValueError(f"mode must be one of {', '.join(EFFECTORS)}, got {bad[0]!r}")
-    use = np.zeros((len(modes), 3))
-    for i, m in enumerate(modes):
-        use[i, list(EFFECTORS[m])] = 1.0
-    if not isinstance(mode, str):
+    lead, f = e.shape[:-3], e.shape[-3]
+    runs = int(np.prod(lead))
+    if isinstance(mode, str):
+        modes: str | list[str] = mode
+    else:
+        modes = list(mode)
         if e.ndim != 4 or e.shape[0] != len(modes):
             raise ValueError(f"one mode per row needs poses (R={len(modes)}, F, 25, 3), "
                              f"got {e.shape}")  # fmt: skip
-        use = use[:, None, :]  # (R, 1, 3)
-    else:
-        use = use[0]
-    vel = np.gradient(effector_positions(e), axis=-3)  # (..., F, 3, 3)
-    v = np.sqrt(np.sum(use * np.sum(vel * vel, axis=-1), axis=-1)) * fps
-    return _smooth(v)
+    v = segment_speed(e.reshape(runs * f, NUM_JOINTS, 3), fps, modes, np.full(runs, f))
+    return v.reshape(*lead, f)
+
+
+def segment_speed(expmap: ArrayLike, fps: float, mode: str | Sequence[str],
+                  lengths: ArrayLike) -> NDArray[np.float64]:  # fmt: skip
+    """``effector_speed`` of consecutive runs of poses: ``(M,)`` float64 m/s.
+
+    ``expmap (M, 25, 3)`` holds the runs one after the other, ``lengths (S,)`` their frame
+    counts (each >= 2, summing to M), ``mode`` one for all or one per run. Each run is
+    differentiated and smoothed on its own (one-sided differences and edge padding at
+    its two ends), exactly as ``effector_speed`` of that run alone: one batch for runs
+    of several lengths (the realizer's stroke alignment of many rows at once).
+    """
+    e = np.asarray(expmap, dtype=np.float64)
+    n = np.asarray(lengths, dtype=np.int64).reshape(-1)
+    m = int(n.sum())
+    if e.ndim != 3 or e.shape[1:] != (NUM_JOINTS, 3) or e.shape[0] != m:
+        raise ValueError(f"expmap must have shape (M={m}, {NUM_JOINTS}, 3), got {e.shape}")
+    if n.size == 0 or n.min() < 2:
+        raise ValueError("every run needs at least 2 frames")
+    modes = [mode] if isinstance(mode, str) else list(mode)
+    bad = [x for x in modes if x not in EFFECTORS]
+    if bad:
+        raise ValueError(f"mode must be one of {', '.join(EFFECTORS)}, got {bad[0]!r}")
+    if len(modes) not in (1, n.size):
+        raise ValueError(f"one mode for all or one per run ({n.size}), got {len(modes)}")
+    use = np.zeros((len(modes), 3))
+    for k, x in enumerate(modes):
+        use[k, list(EFFECTORS[x])] = 1.0
+    run = np.repeat(np.arange(n.size), n)
+    lo = (np.cumsum(n) - n)[run]  # each frame's run: [lo, hi]
+    hi = lo + n[run] - 1
+    idx = np.arange(m)
+    ip, im = np.minimum(idx + 1, hi), np.maximum(idx - 1, lo)
+    p = effector_positions(e)  # (M, 3, 3)
+    # np.gradient: (f[i+1] - f[i-1]) / 2 inside, one-sided differences at the two ends
+    vel = (p[ip] - p[im]) / (ip - im).astype(np.float64)[:, None, None]
+    u = use[run] if len(modes) > 1 else use[0]
+    v = np.sqrt(np.sum(u * np.sum(vel * vel, axis=-1), axis=-1)) * fps
+
+    def at(k: int) -> NDArray[np.float64]:  # the edge-padded neighbour k frames away
+        return v[np.clip(idx + k, lo, hi)]
+
+    return (at(-2) + 4.0 * at(-1) + 6.0 * v + 4.0 * at(1) + at(2)) / 16.0
 
 
 def _lobe(v: NDArray[np.float64], minima: NDArray[np.bool_], k: int, a: int, b: int

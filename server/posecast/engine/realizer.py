@@ -23,7 +23,8 @@ A block starts at the next tick (or a later given one), and changes the pose the
 behaviour's fade-in rises from the tick before its first (``layers``), and ends at its
 start when the block leaves room before it (the clip holding its first frame), so the
 fade adds no hand speed to an early stroke. Each gesture's stroke phase is aligned so that
-its hand-speed peak over idle lands on the scheduled stroke (``Realizer._align_strokes``).
+its hand-speed peak over idle lands on the scheduled stroke (``Realizer._align_strokes``,
+at the next tick, for every block submitted since the last one in one batch).
 MERGE runs it alongside others; APPEND starts it after every unfinished block of its
 characters has ended; REPLACE interrupts those blocks at its start (each of their layers
 fades out over its fade time, their remaining sync points are not sent, their
@@ -89,8 +90,8 @@ from .gesture import (
     OP_SYM_FROM_R,
     Gesture,
     Lexicon,
-    effector_speed,
     mode_joint_map,
+    segment_speed,
     side_mask,
 )
 from .layers import GestureLayers, RowSpec
@@ -219,6 +220,7 @@ class Realizer:
         self._row_block: dict[int, str] = {}
         self._nchars = -1
         self._builder: BehaviorBuilder | None = None
+        self._pending_align: list[tuple[int, Motion, int]] = []  # (row, motion, slot)
 
     # ------------------------------------------------------------------ public API
     def attach(self, sim: Simulation) -> None:
@@ -276,13 +278,16 @@ class Realizer:
 
     # ------------------------------------------------------------------ the tick
     def __call__(self, sim: Simulation, tick: int) -> tuple[Overlay | None, list[Any]]:
-        """The layer provider: run due events, drop finished rows, sample the overlay."""
+        """The layer provider: align new strokes, run due events, drop finished rows, sample
+        the overlay."""
         if self.sim is None:
             self.attach(sim)
         events: list[Any] = list(self._outbox)
         self._outbox.clear()
         if len(sim.characters) != self._nchars:
             self._drop_missing_characters()
+        if self._pending_align:
+            self._align_strokes()
         while self._heap and self._heap[0][0] <= tick:
             key = heapq.heappop(self._heap)
             kind, data = self._payload.pop(key[4])
@@ -491,12 +496,10 @@ class Realizer:
                 self._push(tick, -1, t, order[name], ("action", (blk.id, fn, name)))
                 if name == "relax":
                     blk.restores.append(fn)
-        made = []
         for c, m in p.motions.items():
             row = self._add_row(p, m, c, blk, times, rate)
             blk.rows.append(row)
-            made.append((row, m, self._require_sim().get(c).slot))
-        self._align_strokes(made)
+            self._pending_align.append((row, m, self._require_sim().get(c).slot))
 
     def _clip(self, g: Gesture | KeyedGesture, dynamic: bool) -> tuple[int, int, float]:
         if not dynamic:
@@ -551,95 +554,110 @@ class Realizer:
             self._persistent[char] = row
         return row
 
-    def _align_strokes(self, made: list[tuple[int, Motion, int]]) -> None:
-        """Move each new row's stroke phase so that the hand-speed peak of the *blended* output
-        lands on the stroke's tick.
+    def _align_strokes(self) -> None:
+        """Move the stroke phase of each row made since the last tick so that the hand-speed
+        peak of the *blended* output lands on the stroke's tick.
 
         ``detect_phases`` puts a stroke at the clip's own hand-speed peak, but over idle the
         character performs ``base + w (x - base)`` per joint (``crowd``), and the hand's
         speed under that blend (another arm geometry, part of the idle posture, a fade, a
         compressed preparation next to the stroke phase) can peak elsewhere on a
-        flat-topped speed lobe: one to six ticks away for some recorded gestures. So at
-        submission the row is sampled at the integer ticks of its scheduled stroke phase,
-        blended at its weights and fade with the character's current pose
-        (``crowd.last_expmap``: the idle posture changes little over a stroke), and the
-        speed of the performed mode's effectors (``gesture.effector_speed`` over those
-        ticks, in the stroke's own window ``stroke_window``: the measure of the
-        stroke-timing test) is searched for its peak, ``o`` ticks from the stroke (to a
-        fraction of a tick: the vertex of the parabola through the fastest tick and its
-        neighbours, so that a stroke between two ticks lands between them). If ``|o| >
-        STROKE_TOLERANCE`` the stroke phase's knots (strokeStart .. strokeEnd, extra
-        strokes included) move by ``-o`` ticks, at most half the length of the phases
-        before and after it, which are scaled to make room (the stroke phase keeps its
-        natural speed), and the phase is measured again: up to ``STROKE_TRIES`` moves, the
-        best kept. The feedback keeps the scheduled times. The rows of one behaviour
-        (several characters, same knots) are measured together, one batch per try. What
-        remains is the idle's own motion after the submission (a fast idle arm movement,
-        a posture change) on a broad, flat-topped lobe. Cost: one batched forward
-        kinematics of the stroke phase's ticks per try.
-        """
-        groups: dict[tuple[Any, ...], list[tuple[int, Motion, int]]] = {}
-        for row, m, slot in made:
-            if {"strokeStart", "stroke", "strokeEnd"} <= set(m.names):
-                kt = self.layers.a["kt"][row, : len(m.names)]
-                groups.setdefault((m.names, kt.tobytes()), []).append((row, m, slot))
-        for items in groups.values():
-            self._align_group(items)
+        flat-topped speed lobe: one to six ticks away for some recorded gestures. So each
+        new row is sampled at the integer ticks of its scheduled stroke phase, blended at
+        its weights and fade with the character's current pose (``crowd.last_expmap``: the
+        idle posture changes little over a stroke), and the speed of the performed mode's
+        effectors (``gesture.segment_speed`` over those ticks, in the stroke's own window
+        ``stroke_window``: the measure of the stroke-timing test) is searched for its
+        peak, ``o`` ticks from the stroke (to a fraction of a tick: the vertex of the
+        parabola through the fastest tick and its neighbours, so that a stroke between two
+        ticks lands between them). If ``|o| > STROKE_TOLERANCE`` the stroke phase's knots
+        (strokeStart .. strokeEnd, extra strokes included) move by ``-o`` ticks, at most
+        half the length of the phases before and after it, which are scaled to make room
+        (the stroke phase keeps its natural speed), and the phase is measured again: up to
+        ``STROKE_TRIES`` moves, the best kept. The feedback keeps the scheduled times.
 
-    def _align_group(self, items: list[tuple[int, Motion, int]]) -> None:
-        """``_align_strokes`` for rows with the same knot names and ticks."""
-        names = items[0][1].names
-        n = len(names)
-        i0, ik, i1 = (names.index(x) for x in ("strokeStart", "stroke", "strokeEnd"))
+        It runs at the start of the first tick after the submissions (``__call__``,
+        before anything is sampled; no tick has passed, so the pose is the one the
+        submission saw), for the rows of every block submitted since the last tick at
+        once: one batch of sampling and forward kinematics per try, whatever the number of
+        blocks, characters and stroke-phase lengths. What remains is the idle's own motion
+        after the submission (a fast idle arm movement, a posture change) on a broad,
+        flat-topped lobe.
+        """
         lay = self.layers
-        sim = self._require_sim()
-        rows = np.array([it[0] for it in items], dtype=np.int64)
-        kt = lay.a["kt"][rows[0], :n].copy()
-        ts = float(kt[ik])
-        strokes = np.array([kt[i] for i, nm in enumerate(names)
-                            if nm == "stroke" or nm.startswith("stroke:")])  # fmt: skip
-        ticks = np.arange(math.ceil(kt[i0] - 1e-9), math.floor(kt[i1] + 1e-9) + 1,
-                          dtype=np.float64)  # fmt: skip
-        nt = ticks.size
-        if nt < 3:
+        items = [(row, m, slot) for row, m, slot in self._pending_align
+                 if lay.a["used"][row]
+                 and {"strokeStart", "stroke", "strokeEnd"} <= set(m.names)]  # fmt: skip
+        self._pending_align = []
+        rows_l: list[int] = []
+        kts: list[NDArray[np.float64]] = []
+        phase: list[tuple[int, int, int]] = []  # strokeStart, stroke, strokeEnd knots
+        ticks: list[NDArray[np.float64]] = []
+        strokes: list[NDArray[np.float64]] = []
+        slots_l: list[int] = []
+        modes: list[str] = []
+        for row, m, slot in items:
+            names = m.names
+            i0, ik, i1 = (names.index(x) for x in ("strokeStart", "stroke", "strokeEnd"))
+            kt = lay.a["kt"][row, : len(names)].copy()
+            tk = np.arange(math.ceil(kt[i0] - 1e-9), math.floor(kt[i1] + 1e-9) + 1,
+                           dtype=np.float64)  # fmt: skip
+            if tk.size < 3:
+                continue
+            rows_l.append(row)
+            kts.append(kt)
+            phase.append((i0, ik, i1))
+            ticks.append(tk)
+            strokes.append(np.array([kt[i] for i, nm in enumerate(names)
+                                     if nm == "stroke" or nm.startswith("stroke:")]))  # fmt: skip
+            slots_l.append(slot)
+            modes.append(_performed_mode(m))
+        if not rows_l:
             return
-        slots = np.array([it[2] for it in items], dtype=np.int64)
+        sim = self._require_sim()
+        rows = np.array(rows_l, dtype=np.int64)
+        nts = np.array([t.size for t in ticks], dtype=np.int64)
         # the exp maps of the rotations, angles in [0, pi] (the blend's branch)
-        last = sim.crowd.last_expmap(slots).astype(np.float64)
+        last = sim.crowd.last_expmap(np.array(slots_l, dtype=np.int64)).astype(np.float64)
         base_all = R.expmap_from_quat(R.quat_from_expmap(last))
-        modes = [_performed_mode(it[1]) for it in items]
 
         def offsets(sel: NDArray[np.int64]) -> NDArray[np.float64]:
-            rr = np.repeat(rows[sel], nt)
-            tt = np.tile(ticks, sel.size)
-            x = lay.poses(rr, tt).reshape(sel.size, nt, NUM_JOINTS, 3)
-            w = (lay.activation(rr, tt).reshape(sel.size, nt, 1)
-                 * lay.a["w"][rows[sel]][:, None, :])  # fmt: skip
-            base = base_all[sel][:, None]
-            v = effector_speed(base + w[..., None] * (x - base), sim.tick_rate,
-                               [modes[i] for i in sel.tolist()])  # fmt: skip
+            """Peak offsets (ticks) of rows ``sel`` (indices into ``rows``), one batch."""
+            k = nts[sel]
+            rr = np.repeat(rows[sel], k)
+            tt = np.concatenate([ticks[q] for q in sel.tolist()])
+            x = lay.poses(rr, tt)
+            w = (lay.activation(rr, tt)[:, None] * lay.a["w"][rr])[..., None]
+            base = np.repeat(base_all[sel], k, axis=0)
+            v = segment_speed(base + w * (x - base), sim.tick_rate,
+                              [modes[q] for q in sel.tolist()], k)  # fmt: skip
             out = np.empty(sel.size)
-            for q in range(sel.size):
-                a, b = stroke_window(v[q], ticks, ts, strokes)
-                i = a + int(np.argmax(v[q, a:b]))
-                out[q] = ticks[i] - ts + _vertex(v[q], i)
+            start = 0
+            for j, q in enumerate(sel.tolist()):
+                vq = v[start : start + k[j]]
+                start += int(k[j])
+                ts = float(kts[q][phase[q][1]])
+                a, b = stroke_window(vq, ticks[q], ts, strokes[q])
+                i = a + int(np.argmax(vq[a:b]))
+                out[j] = ticks[q][i] - ts + _vertex(vq, i)
             return out
 
-        left, right = 0.5 * (kt[i0] - kt[0]), 0.5 * (kt[-1] - kt[i1])
-
-        def shifted(shift: float) -> NDArray[np.float64]:
+        def shifted(q: int, shift: float) -> NDArray[np.float64]:
+            """Row ``q``'s knots with its stroke phase moved by ``shift`` ticks."""
+            kt, (i0, _, i1) = kts[q], phase[q]
             new = kt.copy()
             new[i0 : i1 + 1] += shift
             if i0 > 0:  # the phases before: [kt0, kt[i0]] scaled onto [kt0, kt[i0] + shift]
                 f = (kt[1:i0] - kt[0]) / max(kt[i0] - kt[0], 1e-12)
                 new[1:i0] = kt[0] + f * (new[i0] - kt[0])
-            if i1 < n - 1:
+            if i1 < kt.size - 1:
                 f = (kt[-1] - kt[i1 + 1 : -1]) / max(kt[-1] - kt[i1], 1e-12)
                 new[i1 + 1 : -1] = kt[-1] - f * (kt[-1] - new[i1])
             return new
 
-        everyone = np.arange(rows.size)
-        o = offsets(everyone)
+        left = np.array([0.5 * (kt[ph[0]] - kt[0]) for kt, ph in zip(kts, phase, strict=True)])
+        right = np.array([0.5 * (kt[-1] - kt[ph[2]]) for kt, ph in zip(kts, phase, strict=True)])
+        o = offsets(np.arange(rows.size))
         best = np.abs(o)
         best_shift = np.zeros(rows.size)
         total = np.zeros(rows.size)
@@ -650,18 +668,22 @@ class Realizer:
                 break
             total[sel] = step[sel]
             for q in sel.tolist():
-                lay.a["kt"][rows[q], :n] = shifted(float(total[q]))
+                lay.a["kt"][rows[q], : kts[q].size] = shifted(q, float(total[q]))
             o = np.full(rows.size, 0.0)
             o[sel] = offsets(sel)
             better = sel[np.abs(o[sel]) < best[sel]]
             best[better] = np.abs(o[better])
             best_shift[better] = total[better]  # rows outside sel have o = 0: settled
         for q in range(rows.size):
-            lay.a["kt"][rows[q], :n] = shifted(float(best_shift[q])) if best_shift[q] else kt
+            lay.a["kt"][rows[q], : kts[q].size] = (
+                shifted(q, float(best_shift[q])) if best_shift[q] else kts[q]
+            )
 
     def _remove_row(self, row: int) -> None:
         self.layers.remove(row)
         self._row_block.pop(row, None)
+        if self._pending_align:  # a reused row must not be aligned as the old one
+            self._pending_align = [p for p in self._pending_align if p[0] != row]
         for c, r in list(self._persistent.items()):
             if r == row:
                 del self._persistent[c]
