@@ -58,7 +58,7 @@ mixed with idle, weight 1, and not filtered), ``scale`` (amplitude, (0, 3]), ``f
 
 from __future__ import annotations
 
-import dataclasses
+import copy
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -212,7 +212,9 @@ def parse_settings(attrs: Mapping[str, str], base: Settings, ident: str, chars: 
     A bad value adds a CUSTOM_ATTRIBUTE_NOT_SUPPORTED warning (one per character) to
     ``warns`` and keeps the base value.
     """
-    s = dataclasses.replace(base)
+    s = copy.copy(base)
+    if not any(key.startswith("posecast:") for key in attrs):
+        return s
     start, width, shape = s.spec.start, s.spec.width, s.spec.shape
     for key, value in attrs.items():
         if not key.startswith("posecast:"):

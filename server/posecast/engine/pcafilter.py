@@ -67,6 +67,8 @@ Everything is batched over leading axes and pure numpy.
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -147,11 +149,11 @@ class FilterSpec:
             raise ValueError(f"filter shape must be one of {SHAPES}, got {self.shape!r}")
         if self.mode not in MODES:
             raise ValueError(f"filter mode must be one of {MODES}, got {self.mode!r}")
-        if not (np.isfinite(self.noise) and self.noise > 0):
+        if not (_finite(self.noise) and self.noise > 0):
             raise ValueError(f"filter noise must be a finite number > 0, got {self.noise!r}")
-        if self.start is not None and not (np.isfinite(self.start) and self.start >= 0):
+        if self.start is not None and not (_finite(self.start) and self.start >= 0):
             raise ValueError(f"filter start must be a finite number >= 0, got {self.start!r}")
-        if not (np.isfinite(self.width) and self.width > 0):
+        if not (_finite(self.width) and self.width > 0):
             raise ValueError(f"filter width must be a finite number > 0, got {self.width!r}")
 
     def resolved_start(self, dim: int) -> float:
@@ -162,9 +164,10 @@ class FilterSpec:
 
     def scales(self, model: PCAModel) -> NDArray[np.float64]:
         """``(K,)`` float64 scale of each of ``model``'s components, in [0, 1] (the
-        "scale" mode's filter, whatever ``mode`` says)."""
-        return filter_scales(model.num_components, self.resolved_start(model.dim),
-                             self.width, self.shape)  # fmt: skip
+        "scale" mode's filter, whatever ``mode`` says). Read-only: shared by every
+        request with the same filter (computed once per shape)."""
+        return _shared_scales(model.num_components, self.resolved_start(model.dim),
+                              float(self.width), self.shape)  # fmt: skip
 
     def matrix(self, model: PCAModel, free: ArrayLike | None = None) -> NDArray[np.float64]:
         """The ``(48, 48)`` float64 matrix ``M`` of this filter: ``y = m + (x - m) M``.
@@ -202,6 +205,19 @@ def filter_scales(
     else:
         s = 0.5 * (1.0 + np.cos(np.pi * u))
     return np.where(i < start, 1.0, s)
+
+
+def _finite(v: Any) -> bool:
+    """``v`` is a finite real number (a Python or numpy scalar)."""
+    return math.isfinite(v) if isinstance(v, (int, float)) else bool(np.isfinite(v))
+
+
+@functools.lru_cache(maxsize=256)
+def _shared_scales(num_components: int, start: float, width: float, shape: str
+                   ) -> NDArray[np.float64]:  # fmt: skip
+    s = filter_scales(num_components, start, width, shape)
+    s.setflags(write=False)
+    return s
 
 
 def _float(a: ArrayLike) -> NDArray[np.floating[Any]]:
