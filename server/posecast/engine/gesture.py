@@ -268,8 +268,11 @@ def _chain(*ends: str) -> NDArray[np.int64]:
     return np.array(sorted(out), dtype=np.int64)  # canonical order: parents first
 
 
-#: The joints that place the wrists and the head (forward kinematics of just these).
+#: The joints that place the wrists and the head (forward kinematics of just these), and
+#: those of them whose rotation matters (all but the wrists: they are end points).
 _EFFECTOR_CHAIN = _chain("l_radiocarpal", "r_radiocarpal", "skullbase")
+_WRISTS = frozenset((_J["l_radiocarpal"], _J["r_radiocarpal"]))
+_TURNING_CHAIN = np.array([j for j in _EFFECTOR_CHAIN.tolist() if j not in _WRISTS])
 
 
 def effector_positions(expmap: ArrayLike) -> NDArray[np.float64]:
@@ -283,13 +286,16 @@ def effector_positions(expmap: ArrayLike) -> NDArray[np.float64]:
     if e.ndim < 2 or e.shape[-2:] != (NUM_JOINTS, 3):
         raise ValueError(f"expmap must have shape (..., {NUM_JOINTS}, 3), got {e.shape}")
     lead = e.shape[:-2]
-    m = _rodrigues(e[..., _EFFECTOR_CHAIN, :])  # (..., c, 3, 3)
+    m = _rodrigues(e[..., _TURNING_CHAIN, :])  # (..., c, 3, 3)
     rot: dict[int, NDArray[np.float64]] = {0: np.broadcast_to(np.eye(3), (*lead, 3, 3))}
     pos: dict[int, NDArray[np.float64]] = {0: np.zeros((*lead, 3))}
-    for c, j in enumerate(_EFFECTOR_CHAIN.tolist()):
+    c = 0
+    for j in _EFFECTOR_CHAIN.tolist():
         par = int(CANONICAL.parents[j])
         pos[j] = pos[par] + (rot[par] @ _OFFSETS[j])[..., 0]
-        rot[j] = rot[par] @ m[..., c, :, :]
+        if j not in _WRISTS:  # a wrist's own rotation moves no effector
+            rot[j] = rot[par] @ m[..., c, :, :]
+            c += 1
     sk = _J["skullbase"]
     head = pos[sk] + (rot[sk] @ FACE_OFFSET[:, None])[..., 0]
     return np.stack([pos[_J["l_radiocarpal"]], pos[_J["r_radiocarpal"]], head], axis=-2)
