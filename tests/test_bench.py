@@ -96,6 +96,24 @@ def test_memory_and_database_load(all_results: tuple[dict[str, Any], Path]) -> N
     assert r["dbload"]["frames"] > 0
 
 
+def test_loopback_send_floor(all_results: tuple[dict[str, Any], Path],
+                             capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    """``bench send``: every tick one send per connection (or a would-block), the CPU per
+    send measured; in ``bench all`` (100 connections when quick) and on its own."""
+    r = all_results[0]["send"]
+    assert r["connections"] == 100 and r["ticks"] >= 30
+    assert r["sends"] + r["would_block"] == r["ticks"] * 100
+    assert _positive(r["cpu_us_per_send"]) and _positive(r["achieved_hz"])
+    assert "loopback send:" in (all_results[1] / "summary.md").read_text()
+    code = main(["bench", "send", "--connections", "3", "--rate", "50", "--seconds", "0.3",
+                 "--json"])  # fmt: skip
+    assert code == 0
+    one = json.loads(capsys.readouterr().out)
+    assert one["connections"] == 3 and one["sends"] + one["would_block"] == one["ticks"] * 3
+    assert main(["bench", "send", "--connections", "0"]) == 2
+    assert "must be positive" in capsys.readouterr().err
+
+
 def test_pipeline_counts_grow_with_the_work() -> None:
     base = pipeline_counts(13, 12, fading=0.0)
     assert base["flops_by_stage"]["matmul"] == 2 * 25 * 78

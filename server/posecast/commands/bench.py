@@ -6,6 +6,7 @@ Sub-commands::
     posecast bench all [--quick] [--out DIR]            # everything; JSON + summary.md
     posecast bench engine --characters N [--seconds S] --json
     posecast bench bound | encode | bml | memory | dbload [--json]
+    posecast bench send [--connections N] [--rate HZ] [--seconds S] [--json]
 
 How things are measured (also in ``BENCHMARKS.md``):
 
@@ -29,6 +30,11 @@ How things are measured (also in ``BENCHMARKS.md``):
   stage (``pipeline_counts``), against this machine's float32 matrix-product rate (numpy
   sgemm, 1024^3, one BLAS thread: the engine runs on one thread) and its memory bandwidth
   (copy of a 256 MiB array), both measured in the same run.
+* **Loopback sends.** The floor under the stream fan-out's cost per frame: thread CPU
+  time per ``send`` of a 20-character q16 frame (3,324 bytes) on each of 1,000 loopback
+  TCP connections at 60 Hz, read by another process (``bench_send``). On loopback the
+  kernel charges the receiving side's TCP work and wake-ups to the sender, so this is what
+  any server written in any language pays per frame per subscriber here.
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ import argparse
 import json
 import os
 import platform
+import socket
 import subprocess
 import sys
 import time
@@ -113,6 +120,12 @@ def register(sub: Any) -> None:
         q = bs.add_parser(name, help=text)
         common(q)
         q.set_defaults(func=fn)
+    sd = bs.add_parser("send", help="CPU per loopback TCP send (the stream fan-out's floor)")
+    sd.add_argument("--json", action="store_true", help="print one JSON object")
+    sd.add_argument("--connections", type=int, default=1000, help="connections written to")
+    sd.add_argument("--rate", type=float, default=60.0, help="sends per second on each")
+    sd.add_argument("--seconds", type=float, default=5.0, help="measured seconds")
+    sd.set_defaults(func=_run_send)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -860,6 +873,114 @@ def _run_dbload(args: argparse.Namespace) -> int:
     return _emit(args, r, lines)
 
 
+# --------------------------------------------------------------------------- loopback sends
+def _drain(port: int, connections: int, seconds: float) -> None:
+    """The reading end of ``bench_send`` (another process): ``connections`` connections
+    to ``port``, read until the sender closes them or ``seconds`` pass."""
+    import selectors
+
+    sel = selectors.DefaultSelector()
+    for _ in range(connections):
+        c = socket.create_connection(("127.0.0.1", port))
+        c.setblocking(False)
+        sel.register(c, selectors.EVENT_READ)
+    left, end = connections, time.monotonic() + seconds
+    while left and time.monotonic() < end:
+        for key, _ in sel.select(0.1):
+            sock: socket.socket = key.fileobj  # type: ignore[assignment]
+            try:
+                data = sock.recv(1 << 20)
+            except BlockingIOError:
+                continue
+            if not data:
+                sel.unregister(sock)
+                sock.close()
+                left -= 1
+
+
+def bench_send(connections: int = 1000, rate: float = 60.0, seconds: float = 5.0,
+               size: int = 3324) -> dict[str, Any]:  # fmt: skip
+    """CPU per loopback TCP send: the floor under the stream fan-out's cost per frame.
+
+    ``connections`` loopback TCP connections (``TCP_NODELAY``, non-blocking) read by
+    another process; every ``1 / rate`` s one ``send`` of ``size`` bytes (a 20-character
+    q16 frame) on each, in a plain loop, for ``seconds``. Returns the sender's thread CPU
+    time per send (``cpu_us_per_send``: on loopback the kernel's receive path and the
+    reader's wake-up are charged to the sender), the rate achieved and the sends that
+    would have blocked (the reader behind).
+    """
+    import multiprocessing
+
+    if connections < 1 or rate <= 0 or seconds <= 0 or size < 1:
+        raise ValueError("connections, rate, seconds and size must be positive")
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(connections)
+    srv.settimeout(60.0)
+    reader = multiprocessing.get_context("spawn").Process(
+        target=_drain, args=(srv.getsockname()[1], connections, seconds + 60.0), daemon=True
+    )
+    reader.start()
+    conns: list[socket.socket] = []
+    try:
+        for _ in range(connections):
+            c = srv.accept()[0]
+            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            c.setblocking(False)
+            conns.append(c)
+        data = bytes(size)
+        sends = blocked = ticks = 0
+        c0, w0 = time.thread_time(), time.perf_counter()
+        due = w0
+        while time.perf_counter() - w0 < seconds:
+            for c in conns:
+                try:
+                    c.send(data)
+                    sends += 1
+                except BlockingIOError:
+                    blocked += 1
+            ticks += 1
+            due += 1.0 / rate
+            wait = due - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+        cpu, wall = time.thread_time() - c0, time.perf_counter() - w0
+    finally:
+        for c in conns:
+            c.close()
+        srv.close()
+        reader.join(10.0)
+        if reader.is_alive():
+            reader.kill()
+    return {
+        "connections": connections,
+        "rate_hz": rate,
+        "achieved_hz": ticks / wall,
+        "bytes": size,
+        "ticks": ticks,
+        "sends": sends,
+        "would_block": blocked,
+        "cpu_us_per_send": cpu / max(sends, 1) * 1e6,
+        "cpu_share": cpu / wall,
+    }
+
+
+def _send_line(r: dict[str, Any]) -> str:
+    return (f"loopback send: {r['cpu_us_per_send']:.1f} us CPU per {r['bytes']}-byte send to "
+            f"{r['connections']} connections at {r['achieved_hz']:.1f} Hz (asked "
+            f"{r['rate_hz']:g}; {r['cpu_share']:.0%} of a core; {r['would_block']} would "
+            "have blocked)")  # fmt: skip
+
+
+def _run_send(args: argparse.Namespace) -> int:
+    if args.connections < 1 or args.rate <= 0 or args.seconds <= 0:
+        print("posecast bench send: --connections, --rate and --seconds must be positive",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    r = bench_send(args.connections, args.rate, args.seconds)
+    return _emit(args, r, [_send_line(r)])
+
+
 # --------------------------------------------------------------------------- all
 def _run_all(args: argparse.Namespace) -> int:
     sizes = (
@@ -875,7 +996,8 @@ def _run_all(args: argparse.Namespace) -> int:
         warm = WARM_TICKS if not args.quick else 60
         results["engine"].append(bench_engine(env, n, seconds, True, args.baseline_characters,
                                               warm, 20 if n >= 100 else 0))  # fmt: skip
-    print("posecast bench: bound, encode, bml, memory, dbload ...", file=sys.stderr, flush=True)
+    print("posecast bench: bound, encode, bml, memory, dbload, send ...", file=sys.stderr,
+          flush=True)  # fmt: skip
     ref = next((e for e in results["engine"] if e["characters"] == 10_000),
                results["engine"][-1])  # fmt: skip
     results["bound"] = bench_bound(env, ref)
@@ -886,6 +1008,9 @@ def _run_all(args: argparse.Namespace) -> int:
     results["bml"] = bench_bml(env, 100 if not args.quick else 20, 5 if not args.quick else 2)
     results["memory"] = bench_memory(env, 10_000 if not args.quick else 1000)
     results["dbload"] = bench_dbload(env)
+    results["send"] = bench_send(
+        1000 if not args.quick else 100, 60.0, 5.0 if not args.quick else 1.0
+    )
     results["machine"]["load_average_end"] = list(os.getloadavg())
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -962,4 +1087,6 @@ def summary_table(r: dict[str, Any]) -> str:
         "Database: "
         + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in dbl.items()),
     ]
+    if "send" in r:
+        lines.append(_send_line(r["send"]) + ".")
     return "\n".join(lines)
