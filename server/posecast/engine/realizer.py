@@ -212,8 +212,10 @@ class Realizer:
         self.points: dict[str, tuple[float, float, float]] = {}
         self._blocks: dict[str, _Block] = {}
         self._history: dict[str, _Block] = {}
-        self._heap: list[tuple[int, int, float, int, int]] = []
-        self._payload: dict[int, tuple[str, Any]] = {}
+        # events by tick, (rank, time, sync rank, sequence, payload), and a heap of those ticks;
+        # within a tick they fire in that order (status, block start, sync points, end)
+        self._due: dict[int, list[tuple[int, float, int, int, tuple[str, Any]]]] = {}
+        self._ticks: list[int] = []
         self._seq = 0
         self._outbox: list[FeedbackEvent] = []
         self._persistent: dict[str, int] = {}  # character -> its lasting gaze row
@@ -288,12 +290,14 @@ class Realizer:
             self._drop_missing_characters()
         if self._pending_align:
             self._align_strokes()
-        while self._heap and self._heap[0][0] <= tick:
-            key = heapq.heappop(self._heap)
-            kind, data = self._payload.pop(key[4])
-            ev = self._fire(kind, data, key[0])
-            if ev is not None:
-                events.append(ev)
+        while self._ticks and self._ticks[0] <= tick:
+            due = heapq.heappop(self._ticks)
+            bucket = self._due.pop(due)
+            bucket.sort()  # rank, time, sync rank, then the unique sequence number
+            for _, _, _, _, (kind, data) in bucket:
+                ev = self._fire(kind, data, due)
+                if ev is not None:
+                    events.append(ev)
         for r in self.layers.finished(tick):
             self._remove_row(int(r))
         return self.layers.sample(tick), events
@@ -691,8 +695,12 @@ class Realizer:
     # ------------------------------------------------------------------ events
     def _push(self, tick: int, rank: int, t: float, srank: int, payload: tuple[str, Any]) -> None:
         self._seq += 1
-        heapq.heappush(self._heap, (int(tick), rank, float(t), srank, self._seq))
-        self._payload[self._seq] = payload
+        tick = int(tick)
+        bucket = self._due.get(tick)
+        if bucket is None:
+            bucket = self._due[tick] = []
+            heapq.heappush(self._ticks, tick)
+        bucket.append((rank, float(t), srank, self._seq, payload))
 
     def _fire(self, kind: str, data: Any, tick: int) -> FeedbackEvent | None:
         rate = self._require_sim().tick_rate
@@ -807,7 +815,7 @@ def _vertex(v: NDArray[np.float64], i: int) -> float:
         return 0.0
     a, b, c = float(v[i - 1]), float(v[i]), float(v[i + 1])
     den = a - 2.0 * b + c
-    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < -1e-12 else 0.0
+    return min(max(0.5 * (a - c) / den, -0.5), 0.5) if den < -1e-12 else 0.0
 
 
 def _performed_mode(m: Motion) -> str:
