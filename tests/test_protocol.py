@@ -153,12 +153,15 @@ def _assert_same_pca_frame(made: Path, committed: Path) -> None:
     )
     qa, qb = (np.frombuffer(x[c0:c1], "<i2").astype(int) for x in (a, b))
     assert np.abs(qa - qb).max() <= 1
+    # decoded: float32 precision where the quantized coefficients agree, else one step
+    step = float(np.frombuffer(b[s0:s1], "<f4").max()) / 32767.0
+    tol = 1e-6 if np.array_equal(qa, qb) else 2.0 * step + 1e-6
     da = json.loads((made / "frame_pca.decoded.json").read_text())
     assert da.keys() == d.keys()
     for key, want in d.items():
         if isinstance(want, list) and key != "char_indices" and key != "valid":
             np.testing.assert_allclose(np.asarray(da[key], float), np.asarray(want, float),
-                                       rtol=1e-5, atol=1e-6, err_msg=key)  # fmt: skip
+                                       rtol=1e-5, atol=tol, err_msg=key)  # fmt: skip
         else:
             assert da[key] == want, key
 

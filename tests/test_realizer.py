@@ -537,7 +537,9 @@ def test_strokes_land_within_one_tick(real: MotionDB) -> None:
     print("\nstroke offsets (realized - asked hand-speed peak, ticks):\n" + "\n".join(report))
 
 
-def test_strokes_submitted_together_are_aligned_as_one_at_a_time(real: MotionDB) -> None:
+def test_strokes_submitted_together_are_aligned_as_one_at_a_time(
+    real: MotionDB, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The stroke alignment runs at the next tick for every block submitted since the
     last, in one batch over rows of different gestures and stroke-phase lengths: the
     knots it gives equal those of aligning each block alone, and a row that is gone
@@ -562,11 +564,63 @@ def test_strokes_submitted_together_are_aligned_as_one_at_a_time(real: MotionDB)
         knots.append(r.layers.a["kt"][used].copy())
     np.testing.assert_allclose(knots[0], knots[1], rtol=0, atol=1e-9)
     # a pending row whose character leaves before the tick is dropped, not aligned
+    import posecast.engine.realizer as realizer_module
+
+    measured: list[int] = []
+    real_speed = realizer_module.segment_speed
+
+    def recording(*args: Any, **kw: Any) -> Any:
+        measured.append(len(args[3]))  # the number of rows in the batch
+        return real_speed(*args, **kw)
+
+    monkeypatch.setattr(realizer_module, "segment_speed", recording)
     r.submit(bml('<gesture id="g1" lexeme="beat" stroke="1.2"/>', "late", "gone"))
-    assert r._pending_align
     sim.remove_character("gone")
     run(sim, 1)
-    assert not r._pending_align and "late" not in r.active_blocks("gone")
+    assert measured == [] and not r._pending_align
+    r.submit(bml('<gesture id="g1" lexeme="beat" stroke="1.2"/>', "late2", "c0"))
+    run(sim, 1)
+    assert measured and measured[0] == 1  # the recorder sees a batch when there is one
+
+
+def test_a_character_replaced_between_ticks_gets_none_of_the_old_ones_motion(
+    starter_db: MotionDB,
+) -> None:
+    """A character removed and another added before the next tick (the same number of
+    characters; the newcomer takes the freed slot, or even the same id): the old
+    character's rows and feedback are dropped, none of its gesture plays on the newcomer."""
+    for new_id in ("bob", "alice"):
+        sim, r = make(starter_db, "alice", "carol")
+        res = r.submit(bml('<gesture id="g1" lexeme="wave" posecast:source="starter"/>',
+                           "b1", "alice"))  # fmt: skip
+        assert res.accepted
+        run(sim, 10)
+        slot = sim.get("alice").slot
+        assert r.layers.num_rows == 1
+        sim.remove_character("alice")
+        sim.add_character(new_id)
+        assert sim.get(new_id).slot == slot
+        events, _ = run(sim, 60)
+        assert r.layers.num_rows == 0
+        assert not [e for e in events if getattr(e, "character_id", None) == new_id], new_id
+        assert r.active_blocks(new_id) == []
+
+
+def test_an_event_that_raises_loses_none_of_the_others(starter_db: MotionDB) -> None:
+    """A failing event handler (here a posture restore) raises out of the tick; the events
+    due after it in the same tick still fire, at the next tick."""
+    sim, r = make(starter_db, "alice")
+    seen: list[int] = []
+
+    def boom(tick: int) -> None:
+        raise RuntimeError("restore failed")
+
+    r._push(sim.tick + 1, -1, 0.0, 0, ("restore", boom))
+    r._push(sim.tick + 1, -1, 0.0, 1, ("restore", seen.append))
+    with pytest.raises(RuntimeError, match="restore failed"):
+        sim.step()
+    run(sim, 1)
+    assert len(seen) == 1
 
 
 def test_a_request_changes_the_next_tick(real: MotionDB) -> None:

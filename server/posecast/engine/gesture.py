@@ -368,6 +368,8 @@ def effector_speed(expmap: ArrayLike, fps: float, mode: str | Sequence[str]
         if e.ndim != 4 or e.shape[0] != len(modes):
             raise ValueError(f"one mode per row needs poses (R={len(modes)}, F, 25, 3), "
                              f"got {e.shape}")  # fmt: skip
+    if runs == 0:
+        return np.empty((*lead, f))
     v = segment_speed(e.reshape(runs * f, NUM_JOINTS, 3), fps, modes, np.full(runs, f))
     return v.reshape(*lead, f)
 

@@ -99,7 +99,7 @@ from .motiondb import MotionDB
 from .pcafilter import FilterSpec
 from .procedural import KeyedGesture
 from .schedule import Ref, Relation, Timing, solve
-from .simulation import Simulation
+from .simulation import CharacterInfo, Simulation
 from .skeleton import NUM_JOINTS, UPPER_MASK
 
 # The interface types live in ``feedback``; re-exported here for callers of the realizer.
@@ -156,6 +156,7 @@ class _Block:
     interrupted: bool = False
     restores: list[Callable[[int], None]] = field(default_factory=list)
     cancel_tick: int | None = None
+    infos: dict[str, CharacterInfo] = field(default_factory=dict)  # the characters, as submitted
 
 
 class Realizer:
@@ -220,7 +221,8 @@ class Realizer:
         self._outbox: list[FeedbackEvent] = []
         self._persistent: dict[str, int] = {}  # character -> its lasting gaze row
         self._row_block: dict[int, str] = {}
-        self._nchars = -1
+        self._roster = -1  # the simulation's roster_version at the last check
+        self._row_char: dict[int, CharacterInfo] = {}  # row -> the character it plays on
         self._builder: BehaviorBuilder | None = None
         self._pending_align: list[tuple[int, Motion, int]] = []  # (row, motion, slot)
 
@@ -286,16 +288,27 @@ class Realizer:
             self.attach(sim)
         events: list[Any] = list(self._outbox)
         self._outbox.clear()
-        if len(sim.characters) != self._nchars:
+        if sim.roster_version != self._roster:
             self._drop_missing_characters()
         if self._pending_align:
             self._align_strokes()
         while self._ticks and self._ticks[0] <= tick:
             due = heapq.heappop(self._ticks)
-            bucket = self._due.pop(due)
+            bucket = self._due.pop(due, None)
+            if bucket is None:
+                continue
             bucket.sort()  # rank, time, sync rank, then the unique sequence number
-            for _, _, _, _, (kind, data) in bucket:
-                ev = self._fire(kind, data, due)
+            for i, (_, _, _, _, (kind, data)) in enumerate(bucket):
+                try:
+                    ev = self._fire(kind, data, due)
+                except BaseException:
+                    # the events after this one are not lost: they fire at the next call
+                    rest = bucket[i + 1 :]
+                    if rest:
+                        if due not in self._due:
+                            heapq.heappush(self._ticks, due)
+                        self._due.setdefault(due, []).extend(rest)
+                    raise
                 if ev is not None:
                     events.append(ev)
         for r in self.layers.finished(tick):
@@ -374,7 +387,9 @@ class Realizer:
         rate = sim.tick_rate
         end_t = sol.end
         end_tick = t0 + math.ceil(end_t * rate - 1e-9)
-        blk = _Block(bid, chars, t0, end_tick, [], sol.times)
+        blk = _Block(
+            bid, chars, t0, end_tick, [], sol.times, infos={c: sim.characters[c] for c in chars}
+        )
         self._history.pop(bid, None)
         self._blocks[bid] = blk
         for p in plans:
@@ -554,6 +569,7 @@ class Realizer:
         )  # fmt: skip
         row = self.layers.add(spec)
         self._row_block[row] = blk.id
+        self._row_char[row] = self._require_sim().get(char)
         if persistent:
             self._persistent[char] = row
         return row
@@ -686,6 +702,7 @@ class Realizer:
     def _remove_row(self, row: int) -> None:
         self.layers.remove(row)
         self._row_block.pop(row, None)
+        self._row_char.pop(row, None)
         if self._pending_align:  # a reused row must not be aligned as the old one
             self._pending_align = [p for p in self._pending_align if p[0] != row]
         for c, r in list(self._persistent.items()):
@@ -728,8 +745,12 @@ class Realizer:
             return None
         if kind == "block":
             _, what, c = data
+            if c not in b.chars:  # the character has left
+                return None
             return BlockEvent(bid, what, c, (tick - b.t0) / rate, tick / rate, tick)
         _, beh, sync, c = data
+        if c not in b.chars:
+            return None
         return SyncEvent(bid, beh, sync, c, (tick - b.t0) / rate, tick / rate, tick)
 
     def _retire(self, b: _Block) -> None:
@@ -755,14 +776,15 @@ class Realizer:
         b.end_tick = min(b.end_tick, tick)
 
     def _drop_missing_characters(self) -> None:
+        """Forget the rows and block characters of characters that left (also those whose
+        slot or id another character has taken since)."""
         sim = self._require_sim()
-        self._nchars = len(sim.characters)
-        for r in list(self._row_block):
-            slot = int(self.layers.a["slot"][r])
-            if not (0 <= slot < sim.crowd.capacity and sim.crowd.active[slot]):
+        self._roster = sim.roster_version
+        for r, info in list(self._row_char.items()):
+            if sim.characters.get(info.id) is not info:
                 self._remove_row(r)
         for b in list(self._blocks.values()):
-            b.chars = [c for c in b.chars if c in sim.characters]
+            b.chars = [c for c in b.chars if sim.characters.get(c) is b.infos.get(c)]
 
     def _behaviors(self) -> BehaviorBuilder:
         sim = self._require_sim()

@@ -77,6 +77,8 @@ class Simulation:
         self.crowd = Crowd(db, tick_rate=self.tick_rate, library=self.library)
         self.tick = 0
         self.characters: dict[str, CharacterInfo] = {}
+        #: Counts additions and removals of characters (a slot may be reused by another).
+        self.roster_version = 0
         self._slot_ids: dict[int, str] = {}
         self._ids_by_slot = np.empty(0, dtype=object)
         # the last tick's ids and slots: reused while no character came or went
@@ -117,6 +119,7 @@ class Simulation:
             self._ids_by_slot = grown
         self._ids_by_slot[slot] = char_id
         self._ids = None
+        self.roster_version += 1
         return info
 
     def get(self, char_id: str) -> CharacterInfo:
@@ -132,6 +135,7 @@ class Simulation:
         del self._slot_ids[info.slot]
         self._ids_by_slot[info.slot] = None
         self._ids = None
+        self.roster_version += 1
 
     def id_of_slot(self, slot: int) -> str:
         return self._slot_ids[slot]
