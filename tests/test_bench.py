@@ -102,16 +102,23 @@ def test_loopback_send_floor(all_results: tuple[dict[str, Any], Path],
     send measured; in ``bench all`` (100 connections when quick) and on its own."""
     r = all_results[0]["send"]
     assert r["connections"] == 100 and r["ticks"] >= 30
-    assert r["sends"] + r["would_block"] == r["ticks"] * 100
+    assert r["sends"] >= r["ticks"] * 100 * 0.9  # the reader keeps up with 100
+    assert r["bytes_received"] == r["bytes_sent"] >= r["sends"] * 1000  # all of it arrived
     assert _positive(r["cpu_us_per_send"]) and _positive(r["achieved_hz"])
     assert "loopback send:" in (all_results[1] / "summary.md").read_text()
     code = main(["bench", "send", "--connections", "3", "--rate", "50", "--seconds", "0.3",
                  "--json"])  # fmt: skip
     assert code == 0
     one = json.loads(capsys.readouterr().out)
-    assert one["connections"] == 3 and one["sends"] + one["would_block"] == one["ticks"] * 3
+    assert one["connections"] == 3 and one["bytes_received"] == one["bytes_sent"] > 0
     assert main(["bench", "send", "--connections", "0"]) == 2
     assert "must be positive" in capsys.readouterr().err
+    import resource
+
+    hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]
+    if hard != resource.RLIM_INFINITY:  # more connections than files allowed: said, not raised
+        assert main(["bench", "send", "--connections", str(hard + 1), "--seconds", "0.1"]) == 1
+        assert "open files" in capsys.readouterr().err
 
 
 def test_pipeline_counts_grow_with_the_work() -> None:

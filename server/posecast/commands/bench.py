@@ -874,17 +874,34 @@ def _run_dbload(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------- loopback sends
-def _drain(port: int, connections: int, seconds: float) -> None:
+def _raise_fd_limit(need: int) -> int | None:
+    """Raise this process's soft limit of open files to ``need`` where the hard one allows;
+    returns the limit now (None: unlimited or unknown)."""
+    try:
+        import resource
+    except ImportError:  # not on this platform
+        return None
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < need:
+        top = need if hard == resource.RLIM_INFINITY else min(need, hard)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (top, hard))
+        soft = top
+    return None if soft == resource.RLIM_INFINITY else int(soft)
+
+
+def _drain(port: int, connections: int, seconds: float, report: Any) -> None:
     """The reading end of ``bench_send`` (another process): ``connections`` connections
-    to ``port``, read until the sender closes them or ``seconds`` pass."""
+    to ``port``, read until the sender closes them or ``seconds`` pass; sends the number
+    of bytes read through the pipe end ``report``."""
     import selectors
 
+    _raise_fd_limit(connections + 64)
     sel = selectors.DefaultSelector()
     for _ in range(connections):
         c = socket.create_connection(("127.0.0.1", port))
         c.setblocking(False)
         sel.register(c, selectors.EVENT_READ)
-    left, end = connections, time.monotonic() + seconds
+    got, left, end = 0, connections, time.monotonic() + seconds
     while left and time.monotonic() < end:
         for key, _ in sel.select(0.1):
             sock: socket.socket = key.fileobj  # type: ignore[assignment]
@@ -892,10 +909,12 @@ def _drain(port: int, connections: int, seconds: float) -> None:
                 data = sock.recv(1 << 20)
             except BlockingIOError:
                 continue
+            got += len(data)
             if not data:
                 sel.unregister(sock)
                 sock.close()
                 left -= 1
+    report.send(got)
 
 
 def bench_send(connections: int = 1000, rate: float = 60.0, seconds: float = 5.0,
@@ -906,36 +925,52 @@ def bench_send(connections: int = 1000, rate: float = 60.0, seconds: float = 5.0
     another process; every ``1 / rate`` s one ``send`` of ``size`` bytes (a 20-character
     q16 frame) on each, in a plain loop, for ``seconds``. Returns the sender's thread CPU
     time per send (``cpu_us_per_send``: on loopback the kernel's receive path and the
-    reader's wake-up are charged to the sender), the rate achieved and the sends that
-    would have blocked (the reader behind).
+    reader's wake-up are charged to the sender), the rate achieved, the sends that would
+    have blocked (the reader behind) and the bytes sent and read. Raises RuntimeError when
+    the reader cannot connect (its exit code in the message) or does not report.
     """
     import multiprocessing
 
     if connections < 1 or rate <= 0 or seconds <= 0 or size < 1:
         raise ValueError("connections, rate, seconds and size must be positive")
+    limit = _raise_fd_limit(connections + 64)
+    if limit is not None and limit < connections + 64:
+        raise RuntimeError(f"bench send: {connections} connections need {connections + 64} "
+                           f"open files; this process may have {limit} (ulimit -n)")  # fmt: skip
+    ctx = multiprocessing.get_context("spawn")
     srv = socket.socket()
-    srv.bind(("127.0.0.1", 0))
-    srv.listen(connections)
-    srv.settimeout(60.0)
-    reader = multiprocessing.get_context("spawn").Process(
-        target=_drain, args=(srv.getsockname()[1], connections, seconds + 60.0), daemon=True
-    )
-    reader.start()
     conns: list[socket.socket] = []
+    recv_end, send_end = ctx.Pipe(duplex=False)
+    reader = None
     try:
-        for _ in range(connections):
-            c = srv.accept()[0]
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(connections)
+        srv.settimeout(0.5)
+        port = srv.getsockname()[1]
+        reader = ctx.Process(target=_drain, args=(port, connections, seconds + 60.0, send_end),
+                             daemon=True)  # fmt: skip
+        reader.start()
+        deadline = time.monotonic() + 60.0
+        while len(conns) < connections:
+            try:
+                c = srv.accept()[0]
+            except TimeoutError:
+                if not reader.is_alive() or time.monotonic() > deadline:
+                    raise RuntimeError(f"bench send: the reader made {len(conns)} of "
+                                       f"{connections} connections (exit code "
+                                       f"{reader.exitcode})") from None  # fmt: skip
+                continue
             c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             c.setblocking(False)
             conns.append(c)
         data = bytes(size)
-        sends = blocked = ticks = 0
+        sends = blocked = ticks = sent = 0
         c0, w0 = time.thread_time(), time.perf_counter()
         due = w0
         while time.perf_counter() - w0 < seconds:
             for c in conns:
                 try:
-                    c.send(data)
+                    sent += c.send(data)
                     sends += 1
                 except BlockingIOError:
                     blocked += 1
@@ -945,13 +980,23 @@ def bench_send(connections: int = 1000, rate: float = 60.0, seconds: float = 5.0
             if wait > 0:
                 time.sleep(wait)
         cpu, wall = time.thread_time() - c0, time.perf_counter() - w0
+        for c in conns:
+            c.close()
+        conns = []
+        if not recv_end.poll(30.0):
+            raise RuntimeError("bench send: the reader did not report what it read")
+        received = int(recv_end.recv())
     finally:
         for c in conns:
             c.close()
         srv.close()
-        reader.join(10.0)
-        if reader.is_alive():
-            reader.kill()
+        if reader is not None:
+            reader.join(10.0)
+            if reader.is_alive():
+                reader.kill()
+                reader.join()
+        recv_end.close()
+        send_end.close()
     return {
         "connections": connections,
         "rate_hz": rate,
@@ -960,6 +1005,8 @@ def bench_send(connections: int = 1000, rate: float = 60.0, seconds: float = 5.0
         "ticks": ticks,
         "sends": sends,
         "would_block": blocked,
+        "bytes_sent": sent,
+        "bytes_received": received,
         "cpu_us_per_send": cpu / max(sends, 1) * 1e6,
         "cpu_share": cpu / wall,
     }
@@ -977,7 +1024,12 @@ def _run_send(args: argparse.Namespace) -> int:
         print("posecast bench send: --connections, --rate and --seconds must be positive",
               file=sys.stderr)  # fmt: skip
         return 2
-    r = bench_send(args.connections, args.rate, args.seconds)
+    try:
+        r = bench_send(args.connections, args.rate, args.seconds)
+    except (OSError, RuntimeError) as e:
+        msg = str(e) if str(e).startswith("bench send:") else f"bench send: {e}"
+        print(f"posecast {msg}", file=sys.stderr)
+        return 1
     return _emit(args, r, [_send_line(r)])
 
 
@@ -1008,9 +1060,11 @@ def _run_all(args: argparse.Namespace) -> int:
     results["bml"] = bench_bml(env, 100 if not args.quick else 20, 5 if not args.quick else 2)
     results["memory"] = bench_memory(env, 10_000 if not args.quick else 1000)
     results["dbload"] = bench_dbload(env)
-    results["send"] = bench_send(
-        1000 if not args.quick else 100, 60.0, 5.0 if not args.quick else 1.0
-    )
+    try:
+        results["send"] = bench_send(1000 if not args.quick else 100, 60.0,
+                                     5.0 if not args.quick else 1.0)  # fmt: skip
+    except (OSError, RuntimeError) as e:  # recorded: the other suites' results are kept
+        results["send"] = {"error": str(e)}
     results["machine"]["load_average_end"] = list(os.getloadavg())
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -1088,5 +1142,6 @@ def summary_table(r: dict[str, Any]) -> str:
         + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in dbl.items()),
     ]
     if "send" in r:
-        lines.append(_send_line(r["send"]) + ".")
+        snd = r["send"]
+        lines.append(f"loopback send: {snd['error']}" if "error" in snd else _send_line(snd) + ".")
     return "\n".join(lines)
