@@ -622,7 +622,7 @@ class Realizer:
             kt = lay.a["kt"][row, : len(names)].copy()
             tk = np.arange(math.ceil(kt[i0] - 1e-9), math.floor(kt[i1] + 1e-9) + 1,
                            dtype=np.float64)  # fmt: skip
-            if tk.size < 3:
+            if tk.size < 3 or lay.stop_tick(row) < tk[0]:  # (interrupted before its stroke)
                 continue
             rows_l.append(row)
             kts.append(kt)
