@@ -191,8 +191,12 @@ def test_metrics(api: httpx.Client) -> None:
         "posecast_frames_sent_total",
         "posecast_frames_dropped_total",
         "posecast_bml_accepted_total",
+        "posecast_gc_full_collections",
     ):
         assert name in text, name
+    frozen = next(float(line.split()[1]) for line in text.splitlines()
+                  if line.startswith("posecast_gc_frozen_objects "))  # fmt: skip
+    assert frozen > 10_000  # the start-up's objects are out of the collector's scans
     assert "# TYPE posecast_tick_duration_seconds histogram" in text
 
 

@@ -8,6 +8,7 @@ close frame before the ticker stops.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import socket
@@ -154,6 +155,11 @@ def create_app(
         if settings.demo:
             await start_demo(state, settings.demo, gestures=settings.demo_gestures)
         await app.state.vmc.start_configured(state)
+        # What exists now (database tables, idle library, lexicon, the demo crowd) lives as
+        # long as the server: out of the collector's scans, a full pass no longer stalls the
+        # tick (~50 ms for 10,000 characters' objects, BENCHMARKS.md).
+        gc.collect()
+        gc.freeze()
         log.info(
             "posecast %s: %d Hz, database of %d frames%s",
             __version__,

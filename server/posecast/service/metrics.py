@@ -8,6 +8,7 @@ single writer, so plain float updates suffice under the GIL.
 from __future__ import annotations
 
 import bisect
+import gc
 import math
 from collections.abc import Callable, Iterable, Sequence
 
@@ -194,6 +195,16 @@ class Metrics:
         )
         self.errors = Counter(
             "posecast_errors_total", "Error answers (REST and sockets).", ("code",)
+        )
+        self.gc_frozen = Gauge(
+            "posecast_gc_frozen_objects",
+            "Objects the start-up took out of the garbage collector's scans (gc.freeze).",
+            gc.get_freeze_count,
+        )
+        self.gc_full_passes = Gauge(
+            "posecast_gc_full_collections",
+            "Full (generation 2) passes of the garbage collector since the process started.",
+            lambda: gc.get_stats()[2]["collections"],
         )
         self.all: list[_Metric] = [v for v in vars(self).values() if isinstance(v, _Metric)]
 
