@@ -37,6 +37,8 @@ run without it.
 
 from __future__ import annotations
 
+import itertools
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -101,9 +103,10 @@ class Timing:
         if self.stiff is not None and len(self.stiff) != len(self.names) - 1:
             raise ValueError(f"{self.id}: stiff needs one flag per segment")
         n = np.asarray(self.natural, dtype=np.float64)
-        if n.shape != (len(self.names),) or not np.all(np.isfinite(n)):
+        v = n.tolist() if n.ndim == 1 else None  # (plain floats: checked without numpy calls)
+        if v is None or len(v) != len(self.names) or not all(map(math.isfinite, v)):
             raise ValueError(f"{self.id}: natural must be ({len(self.names)},) finite seconds")
-        if np.any(np.diff(n) < -_EPS):
+        if any(b < a - _EPS for a, b in itertools.pairwise(v)):
             raise ValueError(f"{self.id}: natural times must be non-decreasing, got {n}")
         self.natural = n
 
