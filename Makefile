@@ -4,14 +4,14 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: serve test lint bench db clean web
+.PHONY: serve test test-fast lint bench db clean web
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	# compile the engine's numba kernels once (cached beside the source)
-	$(BIN)/python -c 'import posecast.engine.kernels_numba'
+	$(BIN)/python -c 'import posecast.engine.idle.kernels.compiled'
 	touch $(STAMP)
 
 # The browser viewer (clients/web): npm ci, then build.mjs copies the page and three.js
@@ -37,6 +37,11 @@ lint: $(STAMP)
 
 test: lint $(WEB_STAMP)
 	$(BIN)/python -m pytest
+
+# The quick lane: no real motion-capture build, no server subprocess, no browser (~1 min).
+test-fast: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m 'not mocap and not server and not browser and not slow'
 
 bench: $(STAMP)
 	$(BIN)/posecast bench all

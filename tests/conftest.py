@@ -12,6 +12,23 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 MOCAP = REPO_ROOT.parent / "shared" / "mocap"
 
 
+#: Fixtures that mark a test as needing the real motion capture (``-m mocap``) or a real
+#: server process (``-m server``); ``make test-fast`` deselects both, and ``browser``.
+MOCAP_FIXTURES = frozenset({"mocap_dir", "mocap_db", "mocap_db_build"})
+SERVER_FIXTURES = frozenset({"serve", "service", "strict_service"})
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Add the ``mocap`` and ``server`` markers from the fixtures each test uses (directly
+    or through other fixtures), so that the lanes never depend on a hand-kept list."""
+    for item in items:
+        names = set(getattr(item, "fixturenames", ()))
+        if names & MOCAP_FIXTURES:
+            item.add_marker(pytest.mark.mocap)
+        if names & SERVER_FIXTURES:
+            item.add_marker(pytest.mark.server)
+
+
 @pytest.fixture(scope="session")
 def mocap_dir() -> Path:
     """``../shared/mocap``; missing: a failure under CI (env CI set), else a skip."""
@@ -26,7 +43,7 @@ def mocap_dir() -> Path:
 @pytest.fixture(scope="session")
 def starter_db():  # type: ignore[no-untyped-def]
     """The built-in synthetic starter database (built once per test session)."""
-    from posecast.engine.synthetic import build_starter_database
+    from posecast.engine.database.synthetic import build_starter_database
 
     return build_starter_database()
 
@@ -37,12 +54,13 @@ def mocap_db_build(mocap_dir: Path, tmp_path_factory: pytest.TempPathFactory) ->
     once per session: ``(path of the saved file, build seconds)``."""
     import time
 
+    from posecast.formats.database import save_database
     from posecast.formats.mocapdb import build_database
 
     out = tmp_path_factory.mktemp("mocapdb") / "mocap.db"
     t0 = time.perf_counter()
     db = build_database([mocap_dir], progress=False)
-    db.save(out)
+    save_database(db, out)
     return out, time.perf_counter() - t0
 
 
@@ -116,10 +134,11 @@ class RunningServer:
 @pytest.fixture(scope="session")
 def starter_db_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The starter database saved once, so servers map it instead of rebuilding it."""
-    from posecast.engine.synthetic import build_starter_database
+    from posecast.engine.database.synthetic import build_starter_database
+    from posecast.formats.database import save_database
 
     path = tmp_path_factory.mktemp("starterdb") / "starter.db"
-    build_starter_database().save(path)
+    save_database(build_starter_database(), path)
     return path
 
 

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from posecast.engine.skeleton import CANONICAL, REST_ROOT_HEIGHT
+from posecast.engine.core.skeleton import CANONICAL, REST_ROOT_HEIGHT
 from posecast_protocol import (
     Bml,
     Box,

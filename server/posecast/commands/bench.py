@@ -1,5 +1,5 @@
 """``posecast bench``: the benchmark suite (engine step, arithmetic bound, encodings, BML
-latency, memory, database load), machine-readable results and a summary table.
+latency, memory, database load_database), machine-readable results and a summary table.
 
 Sub-commands::
 
@@ -56,12 +56,12 @@ from typing import Any
 
 import numpy as np
 
-from ..engine import kernels as K
-from ..engine.crowd import Crowd
-from ..engine.library import IdleLibrary, build_library
-from ..engine.motiondb import MotionDB
-from ..engine.simulation import Simulation
-from ..engine.skeleton import NUM_JOINTS
+from posecast.engine.core.skeleton import NUM_JOINTS
+from posecast.engine.database.motiondb import MotionDB
+from posecast.engine.idle import kernels
+from posecast.engine.idle.crowd import Crowd
+from posecast.engine.idle.library import IdleLibrary, build_library
+from posecast.engine.simulation import Simulation
 
 #: Crowd sizes of ``bench all``.
 SIZES = (1, 100, 1_000, 10_000, 50_000)
@@ -89,7 +89,7 @@ def register(sub: Any) -> None:
                        help=f"database file, or 'starter' (default: {DEFAULT_DB} if it "
                        "exists, else the built-in starter database)")  # fmt: skip
         q.add_argument("--json", action="store_true", help="print one JSON object")
-        q.add_argument("--backend", default="auto", choices=K.BACKENDS,
+        q.add_argument("--backend", default="auto", choices=kernels.BACKENDS,
                        help="engine backend (default auto: numba if installed)")  # fmt: skip
 
     a = bs.add_parser("all", help="every suite at N = 1 .. 50,000; writes results")
@@ -161,8 +161,8 @@ class Env:
 
 def open_env(spec: str | None, backend: str = "auto") -> Env:
     """``spec``: a database file, ``"starter"``, or None (``DEFAULT_DB`` if it exists)."""
-    from ..engine.motiondb import load
-    from ..engine.synthetic import build_starter_database
+    from posecast.engine.database.synthetic import build_starter_database
+    from posecast.formats.database import load_database
 
     path: Path | None
     if spec is None:
@@ -173,10 +173,10 @@ def open_env(spec: str | None, backend: str = "auto") -> Env:
         path = Path(spec)
         if not path.is_file():
             raise SystemExit(f"posecast bench: error: no database file {path}")
-    db = build_starter_database() if path is None else load(path)
+    db = build_starter_database() if path is None else load_database(path)
     with _one_blas_thread():
         lib = build_library(db)
-    name = K.backend(backend).name
+    name = kernels.backend(backend).name
     return Env(db, lib, "starter" if path is None else str(path), path, name)
 
 
@@ -243,7 +243,7 @@ def machine_info() -> dict[str, Any]:
     try:
         import numba
 
-        from ..engine import kernels_numba
+        from posecast.engine.idle.kernels import compiled as kernels_numba
 
         info["numba"] = numba.__version__
         # 512-bit vectors on AVX-512 CPUs (kernels_numba._wide_vectors)
@@ -295,7 +295,7 @@ def time_batches(
 
 # --------------------------------------------------------------------------- the engine
 def _populate(sim: Simulation, n: int, seed: int = 0) -> list[str]:
-    from ..engine.profile import PRESETS
+    from posecast.engine.idle.profile import PRESETS
 
     rng = np.random.default_rng(seed)
     presets = list(PRESETS.values())
@@ -335,7 +335,7 @@ class GestureDriver:
         self.due = []
 
     def feedback(self, events: list[Any]) -> None:
-        from ..engine.feedback import BlockEvent
+        from posecast.engine.gesture.feedback import BlockEvent
 
         for ev in events:
             if isinstance(ev, BlockEvent) and ev.kind == "end" and ev.character_id:
@@ -362,9 +362,8 @@ def bench_engine(
 ) -> dict[str, Any]:
     """Engine step per character-tick at crowd size ``n`` (idle, gesture, full) and the
     per-character loop baseline, same run. Times in microseconds per character-tick."""
+    from posecast.engine.gesture.realizer import Realizer
     from posecast_protocol import encode_frame
-
-    from ..engine.realizer import Realizer
 
     load0 = os.getloadavg()[0]
     sim = Simulation(env.db, tick_rate=TICK_RATE, seed=1, library=env.lib)
@@ -457,9 +456,8 @@ def bench_baseline(
     """The per-character loop: ``b`` one-character crowds (the engine's ``backend``,
     default the batched run's), stepped and each one's q16 frame encoded, one after the
     other."""
+    from posecast.engine.idle.profile import PRESETS
     from posecast_protocol import encode_frame
-
-    from ..engine.profile import PRESETS
 
     presets = list(PRESETS.values())
     rng = np.random.default_rng(0)
@@ -727,8 +725,9 @@ def _run_encode(args: argparse.Namespace) -> int:
 def bench_bml(env: Env, n: int = 100, trials: int = 5) -> dict[str, Any]:
     """Ticks from a BML request (submitted between ticks, as the service does) to the first
     frame whose pose differs from a twin simulation without it, and to the stroke."""
-    from ..engine.feedback import BlockEvent, SyncEvent
-    from ..engine.realizer import Realizer
+    from posecast.engine.gesture.feedback import BlockEvent, SyncEvent
+    from posecast.engine.gesture.realizer import Realizer
+
     from ..formats.bml import parse_bml_json
 
     first, stroke, stroke_sched, started = [], [], [], []
@@ -837,14 +836,14 @@ def bench_memory(env: Env, n: int = 10_000, ticks: int = 5) -> dict[str, Any]:
 
 def bench_dbload(env: Env, repeats: int = 3) -> dict[str, Any]:
     """Seconds to open the database file (memory-mapped) and to derive the idle tables."""
-    from ..engine.motiondb import load
-    from ..engine.synthetic import build_starter_database
+    from posecast.engine.database.synthetic import build_starter_database
+    from posecast.formats.database import load_database
 
     out: dict[str, Any] = {"database": env.source}
     if env.path is not None:
         out["file_bytes"] = env.path.stat().st_size
-        out["load_s"] = min(_timed(lambda: load(env.path)) for _ in range(repeats))  # type: ignore[arg-type]
-        db = load(env.path)
+        out["load_s"] = min(_timed(lambda: load_database(env.path)) for _ in range(repeats))  # type: ignore[arg-type]
+        db = load_database(env.path)
         # touch every frame once: the cost of bringing the mapped file into memory
         out["first_read_s"] = _timed(lambda: float(np.asarray(db.expmap).sum()))
     else:

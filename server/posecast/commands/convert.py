@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from ..engine.rotations import EULER_ORDERS
-from ..engine.skeleton import CANONICAL, PROFILES, REST_ROOT_HEIGHT
+from posecast.engine.core.rotations import EULER_ORDERS
+from posecast.engine.core.skeleton import CANONICAL, PROFILES, REST_ROOT_HEIGHT
 
 
 def register(sub: Any) -> None:

@@ -23,8 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from ..engine.motiondb import ClipKind, DatabaseError, MotionDB, Posture, load
-from ..engine.skeleton import LOWER_BODY, UPPER_BODY
+from posecast.engine.core.skeleton import LOWER_BODY, UPPER_BODY
+from posecast.engine.database.motiondb import ClipKind, MotionDB, Posture
+from posecast.formats.database import DatabaseError, load_database, save_database
 
 _CATS = (Posture.LEFT, Posture.RIGHT, Posture.BOTH)
 
@@ -82,7 +83,7 @@ def run_build(args: argparse.Namespace) -> int:
         if args.starter:
             if args.sources:
                 return _fail("build", "--starter takes no SOURCE")
-            from ..engine.synthetic import build_starter_database
+            from posecast.engine.database.synthetic import build_starter_database
 
             db = build_starter_database()
         else:
@@ -93,7 +94,7 @@ def run_build(args: argparse.Namespace) -> int:
             db = build_database(
                 args.sources, args.manifest, progress=not args.no_progress, workers=args.workers
             )
-        db.save(args.output)
+        save_database(db, args.output)
     except (BuildError, BVHError, DatabaseError) as e:
         return _fail("build", str(e).splitlines()[0] if str(e) else type(e).__name__)
     except OSError as e:
@@ -246,11 +247,11 @@ def run_info(args: argparse.Namespace) -> int:
         if args.file is None or args.starter:
             if args.file is not None:
                 return _fail("info", "give FILE or --starter, not both")
-            from ..engine.synthetic import build_starter_database
+            from posecast.engine.database.synthetic import build_starter_database
 
             db, path = build_starter_database(), None
         else:
-            db, path = load(args.file), str(args.file)
+            db, path = load_database(args.file), str(args.file)
     except DatabaseError as e:
         return _fail("info", str(e))
     info = describe(db, path)

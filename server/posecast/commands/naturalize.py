@@ -71,10 +71,10 @@ def _fail(msg: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..engine import rotations as R
-    from ..engine.motiondb import DatabaseError
-    from ..engine.pca import upper_body_vectors
-    from ..engine.pcafilter import (
+    from posecast.engine.core import rotations as R
+    from posecast.engine.core.skeleton import CANONICAL, LOWER_MASK
+    from posecast.engine.database.pca import upper_body_vectors
+    from posecast.engine.gesture.pcafilter import (
         DEFAULT_NOISE,
         FilterSpec,
         apply_matrix,
@@ -83,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
         pc_coefficients,
         pc_energy_above,
     )
-    from ..engine.skeleton import CANONICAL, LOWER_MASK
+    from posecast.formats.database import DatabaseError
+
     from ..formats.bvh import BVHError, read_bvh, write_bvh
     from ..formats.database import open_database
     from ..formats.retarget import RetargetError, retarget

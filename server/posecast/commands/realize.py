@@ -60,10 +60,11 @@ def _fail(msg: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..engine.motiondb import DatabaseError
-    from ..engine.realizer import Realizer
-    from ..engine.simulation import Simulation
-    from ..engine.skeleton import CANONICAL
+    from posecast.engine.core.skeleton import CANONICAL
+    from posecast.engine.gesture.realizer import Realizer
+    from posecast.engine.simulation import Simulation
+    from posecast.formats.database import DatabaseError
+
     from ..formats.bml import BMLError, parse_bml
     from ..formats.bmlevents import event_to_json
     from ..formats.bvh import write_bvh

@@ -10,9 +10,10 @@ from typing import Any
 
 import numpy as np
 
-from ..engine.crowd import Crowd
-from ..engine.motiondb import DatabaseError, Posture
-from ..engine.profile import PRESETS, Profile
+from posecast.engine.database.motiondb import Posture
+from posecast.engine.idle.crowd import Crowd
+from posecast.engine.idle.profile import PRESETS, Profile
+from posecast.formats.database import DatabaseError
 
 
 def register(sub: Any) -> None:

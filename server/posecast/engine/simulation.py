@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .crowd import Crowd, Overlay, Poses
-from .library import IdleLibrary, build_library
-from .motiondb import MotionDB
-from .profile import Profile
+from posecast.engine.database.motiondb import MotionDB
+from posecast.engine.idle.crowd import Crowd, Overlay, Poses
+from posecast.engine.idle.library import IdleLibrary, build_library
+from posecast.engine.idle.profile import Profile
 
 
 class UnknownCharacter(KeyError):

@@ -1,6 +1,6 @@
 """Realizer feedback events as BML 1.0 feedback, XML and JSON.
 
-The realizer's events (``posecast.engine.feedback``) are the feedback events of
+The realizer's events (``posecast.engine.gesture.feedback``) are the feedback events of
 ``bmlfeedback`` (the same classes under their BML names); this module keeps the names the
 service and the offline tools use, and adds the wall time the service stamps on progress.
 """
@@ -10,7 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from ..engine.feedback import BlockEvent, PredictionEvent, SyncEvent, WarningEvent
+from posecast.engine.gesture.feedback import BlockEvent, PredictionEvent, SyncEvent, WarningEvent
+
 from .bmlfeedback import Feedback, feedback_to_json, feedback_to_xml
 
 __all__ = ["event_to_json", "event_to_xml", "to_feedback", "with_wall_time"]

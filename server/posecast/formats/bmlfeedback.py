@@ -26,7 +26,7 @@ JSON: one object per event with ``"feedback"`` naming the kind (``blockProgress`
 ``behaviors``, ``behaviorTypes`` for predictions; ``"interrupted": true`` on the end of an
 interrupted block). ``characterId`` is left out when None.
 
-The event classes are ``posecast.engine.feedback``'s (``BlockEvent``, ``SyncEvent``,
+The event classes are ``posecast.engine.gesture.feedback``'s (``BlockEvent``, ``SyncEvent``,
 ``WarningEvent``, ``PredictionEvent``), named here as BML names them.
 """
 
@@ -38,10 +38,10 @@ from typing import Any
 from xml.sax.saxutils import escape, quoteattr
 
 # The events are the engine's (it may not import formats); these are their BML names.
-from ..engine.feedback import BlockEvent as BlockProgress
-from ..engine.feedback import PredictionEvent as PredictionFeedback
-from ..engine.feedback import SyncEvent as SyncPointProgress
-from ..engine.feedback import WarningEvent as WarningFeedback
+from posecast.engine.gesture.feedback import BlockEvent as BlockProgress
+from posecast.engine.gesture.feedback import PredictionEvent as PredictionFeedback
+from posecast.engine.gesture.feedback import SyncEvent as SyncPointProgress
+from posecast.engine.gesture.feedback import WarningEvent as WarningFeedback
 
 BML_NS = "http://www.bml-initiative.org/bml/bml-1.0"
 POSECAST_NS = "http://posecast.dev/bml"

@@ -11,7 +11,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 
-from ..engine.motiondb import SYNC_POINTS
+from posecast.engine.database.motiondb import SYNC_POINTS
+
 from .bmlfeedback import BML_NS as BML_NS  # the namespaces live with the feedback forms
 from .bmlfeedback import POSECAST_NS as POSECAST_NS
 from .bmlfeedback import WarningFeedback, WarningType

@@ -1,7 +1,7 @@
 """Emotion requests from dialogue managers: EmotionML 1.0 documents and a JSON form.
 
 Both become an ``EmotionRequest``: a point ``(evaluation, activation)`` inside the unit
-disc (see ``posecast.engine.emotion``), where the emotion came from, and the discrete
+disc (see ``posecast.engine.core.emotion``), where the emotion came from, and the discrete
 emotions it named.
 
 EmotionML
@@ -68,7 +68,7 @@ from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..engine.emotion import (
+from posecast.engine.core.emotion import (
     BIG6,
     EMOTION_ANGLES,
     EVERYDAY,
@@ -78,6 +78,7 @@ from ..engine.emotion import (
     emotions_to_disc,
     normalize_emotion_name,
 )
+
 from .xmlsafe import DEFAULT_MAX_BYTES, XMLError, parse_xml
 
 EMOTIONML_NS = "http://www.w3.org/2009/10/emotionml"

@@ -35,13 +35,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..engine import annotate
-from ..engine.dbbuild import DB_FPS, ClipData, assemble
-from ..engine.emotion import STYLES
-from ..engine.kinematics import fk_canonical
-from ..engine.motiondb import FULL_DISC, SYNC_POINTS, ClipKind, MotionDB, Posture
-from ..engine.segment import SegmentParams, rest_category, segment_idle
-from ..engine.shift_emotion import annotate_shift_emotions
+from posecast.engine.core.emotion import STYLES
+from posecast.engine.core.kinematics import fk_canonical
+from posecast.engine.database import annotate
+from posecast.engine.database.build import DB_FPS, ClipData, assemble
+from posecast.engine.database.motiondb import FULL_DISC, SYNC_POINTS, ClipKind, MotionDB, Posture
+from posecast.engine.database.segment import SegmentParams, rest_category, segment_idle
+from posecast.engine.database.shift_emotion import annotate_shift_emotions
+
 from .bvh import BVHMotion, read_bvh
 from .retarget import RetargetError, retarget
 

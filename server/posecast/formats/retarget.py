@@ -59,9 +59,15 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from ..engine import rotations as R
-from ..engine.kinematics import end_positions, fk_canonical, forward_kinematics, local_from_global
-from ..engine.skeleton import CANONICAL, detect_profile, resolve_aliases
+from posecast.engine.core import rotations as R
+from posecast.engine.core.kinematics import (
+    end_positions,
+    fk_canonical,
+    forward_kinematics,
+    local_from_global,
+)
+from posecast.engine.core.skeleton import CANONICAL, detect_profile, resolve_aliases
+
 from .bvh import BVHMotion
 
 __all__ = [

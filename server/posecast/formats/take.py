@@ -26,7 +26,8 @@ from typing import IO
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..engine.skeleton import CANONICAL, REST_ROOT_HEIGHT
+from posecast.engine.core.skeleton import CANONICAL, REST_ROOT_HEIGHT
+
 from .bvh import write_bvh
 
 __all__ = [

@@ -37,8 +37,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..engine import rotations as R
-from ..engine.kinematics import check_parents
+from posecast.engine.core import rotations as R
+from posecast.engine.core.kinematics import check_parents
+
 from .bvh import BVHMotion
 
 try:

@@ -39,9 +39,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..engine import rotations as R
-from ..engine.kinematics import fk_canonical
-from ..engine.skeleton import CANONICAL, HUMAN_BODY_BONES
+from posecast.engine.core import rotations as R
+from posecast.engine.core.kinematics import fk_canonical
+from posecast.engine.core.skeleton import CANONICAL, HUMAN_BODY_BONES
 
 __all__ = [
     "NTP_EPOCH_OFFSET",

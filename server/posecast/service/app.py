@@ -18,8 +18,9 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI, WebSocket
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from posecast.engine.database.motiondb import MotionDB
+
 from .. import __version__
-from ..engine.motiondb import MotionDB
 from ..formats.database import open_database
 from .broadcast import PATH, BroadcastServer, bind_stream_socket, event_loop_name
 from .demo import start_demo

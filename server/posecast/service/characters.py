@@ -11,7 +11,8 @@ import itertools
 from dataclasses import dataclass, replace
 from typing import Any
 
-from ..engine.profile import PRESETS, Profile
+from posecast.engine.idle.profile import PRESETS, Profile
+
 from .errors import ApiError
 from .host import CharacterSpec
 from .models import CharacterPublic, EmotionPublic

@@ -16,14 +16,14 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from posecast.engine.gesture.lexicon import ALIASES, Lexicon, normalize_lexeme
+from posecast.engine.gesture.procedural import HEAD_LEXEMES
+from posecast.engine.gesture.realizer import BlockEvent, PredictionEvent, SyncEvent, WarningEvent
+from posecast.engine.simulation import Simulation, UnknownCharacter
 from posecast_protocol.server_messages import encode_server_message
 from posecast_protocol.server_messages import feedback as feedback_message
 from posecast_protocol.wire import Format
 
-from ..engine.gesture import ALIASES, Lexicon, normalize_lexeme
-from ..engine.procedural import HEAD_LEXEMES
-from ..engine.realizer import BlockEvent, PredictionEvent, SyncEvent, WarningEvent
-from ..engine.simulation import Simulation, UnknownCharacter
 from ..formats.bml import (
     BlockProgress,
     BMLBlock,

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..engine.profile import PRESETS
+from posecast.engine.idle.profile import PRESETS
+
 from ..formats.bml import parse_bml_json
 from .host import CharacterSpec
 from .state import ServiceState

@@ -42,6 +42,7 @@ from websockets.frames import Frame as WsFrame
 from websockets.frames import Opcode
 from websockets.protocol import State as WsState
 
+from posecast.engine.core.kinematics import fk_canonical
 from posecast_protocol.client_messages import Box, CharacterSelection, Region, Subscribe
 from posecast_protocol.errors import ErrorCode, ProtocolError
 from posecast_protocol.frames import HEADER_SIZE, Encoding, encode_frame
@@ -50,7 +51,6 @@ from posecast_protocol.schema import CharacterEntry, characters_delta, character
 from posecast_protocol.server_messages import encode_server_message, warning
 from posecast_protocol.wire import Format
 
-from ..engine.kinematics import fk_canonical
 from .host import TableDelta, TickOutput
 from .metrics import Metrics
 from .outbox import Outbox

@@ -27,10 +27,9 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from posecast.engine.idle.profile import Profile
+from posecast.engine.simulation import Simulation
 from posecast_protocol.schema import CharacterEntry
-
-from ..engine.profile import Profile
-from ..engine.simulation import Simulation
 
 T = TypeVar("T")
 

@@ -11,7 +11,8 @@ from typing import Annotated, Any, TypeVar
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.responses import PlainTextResponse
 
-from ..engine.simulation import Simulation
+from posecast.engine.simulation import Simulation
+
 from ..formats.emotionml import EmotionRequest
 from .auth import AuthError, Principal
 from .characters import profile_from

@@ -14,6 +14,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from posecast.engine.core.skeleton import CANONICAL, REST_ROOT_HEIGHT
+from posecast.engine.database.motiondb import ClipKind, MotionDB
+from posecast.engine.gesture.lexicon import Lexicon
+from posecast.engine.simulation import Simulation
 from posecast_protocol.errors import ErrorCode
 from posecast_protocol.pca import PcaBasis
 from posecast_protocol.schema import Schema
@@ -21,10 +25,6 @@ from posecast_protocol.server_messages import PROTOCOL_VERSION
 from posecast_protocol.server_messages import hello as hello_message
 
 from .. import __version__
-from ..engine.gesture import Lexicon
-from ..engine.motiondb import ClipKind, MotionDB
-from ..engine.simulation import Simulation
-from ..engine.skeleton import CANONICAL, REST_ROOT_HEIGHT
 from ..formats.bml import parse_bml_json
 from .auth import Authenticator, RateLimiter
 from .characters import Roster
@@ -45,7 +45,7 @@ log = logging.getLogger("posecast.service")
 def make_realizer(sim: Simulation) -> Any | None:
     """The engine's BML realizer registered as a layer of ``sim``, if this build has one."""
     try:
-        from ..engine.realizer import Realizer
+        from posecast.engine.gesture.realizer import Realizer
     except ImportError:
         return None
     realizer = Realizer(sim)

@@ -1,0 +1,2 @@
+"""Maths and data every wing uses: rotations, kinematics, IK, skeleton, noise, emotion,
+random streams, per-slot arrays."""

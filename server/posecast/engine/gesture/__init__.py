@@ -1,0 +1,2 @@
+"""Gestures from BML: the realizer, behaviours, scheduler, layers blended over the idle
+pose, the lexicon, procedural gestures, the dependent-joint filter, feedback events."""

@@ -1,0 +1,135 @@
+"""``posecast convert``: through ``posecast.cli.main``."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from posecast.cli import main
+from posecast.engine.core import rotations as R
+from posecast.engine.core.skeleton import CANONICAL
+from posecast.formats.bvh import read_bvh
+from posecast.formats.retarget import retarget
+
+STAND = "accad-female1/Female1_A01_Stand.bvh"
+BOW = "bandai-namco/dataset-1/data/dataset-1_bow_normal_001.bvh"
+
+
+def _err_line(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_one_input_one_file(mocap_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "stand.bvh"
+    assert main(["convert", str(mocap_dir / STAND), "-o", str(out), "--order", "xyz"]) == 0
+    m = read_bvh(out)
+    assert m.names == list(CANONICAL.names) and m.scale == 1.0
+    assert m.channels[1] == ["Xrotation", "Yrotation", "Zrotation"]
+    want = retarget(read_bvh(mocap_dir / STAND))
+    assert m.num_frames == want.num_frames and m.fps == want.fps
+    assert float(np.max(R.quat_angle(m.rotations, want.rotations))) < 1e-3
+    np.testing.assert_allclose(m.root_positions, want.root_pos, atol=1e-5)
+
+
+def test_several_inputs_into_a_folder(
+    mocap_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "converted"
+    assert main(["convert", str(mocap_dir / STAND), str(mocap_dir / BOW), "-o", str(out)]) == 0
+    written = sorted(p.name for p in out.iterdir())
+    assert written == ["Female1_A01_Stand.bvh", "dataset-1_bow_normal_001.bvh"]
+    report = capsys.readouterr().out
+    assert "profile accad" in report and "profile bandai" in report
+    # a converted file converts again onto itself (H-Anim names, metres)
+    again = tmp_path / "again.bvh"
+    assert main(["convert", str(out / written[0]), "-o", str(again)]) == 0
+    assert "profile hanim" in capsys.readouterr().out
+
+
+def test_one_input_into_a_folder_given_with_a_slash(mocap_dir: Path, tmp_path: Path) -> None:
+    assert main(["convert", str(mocap_dir / STAND), "-o", f"{tmp_path}/new/"]) == 0
+    assert (tmp_path / "new" / "Female1_A01_Stand.bvh").is_file()
+
+
+@pytest.mark.parametrize(
+    ("make", "args", "match"),
+    [
+        ("truncated", ["-o", "{tmp}/x.bvh"], r"^posecast convert: error: bad\.bvh:\d+: expected"),
+        ("missing", ["-o", "{tmp}/x.bvh"], r"^posecast convert: error: .*nope\.bvh: No such file"),
+        ("ok", ["-o", "{tmp}/x.txt"], r"error: output file .*x\.txt' must end in \.bvh"),
+        ("ok", ["--units", "furlong", "-o", "{tmp}/x.bvh"], r"error: --units must be auto"),
+        ("ok", ["--units", "-1", "-o", "{tmp}/x.bvh"], r"error: --units must be a positive"),
+        ("noroot", ["-o", "{tmp}/x.bvh"], r"error: bad\.bvh: no joint maps to humanoid_root"),
+        ("clash", ["-o", "{tmp}/out/"], r"error: .* and .* would both write .*bad\.bvh$"),
+    ],
+)
+def test_bad_input_exits_nonzero_with_one_line(
+    make: str,
+    args: list[str],
+    match: str,
+    mocap_dir: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    src = tmp_path / "bad.bvh"
+    real = (mocap_dir / STAND).read_text()
+    inputs = [str(src)]
+    if make == "truncated":
+        src.write_text(real[:2000])
+    elif make == "missing":
+        inputs = [str(tmp_path / "nope.bvh")]
+    elif make == "noroot":
+        src.write_text(real.replace("Hips", "Pelvis").replace("UpLeg", "Thigh"))
+    else:
+        src.write_text(real)
+        if make == "clash":
+            (tmp_path / "sub").mkdir()
+            (tmp_path / "sub" / "bad.bvh").write_text(real)
+            inputs.append(str(tmp_path / "sub" / "bad.bvh"))
+    argv = ["convert", *inputs, *(a.replace("{tmp}", str(tmp_path)) for a in args)]
+    assert main(argv) == 1
+    line = _err_line(capsys)
+    assert re.search(match, line), line
+    assert not (tmp_path / "x.bvh").exists()
+
+
+def test_frame_count_mismatch_is_a_warning_not_an_error(
+    mocap_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    src = tmp_path / "short.bvh"
+    src.write_text((mocap_dir / STAND).read_text().replace("Frames:\t91", "Frames:\t95"))
+    assert main(["convert", str(src), "-o", str(tmp_path / "o.bvh")]) == 0
+    err = capsys.readouterr().err
+    assert "warning: short.bvh: the header says Frames: 95 but 91 frame rows follow" in err
+
+
+def test_refuses_to_overwrite_its_input(
+    mocap_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    src = tmp_path / "a.bvh"
+    src.write_text((mocap_dir / STAND).read_text())
+    assert main(["convert", str(src), "-o", str(tmp_path)]) == 1
+    assert "would overwrite its input" in _err_line(capsys)
+
+
+def test_shared_reference(
+    mocap_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    crouch = mocap_dir / "accad-female1" / "Female1_B25_CrouchToWalk.bvh"
+    ref = f"{mocap_dir / STAND}:10"
+    assert main(["convert", str(crouch), "-o", str(tmp_path / "c.bvh"), "--reference", ref]) == 0
+    m = read_bvh(crouch)
+    want = retarget(m, reference=(read_bvh(mocap_dir / STAND), 10))
+    got = read_bvh(tmp_path / "c.bvh")
+    assert float(np.max(R.quat_angle(got.rotations, want.rotations))) < 1e-3
+    capsys.readouterr()
+    bad = ["convert", str(crouch), "-o", str(tmp_path / "d.bvh"), "--reference", ref[:-3] + ":999"]
+    assert main(bad) == 1
+    assert "reference frame 999 is outside Female1_A01_Stand.bvh's 91 frames" in _err_line(capsys)
+    assert main([*bad[:-1], str(mocap_dir / BOW)]) == 1
+    assert "has a different skeleton" in _err_line(capsys)
