@@ -1,4 +1,5 @@
-# posecast daemon image: the server with the built-in starter database and the viewer.
+# posecast daemon image: the server with the compiled engine kernels, the built-in database
+# and the viewer.
 # Build from the repository root:  docker build -f docker/Dockerfile -t posecast .
 
 # 1. The browser viewer: three.js from npm, copied into server/posecast/static.
@@ -17,7 +18,14 @@ COPY server ./server
 COPY protocol ./protocol
 COPY clients ./clients
 COPY --from=web /src/server/posecast/static ./server/posecast/static
-RUN pip install --no-cache-dir '.[usd]'
+# The compiled kernels (the `fast` extra: numba) are what BENCHMARKS.md measures; the numpy
+# backend is ~15x slower per character-tick. They are compiled here, at build time, into a
+# cache the unprivileged user can read (and extend, should the run host's CPU differ).
+RUN pip install --no-cache-dir '.[usd,fast]'
+ENV NUMBA_CACHE_DIR=/var/cache/posecast/numba
+RUN mkdir -p "$NUMBA_CACHE_DIR" \
+ && python -c 'import posecast.engine.idle.kernels.compiled' \
+ && chmod -R a+rwX /var/cache/posecast
 
 # Inside a container the daemon must bind all interfaces; API keys are then required
 # (POSECAST_API_KEYS='{"KEY": ["admin"]}').

@@ -1,6 +1,6 @@
 // Build the viewer into server/posecast/static (served by `posecast serve` at /):
 // the page's own modules from src/, and three.js plus the two addons it uses, copied
-// from node_modules (run `npm ci` first). No bundler: the page loads ES modules through
+// from node_modules (run `npm ci` first), and Swagger UI's bundle for /docs. No bundler: the page loads ES modules through
 // an import map. The output is generated, git-ignored and rebuilt by `make web`.
 import { cpSync, existsSync, mkdirSync, readFileSync, readdirSync, rmSync, writeFileSync } from "node:fs";
 import { dirname, join } from "node:path";
@@ -35,8 +35,23 @@ for (const [src, dst] of copies) {
   mkdirSync(dirname(join(vendor, dst)), { recursive: true });
   cpSync(join(three, src), join(vendor, dst));
 }
+// Swagger UI for /docs, served from here so that the API docs render offline (no CDN).
+const swagger = join(here, "node_modules", "swagger-ui-dist");
+if (!existsSync(join(swagger, "package.json"))) {
+  console.error("posecast web build: node_modules/swagger-ui-dist is missing: run `npm ci` in clients/web first");
+  process.exit(1);
+}
+const swaggerVersion = JSON.parse(readFileSync(join(swagger, "package.json"), "utf-8")).version;
+for (const f of ["swagger-ui-bundle.js", "swagger-ui.css", "favicon-32x32.png", "LICENSE", "NOTICE"]) {
+  mkdirSync(join(out, "vendor", "swagger-ui"), { recursive: true });
+  cpSync(join(swagger, f), join(out, "vendor", "swagger-ui", f));
+}
 writeFileSync(
   join(out, "BUILD.json"),
-  JSON.stringify({ three: version, files: readdirSync(join(here, "src")).sort() }, null, 2) + "\n",
+  JSON.stringify(
+    { three: version, "swagger-ui": swaggerVersion, files: readdirSync(join(here, "src")).sort() },
+    null,
+    2,
+  ) + "\n",
 );
 console.log(`posecast web build: ${out} (three ${version})`);

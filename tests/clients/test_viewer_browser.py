@@ -27,7 +27,14 @@ from websockets.asyncio.client import connect as ws_connect
 
 from posecast.engine.core.kinematics import forward_kinematics
 from posecast.formats.bvh import read_bvh
-from posecast.service.viewer import NOT_BUILT, STATIC_DIR, install_viewer, viewer_built
+from posecast.service.viewer import (
+    DOCS_NOT_BUILT,
+    NOT_BUILT,
+    STATIC_DIR,
+    install_docs,
+    install_viewer,
+    viewer_built,
+)
 from posecast_protocol import decode_frame, parse_server_message
 from posecast_protocol.schema import CharacterTable
 
@@ -90,9 +97,9 @@ async def _server_frames(url: str, stop: asyncio.Event) -> dict[int, dict[str, A
     return out
 
 
-def _run_page(options: dict[str, Any]) -> dict[str, Any]:
+def _run_page(options: dict[str, Any], script: str = "viewer.mjs") -> dict[str, Any]:
     proc = subprocess.run(
-        ["node", str(WEB / "e2e" / "viewer.mjs"), json.dumps(options)],
+        ["node", str(WEB / "e2e" / script), json.dumps(options)],
         capture_output=True,
         text=True,
         timeout=120,
@@ -196,6 +203,38 @@ def test_viewer_in_chromium(viewer_server: RunningServer, record_property: Any) 
     png = shot.read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
     record_property("page_stats", report["stats"])
+
+
+@pytest.mark.browser
+def test_api_docs_render_with_the_network_cut_off(viewer_server: RunningServer) -> None:
+    _need(Path(CHROMIUM).is_file(), f"{CHROMIUM} is missing: apt-get install chromium")
+    ARTIFACTS.mkdir(exist_ok=True)
+    shot = ARTIFACTS / "docs.png"
+    report = _run_page({"url": viewer_server.url + "/docs", "screenshot": str(shot)}, "docs.mjs")
+    assert report["blocked"] == [], report["blocked"]  # nothing outside the server was asked for
+    assert "/static/vendor/swagger-ui/swagger-ui-bundle.js" in report["requests"]
+    assert "/openapi.json" in report["requests"]
+    assert report["title"].startswith("posecast")
+    assert "/v1/characters" in report["operations"] and "/v1/health" in report["operations"]
+    assert not report["console"], report["console"]
+    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_docs_explain_a_missing_build(tmp_path: Path) -> None:
+    from fastapi import FastAPI
+
+    app = FastAPI(docs_url=None)
+    install_docs(app, tmp_path)
+
+    async def get() -> httpx.Response:
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://viewer") as c:
+            return await c.get("/docs")
+
+    r = asyncio.run(get())
+    assert r.status_code == 503
+    assert "make web" in r.text and str(tmp_path) in r.text
+    assert DOCS_NOT_BUILT.split("\n")[0] in r.text
 
 
 def test_root_explains_a_missing_build(tmp_path: Path) -> None:

@@ -31,7 +31,7 @@ from .routes import build_router
 from .settings import Settings
 from .sockets import TransportCapture, serve_socket
 from .state import ServiceState
-from .viewer import install_viewer
+from .viewer import install_docs, install_viewer
 from .vmc import install_vmc
 
 log = logging.getLogger("posecast.service")
@@ -181,6 +181,8 @@ def create_app(
         version=__version__,
         description=DESCRIPTION,
         lifespan=lifespan,
+        docs_url=None,  # served by install_docs from local assets (no CDN)
+        redoc_url=None,
         openapi_tags=[
             {"name": "characters", "description": "The crowd."},
             {"name": "behaviour", "description": "BML and emotion."},
@@ -192,6 +194,7 @@ def create_app(
     app.include_router(build_router())
     install_recordings(app)
     install_viewer(app)
+    install_docs(app)
     install_vmc(app)
 
     @app.websocket("/v1/stream")
