@@ -113,7 +113,7 @@ def test_solver_reports_what_it_cannot_do() -> None:
     assert set(s.dropped) == {"a", "b", "c", "d", "s"}
     text = " | ".join(m for _, m in s.warnings)
     assert "run backwards" in text and "times faster" in text and "cycle" in text
-    assert "fixed rate" in text and "no sync point nobody:stroke" in text
+    assert "fixed rate" in text and "there is no behaviour nobody" in text
     assert "e" in s.times  # an unknown reference is ignored, the behaviour still runs
 
 

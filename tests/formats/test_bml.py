@@ -107,6 +107,8 @@ def test_parse_sync_ref(text: str, expected: SyncRef) -> None:
         ("9g:stroke", "behaviour id '9g' is not a valid id"),
         ("a:b:c:x", "repetition 'x' must be an integer"),
         ("h1:stroke:0", "repetition '0' must be an integer >= 1"),
+        ("nod1:relax:2", "relax:2 is not a sync point"),
+        ("bml0:s1:w1:3", "w1:3 is not a sync point"),
         ("nan", "bad sync reference"),
         ("", "bad sync reference"),
     ],
@@ -134,7 +136,7 @@ ident = st.from_regex(r"\A[A-Za-z_][A-Za-z0-9_]{0,6}\Z")
     )
 )
 def test_sync_ref_text_round_trip(ref: SyncRef) -> None:
-    if ref.repetition > 1 and ref.sync == "w1":
+    if ref.repetition > 1 and ref.sync != "stroke":  # only a stroke is repeated
         ref = SyncRef(ref.behavior_id, "stroke", ref.offset, ref.block_id, ref.repetition)
     assert parse_sync_ref(str(ref), block_id="bml1") == ref
 
@@ -574,34 +576,10 @@ G = '<gesture id="g1" lexeme="BEAT"/>'
             None,
         ),
         (
-            bml(f'{G}<head id="h" lexeme="NOD" start="g1:attackPeak"/>'),
-            "'g1' has no sync point 'attackPeak'",
-            None,
-            None,
-        ),
-        (
-            bml(
-                '<speech id="s"><text>a <sync id="w1"/></text></speech>'
-                '<gesture id="g1" lexeme="BEAT" start="s:w2"/>'
-            ),
-            "'s' has no sync point 'w2'",
-            None,
-            None,
-        ),
-        (
-            bml(
-                '<head id="h" lexeme="NOD" repetition="2"/>'
-                '<gesture id="g" lexeme="B" start="h:stroke:3"/>'
-            ),
-            "asks for repetition 3 but 'h' has 2",
-            None,
-            None,
-        ),
-        (
-            bml(f'{G}<gesture id="g2" lexeme="B" start="g1:stroke:2"/>'),
-            "asks for repetition 2",
-            None,
-            None,
+            bml(f'{G}<speech id="speech1" start="nod1:relax:2"><text>a</text></speech>'),
+            "relax:2 is not a sync point",
+            "<speech id='speech1'>",
+            "start",
         ),
         (bml(G + G), "duplicate id 'g1'", None, "id"),
         (
@@ -748,6 +726,47 @@ def test_bml_errors(doc: str, message: str, element: str | None, attribute: str 
         assert err.attribute == attribute
     fb = err.to_feedback("alice")
     assert fb.type == "PARSING_FAILURE" and fb.description == str(err)
+
+
+@pytest.mark.parametrize(
+    ("body", "dropped", "message"),
+    [
+        (f'{G}<head id="h" lexeme="NOD" start="g1:attackPeak"/>', "h",
+         "attribute 'start' of <head id='h'>: 'g1:attackPeak': 'g1' has no sync point "
+         "'attackPeak'"),
+        ('<speech id="s"><text>a <sync id="w1"/></text></speech>'
+         '<gesture id="g1" lexeme="BEAT" start="s:w2"/>', "g1", "'s' has no sync point 'w2'"),
+        ('<speech id="speech1"><text>a</text></speech>'
+         '<gesture id="g1" lexeme="BEAT" start="speech1:unknown"/>', "g1",
+         "'speech1' has no sync point 'unknown'"),
+        ('<head id="h" lexeme="NOD" repetition="2"/><gesture id="g" lexeme="B" '
+         'start="h:stroke:3"/>', "g", "asks for repetition 3 but 'h' has 2"),
+    ],
+)  # fmt: skip
+def test_a_reference_to_a_missing_sync_point_drops_its_behaviour(
+    body: str, dropped: str, message: str
+) -> None:
+    """BML 1.0: the behaviour is dropped with a warning naming it (and the attribute), the
+    rest of the block is kept; references to the dropped behaviour are ignored; inside
+    <required> the block is refused."""
+    block = parse_bml_xml(bml(body + '<gesture id="other" lexeme="BEAT" start="1"/>'))
+    assert dropped not in block.behavior_ids and "other" in block.behavior_ids
+    w = [x for x in block.warnings if x.id == f"bml1:{dropped}"]
+    assert len(w) == 1 and w[0].type == "IMPOSSIBLE_TO_SCHEDULE"
+    assert message in w[0].message and w[0].message.endswith("; dropped")
+    later = parse_bml_xml(bml(body + f'<gesture id="k" lexeme="BEAT" stroke="{dropped}:end"/>'))
+    assert later.behavior("k").sync == {}  # the reference to the dropped one is ignored
+    assert ("IMPOSSIBLE_TO_SCHEDULE", "bml1:k") in warning_types(later)
+    with pytest.raises(BMLError, match="a required behaviour") as info:
+        parse_bml_xml(bml(f"<required>{body}</required>"))
+    assert info.value.type == "IMPOSSIBLE_TO_SCHEDULE"
+    assert info.value.element == f"<{block.warnings[0].message.split('<')[1].split('>')[0]}>"
+    assert info.value.attribute == "start"
+    c = parse_bml_xml(bml(G + '<constraint id="c1"><synchronize><sync ref="g1:stroke"/>'
+                          '<sync ref="g1:attackPeak"/><sync ref="g1:end"/></synchronize>'
+                          '</constraint>'))  # fmt: skip
+    assert [str(t) for t in c.constraints[0].targets] == ["g1:stroke", "g1:end"]
+    assert ("IMPOSSIBLE_TO_SCHEDULE", "bml1:c1") in warning_types(c)
 
 
 def test_limits() -> None:
@@ -1188,10 +1207,12 @@ def test_feedback_xml_golden() -> None:
         {"g1": "gesture", "s1": "speech"},
         global_start=12.5,
         global_end=15.0,
+        behavior_attrs={"g1": {"lexeme": "BEAT", "mode": "LEFT_HAND"}},
     )
     assert feedback_to_xml(pred) == (
         f'<predictionFeedback {FB} characterId="alice"><bml id="bml1" globalStart="12.5" '
-        'globalEnd="15.0"/><gesture id="bml1:g1" start="0.0" stroke="1.0" end="2.5"/>'
+        'globalEnd="15.0"/><gesture id="bml1:g1" lexeme="BEAT" mode="LEFT_HAND" start="0.0" '
+        'stroke="1.0" end="2.5"/>'
         '<speech id="bml1:s1" start="0.0" end="2.0"><text><sync id="w1" ref="0.4"/>'
         '<sync id="w2" ref="1.1"/></text></speech></predictionFeedback>'
     )
@@ -1238,11 +1259,12 @@ def test_feedback_json_golden() -> None:
 
 
 def test_feedback_xml_reparses_in_the_bml_namespace() -> None:
+    lex = {"g1": {"lexeme": "BEAT"}}
     events = [
         BlockProgress("bml1", "start", "alice", 0.0, 1.0, 30),
         SyncPointProgress("bml1", "g1", "strokeStart", "alice", 0.5, 1.5, 45),
         WarningFeedback("bml1:g1", "NO_SUCH_TARGET", "no target 'door'\n\x01", None),
-        PredictionFeedback("bml1", "bob", {"g1": {"start": 0.0}}, {"g1": "gesture"}, 1.0, 2.0),
+        PredictionFeedback("bml1", "bob", {"g1": {"start": 0.0}}, {"g1": "gesture"}, 1.0, 2.0, lex),
     ]
     tags = ["blockProgress", "syncPointProgress", "warningFeedback", "predictionFeedback"]
     for ev, tag in zip(events, tags, strict=True):
@@ -1281,7 +1303,15 @@ def test_feedback_validation() -> None:
     with pytest.raises(ValueError, match="behavior_types"):
         feedback_to_xml(PredictionFeedback("b", None, {"g": {"start": 0.0}}))
     with pytest.raises(ValueError, match="no sync point 'w1'"):
-        feedback_to_xml(PredictionFeedback("b", None, {"g": {"w1": 0.0}}, {"g": "gesture"}))
+        feedback_to_xml(PredictionFeedback("b", None, {"g": {"w1": 0.0}}, {"g": "gaze"}))
+    with pytest.raises(ValueError, match="needs its 'lexeme'"):  # BML 1.0 requires it
+        feedback_to_xml(PredictionFeedback("b", None, {"g": {"start": 0.0}}, {"g": "gesture"}))
+    with pytest.raises(ValueError, match="no attribute 'lexeme'"):
+        feedback_to_xml(PredictionFeedback("b", None, {"g": {"start": 0.0}}, {"g": "gaze"},
+                                           behavior_attrs={"g": {"lexeme": "x"}}))  # fmt: skip
+    assert 'start="0.00001"' in feedback_to_xml(
+        PredictionFeedback("b", None, {"g": {"start": 1e-5}}, {"g": "wait"})
+    )  # no exponent
     with pytest.raises(ValueError, match="finite"):
         PredictionFeedback("b", None, {"g": {"start": math.inf}})
     with pytest.raises(TypeError, match="not a BML feedback event"):

@@ -31,13 +31,18 @@ BEHAVIOR_TYPE_NOT_SUPPORTED, elements of other namespaces CUSTOM_BEHAVIOUR_NOT_S
 attributes that are not part of the behaviour CUSTOM_ATTRIBUTE_NOT_SUPPORTED; the behaviour
 (or attribute) is dropped (an unknown attribute stays in ``Behavior.attrs`` as given).
 A sync reference to a dropped behaviour is dropped too, with an IMPOSSIBLE_TO_SCHEDULE
-warning. Inside ``<required>`` the same cases fail the whole block (``BMLError`` with that
-warning type), as BML 1.0 asks of required behaviours.
+warning. A behaviour with a reference to a sync point its target does not have
+(``start="s1:nope"``, ``h1:stroke:3`` of a head with two repetitions) is dropped, with an
+IMPOSSIBLE_TO_SCHEDULE warning naming it and the attribute; in a constraint, that sync
+point is left out. Inside ``<required>`` the same cases fail the whole block (``BMLError``
+with that warning type), as BML 1.0 asks of required behaviours.
 
 Sync references (attribute values and ``<sync ref>``): ``beh1:stroke``,
 ``bml1:beh1:stroke`` (another block's behaviour, or this block's), an offset in seconds
 ``beh1:stroke+0.5`` / ``beh1:stroke - 0.5``, a repeated stroke ``h1:stroke:2`` (or
-``bml1:h1:stroke:2``), a bare number: seconds after the block's start. Sync-point names are
+``bml1:h1:stroke:2``; only ``stroke`` takes a repetition: ``h1:relax:2`` is an error), a
+bare number: seconds after the block's start. A behaviour may refer to its own sync points
+(``end="h1:start+1"``). Sync-point names are
 read case-insensitively in the BML 1.0 (``strokeStart``), SmartBody (``stroke_start``) and old
 draft (``stroke-start``) spellings, in references and attribute names alike, and always come
 out in the BML 1.0 spelling. Ids (blocks, behaviours, speech marks, constraints) start with a
@@ -96,7 +101,7 @@ Errors: malformed input raises ``BMLError`` (a ``ValueError``, ``.type`` =
 "PARSING_FAILURE" unless a standard warning type fits better) whose message names the
 element and attribute: not XML or unsafe XML, a wrong root, a missing block id or required
 attribute, a bad value, a bad sync reference, a duplicate id, a reference to an unknown
-behaviour of this block or to a sync point the behaviour does not have, a bad composition,
+behaviour of this block, a bad composition,
 more than ``max_behaviors`` behaviours or ``max_constraints`` constraints.
 """
 
@@ -129,7 +134,6 @@ from .bmltypes import (
     MAX_TIME,
     NUMBER_RE,
     POSECAST_NS,
-    SEVEN_SYNC_POINTS,
     SYNC_POINTS,
     UNSUPPORTED_BEHAVIORS,
     Behavior,
@@ -999,10 +1003,31 @@ class _Builder:
         return beh
 
     def build_all(self) -> list[Behavior]:
+        """The behaviours, references checked (``_check``). A behaviour with a reference to
+        a sync point its target does not have is dropped (a warning; inside
+        ``<required>`` an error); references to dropped behaviours are then ignored."""
         built = [self._one(r) for r in self.ctx.raws]
-        out = [b for b in built if b is not None]
         for beh, raw in zip(built, self.ctx.raws, strict=True):
             if beh is None:
+                continue
+            for name, ref in beh.sync.items():
+                why = self._missing(ref)
+                if why is None:
+                    continue
+                msg = f"{self.word} {name!r} of {raw.where}: {why}"
+                if raw.required:
+                    raise self.ctx.error(
+                        msg + " (a required behaviour)",
+                        element=raw.where,
+                        attribute=name,
+                        type=WarningType.IMPOSSIBLE_TO_SCHEDULE,
+                    )
+                self.ctx.warn(WarningType.IMPOSSIBLE_TO_SCHEDULE, beh.id, msg + "; dropped")
+                self.dropped[beh.id] = beh.type
+                break
+        out = [b for b in built if b is not None and b.id not in self.dropped]
+        for beh, raw in zip(built, self.ctx.raws, strict=True):
+            if beh is None or beh.id in self.dropped:
                 continue
             for name in list(beh.sync):
                 kept = self._check(
@@ -1012,10 +1037,28 @@ class _Builder:
                     del beh.sync[name]
         return out
 
+    def _missing(self, ref: SyncRef) -> str | None:
+        """Why ``ref`` names a sync point its target (a behaviour of this block) does not
+        have, or None. Repeated strokes of a head are checked against its repetition; those
+        of gestures and pointing are left to the realizer (they depend on the lexicon)."""
+        beh = ref.behavior_id
+        if ref.is_absolute or ref.block_id is not None or beh not in self.syncs:
+            return None
+        assert beh is not None
+        if ref.sync not in self.syncs[beh]:
+            have = ", ".join(sorted(self.syncs[beh]))
+            return f"{str(ref)!r}: {beh!r} has no sync point {ref.sync!r} (it has {have})"
+        if ref.repetition > 1 and beh in self.repetitions:
+            reps = self.repetitions[beh]
+            if ref.repetition > reps:
+                return f"{str(ref)!r} asks for repetition {ref.repetition} but {beh!r} has {reps}"
+        return None
+
     def _check(
         self, ref: SyncRef, what: str, where: str, required: bool, owner: str | None
     ) -> SyncRef | None:
-        """Validate a reference into this block; None if it points at a dropped behaviour.
+        """Validate a reference into this block; None if it is to be ignored (it points at
+        a dropped behaviour, or, in a constraint, at a sync point its target does not have).
 
         ``owner`` is the id of the behaviour or constraint holding the reference (warnings
         name it).
@@ -1039,20 +1082,13 @@ class _Builder:
                 f"{ref.behavior_id!r} in block {ctx.block_id!r}",
                 element=where,
             )
-        if ref.sync not in self.syncs[ref.behavior_id]:
-            have = ", ".join(sorted(self.syncs[ref.behavior_id]))
-            raise ctx.error(
-                f"{what}: {ref.behavior_id!r} has no sync point {ref.sync!r} (it has {have})",
-                element=where,
-            )
-        if ref.repetition > 1:
-            reps = self.repetitions.get(ref.behavior_id, 1)
-            if ref.sync not in SEVEN_SYNC_POINTS or ref.repetition > reps:
-                raise ctx.error(
-                    f"{what}: {str(ref)!r} asks for repetition {ref.repetition} but "
-                    f"{ref.behavior_id!r} has {reps}",
-                    element=where,
-                )
+        why = self._missing(ref)
+        if why is not None:  # (in a constraint: a behaviour's own were dropped before)
+            msg = f"{what} of {where}: {why}"
+            if required:
+                raise ctx.error(msg + " (required)", type=WarningType.IMPOSSIBLE_TO_SCHEDULE)
+            ctx.warn(WarningType.IMPOSSIBLE_TO_SCHEDULE, owner, msg + "; ignored")
+            return None
         return ref
 
     def constraints(self) -> list[Constraint]:

@@ -33,9 +33,12 @@ The event classes are ``posecast.engine.gesture.feedback``'s (``BlockEvent``, ``
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from enum import StrEnum
 from typing import Any
 from xml.sax.saxutils import escape, quoteattr
+
+from posecast.engine.database.motiondb import SYNC_POINTS
 
 # The events are the engine's (it may not import formats); these are their BML names.
 from posecast.engine.gesture.feedback import BlockEvent as BlockProgress
@@ -61,28 +64,65 @@ class WarningType(StrEnum):
 
 Feedback = BlockProgress | SyncPointProgress | WarningFeedback | PredictionFeedback
 
+#: The seven BML 1.0 sync points of gestures, pointing and head, in order.
+SEVEN_SYNC_POINTS = SYNC_POINTS
+#: Sync points of each behaviour type posecast realizes (speech adds its marks).
+BEHAVIOR_SYNC_POINTS: Mapping[str, tuple[str, ...]] = {
+    "gesture": SEVEN_SYNC_POINTS,
+    "pointing": SEVEN_SYNC_POINTS,
+    "head": SEVEN_SYNC_POINTS,
+    "headDirectionShift": ("start", "end"),
+    "gaze": ("start", "ready", "relax", "end"),
+    "gazeShift": ("start", "end"),
+    "posture": ("start", "ready", "relax", "end"),
+    "postureShift": ("start", "end"),
+    "speech": ("start", "end"),
+    "wait": ("start", "end"),
+}
+#: Attributes a behaviour's element in a predictionFeedback may carry besides its id and
+#: sync points, and those BML 1.0 requires (its reference parser refuses the element
+#: without them).
+PREDICTION_ATTRIBUTES: Mapping[str, tuple[str, ...]] = {
+    "gesture": ("lexeme", "mode", "target"),
+    "pointing": ("target", "mode"),
+    "head": ("lexeme",),
+    "headDirectionShift": ("target",),
+    "gaze": ("target",),
+    "gazeShift": ("target",),
+}
+REQUIRED_PREDICTION_ATTRIBUTES: Mapping[str, tuple[str, ...]] = {
+    "gesture": ("lexeme",),
+    "head": ("lexeme",),
+    "pointing": ("target",),
+    "headDirectionShift": ("target",),
+}
+
 # characters XML 1.0 cannot carry at all; they become U+FFFD
 _XML_INVALID = re.compile("[^\t\n\r\u0020-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")
-_NCNAME = re.compile(r"^[A-Za-z_][\w.\-]*$")
-_STANDARD_SYNCS = (
-    "start",
-    "ready",
-    "strokeStart",
-    "stroke",
-    "strokeEnd",
-    "relax",
-    "end",
-    "attackPeak",
-)
 
 
 def _clean(text: str) -> str:
     return _XML_INVALID.sub("\ufffd", text)
 
 
+def format_seconds(x: float) -> str:
+    """A number as XML feedback writes it: the shortest round-trip decimal, never in
+    exponent notation (BML parsers read sync times as plain decimals) and never ``-0.0``."""
+    x = float(x)
+    if x == 0.0:
+        return "0.0"
+    r = repr(x)
+    if "e" in r or "E" in r:
+        r = f"{x:.12f}".rstrip("0")
+        r = r + "0" if r.endswith(".") else r
+        if float(r) == 0.0:
+            return "0.0"
+    return r
+
+
 def _a(name: str, value: str | float | int) -> str:
     if isinstance(value, float):
-        value = repr(value)
+        value = format_seconds(value)
     return f" {name}={quoteattr(_clean(str(value)))}"
 
 
@@ -106,17 +146,26 @@ def _prediction_xml(ev: PredictionFeedback) -> str:
         )
     for beh, syncs in ev.behaviors.items():
         kind = ev.behavior_types.get(beh)
-        if kind is None or not _NCNAME.match(kind):
+        if kind is None or kind not in BEHAVIOR_SYNC_POINTS:
             raise ValueError(
                 f"predictionFeedback needs the BML element name of behaviour {beh!r} in "
-                f"behavior_types, got {kind!r}"
+                f"behavior_types (one of {', '.join(BEHAVIOR_SYNC_POINTS)}), got {kind!r}"
             )
         head = f"<{kind}{_a('id', f'{ev.block_id}:{beh}')}"
+        attrs = ev.behavior_attrs.get(beh, {})
+        for name in REQUIRED_PREDICTION_ATTRIBUTES.get(kind, ()):
+            if not attrs.get(name):
+                raise ValueError(f"predictionFeedback of {kind} {beh!r} needs its {name!r} "
+                                 "(behavior_attrs): BML 1.0 requires it")  # fmt: skip
+        for name, value in attrs.items():
+            if name not in PREDICTION_ATTRIBUTES.get(kind, ()):
+                raise ValueError(f"{kind} {beh!r} has no attribute {name!r} to predict")
+            head += _a(name, str(value))
         marks = []
         for name, t in syncs.items():
             if kind == "speech" and name not in ("start", "end"):
                 marks.append((float(t), name))
-            elif name in _STANDARD_SYNCS:
+            elif name in BEHAVIOR_SYNC_POINTS[kind]:
                 head += _a(name, float(t))
             else:
                 raise ValueError(f"{kind} {beh!r} has no sync point {name!r} to predict")
@@ -224,5 +273,7 @@ def feedback_to_json(event: Feedback) -> dict[str, Any]:
             b: {k: float(v) for k, v in s.items()} for b, s in event.behaviors.items()
         }
         out["behaviorTypes"] = dict(event.behavior_types)
+        if event.behavior_attrs:
+            out["behaviorAttributes"] = {b: dict(a) for b, a in event.behavior_attrs.items()}
         return out
     raise TypeError(f"not a BML feedback event: {type(event).__name__}")

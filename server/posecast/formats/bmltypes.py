@@ -7,35 +7,22 @@ JSON into them (its docstring describes the formats). Times are seconds.
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 
-from posecast.engine.database.motiondb import SYNC_POINTS
+from posecast.engine.database.motiondb import SYNC_POINTS as SYNC_POINTS
 
-from .bmlfeedback import BML_NS as BML_NS  # the namespaces live with the feedback forms
+# the namespaces and the behaviours' sync points live with the feedback forms
+from .bmlfeedback import BEHAVIOR_SYNC_POINTS as BEHAVIOR_SYNC_POINTS
+from .bmlfeedback import BML_NS as BML_NS
 from .bmlfeedback import POSECAST_NS as POSECAST_NS
+from .bmlfeedback import SEVEN_SYNC_POINTS as SEVEN_SYNC_POINTS
 from .bmlfeedback import WarningFeedback, WarningType
 
 DEFAULT_MAX_BEHAVIORS = 256
 DEFAULT_MAX_CONSTRAINTS = 256
 #: Largest time or offset accepted, seconds (about 11.6 days).
 MAX_TIME = 1.0e6
-#: The seven BML 1.0 sync points of gestures, pointing and head, in order.
-SEVEN_SYNC_POINTS = SYNC_POINTS
-#: Sync points of each supported behaviour type (speech adds its marks).
-BEHAVIOR_SYNC_POINTS: Mapping[str, tuple[str, ...]] = {
-    "gesture": SEVEN_SYNC_POINTS,
-    "pointing": SEVEN_SYNC_POINTS,
-    "head": SEVEN_SYNC_POINTS,
-    "headDirectionShift": ("start", "end"),
-    "gaze": ("start", "ready", "relax", "end"),
-    "gazeShift": ("start", "end"),
-    "posture": ("start", "ready", "relax", "end"),
-    "postureShift": ("start", "end"),
-    "speech": ("start", "end"),
-    "wait": ("start", "end"),
-}
 #: BML 1.0 core behaviours posecast does not realize (warned and dropped).
 UNSUPPORTED_BEHAVIORS = ("faceLexeme", "faceFacs", "face", "faceShift", "locomotion")
 _KNOWN_SYNC_NAMES = (*SEVEN_SYNC_POINTS, "attackPeak")
@@ -234,6 +221,12 @@ def parse_sync_ref(text: str, *, block_id: str | None = None) -> SyncRef:
             raise BMLError(f"bad sync reference {text!r}: {what} {value!r} is not a valid id")
     if not rep.isdigit() or int(rep) < 1:
         raise BMLError(f"bad sync reference {text!r}: repetition {rep!r} must be an integer >= 1")
+    repeated = len(parts) == 4 or (len(parts) == 3 and parts[2].isdigit())
+    if repeated and normalize_sync_name(sync) != "stroke":
+        raise BMLError(
+            f"bad sync reference {text!r}: {sync}:{rep} is not a sync point (only a stroke is "
+            "repeated, as 'behaviour:stroke:N'; an offset is '+seconds' or '-seconds')"
+        )
     offset = 0.0
     if m.group("off") is not None:
         offset = float(m.group("off"))

@@ -85,6 +85,7 @@ def as_feedback(ev: Any, wall_time: float | None = None) -> Feedback | None:
             ev.behavior_types,
             ev.global_start,
             ev.global_end,
+            ev.behavior_attrs,
         )
     if isinstance(ev, BlockProgress | SyncPointProgress | WarningFeedback | PredictionFeedback):
         return ev

@@ -190,6 +190,9 @@ class PredictionEvent:
         behavior_types: behaviour id -> BML element name ("gesture", "speech", ...);
             required for the XML form, which names each behaviour's element.
         global_start, global_end: the block's predicted start and end, engine time, seconds.
+        behavior_attrs: behaviour id -> attributes the XML form repeats on its element
+            (``lexeme``, ``target``, ``mode`` as given: BML 1.0 requires ``lexeme`` on
+            gesture and head, ``target`` on pointing and headDirectionShift).
     """
 
     block_id: str
@@ -198,6 +201,7 @@ class PredictionEvent:
     behavior_types: dict[str, str] = field(default_factory=dict)
     global_start: float | None = None
     global_end: float | None = None
+    behavior_attrs: dict[str, dict[str, str]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for beh, syncs in self.behaviors.items():

@@ -363,26 +363,45 @@ class Realizer:
             ends = [b.end_tick for b in self._blocks.values()
                     if b.status != "done" and set(b.chars) & set(chars)]  # fmt: skip
             t0 = max([t0, *(e + 1 for e in ends)])
-        elif comp == "REPLACE":
-            for b in list(self._blocks.values()):
-                if b.status != "done" and set(b.chars) & set(chars):
-                    self._interrupt(b, t0)
 
         defaults = Settings(self.upper_weight, self.fade, None, self.filter,
                             np.zeros(NUM_JOINTS, bool))  # fmt: skip
         block_settings = parse_settings(block.attrs, defaults, bid, chars, warns)
         plans: list[_Plan] = []
+        failed: list[str] = []  # what of <required> cannot be realized
         for beh in block.behaviors:
             try:
                 plans.append(self._plan(beh, bid, chars, block_settings, warns))
             except Skip as e:
                 for c in chars:
                     warns.append(WarningEvent(f"{bid}:{beh.id}", e.kind, str(e), c))
-        timings, relations = self._timings(block, plans, bid, t0, chars, warns)
+                if getattr(beh, "required", False):
+                    failed.append(f"behaviour {beh.id} cannot be created ({e})")
+        lost: set[str] = set()
+        timings, relations = self._timings(block, plans, bid, t0, chars, warns, lost)
         sol = solve(timings, relations)
         for beh_id, msg in sol.warnings:
             ident = f"{bid}:{beh_id}" if beh_id else bid
             warns += [WarningEvent(ident, "IMPOSSIBLE_TO_SCHEDULE", msg, c) for c in chars]
+        for p in plans:
+            if getattr(p.beh, "required", False):
+                if p.beh.id not in sol.times:
+                    failed.append(f"behaviour {p.beh.id} cannot be scheduled")
+                elif p.beh.id in sol.unmet or p.beh.id in lost:
+                    failed.append(f"behaviour {p.beh.id} cannot meet all its constraints")
+        for k, rel in enumerate(relations):
+            if rel.required and (k in sol.broken or f"#{k}" in lost):
+                failed.append(f"constraint {rel.id or rel.kind} cannot be met")
+        if failed:
+            msg = ("required " + "; ".join(dict.fromkeys(failed)) +
+                   ": the block is refused (BML 1.0 <required>)")  # fmt: skip
+            warns += [WarningEvent(bid, "IMPOSSIBLE_TO_SCHEDULE", msg, c) for c in chars]
+            self._outbox.extend(warns)
+            return SubmitResult(bid, False, -1, warns, [])
+        if comp == "REPLACE":  # (only once the block is accepted)
+            for b in list(self._blocks.values()):
+                if b.status != "done" and set(b.chars) & set(chars):
+                    self._interrupt(b, t0)
         plans = [p for p in plans if p.beh.id in sol.times]
         rate = sim.tick_rate
         end_t = sol.end
@@ -395,12 +414,14 @@ class Realizer:
         for p in plans:
             self._instantiate(p, blk, rate)
         types = {p.beh.id: str(p.beh.type) for p in plans}
+        attrs = {p.beh.id: _prediction_attrs(p.beh) for p in plans}
         preds = []
         for c in chars:
             mine = {p.beh.id: {n: sol.times[p.beh.id][n] for n in p.names
                                if ":" not in n} for p in plans if c in p.chars}  # fmt: skip
             preds.append(PredictionEvent(bid, c, mine, {k: types[k] for k in mine},
-                                         t0 / rate, t0 / rate + end_t))  # fmt: skip
+                                         t0 / rate, t0 / rate + end_t,
+                                         {k: attrs[k] for k in mine}))  # fmt: skip
         for c in chars:
             self._push(t0, 0, 0.0, 0, ("block", (bid, "start", c)))
             self._push(end_tick, 2, end_t, 0, ("block", (bid, "end", c)))
@@ -454,8 +475,12 @@ class Realizer:
         return _Plan(beh, names, nat, True, False, mine, s, motions)
 
     def _timings(self, block: BlockLike, plans: list[_Plan], bid: str, t0: int,
-                 chars: list[str], warns: list[WarningEvent]
+                 chars: list[str], warns: list[WarningEvent], lost: set[str]
                  ) -> tuple[list[Timing], list[Relation]]:  # fmt: skip
+        """The solver's view of the block. References that cannot be used (to a behaviour
+        that was not created, to an unknown block) are warned and left out; a behaviour
+        that loses one is added to ``lost``, and a required constraint that loses one as
+        ``"#k"`` (k its index in the relations)."""
         rate = self._require_sim().tick_rate
         ok = {p.beh.id for p in plans}
 
@@ -490,14 +515,20 @@ class Realizer:
                 ref = conv(r, f"{bid}:{p.beh.id}")
                 if ref is not None:
                     pins[str(name)] = ref
+                else:
+                    lost.add(p.beh.id)
             timings.append(Timing(p.beh.id, p.names, p.natural, p.flexible, p.free, pins,
                                   _stiff(p.names)))  # fmt: skip
-        relations = []
+        relations: list[Relation] = []
         for c in block.constraints:
             where = f"{bid}:{c.id}" if c.id else bid
             targets = tuple(x for x in (conv(t, where) for t in c.targets) if x is not None)
             ref = conv(c.ref, where) if c.ref is not None else None
-            relations.append(Relation(str(c.kind), targets, ref, c.id or ""))
+            whole = len(targets) == len(c.targets) and (ref is None) == (c.ref is None)
+            if not whole and getattr(c, "required", False):
+                lost.add(f"#{len(relations)}")
+            relations.append(Relation(str(c.kind), targets, ref, c.id or "",
+                                      bool(getattr(c, "required", False))))  # fmt: skip
         return timings, relations
 
     # ------------------------------------------------------------------ instantiation
@@ -506,6 +537,8 @@ class Realizer:
         order = {n: i for i, n in enumerate(p.names)}
         for c in p.chars:
             for name in p.names:
+                if ":" in name:  # a repeated stroke (stroke:2...): not in the prediction
+                    continue
                 t = times[name]
                 tick = blk.t0 + math.ceil(t * rate - 1e-9)
                 self._push(tick, 1, t, order[name], ("sync", (blk.id, p.beh.id, name, c)))
@@ -851,6 +884,21 @@ def _performed_mode(m: Motion) -> str:
     if m.drop_side and mode == "BOTH_HANDS":
         mode = "RIGHT_HAND" if m.drop_side == "l" else "LEFT_HAND"
     return mode if mode in ("LEFT_HAND", "RIGHT_HAND", "BOTH_HANDS", "HEAD", "BODY") else "BODY"
+
+
+#: Behaviour attributes a predictionFeedback repeats (BML 1.0 requires lexeme on gesture
+#: and head, target on pointing and headDirectionShift).
+PREDICTION_ATTRIBUTES = ("lexeme", "target", "mode")
+
+
+def _prediction_attrs(beh: BehaviorLike) -> dict[str, str]:
+    """The attributes of ``beh`` its prediction carries (``PREDICTION_ATTRIBUTES`` it has)."""
+    out = {}
+    for k in PREDICTION_ATTRIBUTES:
+        v = getattr(beh, k, None)
+        if v is not None:
+            out[k] = str(v)
+    return out
 
 
 def _stiff(names: tuple[str, ...]) -> tuple[bool, ...] | None:
