@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -17,8 +18,9 @@ def register(sub: Any) -> None:
         help="play BML blocks on idle characters offline; write BVH and feedback",
         description="Play BML 1.0 blocks (XML or JSON files) on characters over the idle "
         "engine and write one BVH per character (canonical skeleton) and the feedback "
-        "events (JSON lines). Characters are the blocks' characterIds (side by side, 1.5 m "
-        "apart, facing +Z), or 'agent' for blocks that name none.",
+        "events (one per line: JSON, or BML 1.0 feedback XML). Characters are the blocks' "
+        "characterIds (side by side, 1.5 m apart, facing +Z), or 'agent' for blocks that "
+        "name none. Named scene points (--point, --scene) are gaze and pointing targets.",
     )
     p.add_argument("--database", default=None, help="database file (default: built-in)")
     p.add_argument(
@@ -49,7 +51,27 @@ def register(sub: Any) -> None:
         "--feedback-out",
         default=None,
         metavar="FILE",
-        help="feedback events as JSON lines ('-': stdout)",
+        help="feedback events, one per line ('-': stdout)",
+    )
+    p.add_argument(
+        "--feedback-format",
+        choices=("json", "xml"),
+        default="json",
+        help="feedback as JSON objects (default) or BML 1.0 feedback XML elements",
+    )
+    p.add_argument(
+        "--point",
+        action="append",
+        default=[],
+        metavar="NAME=x,y,z",
+        help="a named scene point (metres, Y up) for gaze and pointing targets; repeatable",
+    )
+    p.add_argument(
+        "--scene",
+        default=None,
+        metavar="FILE",
+        help='named scene points as JSON: {"points": {"door": [x, y, z], ...}} (--point '
+        "entries override it)",
     )
     p.set_defaults(func=run)
 
@@ -66,15 +88,27 @@ def run(args: argparse.Namespace) -> int:
     from posecast.formats.database import DatabaseError
 
     from ..formats.bml import BMLError, parse_bml
-    from ..formats.bmlevents import event_to_json
+    from ..formats.bmlevents import event_to_json, event_to_xml
     from ..formats.bvh import write_bvh
     from ..formats.database import open_database
+    from ..formats.scene import SceneError, load_scene, parse_point
 
+    points: dict[str, tuple[float, float, float]] = {}
+    try:
+        if args.scene is not None:
+            points.update(load_scene(args.scene))
+        for text in args.point:
+            name, pos = parse_point(text)
+            points[name] = pos
+    except SceneError as e:
+        return _fail(str(e))
     at = args.at or [0.0] * len(args.bml)
     if len(at) != len(args.bml):
         return _fail(f"give --at once per --bml ({len(args.bml)}), or not at all")
-    if any(t < 0 for t in at) or (args.seconds is not None and args.seconds <= 0):
-        return _fail("--at must be >= 0 and --seconds > 0")
+    if not all(math.isfinite(t) and 0 <= t <= 1e6 for t in at) or (
+        args.seconds is not None and not (math.isfinite(args.seconds) and 0 < args.seconds <= 1e6)
+    ):
+        return _fail("--at must be in [0, 1e6] seconds and --seconds in (0, 1e6]")
     blocks = []
     for f in args.bml:
         try:
@@ -94,6 +128,8 @@ def run(args: argparse.Namespace) -> int:
     for i, c in enumerate(chars):
         sim.add_character(c, position=(1.5 * i, 0.0, 0.0))
     realizer = Realizer(sim, seed=args.seed)
+    for name, pos in points.items():
+        realizer.set_point(name, pos)
     sim.layers.append(realizer)
     rate = sim.tick_rate
     due = sorted(((round(t * rate), i) for i, t in enumerate(at)), key=lambda x: x)
@@ -124,7 +160,10 @@ def run(args: argparse.Namespace) -> int:
             write_bvh(out / f"{c}.bvh", list(CANONICAL.names), CANONICAL.parents,
                       CANONICAL.offsets, CANONICAL.end_offsets, rate,
                       np.stack([f[0] for f in fr]), np.stack([f[1] for f in fr]))  # fmt: skip
-    lines = [json.dumps(event_to_json(e)) for e in events]
+    if args.feedback_format == "xml":
+        lines = [event_to_xml(e) for e in events]
+    else:
+        lines = [json.dumps(event_to_json(e)) for e in events]
     if args.feedback_out == "-":
         print("\n".join(lines))
     elif args.feedback_out:

@@ -172,13 +172,13 @@ class Control:
         except BMLError as e:
             if f"more than {self.max_behaviours} behaviours" in str(e):  # the parser's limit
                 self.metrics.bml_rejected.inc(1.0, "limit")
-                raise ApiError(
+                raise BMLRequestError(
                     422, "limit_exceeded", f"{e}: this server allows {self.max_behaviours} "
-                    "behaviours per block"
+                    "behaviours per block", e
                 ) from None  # fmt: skip
             self.metrics.bml_rejected.inc(1.0, "invalid")
             status = 400 if e.type == "PARSING_FAILURE" else 422
-            raise ApiError(status, "invalid_bml", _bml_message(e)) from None
+            raise BMLRequestError(status, "invalid_bml", _bml_message(e), e) from None
 
     def check_bml(self, block: BMLBlock, char_id: str | None) -> list[str]:
         """The characters a block addresses (the path's, the block's characterId(s)), after
@@ -238,7 +238,8 @@ class Control:
             res = realizer.submit(block, None, character_id=chars[0])
             warnings = [feedback_to_json(f) for w in res.warnings if (f := as_feedback(w))]
             if not res.accepted:
-                raise BlockRefused(block.id, [str(w["description"]) for w in warnings])
+                raise BlockRefused(block.id, [str(w["description"]) for w in warnings],
+                                   [f for w in res.warnings if (f := as_feedback(w))])  # fmt: skip
             return {
                 "block_id": res.block_id,
                 "characters": chars,
@@ -347,6 +348,25 @@ class Control:
             msg["prediction"] = js
         return encode_server_message(msg, ls.wire)
 
+    def refusal(
+        self, ls: Listener, character: str | None, block_id: str | None, error: BaseException
+    ) -> list[str | bytes]:
+        """The ``warningFeedback`` messages that answer a refused block on a socket (sent
+        before the error): the realizer's warnings, or one made from the error. None for
+        failures that are not a refusal of the block (the engine stopped, a bug)."""
+        if isinstance(error, BlockRefused) and error.warnings:
+            evs = [w for w in error.warnings if isinstance(w, WarningFeedback)]
+        else:
+            wtype = _refusal_type(error)
+            if wtype is None:
+                return []
+            if isinstance(error, BMLRequestError):
+                block_id = block_id or error.bml.block_id
+            message = error.message if isinstance(error, ApiError) else str(error)
+            evs = [WarningFeedback(block_id or "", wtype, message, character)]
+        rec = BlockRecord(character or "", block_id or "", -1)
+        return [self._message(ev, feedback_to_json(ev), rec, ls) for ev in evs]
+
     def wall_time(self, tick: int) -> float:
         t, stamp = self.last_tick
         return stamp + (tick - t) / self.tick_rate
@@ -384,12 +404,39 @@ class Control:
 
 
 class BlockRefused(Exception):
-    """The realizer accepted nothing of a block; ``reasons`` are its warnings."""
+    """The realizer accepted nothing of a block; ``reasons`` are its warnings (``warnings``
+    the feedback events)."""
 
-    def __init__(self, block_id: str, reasons: list[str]) -> None:
+    def __init__(self, block_id: str, reasons: list[str], warnings: list[Feedback] | None = None
+                 ) -> None:  # fmt: skip
         super().__init__(f"block {block_id!r} cannot run: " + ("; ".join(reasons) or "refused"))
         self.block_id = block_id
         self.reasons = reasons
+        self.warnings = list(warnings or [])
+
+
+class BMLRequestError(ApiError):
+    """A block refused before the realizer saw it (``bml``: the parser's error)."""
+
+    def __init__(self, status: int, code: str, message: str, bml: BMLError) -> None:
+        super().__init__(status, code, message)
+        self.bml = bml
+
+
+def _refusal_type(e: BaseException) -> str | None:
+    """The BML warning type of a refusal (None: not a refusal)."""
+    if isinstance(e, BMLRequestError):
+        return e.bml.type
+    if isinstance(e, BMLError):
+        return e.type
+    if isinstance(e, UnknownCharacter):
+        return "NO_SUCH_TARGET"
+    if isinstance(e, BlockRefused):
+        return "IMPOSSIBLE_TO_SCHEDULE"
+    if isinstance(e, ApiError):
+        return {"unknown_character": "NO_SUCH_TARGET", "unknown_lexeme": "CANNOT_CREATE_BEHAVIOR",
+                "invalid_bml": "PARSING_FAILURE"}.get(e.code)  # fmt: skip
+    return None
 
 
 def _reason(e: BaseException) -> str:

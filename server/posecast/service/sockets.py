@@ -206,16 +206,25 @@ class SessionBase:
 
     def _bml(self, m: Bml) -> None:
         ctl = self.state.control
-        if m.xml is not None:
-            block = ctl.parse_bml(m.xml, "xml")
-        else:
-            assert m.block is not None
-            block = ctl.parse_bml(m.block, "json")
-        chars = ctl.check_bml(block, m.character)
         listener = Listener(self.send, m.feedback_format, m.request_id, self.fmt)
+        block_id = None
+        try:  # a refused block is answered with BML warningFeedback, then the error
+            if m.xml is not None:
+                block = ctl.parse_bml(m.xml, "xml")
+            else:
+                assert m.block is not None
+                block = ctl.parse_bml(m.block, "json")
+            block_id = block.id
+            chars = ctl.check_bml(block, m.character)
+        except ApiError as err:
+            for fb in ctl.refusal(listener, m.character, block_id, err):
+                self.send(fb)
+            raise
 
         def done(result: Any, error: BaseException | None) -> None:
             if error is not None:
+                for fb in ctl.refusal(listener, chars[0], block.id, error):
+                    self.send(fb)
                 e = engine_error(error)
                 self.error(e.code, e.message, m.request_id)
                 return
