@@ -760,7 +760,7 @@ def test_a_reference_to_a_missing_sync_point_drops_its_behaviour(
     with pytest.raises(BMLError, match="a required behaviour") as info:
         parse_bml_xml(bml(f"<required>{body}</required>"))
     assert info.value.type == "IMPOSSIBLE_TO_SCHEDULE"
-    assert info.value.element == f"<{block.warnings[0].message.split('<')[1].split('>')[0]}>"
+    assert info.value.element is not None and f"id='{dropped}'" in info.value.element
     assert info.value.attribute == "start"
     c = parse_bml_xml(bml(G + '<constraint id="c1"><synchronize><sync ref="g1:stroke"/>'
                           '<sync ref="g1:attackPeak"/><sync ref="g1:end"/></synchronize>'

@@ -1017,7 +1017,7 @@ class _Builder:
                 msg = f"{self.word} {name!r} of {raw.where}: {why}"
                 if raw.required:
                     raise self.ctx.error(
-                        msg + " (a required behaviour)",
+                        f"{self.word} {name!r}: {why} (a required behaviour)",
                         element=raw.where,
                         attribute=name,
                         type=WarningType.IMPOSSIBLE_TO_SCHEDULE,

@@ -383,10 +383,12 @@ class Realizer:
         for beh_id, msg in sol.warnings:
             ident = f"{bid}:{beh_id}" if beh_id else bid
             warns += [WarningEvent(ident, "IMPOSSIBLE_TO_SCHEDULE", msg, c) for c in chars]
+        why = {b: m for b, m in sol.warnings}  # (the last word on each behaviour)
         for p in plans:
             if getattr(p.beh, "required", False):
                 if p.beh.id not in sol.times:
-                    failed.append(f"behaviour {p.beh.id} cannot be scheduled")
+                    failed.append(f"behaviour {p.beh.id} cannot be scheduled "
+                                  f"({why.get(p.beh.id, 'see the warnings')})")  # fmt: skip
                 elif p.beh.id in sol.unmet or p.beh.id in lost:
                     failed.append(f"behaviour {p.beh.id} cannot meet all its constraints")
         for k, rel in enumerate(relations):
