@@ -438,3 +438,57 @@ def test_real_database_bow(serve: Any, mocap_db: Path) -> None:
     assert by_tick.get(tick["start"], 1.0) > 1e-6
     stroke = max(by_tick[t] for t in range(tick["strokeStart"], tick["strokeEnd"] + 1))
     assert stroke > 0.15, stroke  # > 8.6 degrees in some upper-body joint at the stroke
+
+
+def test_a_refused_block_is_answered_with_bml_warning_feedback(service: RunningServer) -> None:
+    """BML 1.0 answers a block it cannot realize with warningFeedback: on the control
+    socket each refusal (malformed, an unknown lexeme, a <required> behaviour that cannot
+    be scheduled) sends its warningFeedback (as XML when asked, valid for a strict BML
+    reader) before the error, with the request id."""
+    from bml_feedback_reader import read_feedback
+
+    url = service.url
+    cid = f"ref{uuid.uuid4().hex[:6]}"
+    _create(url, [{"id": cid}])
+    ws_base = url.replace("http://", "ws://")
+    req = ('<bml xmlns="http://www.bml-initiative.org/bml/bml-1.0" id="q3"><gesture id="g0" '
+           'lexeme="beat" start="0"/><required><head id="h1" lexeme="NOD" start="g0:start-1"/>'
+           "</required></bml>")  # fmt: skip
+    cases = [
+        ("r1", {"xml": "<bml id='q1'><gesture"}, "PARSING_FAILURE", "", "invalid_bml"),
+        ("r2", {"block": {"id": "q2", "behaviors": [{"type": "gesture", "id": "g1",
+                                                      "lexeme": "moonwalk"}]}},
+         "CANNOT_CREATE_BEHAVIOR", "q2", "unknown_lexeme"),
+        ("r3", {"xml": req}, "IMPOSSIBLE_TO_SCHEDULE", "q3", "invalid_bml"),
+    ]  # fmt: skip
+
+    async def run() -> list[tuple[list[dict[str, Any]], dict[str, Any]]]:
+        out = []
+        async with ws_connect(f"{ws_base}/v1/control?key={CONTROL_KEY}") as ws:
+            await _recv_until(ws, lambda m: m["type"] == "schema")
+            for rid, body, *_ in cases:
+                await ws.send(json.dumps({"type": "bml", "request_id": rid, "character": cid,
+                                          "feedback_format": "xml", **body}))  # fmt: skip
+                got: list[dict[str, Any]] = []
+                while True:
+                    m = await _recv_until(ws, lambda m: m["type"] in ("feedback", "error"))
+                    if m["type"] == "error":
+                        break
+                    got.append(m)
+                out.append((got, m))
+        return out
+
+    try:
+        answers = asyncio.run(run())
+    finally:
+        _delete(url, [cid])
+    for (rid, _, wtype, block, code), (fbs, err) in zip(cases, answers, strict=True):
+        assert err["code"] == code and err["request_id"] == rid, err
+        assert fbs, f"{rid}: no warningFeedback before the error"
+        for fb in fbs:
+            assert fb["kind"] == "warningFeedback" and fb["request_id"] == rid
+            assert fb["character"] == cid and fb["id"].split(":")[0] == block
+            kind, info = read_feedback(fb["xml"])
+            assert kind == "warningFeedback" and info["type"] == fb["warning_type"]
+        assert wtype in {fb["warning_type"] for fb in fbs}, (rid, fbs)
+    assert "required behaviour h1" in answers[2][0][-1]["message"]

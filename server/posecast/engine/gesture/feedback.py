@@ -49,7 +49,7 @@ class SyncRefLike(Protocol):
 
 class BehaviorLike(Protocol):
     """A behaviour (``formats.bmltypes.Behavior`` and subclasses; typed fields such as
-    ``lexeme`` are read with ``getattr``)."""
+    ``lexeme``, and ``required`` (inside ``<required>``), are read with ``getattr``)."""
 
     @property
     def type(self) -> str: ...
@@ -62,6 +62,9 @@ class BehaviorLike(Protocol):
 
 
 class ConstraintLike(Protocol):
+    """A constraint (``formats.bmltypes.Constraint``; ``required`` is read with
+    ``getattr``)."""
+
     @property
     def kind(self) -> str: ...
     @property

@@ -30,11 +30,18 @@ characters has ended; REPLACE interrupts those blocks at its start (each of thei
 fades out over its fade time, their remaining sync points are not sent, their
 blockProgress end is, with
 ``interrupted=True``, at the interruption; a block still waiting to start gets only that
-end). ``schedule.solve`` places every sync point; a reference to another
+end). ``schedule.solve`` places every sync point (its module docstring has the rules: the
+time shift of groups that would start before the block, self-references, dropped
+behaviours); a reference to another
 block's behaviour (``bml1:g1:stroke``) uses that block's schedule (running, or among the
-last ``HISTORY`` finished). A sync point is reported at the first tick at or after its
+last ``HISTORY`` finished). A block whose ``<required>`` behaviour cannot be created or
+scheduled (or loses a constraint), or whose required constraint is not met, is refused
+(``accepted=False``, warnings only; a refused REPLACE interrupts nothing). A sync point is
+reported at the first tick at or after its
 scheduled time: ``time`` is that tick's time since the block's start, ``global_time`` the
-engine time ``tick / tick_rate``, ``wall_time`` is left for the service to fill. Within a
+engine time ``tick / tick_rate``, ``wall_time`` is left for the service to fill; repeated
+strokes (``stroke:2``...) are scheduled but not reported (they are not in the prediction,
+which names only the BML 1.0 sync points). Within a
 tick: predictions and warnings of blocks submitted since the last tick come first, then
 for each block blockProgress start, its sync points in time order, blockProgress end.
 
