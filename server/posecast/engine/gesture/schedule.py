@@ -411,9 +411,11 @@ def solve(
     groups = _Groups([t.id for t in timings])
     for b, ps in pins.items():
         for r in ps.values():
-            groups.link([Ref(b), r])
+            if b not in gone and r.behavior not in gone:
+                groups.link([Ref(b), r])
     for rel in relations:
-        groups.link([m for m in ((rel.ref,) if rel.ref else ()) + rel.targets if usable(m)])
+        groups.link([m for m in ((rel.ref,) if rel.ref else ()) + rel.targets
+                     if usable(m) and m.behavior not in gone])  # fmt: skip
     # 3. order
     deps: dict[str, set[str]] = {t.id: {r.behavior for r in pins[t.id].values()
                                         if r.behavior is not None} for t in timings}  # fmt: skip
