@@ -10,9 +10,15 @@ XML, in the BML 1.0 namespace, as the reference (SAIBA) parser reads it::
         faceLexeme is not supported</warningFeedback>
     <predictionFeedback characterId="alice">
         <bml id="bml1" globalStart="12.5" globalEnd="15.0"/>
-        <gesture id="bml1:g1" start="0.0" ready="0.4" ... end="2.5"/>
+        <gesture id="bml1:g1" lexeme="BEAT" start="0.0" ready="0.4" ... end="2.5"/>
         <speech id="bml1:s1" start="0.0" end="2.0"><text><sync id="w1" ref="0.8"/></text></speech>
     </predictionFeedback>
+
+A prediction's behaviour element carries the attributes BML 1.0 requires of it
+(``REQUIRED_PREDICTION_ATTRIBUTES``: ``lexeme`` on gesture and head, ``target`` on pointing
+and headDirectionShift; ``mode`` and ``target`` where given) and only sync points of its
+type; writing one without them raises ValueError. Times are plain decimals
+(``format_seconds``: never an exponent, never ``-0.0``), as BML parsers read sync times.
 
 ``time`` is seconds since the block's start; ``globalTime`` the realizer's (engine) clock in
 seconds. posecast adds, in its namespace (``xmlns:posecast="http://posecast.dev/bml"``),
@@ -23,8 +29,9 @@ JSON: one object per event with ``"feedback"`` naming the kind (``blockProgress`
 ``syncPointProgress``, ``warningFeedback``, ``predictionFeedback``) and camelCase keys
 (``blockId``, ``behaviorId``, ``sync``, ``characterId``, ``time``, ``globalTime``, ``tick``,
 ``wallTime``; ``type`` and ``description`` for warnings; ``globalStart``, ``globalEnd``,
-``behaviors``, ``behaviorTypes`` for predictions; ``"interrupted": true`` on the end of an
-interrupted block). ``characterId`` is left out when None.
+``behaviors``, ``behaviorTypes``, ``behaviorAttributes`` (when any) for predictions;
+``"interrupted": true`` on the end of an interrupted block). ``characterId`` is left out
+when None.
 
 The event classes are ``posecast.engine.gesture.feedback``'s (``BlockEvent``, ``SyncEvent``,
 ``WarningEvent``, ``PredictionEvent``), named here as BML names them.
