@@ -49,7 +49,7 @@ class SyncRefLike(Protocol):
 
 class BehaviorLike(Protocol):
     """A behaviour (``formats.bmltypes.Behavior`` and subclasses; typed fields such as
-    ``lexeme`` are read with ``getattr``)."""
+    ``lexeme``, and ``required`` (inside ``<required>``), are read with ``getattr``)."""
 
     @property
     def type(self) -> str: ...
@@ -62,6 +62,9 @@ class BehaviorLike(Protocol):
 
 
 class ConstraintLike(Protocol):
+    """A constraint (``formats.bmltypes.Constraint``; ``required`` is read with
+    ``getattr``)."""
+
     @property
     def kind(self) -> str: ...
     @property
@@ -190,6 +193,9 @@ class PredictionEvent:
         behavior_types: behaviour id -> BML element name ("gesture", "speech", ...);
             required for the XML form, which names each behaviour's element.
         global_start, global_end: the block's predicted start and end, engine time, seconds.
+        behavior_attrs: behaviour id -> attributes the XML form repeats on its element
+            (``lexeme``, ``target``, ``mode`` as given: BML 1.0 requires ``lexeme`` on
+            gesture and head, ``target`` on pointing and headDirectionShift).
     """
 
     block_id: str
@@ -198,6 +204,7 @@ class PredictionEvent:
     behavior_types: dict[str, str] = field(default_factory=dict)
     global_start: float | None = None
     global_end: float | None = None
+    behavior_attrs: dict[str, dict[str, str]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for beh, syncs in self.behaviors.items():
