@@ -134,3 +134,13 @@ def test_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
     assert "--characters must be >= 1" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="no database file"):
         main(["bench", "bound", "--database", "/nonexistent/x.db"])
+
+
+def test_the_backend_flag_reaches_the_simulation(capsys: pytest.CaptureFixture[str]) -> None:
+    # the numpy reference has no vector width: --no-numba-wide does not touch numba's target
+    code = main(["bench", "engine", "--characters", "3", "--seconds", "0.05", "--database",
+                 "starter", "--baseline-characters", "2", "--no-gesture", "--backend", "numpy",
+                 "--no-numba-wide", "--json"])  # fmt: skip
+    assert code == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["backend"] == "numpy" and r["baseline"]["backend"] == "numpy"

@@ -67,15 +67,17 @@ def test_numba_backend_gives_the_numpy_reference_poses(
         np.testing.assert_array_equal(getattr(ref, name), getattr(fast, name))
 
 
-def test_backend_choice_and_errors(monkeypatch: pytest.MonkeyPatch) -> None:
-    # the engine reads no environment: a variable left over from older releases changes nothing
-    monkeypatch.setenv("POSECAST_ENGINE_BACKEND", "numpy")
+def test_backend_choice_and_errors(starter_db: MotionDB, lib: IdleLibrary) -> None:
+    # the choice is the caller's (Settings.engine_backend in the service): no environment
     assert kernels.numba_available()
     assert kernels.backend("auto").name == "numba"
     assert kernels.backend().name == "numba"
     assert kernels.backend("numpy") is K.NUMPY
+    assert kernels.backend("numpy", wide_vectors=False) is K.NUMPY  # numpy has no vectors
     with pytest.raises(ValueError, match="engine backend must be one of"):
         kernels.backend("gpu")
+    c = Crowd(starter_db, library=lib, backend="numpy", wide_vectors=False)
+    assert c.backend == "numpy" and c.kernels is K.NUMPY
 
 
 def test_solve_legs_ankles_are_where_forward_kinematics_puts_them() -> None:

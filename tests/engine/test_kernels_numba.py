@@ -137,19 +137,39 @@ def test_pack_q16_edge_quaternions() -> None:
         np.testing.assert_array_equal(KN.pack_q16(q).reshape(-1, 3), pack_wxyz(q))
 
 
-def test_wide_vectors_respects_the_users_choice(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_vector_width_is_chosen_once_before_compiling(
+    monkeypatch: pytest.MonkeyPatch, starter_db: MotionDB, lib: IdleLibrary
+) -> None:
     import numba
     from llvmlite import binding as ll
 
-    monkeypatch.setattr(numba.config, "CPU_FEATURES", "+avx2")
-    assert KN._wide_vectors() is None and numba.config.CPU_FEATURES == "+avx2"
-    monkeypatch.setattr(numba.config, "CPU_FEATURES", None)
-    monkeypatch.setenv("POSECAST_NUMBA_WIDE", "0")
-    assert KN._wide_vectors() is None and numba.config.CPU_FEATURES is None
-    monkeypatch.delenv("POSECAST_NUMBA_WIDE")
+    from posecast.engine.idle import kernels
+    from posecast.engine.idle.kernels import target
+
+    # importing compiled made the default choice (wide vectors on) before compiling
+    assert target.configured()
+    assert kernels.backend("numba", wide_vectors=True) is KN.BACKEND
+    with pytest.raises(ValueError, match="chosen once per process"):
+        kernels.backend("numba", wide_vectors=False)
+    with pytest.raises(ValueError, match="chosen once per process"):
+        Crowd(starter_db, library=lib, backend="numba", wide_vectors=False)
+
+    def fresh(features: str | None) -> None:  # a process that has not chosen yet
+        monkeypatch.setattr(target, "_chosen", None)
+        monkeypatch.setattr(target, "_features", None)
+        monkeypatch.setattr(numba.config, "CPU_FEATURES", features)
+
+    fresh("+avx2")  # the user's NUMBA_CPU_FEATURES wins
+    assert target.configure(wide_vectors=True) is None and numba.config.CPU_FEATURES == "+avx2"
+    assert not target.wide_vectors()
+    fresh(None)
+    assert target.configure(wide_vectors=False) is None and numba.config.CPU_FEATURES is None
+    assert not target.wide_vectors() and target.configure(wide_vectors=False) is None
+    fresh(None)
     host = ll.get_host_cpu_features().flatten()
-    got = KN._wide_vectors()
+    got = target.configure(wide_vectors=True)
     if "+avx512f" in host.split(","):
         assert got == host + ",-prefer-256-bit" == numba.config.CPU_FEATURES
+        assert target.wide_vectors()
     else:
         assert got is None and numba.config.CPU_FEATURES is None

@@ -4,6 +4,7 @@ rate limits, settings and metrics (no sockets; a real starter database)."""
 from __future__ import annotations
 
 import asyncio
+import json
 import struct
 import time
 from pathlib import Path
@@ -331,6 +332,75 @@ def test_settings_sources_and_priority(tmp_path: Path, monkeypatch: pytest.Monke
         load_settings(cfg)
     with pytest.raises(SettingsError, match="does not exist"):
         load_settings(tmp_path / "missing.toml")
+
+
+def test_engine_backend_and_vector_width_come_from_the_settings(
+    starter_db_file: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """POSECAST_ENGINE_BACKEND / POSECAST_NUMBA_WIDE (or the serve flags) reach the crowd
+    through Settings and the Simulation's parameters (the engine reads no environment)."""
+    import argparse
+
+    from posecast.commands import serve as serve_command
+    from posecast.engine.idle.kernels import target
+    from posecast.formats.database import load_database
+    from posecast.service.state import ServiceState
+
+    db = load_database(starter_db_file)
+    default = ServiceState(Settings(), db)
+    assert default.sim.crowd.backend == "numba"  # auto, with numba installed
+    assert target.wide_vectors() == ("+avx512f" in _host_features())
+    default._executor.shutdown()
+    monkeypatch.setenv("POSECAST_ENGINE_BACKEND", "numpy")
+    monkeypatch.setenv("POSECAST_NUMBA_WIDE", "0")
+    s = Settings()
+    assert s.engine_backend == "numpy" and s.numba_wide is False
+    st = ServiceState(s, db)
+    assert st.sim.crowd.backend == "numpy" and st.sim.crowd.wide_vectors is False
+    st._executor.shutdown()
+    with pytest.raises(ValueError, match="engine_backend"):
+        Settings(engine_backend="gpu")
+    parser = argparse.ArgumentParser()
+    serve_command.register(parser.add_subparsers())
+    args = parser.parse_args(["serve", "--engine-backend", "numba", "--no-numba-wide"])
+    assert serve_command.overrides_from(args) == {"engine_backend": "numba", "numba_wide": False}
+    assert "numba_wide" not in serve_command.overrides_from(parser.parse_args(["serve"]))
+
+
+def _host_features() -> list[str]:
+    from llvmlite import binding as ll
+
+    return str(ll.get_host_cpu_features().flatten()).split(",")
+
+
+def test_wide_vectors_off_in_the_settings_is_respected(starter_db_file: Path) -> None:
+    """In a fresh process (numba fixes its compile target once per process), Settings with
+    numba_wide false give a numba crowd compiled without the 512-bit preference."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import json, sys, numba\n"
+        "from posecast.engine.idle.kernels import target\n"
+        "from posecast.formats.database import load_database\n"
+        "from posecast.service.settings import Settings\n"
+        "from posecast.service.state import ServiceState\n"
+        "st = ServiceState(Settings(), load_database(sys.argv[1]))\n"
+        "print(json.dumps([st.sim.crowd.backend, target.wide_vectors(),\n"
+        "                  numba.config.CPU_FEATURES]))\n"
+        "st._executor.shutdown()\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CPU_FEATURES"}
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(starter_db_file)],
+        env={**env, "POSECAST_NUMBA_WIDE": "0"},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == ["numba", False, None]
 
 
 def test_bind_rule() -> None:

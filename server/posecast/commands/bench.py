@@ -91,6 +91,9 @@ def register(sub: Any) -> None:
         q.add_argument("--json", action="store_true", help="print one JSON object")
         q.add_argument("--backend", default="auto", choices=kernels.BACKENDS,
                        help="engine backend (default auto: numba if installed)")  # fmt: skip
+        q.add_argument("--no-numba-wide", dest="numba_wide", action="store_false",
+                       help="compile the numba kernels for 256-bit vectors even on AVX-512 "
+                       "CPUs (default: 512-bit there)")  # fmt: skip
 
     a = bs.add_parser("all", help="every suite at N = 1 .. 50,000; writes results")
     common(a)
@@ -157,10 +160,12 @@ class Env:
     source: str
     path: Path | None
     backend: str
+    wide_vectors: bool = True
 
 
-def open_env(spec: str | None, backend: str = "auto") -> Env:
-    """``spec``: a database file, ``"starter"``, or None (``DEFAULT_DB`` if it exists)."""
+def open_env(spec: str | None, backend: str = "auto", wide_vectors: bool = True) -> Env:
+    """``spec``: a database file, ``"starter"``, or None (``DEFAULT_DB`` if it exists);
+    ``backend`` and ``wide_vectors`` as ``kernels.backend`` takes them."""
     from posecast.engine.database.synthetic import build_starter_database
     from posecast.formats.database import load_database
 
@@ -176,8 +181,8 @@ def open_env(spec: str | None, backend: str = "auto") -> Env:
     db = build_starter_database() if path is None else load_database(path)
     with _one_blas_thread():
         lib = build_library(db)
-    name = kernels.backend(backend).name
-    return Env(db, lib, "starter" if path is None else str(path), path, name)
+    name = kernels.backend(backend, wide_vectors=wide_vectors).name
+    return Env(db, lib, "starter" if path is None else str(path), path, name, wide_vectors)
 
 
 class _one_blas_thread:
@@ -243,11 +248,11 @@ def machine_info() -> dict[str, Any]:
     try:
         import numba
 
-        from posecast.engine.idle.kernels import compiled as kernels_numba
+        from posecast.engine.idle.kernels import target
 
         info["numba"] = numba.__version__
-        # 512-bit vectors on AVX-512 CPUs (kernels_numba._wide_vectors)
-        info["numba_wide_vectors"] = kernels_numba.WIDE_VECTORS is not None
+        # 512-bit vectors on AVX-512 CPUs (kernels.target, --no-numba-wide)
+        info["numba_wide_vectors"] = target.wide_vectors()
     except ImportError:
         info["numba"] = None
     try:
@@ -366,9 +371,8 @@ def bench_engine(
     from posecast_protocol import encode_frame
 
     load0 = os.getloadavg()[0]
-    sim = Simulation(env.db, tick_rate=TICK_RATE, seed=1, library=env.lib)
-    sim.crowd = Crowd(env.db, tick_rate=TICK_RATE, library=env.lib, backend=env.backend,
-                      capacity=max(16, n))  # fmt: skip
+    sim = Simulation(env.db, tick_rate=TICK_RATE, seed=1, library=env.lib, backend=env.backend,
+                     wide_vectors=env.wide_vectors, capacity=max(16, n))  # fmt: skip
     ids = _populate(sim, n)
     t0 = time.perf_counter()
     for _ in range(warm_ticks):
@@ -381,7 +385,7 @@ def bench_engine(
     def idle() -> None:
         sim.step()
 
-    res: dict[str, Any] = {"characters": n, "backend": env.backend, "fading_share": fading}
+    res: dict[str, Any] = {"characters": n, "backend": crowd.backend, "fading_share": fading}
     with _one_blas_thread():
         t_idle = time_batches(idle, seconds, guess)
     last: list[Any] = [None]
@@ -463,7 +467,8 @@ def bench_baseline(
     rng = np.random.default_rng(0)
     crowds = []
     for i in range(b):
-        c = Crowd(env.db, tick_rate=TICK_RATE, library=env.lib, backend=backend or env.backend)
+        c = Crowd(env.db, tick_rate=TICK_RATE, library=env.lib, backend=backend or env.backend,
+                  wide_vectors=env.wide_vectors)  # fmt: skip
         e = rng.uniform(-0.7, 0.7, size=2)
         c.add(1000 + i, presets[i % len(presets)], emotion=(e[0], e[1]),
               position=(1.5 * i, 0.0, 0.0))  # fmt: skip
@@ -501,7 +506,7 @@ def _run_engine(args: argparse.Namespace) -> int:
     if not args.seconds > 0:
         print("posecast bench: error: --seconds must be > 0", file=sys.stderr)
         return 2
-    env = open_env(args.database, args.backend)
+    env = open_env(args.database, args.backend, args.numba_wide)
     res = bench_engine(env, args.characters, args.seconds, not args.no_gesture,
                        args.baseline_characters)  # fmt: skip
     bound = bench_bound(env, res)
@@ -650,7 +655,7 @@ def bench_bound(env: Env, engine: dict[str, Any] | None = None) -> dict[str, Any
 
 
 def _run_bound(args: argparse.Namespace) -> int:
-    env = open_env(args.database, args.backend)
+    env = open_env(args.database, args.backend, args.numba_wide)
     r = bench_bound(env)
     lines = [
         f"sgemm 1024^3: {r['sgemm_gflops_1_thread']:.1f} GFLOP/s (1 thread), "
@@ -669,7 +674,8 @@ def bench_encode(env: Env, n: int = 1000, repeats: int = 30) -> dict[str, Any]:
 
     from ..service.state import fit_stream_basis
 
-    sim = Simulation(env.db, tick_rate=TICK_RATE, seed=3, library=env.lib)
+    sim = Simulation(env.db, tick_rate=TICK_RATE, seed=3, library=env.lib, backend=env.backend,
+                     wide_vectors=env.wide_vectors)  # fmt: skip
     _populate(sim, n)
     for _ in range(40):
         r = sim.step()
@@ -709,7 +715,7 @@ def bench_encode(env: Env, n: int = 1000, repeats: int = 30) -> dict[str, Any]:
 
 
 def _run_encode(args: argparse.Namespace) -> int:
-    env = open_env(args.database, args.backend)
+    env = open_env(args.database, args.backend, args.numba_wide)
     r = bench_encode(env)
     lines = [f"{e}: {r[e]['us_per_character']:.3f} us/character, "
              f"{r[e]['bytes_per_character_frame']:.1f} bytes/character-frame "
@@ -734,7 +740,8 @@ def bench_bml(env: Env, n: int = 100, trials: int = 5) -> dict[str, Any]:
     for trial in range(trials):
         sims = []
         for _ in range(2):
-            s = Simulation(env.db, tick_rate=TICK_RATE, seed=11, library=env.lib)
+            s = Simulation(env.db, tick_rate=TICK_RATE, seed=11, library=env.lib,
+                           backend=env.backend, wide_vectors=env.wide_vectors)  # fmt: skip
             _populate(s, n, seed=5)
             rz = Realizer(s)
             s.layers.append(rz)
@@ -789,7 +796,7 @@ def bench_bml(env: Env, n: int = 100, trials: int = 5) -> dict[str, Any]:
 
 
 def _run_bml(args: argparse.Namespace) -> int:
-    env = open_env(args.database, args.backend)
+    env = open_env(args.database, args.backend, args.numba_wide)
     r = bench_bml(env)
     lines = [f"block start: {r['block_start_ticks']} ticks after submit",
              f"first affected frame: {r['first_affected_frame_ticks']} ticks after submit",
@@ -811,9 +818,8 @@ def bench_memory(env: Env, n: int = 10_000, ticks: int = 5) -> dict[str, Any]:
     rss0 = proc.memory_info().rss if proc else 0
     tracemalloc.start()
     base = tracemalloc.get_traced_memory()[0]
-    sim = Simulation(env.db, tick_rate=TICK_RATE, seed=2, library=env.lib)
-    sim.crowd = Crowd(env.db, tick_rate=TICK_RATE, library=env.lib, backend=env.backend,
-                      capacity=n)  # fmt: skip
+    sim = Simulation(env.db, tick_rate=TICK_RATE, seed=2, library=env.lib, backend=env.backend,
+                     wide_vectors=env.wide_vectors, capacity=n)  # fmt: skip
     _populate(sim, n)
     for _ in range(ticks):
         r = sim.step()
@@ -857,7 +863,7 @@ def bench_dbload(env: Env, repeats: int = 3) -> dict[str, Any]:
 
 
 def _run_memory(args: argparse.Namespace) -> int:
-    env = open_env(args.database, args.backend)
+    env = open_env(args.database, args.backend, args.numba_wide)
     r = bench_memory(env)
     rss = r["rss_bytes_per_character"]
     lines = [f"{r['traced_bytes_per_character']:.0f} bytes per character traced"
@@ -866,7 +872,7 @@ def _run_memory(args: argparse.Namespace) -> int:
 
 
 def _run_dbload(args: argparse.Namespace) -> int:
-    env = open_env(args.database, args.backend)
+    env = open_env(args.database, args.backend, args.numba_wide)
     r = bench_dbload(env)
     lines = [f"{k}: {v}" for k, v in r.items()]
     return _emit(args, r, lines)
@@ -1039,7 +1045,7 @@ def _run_all(args: argparse.Namespace) -> int:
         else QUICK_SIZES if args.quick else SIZES
     )  # fmt: skip
     seconds = args.seconds if args.seconds is not None else (0.5 if args.quick else 3.0)
-    env = open_env(args.database, args.backend)
+    env = open_env(args.database, args.backend, args.numba_wide)
     results: dict[str, Any] = {"machine": machine_info(), "database": env.source,
                                "backend": env.backend, "engine": []}  # fmt: skip
     for n in sizes:

@@ -84,6 +84,19 @@ def register(sub: Any) -> None:
         default=None,
         help="run the engine step in a worker thread instead of on the event loop",
     )
+    p.add_argument(
+        "--engine-backend",
+        choices=("auto", "numpy", "numba"),
+        help="the engine's pose pipeline (default auto: numba if installed, else numpy)",
+    )
+    p.add_argument(
+        "--no-numba-wide",
+        dest="numba_wide",
+        action="store_false",
+        default=None,
+        help="compile the numba kernels for 256-bit vectors even on AVX-512 CPUs "
+        "(default: 512-bit there, ~20%% faster)",
+    )
     p.add_argument("--log-level", help="uvicorn log level (default info)")
     p.add_argument(
         "--vmc",
@@ -143,6 +156,8 @@ def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
         "demo_gestures",
         "pca_components",
         "step_in_thread",
+        "engine_backend",
+        "numba_wide",
         "log_level",
         "vmc_allow_remote",
     ):

@@ -66,15 +66,21 @@ class Simulation:
         seed: the simulation's seed; each character's generator derives from it and the
             character's id unless a seed is given for that character.
         library: derived tables of ``db`` (shared when several simulations use one db).
+        backend: the crowd's pose pipeline, ``"auto"``, ``"numpy"`` or ``"numba"``
+            (``idle.kernels.backend``).
+        wide_vectors: 512-bit vectors for the compiled pipeline on AVX-512 CPUs.
+        capacity: character slots allocated at first (doubled whenever full).
     """
 
     def __init__(self, db: MotionDB, tick_rate: float = 30.0, seed: int = 0,
-                 library: IdleLibrary | None = None) -> None:  # fmt: skip
+                 library: IdleLibrary | None = None, *, backend: str = "auto",
+                 wide_vectors: bool = True, capacity: int = 16) -> None:  # fmt: skip
         self.db = db
         self.tick_rate = float(tick_rate)
         self.seed = int(seed)
         self.library = library or build_library(db)
-        self.crowd = Crowd(db, tick_rate=self.tick_rate, library=self.library)
+        self.crowd = Crowd(db, tick_rate=self.tick_rate, library=self.library, capacity=capacity,
+                           backend=backend, wide_vectors=wide_vectors)  # fmt: skip
         self.tick = 0
         self.characters: dict[str, CharacterInfo] = {}
         #: Counts additions and removals of characters (a slot may be reused by another).

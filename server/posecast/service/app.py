@@ -162,11 +162,12 @@ def create_app(
         gc.collect()
         gc.freeze()
         log.info(
-            "posecast %s: %d Hz, database of %d frames%s",
+            "posecast %s: %d Hz, database of %d frames%s, %s engine backend",
             __version__,
             int(settings.tick_rate),
             db.num_frames,
             " (built-in, synthetic)" if db.synthetic else "",
+            state.sim.crowd.backend,
         )
         try:
             yield

@@ -13,7 +13,7 @@ import ipaddress
 import socket
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pydantic_settings import (
@@ -22,6 +22,8 @@ from pydantic_settings import (
     SettingsConfigDict,
     TomlConfigSettingsSource,
 )
+
+from posecast.engine.idle.kernels import numba_available
 
 
 class Scope(StrEnum):
@@ -135,6 +137,16 @@ class Settings(BaseSettings):
     pca_components: int = Field(
         default=20, ge=1, le=75, description="components of the PCA basis of the 'pca' encoding"
     )
+    engine_backend: Literal["auto", "numpy", "numba"] = Field(
+        default="auto",
+        description="the engine's pose pipeline: auto (numba if installed), numpy (the "
+        "reference) or numba (compiled, the 'fast' extra)",
+    )
+    numba_wide: bool = Field(
+        default=True,
+        description="compile the numba kernels for 512-bit vectors on CPUs with AVX-512 "
+        "(~20% faster there); false: LLVM's default 256-bit preference",
+    )
     step_in_thread: bool = Field(
         default=False,
         description="run the engine step in a worker thread instead of on the event loop "
@@ -149,6 +161,13 @@ class Settings(BaseSettings):
     vmc_allow_remote: bool = Field(
         default=False, description="allow VMC targets that are not loopback addresses"
     )
+
+    @field_validator("engine_backend")
+    @classmethod
+    def _check_backend(cls, v: str) -> str:
+        if v == "numba" and not numba_available():
+            raise ValueError("the numba engine backend needs numba: pip install 'posecast[fast]'")
+        return v
 
     @field_validator("api_keys")
     @classmethod

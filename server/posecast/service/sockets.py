@@ -45,6 +45,7 @@ from .control import Listener, engine_error
 from .errors import ApiError
 from .fanout import BroadcastConnection, StreamConnection
 from .outbox import Outbox, Overflow
+from .sessions import CLOSE_NORMAL, CLOSE_POLICY, SessionKind
 from .settings import Scope as KeyScope
 from .state import ServiceState
 
@@ -95,9 +96,7 @@ def _error(code: str, message: str, request_id: str | int | None) -> dict[str, A
     return d
 
 
-#: WebSocket close codes (SPEC.md, 1): normal shutdown, policy violation, internal error.
-CLOSE_NORMAL = 1000
-CLOSE_POLICY = 1008
+#: WebSocket close code for an internal error (SPEC.md, 1).
 CLOSE_INTERNAL = 1011
 
 
@@ -111,12 +110,14 @@ class SessionBase:
 
     conn: StreamConnection | BroadcastConnection | None
 
-    def __init__(self, state: ServiceState, principal: Principal, kind: str, fmt: Format) -> None:
+    def __init__(
+        self, state: ServiceState, principal: Principal, kind: SessionKind, fmt: Format
+    ) -> None:
         self.state = state
         self.fmt: Format = fmt
         self.principal = principal
-        self.kind = kind
-        self.id = state.next_session_id()
+        self.kind: SessionKind = kind
+        self.id = state.sessions.next_id()
         self.conn = None
 
     def send(self, msg: str | bytes) -> None:
@@ -274,7 +275,12 @@ class Session(SessionBase):
     conn: StreamConnection | None
 
     def __init__(
-        self, state: ServiceState, ws: WebSocket, principal: Principal, kind: str, fmt: Format
+        self,
+        state: ServiceState,
+        ws: WebSocket,
+        principal: Principal,
+        kind: SessionKind,
+        fmt: Format,
     ) -> None:
         super().__init__(state, principal, kind, fmt)
         self.ws = ws
@@ -389,7 +395,7 @@ class Refusal:
 
 def admit(
     state: ServiceState,
-    kind: str,
+    kind: SessionKind,
     headers: Mapping[str, str],
     query: Mapping[str, str],
     client: str | None,
@@ -420,7 +426,7 @@ def admit(
     return principal, fmt
 
 
-async def serve_socket(state: ServiceState, ws: WebSocket, kind: str) -> None:
+async def serve_socket(state: ServiceState, ws: WebSocket, kind: SessionKind) -> None:
     """Authenticate, accept, and run a session until the socket closes."""
     client = ws.client.host if ws.client else None
     principal, fmt = admit(state, kind, ws.headers, ws.query_params, client)

@@ -10,7 +10,7 @@ import logging
 import time
 from collections import Counter as Tally
 from concurrent.futures import ThreadPoolExecutor
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -33,11 +33,9 @@ from .control import Control
 from .fanout import BroadcastConnection, Fanout, StreamConnection
 from .host import EngineHost
 from .metrics import Metrics
+from .sessions import CLOSE_NORMAL, CLOSE_POLICY, SessionRegistry
 from .settings import Settings
 from .ticker import Ticker
-
-if TYPE_CHECKING:
-    from .sockets import SessionBase
 
 log = logging.getLogger("posecast.service")
 
@@ -119,7 +117,13 @@ class ServiceState:
         self.metrics = metrics or Metrics()
         self.clock = ServerClock()
         self.started_at = self.clock.now()
-        self.sim = Simulation(db, tick_rate=settings.tick_rate, seed=settings.seed)
+        self.sim = Simulation(
+            db,
+            tick_rate=settings.tick_rate,
+            seed=settings.seed,
+            backend=settings.engine_backend,
+            wide_vectors=settings.numba_wide,
+        )
         self.realizer = make_realizer(self.sim)
         self.lexicon: Lexicon = getattr(self.realizer, "lexicon", None) or Lexicon(db)
         self.host = EngineHost(self.sim)
@@ -157,17 +161,14 @@ class ServiceState:
             settings.tick_rate,
         )
         self.ticker = Ticker(settings.tick_rate, self._tick, self.metrics, stamp=self.clock.at)
-        self.sessions: set[SessionBase] = set()
+        self.sessions = SessionRegistry()
         #: Port of the broadcast stream endpoint once it listens (None: off).
         self.stream_port: int | None = None
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="posecast-step")
-        self._session_ids = 0
         self.tasks: set[asyncio.Task[Any]] = set()
         self.closing = False
         self.metrics.characters.fn = lambda: float(len(self.roster))
-        self.metrics.control_connections.fn = lambda: float(
-            sum(1 for s in self.sessions if s.kind == "control")
-        )
+        self.metrics.control_connections.fn = lambda: float(self.sessions.count("control"))
         self.last_tick_seconds = 0.0
 
     # ------------------------------------------------------------------ the tick
@@ -223,12 +224,7 @@ class ServiceState:
         if self.closing:
             return
         self.closing = True
-        sessions = list(self.sessions)
-        if sessions:
-            await asyncio.gather(
-                *(s.close(ErrorCode.SHUTTING_DOWN, reason, 1000) for s in sessions),
-                return_exceptions=True,
-            )
+        await self.sessions.close_all(ErrorCode.SHUTTING_DOWN, reason, CLOSE_NORMAL)
 
     def spawn(self, coro: Any) -> asyncio.Task[Any]:
         task = asyncio.get_running_loop().create_task(coro)
@@ -239,18 +235,13 @@ class ServiceState:
     def _drop(
         self, conn: StreamConnection | BroadcastConnection, code: ErrorCode, reason: str
     ) -> None:
-        for s in self.sessions:
-            if s.conn is conn:
-                # close() starts its own task (a Task, not a coroutine: spawning it raised
-                # TypeError out of the tick); keep a reference until it is done.
-                task = s.close(code, reason, 1008)  # policy violation (SPEC.md, 1)
-                self.tasks.add(task)
-                task.add_done_callback(self.tasks.discard)
-                return
-
-    def next_session_id(self) -> str:
-        self._session_ids += 1
-        return f"s-{self._session_ids}"
+        s = self.sessions.of_connection(conn)
+        if s is not None:
+            # close() starts its own task (a Task, not a coroutine: spawning it raised
+            # TypeError out of the tick); keep a reference until it is done.
+            task = s.close(code, reason, CLOSE_POLICY)  # policy violation (SPEC.md, 1)
+            self.tasks.add(task)
+            task.add_done_callback(self.tasks.discard)
 
     def hello(self, session: str) -> dict[str, Any]:
         lim = self.settings.limits
@@ -282,8 +273,8 @@ class ServiceState:
             "tick": self.host.tick,
             "characters": len(self.roster),
             "subscribers": self.fanout.num_subscribers,
-            "stream_connections": sum(1 for s in self.sessions if s.kind == "stream"),
-            "control_connections": sum(1 for s in self.sessions if s.kind == "control"),
+            "stream_connections": self.sessions.count("stream"),
+            "control_connections": self.sessions.count("control"),
             "skipped_ticks": self.ticker.skipped,
             "uptime_seconds": round(self.clock.now() - self.started_at, 3),
             "database": {

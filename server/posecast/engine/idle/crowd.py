@@ -199,6 +199,8 @@ class Crowd:
         capacity: slots allocated at first (doubled whenever full).
         backend: the pose pipeline, ``"auto"`` (numba if installed, else numpy),
             ``"numpy"`` or ``"numba"`` (see ``kernels``).
+        wide_vectors: 512-bit vectors for the compiled pipeline on AVX-512 CPUs
+            (``kernels.target``; one choice per process).
     """
 
     db: MotionDB
@@ -208,6 +210,7 @@ class Crowd:
     capacity: int = 16
     events: list[Event] = field(default_factory=list)
     backend: str = "auto"
+    wide_vectors: bool = True
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.tick_rate <= 1000.0:
@@ -215,7 +218,7 @@ class Crowd:
         if self.library is None:
             self.library = build_library(self.db)
         self.lib: IdleLibrary = self.library
-        self.kernels: T.Backend = kernels.backend(self.backend)
+        self.kernels: T.Backend = kernels.backend(self.backend, wide_vectors=self.wide_vectors)
         self.backend = self.kernels.name
         db = self.db
         self.frames = T.Frames(

@@ -39,14 +39,14 @@ to the compiled code at every call, never frozen into it: numba's on-disk cache
 (``cache=True``, next to this module) only notices changes to this file, so a constant
 compiled in would survive a change of its source.
 
-Import this module only through ``kernels.backend("numba")``: it needs numba (the ``fast``
-extra).
+Import this module only through ``kernels.backend("numba", wide_vectors=...)``: it needs
+numba (the ``fast`` extra), and the vector width (``target``) is chosen before it is
+imported (its default, wide vectors on, applies if nobody chose).
 """
 
 from __future__ import annotations
 
 import math
-import os
 import threading
 from typing import Any
 
@@ -58,6 +58,7 @@ from numpy.typing import NDArray
 
 from posecast.engine.core import ik as _ik
 from posecast.engine.core.skeleton import NUM_JOINTS
+from posecast.engine.idle.kernels import target
 from posecast.engine.idle.kernels import types as K
 
 #: Characters per call of the compiled chunk (``pose_chunk`` splits bigger chunks).
@@ -74,28 +75,9 @@ _LN2_LO = 1.90821492927058770002e-10
 _INV_LN2 = 1.44269504088896338700e00
 
 
-def _wide_vectors() -> str | None:
-    """Let LLVM vectorize with 512-bit registers where the CPU has AVX-512: its default
-    tuning for these CPUs prefers 256-bit vectors, and the kernels' long element-wise loops
-    run ~20% faster with 8 float64 lanes (measured on the benchmark machine, BENCHMARKS.md).
-    Sets numba's CPU feature string (``numba.config.CPU_FEATURES``, read when numba first
-    compiles) to the host's plus ``-prefer-256-bit``, unless the user has set one
-    (``NUMBA_CPU_FEATURES``) or ``POSECAST_NUMBA_WIDE=0``. Returns the string set, or None.
-    Numba's cache keys on the feature string: code compiled either way is never mixed up.
-    """
-    config: Any = nb.config
-    if config.CPU_FEATURES is not None or os.environ.get("POSECAST_NUMBA_WIDE") == "0":
-        return None
-    from llvmlite import binding as ll
-
-    features = ll.get_host_cpu_features().flatten()
-    if "+avx512f" not in features.split(","):
-        return None
-    config.CPU_FEATURES = features + ",-prefer-256-bit"
-    return str(config.CPU_FEATURES)
-
-
-WIDE_VECTORS = _wide_vectors()
+# numba fixes its compile target at the first decoration below: the vector width first
+if not target.configured():
+    target.configure()
 
 _FLAGS = {"contract", "arcp", "nsz"}  # fused multiply-adds, no reassociation, NaN-safe
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy", fastmath=_FLAGS)
