@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from posecast.engine.core import rotations as R
+from posecast.engine.core.feedback import BlockEvent, PredictionEvent, SyncEvent, WarningEvent
 from posecast.engine.core.skeleton import LOWER_MASK, UPPER_INDEX
 from posecast.engine.database.motiondb import SYNC_POINTS, ClipKind, MotionDB, Posture
 from posecast.engine.database.synthetic import build_starter_database
-from posecast.engine.gesture.feedback import BlockEvent, PredictionEvent, SyncEvent, WarningEvent
 from posecast.engine.gesture.lexicon import Lexicon, effector_speed
 from posecast.engine.gesture.realizer import Realizer, stroke_window
 from posecast.engine.gesture.schedule import MAX_SPEEDUP, Ref, Relation, Timing, solve
@@ -21,7 +21,7 @@ from posecast.engine.idle import quality as Q
 from posecast.engine.idle.library import IdleLibrary, build_library
 from posecast.engine.simulation import Simulation
 from posecast.formats.bml import parse_bml
-from posecast.formats.bmlevents import event_to_json, event_to_xml
+from posecast.formats.bmlfeedback import feedback_to_json, feedback_to_xml
 from posecast.formats.database import load_database
 
 NS = 'xmlns="http://www.bml-initiative.org/bml/bml-1.0" xmlns:posecast="http://posecast.dev/bml"'
@@ -136,8 +136,8 @@ def test_feedback_order_and_forms(starter_db: MotionDB) -> None:
     assert stroke.tick == 1 + 30 and stroke.time == pytest.approx(1.0)
     assert stroke.global_time == pytest.approx(31 / 30) and stroke.character_id == "alice"
     for e in events:
-        assert event_to_xml(e).startswith("<") and event_to_json(e)["feedback"]
-    assert 'id="bml1:g1:stroke"' in event_to_xml(stroke)
+        assert feedback_to_xml(e).startswith("<") and feedback_to_json(e)["feedback"]
+    assert 'id="bml1:g1:stroke"' in feedback_to_xml(stroke)
 
 
 def test_nothing_raises_for_bad_requests(starter_db: MotionDB) -> None:

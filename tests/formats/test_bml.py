@@ -1299,7 +1299,7 @@ def test_warnings_become_feedback() -> None:
 
 
 def test_feedback_events_check_their_times() -> None:
-    from posecast.engine.gesture.feedback import BlockEvent, SyncEvent
+    from posecast.engine.core.feedback import BlockEvent, SyncEvent
 
     ok = BlockEvent("b", "start", None, np.float64(0.5), 2, 3)
     assert ok.time == 0.5 and ok.global_time == 2

@@ -161,6 +161,41 @@ def test_host_stop_fails_pending_requests(sim_factory: Any) -> None:
             f.result()
 
 
+# --------------------------------------------------------------------------- feedback
+def test_control_routes_the_engine_events_as_they_are(sim_factory: Any) -> None:
+    """The realizer's events reach the block record and the listening socket without being
+    copied into other types: every field survives (an interrupted end stays interrupted),
+    progress gets the server-clock wall time of its tick."""
+    from posecast.engine.core.feedback import BlockEvent, PredictionEvent, WarningEvent
+    from posecast.engine.gesture.lexicon import Lexicon
+    from posecast.service.characters import Roster
+    from posecast.service.control import Control, Listener
+
+    sim = sim_factory()
+    ctl = Control(EngineHost(sim), Roster(10), Metrics(), Lexicon(sim.db), None, 64, 1 << 16,
+                  30.0)  # fmt: skip
+    sent: list[str | bytes] = []
+    ctl._open("alice", "b1", 5, Listener(sent.append, "xml", "r1"))
+    warning = WarningEvent("b1:g1", "IMPOSSIBLE_TO_SCHEDULE", "too late", "alice")
+    prediction = PredictionEvent("b1", "alice", {"g1": {"start": 0.0, "end": 1.0}},
+                                 {"g1": "gesture"}, 1.0, 2.0)  # fmt: skip
+    ended = BlockEvent("b1", "end", "alice", 1.0, 2.0, 7, interrupted=True)
+    started = BlockEvent("b1", "start", "alice", 0.0, 1.0, 5)
+    ctl.route([started, warning, prediction, ended], 7, 100.0)
+    rec = ctl.block("alice", "b1")
+    start, warn, pred, end = rec.feedback
+    assert rec.done and end["interrupted"] is True and "interrupted" not in start
+    assert start["wallTime"] == pytest.approx(100.0 - 2 / 30) and end["wallTime"] == 100.0
+    assert warn == {"feedback": "warningFeedback", "id": "b1:g1", "characterId": "alice",
+                    "type": "IMPOSSIBLE_TO_SCHEDULE", "description": "too late"}  # fmt: skip
+    assert pred["behaviorTypes"] == {"g1": "gesture"} and pred["globalEnd"] == 2.0
+    msgs = [json.loads(m) for m in sent]
+    assert [m["kind"] for m in msgs] == ["blockProgress", "warningFeedback",
+                                         "predictionFeedback", "blockProgress"]  # fmt: skip
+    assert msgs[3]["global_time"] == 100.0 and msgs[3]["tick"] == 7
+    assert msgs[3]["request_id"] == "r1" and msgs[3]["xml"].startswith("<blockProgress")
+
+
 # --------------------------------------------------------------------------- fan-out
 class _Peer:
     def __init__(self) -> None:

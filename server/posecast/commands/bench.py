@@ -340,7 +340,7 @@ class GestureDriver:
         self.due = []
 
     def feedback(self, events: list[Any]) -> None:
-        from posecast.engine.gesture.feedback import BlockEvent
+        from posecast.engine.core.feedback import BlockEvent
 
         for ev in events:
             if isinstance(ev, BlockEvent) and ev.kind == "end" and ev.character_id:
@@ -731,7 +731,7 @@ def _run_encode(args: argparse.Namespace) -> int:
 def bench_bml(env: Env, n: int = 100, trials: int = 5) -> dict[str, Any]:
     """Ticks from a BML request (submitted between ticks, as the service does) to the first
     frame whose pose differs from a twin simulation without it, and to the stroke."""
-    from posecast.engine.gesture.feedback import BlockEvent, SyncEvent
+    from posecast.engine.core.feedback import BlockEvent, SyncEvent
     from posecast.engine.gesture.realizer import Realizer
 
     from ..formats.bml import parse_bml_json

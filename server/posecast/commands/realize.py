@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from posecast.formats.database import DatabaseError
 
     from ..formats.bml import BMLError, parse_bml
-    from ..formats.bmlevents import event_to_json
+    from ..formats.bmlfeedback import feedback_to_json
     from ..formats.bvh import write_bvh
     from ..formats.database import open_database
 
@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             write_bvh(out / f"{c}.bvh", list(CANONICAL.names), CANONICAL.parents,
                       CANONICAL.offsets, CANONICAL.end_offsets, rate,
                       np.stack([f[0] for f in fr]), np.stack([f[1] for f in fr]))  # fmt: skip
-    lines = [json.dumps(event_to_json(e)) for e in events]
+    lines = [json.dumps(feedback_to_json(e)) for e in events]
     if args.feedback_out == "-":
         print("\n".join(lines))
     elif args.feedback_out:

@@ -5,8 +5,10 @@ the clock. Four wings, each importing only the ones before it (``tests/engine/
 test_architecture.py`` checks this and that no import cycle exists anywhere):
 
 1. ``core``: rotations (quaternions, exponential maps), kinematics, leg IK, the canonical
-   skeleton, Perlin noise, the emotion model, per-slot random streams (``rng``) and the
-   per-slot array storage (``slots``). Used by everything; runs every tick.
+   skeleton, Perlin noise, the emotion model, per-slot random streams (``rng``), the
+   per-slot array storage (``slots``) and the BML interface of the layers (``feedback``:
+   what they read of a block, the feedback events every tick's output carries). Used by
+   everything; runs every tick.
 2. ``database``: the in-memory motion database (``motiondb``: concatenated read-only frame
    arrays plus clip tables, PCA models) and its build at ``db build`` time only: clip
    assembly (``build``), idle segmentation, gesture annotation, PCA, shift emotions, the
@@ -16,7 +18,7 @@ test_architecture.py`` checks this and that no import cycle exists anywhere):
    batched pose pipeline (``types``, the numpy ``reference``, the numba ``compiled``).
 4. ``gesture``: the BML realizer (blocks -> timed gesture layers and feedback events),
    behaviours, the scheduler, gesture layers, the lexicon, procedural gestures, the
-   dependent-joint filter, feedback event types.
+   dependent-joint filter.
 
 ``simulation.Simulation`` (between ``idle`` and ``gesture``) is the front door: a crowd
 with a character roster, stepped one tick at a time; ``gesture.realizer.Realizer`` wraps it

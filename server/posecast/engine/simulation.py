@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from posecast.engine.core.feedback import FeedbackEvent
 from posecast.engine.database.motiondb import MotionDB
 from posecast.engine.idle.crowd import Crowd, Overlay, Poses
 from posecast.engine.idle.library import IdleLibrary, build_library
@@ -49,12 +50,12 @@ class TickResult:
     tick: int
     poses: Poses
     ids: NDArray[np.object_]  # (N,) character ids, in the order of poses.slots (read-only)
-    events: list[Any]
+    events: list[FeedbackEvent]  # the layers' BML feedback, in the order they fired
 
 
 #: A layer provider: called each tick with (simulation, tick) and returning an Overlay
-#: (or None) plus the events (feedback) it produced. The gesture realizer is one.
-LayerProvider = Callable[["Simulation", int], tuple[Overlay | None, list[Any]]]
+#: (or None) plus the feedback events it produced. The gesture realizer is one.
+LayerProvider = Callable[["Simulation", int], tuple[Overlay | None, list[FeedbackEvent]]]
 
 
 class Simulation:
@@ -183,7 +184,7 @@ class Simulation:
         pending, self._pending = self._pending, []
         for fn in pending:
             fn()
-        events: list[Any] = []
+        events: list[FeedbackEvent] = []
         overlays: list[Overlay] = []
         for provider in self.layers:
             ov, ev = provider(self, self.tick)

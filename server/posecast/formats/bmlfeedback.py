@@ -26,8 +26,9 @@ JSON: one object per event with ``"feedback"`` naming the kind (``blockProgress`
 ``behaviors``, ``behaviorTypes`` for predictions; ``"interrupted": true`` on the end of an
 interrupted block). ``characterId`` is left out when None.
 
-The event classes are ``posecast.engine.gesture.feedback``'s (``BlockEvent``, ``SyncEvent``,
-``WarningEvent``, ``PredictionEvent``), named here as BML names them.
+The event classes are ``posecast.engine.core.feedback``'s (``BlockEvent``, ``SyncEvent``,
+``WarningEvent``, ``PredictionEvent``; ``Feedback`` is its ``FeedbackEvent`` union), named
+here as BML names them: the realizer's events are written as they come, never copied.
 """
 
 from __future__ import annotations
@@ -38,10 +39,11 @@ from typing import Any
 from xml.sax.saxutils import escape, quoteattr
 
 # The events are the engine's (it may not import formats); these are their BML names.
-from posecast.engine.gesture.feedback import BlockEvent as BlockProgress
-from posecast.engine.gesture.feedback import PredictionEvent as PredictionFeedback
-from posecast.engine.gesture.feedback import SyncEvent as SyncPointProgress
-from posecast.engine.gesture.feedback import WarningEvent as WarningFeedback
+from posecast.engine.core.feedback import BlockEvent as BlockProgress
+from posecast.engine.core.feedback import FeedbackEvent as Feedback
+from posecast.engine.core.feedback import PredictionEvent as PredictionFeedback
+from posecast.engine.core.feedback import SyncEvent as SyncPointProgress
+from posecast.engine.core.feedback import WarningEvent as WarningFeedback
 
 BML_NS = "http://www.bml-initiative.org/bml/bml-1.0"
 POSECAST_NS = "http://posecast.dev/bml"
@@ -58,8 +60,6 @@ class WarningType(StrEnum):
     CUSTOM_ATTRIBUTE_NOT_SUPPORTED = "CUSTOM_ATTRIBUTE_NOT_SUPPORTED"
     CANNOT_CREATE_BEHAVIOR = "CANNOT_CREATE_BEHAVIOR"
 
-
-Feedback = BlockProgress | SyncPointProgress | WarningFeedback | PredictionFeedback
 
 # characters XML 1.0 cannot carry at all; they become U+FFFD
 _XML_INVALID = re.compile("[^\t\n\r\u0020-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")

@@ -12,27 +12,24 @@ import dataclasses
 import logging
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from posecast.engine.core.feedback import BlockEvent, FeedbackEvent, SyncEvent, WarningEvent
 from posecast.engine.gesture.lexicon import ALIASES, Lexicon, normalize_lexeme
 from posecast.engine.gesture.procedural import HEAD_LEXEMES
-from posecast.engine.gesture.realizer import BlockEvent, PredictionEvent, SyncEvent, WarningEvent
+from posecast.engine.gesture.realizer import Realizer
 from posecast.engine.simulation import Simulation, UnknownCharacter
 from posecast_protocol.server_messages import encode_server_message
 from posecast_protocol.server_messages import feedback as feedback_message
 from posecast_protocol.wire import Format
 
 from ..formats.bml import (
-    BlockProgress,
     BMLBlock,
     BMLError,
     GestureBehavior,
     HeadBehavior,
-    PredictionFeedback,
-    SyncPointProgress,
-    WarningFeedback,
     feedback_to_json,
     feedback_to_xml,
     parse_bml_json,
@@ -48,47 +45,6 @@ log = logging.getLogger("posecast.control")
 
 #: Blocks whose feedback is kept for ``GET .../bml/{block}`` (oldest forgotten first).
 MAX_BLOCK_RECORDS = 10_000
-Feedback = BlockProgress | SyncPointProgress | WarningFeedback | PredictionFeedback
-
-
-def as_feedback(ev: Any, wall_time: float | None = None) -> Feedback | None:
-    """The ``formats.bmlfeedback`` event of a realizer event (None for other events),
-    with ``wall_time`` (server clock) filled in where the realizer left it empty."""
-    if isinstance(ev, BlockEvent):
-        return BlockProgress(
-            ev.block_id,
-            ev.kind,
-            ev.character_id,
-            ev.time,
-            ev.global_time,
-            ev.tick,
-            ev.wall_time if ev.wall_time is not None else wall_time,
-        )
-    if isinstance(ev, SyncEvent):
-        return SyncPointProgress(
-            ev.block_id,
-            ev.behavior_id,
-            ev.sync,
-            ev.character_id,
-            ev.time,
-            ev.global_time,
-            ev.tick,
-            ev.wall_time if ev.wall_time is not None else wall_time,
-        )
-    if isinstance(ev, WarningEvent):
-        return WarningFeedback(ev.id, ev.type, ev.description, ev.character_id)
-    if isinstance(ev, PredictionEvent):
-        return PredictionFeedback(
-            ev.block_id,
-            ev.character_id,
-            ev.behaviors,
-            ev.behavior_types,
-            ev.global_start,
-            ev.global_end,
-        )
-    if isinstance(ev, BlockProgress | SyncPointProgress | WarningFeedback | PredictionFeedback):
-        return ev
-    return None
 
 
 @dataclass
@@ -135,7 +91,7 @@ class Control:
         roster: Roster,
         metrics: Metrics,
         lexicon: Lexicon,
-        realizer: Any | None,
+        realizer: Realizer | None,
         max_behaviours: int,
         max_bytes: int,
         tick_rate: float,
@@ -235,17 +191,14 @@ class Control:
             if missing:
                 raise UnknownCharacter(missing[0])
             res = realizer.submit(block, None, character_id=chars[0])
-            warnings = [feedback_to_json(f) for w in res.warnings if (f := as_feedback(w))]
             if not res.accepted:
-                raise BlockRefused(block.id, [str(w["description"]) for w in warnings])
+                raise BlockRefused(block.id, [w.description for w in res.warnings])
             return {
                 "block_id": res.block_id,
                 "characters": chars,
                 "start_tick": res.start_tick,
-                "warnings": warnings,
-                "predictions": [
-                    feedback_to_json(f) for p in res.predictions if (f := as_feedback(p))
-                ],
+                "warnings": [feedback_to_json(w) for w in res.warnings],
+                "predictions": [feedback_to_json(p) for p in res.predictions],
             }
 
         def done(result: Any, error: BaseException | None) -> None:
@@ -279,41 +232,41 @@ class Control:
         return rec
 
     # ------------------------------------------------------------------ feedback
-    def route(self, events: list[Any], tick: int, timestamp: float) -> None:
+    def route(self, events: Sequence[FeedbackEvent], tick: int, timestamp: float) -> None:
         """Store each feedback event with its block and send it to the block's listeners.
 
         ``timestamp`` is the server-clock time of ``tick``; it becomes the ``wall_time``
-        (and the protocol's ``global_time``) of events fired at that tick.
+        (and the protocol's ``global_time``) of progress events fired at that tick; those
+        of other ticks get the time extrapolated from it (:meth:`wall_time`).
         """
         self.last_tick = (tick, timestamp)
-        for raw in events:
-            ev = as_feedback(raw, timestamp if getattr(raw, "tick", tick) == tick else None)
-            if ev is None:
-                continue
-            if isinstance(ev, BlockProgress | SyncPointProgress) and ev.wall_time is None:
+        for ev in events:
+            if isinstance(ev, BlockEvent | SyncEvent) and ev.wall_time is None:
                 ev = dataclasses.replace(ev, wall_time=self.wall_time(ev.tick))
             rec = self._record_of(ev)
             if rec is None:
                 continue
             js = feedback_to_json(ev)
             rec.feedback.append(js)
-            if isinstance(ev, BlockProgress) and ev.kind == "end":
+            if isinstance(ev, BlockEvent) and ev.kind == "end":
                 rec.done = True
             rec.changed.set()
             rec.changed = asyncio.Event()
             for ls in rec.listeners:
                 ls.send(self._message(ev, js, rec, ls))
 
-    def _record_of(self, ev: Any) -> BlockRecord | None:
-        block_id = ev.block_id if not isinstance(ev, WarningFeedback) else ev.id.split(":")[0]
+    def _record_of(self, ev: FeedbackEvent) -> BlockRecord | None:
+        block_id = ev.block_id if not isinstance(ev, WarningEvent) else ev.id.split(":")[0]
         if ev.character_id is not None:
             return self.blocks.get((ev.character_id, block_id))
         found = [r for (c, b), r in self.blocks.items() if b == block_id and not r.done]
         return found[-1] if found else None
 
-    def _message(self, ev: Any, js: dict[str, Any], rec: BlockRecord, ls: Listener) -> str | bytes:
+    def _message(
+        self, ev: FeedbackEvent, js: dict[str, Any], rec: BlockRecord, ls: Listener
+    ) -> str | bytes:
         kind = js["feedback"]
-        if isinstance(ev, BlockProgress | SyncPointProgress):
+        if isinstance(ev, BlockEvent | SyncEvent):
             wall = ev.wall_time if ev.wall_time is not None else self.wall_time(ev.tick)
             msg = feedback_message(
                 character=rec.character,
@@ -325,7 +278,7 @@ class Control:
                 xml=feedback_to_xml(ev) if ls.fmt == "xml" else None,
             )
             msg["tick"] = ev.tick
-        elif isinstance(ev, WarningFeedback):
+        elif isinstance(ev, WarningEvent):
             msg = feedback_message(
                 character=rec.character,
                 kind=kind,

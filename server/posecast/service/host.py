@@ -27,6 +27,7 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from posecast.engine.core.feedback import FeedbackEvent
 from posecast.engine.idle.profile import Profile
 from posecast.engine.simulation import Simulation
 from posecast_protocol.schema import CharacterEntry
@@ -75,7 +76,8 @@ class TickOutput:
         rotations: ``(N, J, 4)`` float32 local joint rotations, w, x, y, z.
         rotations_q16: ``(N, J, 3)`` uint16 the same as q16 words, or None (the engine's
             backend does not pack them).
-        events: the tick's engine events (BML feedback from the realizer).
+        events: the tick's feedback events (the realizer's BML feedback), as the engine
+            made them.
         table_delta: the table change this tick made, or None.
         step_seconds: wall time of the engine step.
     """
@@ -88,7 +90,7 @@ class TickOutput:
     root_pos: NDArray[np.float32]
     rotations: NDArray[np.float32]
     rotations_q16: NDArray[np.uint16] | None
-    events: list[Any]
+    events: list[FeedbackEvent]
     table_delta: TableDelta | None
     step_seconds: float
 

@@ -17,6 +17,7 @@ import numpy as np
 from posecast.engine.core.skeleton import CANONICAL, REST_ROOT_HEIGHT
 from posecast.engine.database.motiondb import ClipKind, MotionDB
 from posecast.engine.gesture.lexicon import Lexicon
+from posecast.engine.gesture.realizer import Realizer
 from posecast.engine.simulation import Simulation
 from posecast_protocol.errors import ErrorCode
 from posecast_protocol.pca import PcaBasis
@@ -40,12 +41,8 @@ from .ticker import Ticker
 log = logging.getLogger("posecast.service")
 
 
-def make_realizer(sim: Simulation) -> Any | None:
-    """The engine's BML realizer registered as a layer of ``sim``, if this build has one."""
-    try:
-        from posecast.engine.gesture.realizer import Realizer
-    except ImportError:
-        return None
+def make_realizer(sim: Simulation) -> Realizer:
+    """The engine's BML realizer, registered as a layer of ``sim``."""
     realizer = Realizer(sim)
     if realizer not in sim.layers:
         sim.layers.append(realizer)
@@ -124,8 +121,9 @@ class ServiceState:
             backend=settings.engine_backend,
             wide_vectors=settings.numba_wide,
         )
-        self.realizer = make_realizer(self.sim)
-        self.lexicon: Lexicon = getattr(self.realizer, "lexicon", None) or Lexicon(db)
+        #: The BML realizer (None: a server without one answers BML with bml_unavailable).
+        self.realizer: Realizer | None = make_realizer(self.sim)
+        self.lexicon: Lexicon = self.realizer.lexicon if self.realizer else Lexicon(db)
         self.host = EngineHost(self.sim)
         self.roster = Roster(settings.limits.max_characters)
         self.auth = Authenticator(settings)

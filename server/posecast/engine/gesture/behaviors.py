@@ -74,9 +74,9 @@ from posecast.engine.core.emotion import (
     emotion_direction,
     normalize_emotion_name,
 )
+from posecast.engine.core.feedback import BehaviorLike, WarningEvent
 from posecast.engine.core.skeleton import NUM_JOINTS, UPPER_MASK
 from posecast.engine.database.motiondb import SYNC_POINTS, Posture
-from posecast.engine.gesture.feedback import BehaviorLike, WarningEvent
 from posecast.engine.gesture.layers import KNOTS
 from posecast.engine.gesture.lexicon import OP_NONE, Choice, Gesture, Lexicon, UnknownLexeme
 from posecast.engine.gesture.pcafilter import FilterSpec, joint_mask

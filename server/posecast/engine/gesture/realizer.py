@@ -8,7 +8,7 @@ Usage::
     for ev in sim.step().events: ...         # BlockEvent, SyncEvent, WarningEvent, ...
 
 What each behaviour does, and the ``posecast:`` overrides, are in ``behaviors``; the
-interface types (what is read of a block, the feedback events) in ``feedback``; timing in
+interface types (what is read of a block, the feedback events) in ``core.feedback``; timing in
 ``schedule``; the per-tick sampling and blending (section 5) in ``layers``.
 
 Anything the realizer cannot do becomes ``warningFeedback``, never an exception: the
@@ -65,16 +65,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posecast.engine.core import rotations as R
-from posecast.engine.core.skeleton import NUM_JOINTS, UPPER_MASK
-from posecast.engine.database.motiondb import MotionDB
-from posecast.engine.gesture.behaviors import (
-    BehaviorBuilder,
-    Motion,
-    Settings,
-    Skip,
-    parse_settings,
-)
-from posecast.engine.gesture.feedback import (
+from posecast.engine.core.feedback import (
     BehaviorLike,
     BlockEvent,
     BlockLike,
@@ -84,6 +75,15 @@ from posecast.engine.gesture.feedback import (
     SyncEvent,
     SyncRefLike,
     WarningEvent,
+)
+from posecast.engine.core.skeleton import NUM_JOINTS, UPPER_MASK
+from posecast.engine.database.motiondb import MotionDB
+from posecast.engine.gesture.behaviors import (
+    BehaviorBuilder,
+    Motion,
+    Settings,
+    Skip,
+    parse_settings,
 )
 from posecast.engine.gesture.layers import GestureLayers, RowSpec
 from posecast.engine.gesture.lexicon import (
@@ -281,12 +281,12 @@ class Realizer:
         return True
 
     # ------------------------------------------------------------------ the tick
-    def __call__(self, sim: Simulation, tick: int) -> tuple[Overlay | None, list[Any]]:
+    def __call__(self, sim: Simulation, tick: int) -> tuple[Overlay | None, list[FeedbackEvent]]:
         """The layer provider: align new strokes, run due events, drop finished rows, sample
         the overlay."""
         if self.sim is None:
             self.attach(sim)
-        events: list[Any] = list(self._outbox)
+        events: list[FeedbackEvent] = list(self._outbox)
         self._outbox.clear()
         if sim.roster_version != self._roster:
             self._drop_missing_characters()

@@ -1,13 +1,16 @@
-"""The realizer's interface types: what it reads of a BML block, and what it sends back.
+"""The engine's BML interface: what a layer (the gesture realizer) reads of a BML block, and
+the feedback events it sends back, which every tick's output carries as they are
+(``FeedbackEvent``, ``simulation.TickResult.events``) up to the service.
 
-The engine does not import ``posecast.formats`` (it is pure numpy), so a parsed block is
-read through the protocols below (``formats.bmltypes.BMLBlock`` and its behaviours fit
-them; typed behaviour fields such as ``lexeme`` are read with ``getattr``), and feedback
-events are the dataclasses below, which ``formats.bmlfeedback`` writes as BML 1.0 XML and
-JSON (under their BML names: blockProgress, syncPointProgress, warningFeedback,
-predictionFeedback). Times are seconds; ``tick`` is the engine tick. Every event checks its
-fields when it is made (finite times, a tick >= 0, a known blockProgress kind) and raises
-ValueError otherwise.
+They live in ``core`` because the tick output (``simulation``) and every wing that
+realizes BML (``gesture``) share them. The engine does not import ``posecast.formats`` (it
+is pure numpy), so a parsed block is read through the protocols below
+(``formats.bmltypes.BMLBlock`` and its behaviours fit them; typed behaviour fields such as
+``lexeme`` are read with ``getattr``), and feedback events are the dataclasses below, which
+``formats.bmlfeedback`` writes as BML 1.0 XML and JSON (under their BML names:
+blockProgress, syncPointProgress, warningFeedback, predictionFeedback). Times are seconds;
+``tick`` is the engine tick. Every event checks its fields when it is made (finite times, a
+tick >= 0, a known blockProgress kind) and raises ValueError otherwise.
 """
 
 from __future__ import annotations
