@@ -24,7 +24,6 @@ MAX_ID_LENGTH = 128
 MAX_SUBSCRIBE_IDS = 10_000
 MAX_RATE_DIVISOR = 120
 MAX_PCA_K = 3 * 0xFFFF
-MAX_EMOTIONS = 32
 MAX_BML_BYTES = 256 * 1024
 
 
@@ -158,7 +157,12 @@ class Bml:
 class Emotion:
     """Set a character's emotion: exactly one of (evaluation, activation) in [-1, 1]
     (the paper's activation-evaluation disc), ``emotions`` (name -> intensity in [0, 1]),
-    or an EmotionML document (``emotionml``)."""
+    or an EmotionML document (``emotionml``).
+
+    :func:`parse_client_message` checks the envelope (``character``, one form, the
+    document's text) and leaves the values as sent: they are the server's emotion
+    vocabulary and ranges, which it checks as it checks a REST body (``invalid_emotion``).
+    """
 
     type: ClassVar[str] = "emotion"
     character: str
@@ -425,35 +429,26 @@ def _parse_bml(f: _Fields) -> Bml:
 def _parse_emotion(f: _Fields) -> Emotion:
     character = f.get_str("character", MAX_ID_LENGTH, required=True)
     assert character is not None
-    forms = [f.has("evaluation") or f.has("activation"), f.has("emotions"), f.has("emotionml")]
-    if sum(forms) != 1:
+    emotionml = f.get_str("emotionml", MAX_BML_BYTES)
+    values = [name for name in ("evaluation", "activation", "emotions") if f.has(name)]
+    if emotionml is not None:
+        if values:
+            raise f.fail("emotionml", f"and emotion.{values[0]} exclude each other: give one form")
+        return Emotion(character, emotionml=emotionml, request_id=f.rid)
+    if not values:
         raise f.fail(
             "evaluation",
-            "and emotion.activation, emotion.emotions or emotion.emotionml: "
-            f"exactly one form is required, got {sum(forms)}",
-            ErrorCode.MISSING_FIELD if sum(forms) == 0 else ErrorCode.INVALID_FIELD,
+            "and emotion.activation, emotion.emotions or emotion.emotionml: one form is required",
+            ErrorCode.MISSING_FIELD,
         )
-    if forms[0]:
-        return Emotion(
-            character,
-            evaluation=f.req_num("evaluation", -1.0, 1.0),
-            activation=f.req_num("activation", -1.0, 1.0),
-            request_id=f.rid,
-        )
-    if forms[1]:
-        raw = f.raw("emotions", True)
-        if not isinstance(raw, dict) or not 1 <= len(raw) <= MAX_EMOTIONS:
-            raise f.fail(
-                "emotions", f"must be an object of 1..{MAX_EMOTIONS} name: intensity pairs"
-            )
-        g = _Fields(raw, "emotion.emotions", f.rid)
-        emotions = {}
-        for name in raw:
-            if not 0 < len(name) <= MAX_ID_LENGTH:
-                raise g.fail(repr(name)[:40], f"names must have 1..{MAX_ID_LENGTH} characters")
-            emotions[name] = g.req_num(name, 0.0, 1.0)
-        return Emotion(character, emotions=emotions, request_id=f.rid)
-    return Emotion(character, emotionml=f.get_str("emotionml", MAX_BML_BYTES), request_id=f.rid)
+    # The values as sent: the server checks them, as it checks a REST body (SPEC.md, 5.2).
+    return Emotion(
+        character,
+        evaluation=f.raw("evaluation", False),
+        activation=f.raw("activation", False),
+        emotions=f.raw("emotions", False),
+        request_id=f.rid,
+    )
 
 
 _PARSERS: dict[str, Any] = {

@@ -271,6 +271,8 @@ def test_json_forms() -> None:
         ({"emotions": {"joy": 2}}, r"intensity of 'joy' must lie in \[0, 1\]"),
         ({"emotions": {"joy": None}}, "must be a number"),
         ({"emotions": {"joy": 0.1, "JOY": 0.2}}, "given twice"),
+        ({"emotions": {f"x{i}": 0.1 for i in range(33)}}, "at most 32 emotions, got 33"),
+        ({"emotions": {"g" * 1000: 0.5}}, r"unknown emotion 'g{36}\.\.\. in"),  # shortened
     ],
 )
 def test_json_errors(obj: Any, message: str) -> None:

@@ -538,15 +538,11 @@ def test_defaults_are_filled_in() -> None:
         ('{"type":"bml","xml":""}', ErrorCode.INVALID_FIELD, "bml.xml must be a non-empty string"),
         ('{"type":"emotion","evaluation":0.5}', ErrorCode.MISSING_FIELD,
          "emotion.character is required"),
-        ('{"type":"emotion","character":"a"}', ErrorCode.MISSING_FIELD, "got 0"),
-        ('{"type":"emotion","character":"a","evaluation":2,"activation":0}',
-         ErrorCode.INVALID_FIELD, r"emotion.evaluation must lie in \[-1, 1\], got 2"),
-        ('{"type":"emotion","character":"a","evaluation":0}', ErrorCode.MISSING_FIELD,
-         "emotion.activation is required"),
+        ('{"type":"emotion","character":"a"}', ErrorCode.MISSING_FIELD, "one form is required"),
         ('{"type":"emotion","character":"a","evaluation":0,"activation":0,"emotionml":"x"}',
-         ErrorCode.INVALID_FIELD, "exactly one form is required, got 2"),
-        ('{"type":"emotion","character":"a","emotions":{"joy":1.5}}', ErrorCode.INVALID_FIELD,
-         r"emotion.emotions.joy must lie in \[0, 1\]"),
+         ErrorCode.INVALID_FIELD, "emotion.emotionml and emotion.evaluation exclude each other"),
+        ('{"type":"emotion","character":"a","emotionml":7}', ErrorCode.INVALID_FIELD,
+         "emotion.emotionml must be a non-empty string"),
         ('{"type":"ping","id":[1]}', ErrorCode.INVALID_FIELD, "ping.id must be a string"),
         ('{"type":"ping","request_id":' + str(2**70) + "}", ErrorCode.INVALID_FIELD,
          "message.request_id must be a string"),
@@ -558,6 +554,18 @@ def test_bad_client_messages_get_precise_errors(text: str, code: ErrorCode, matc
     with pytest.raises(ProtocolError, match=match) as e:
         parse_client_message(text)
     assert e.value.code is code
+
+
+def test_emotion_values_are_carried_as_sent() -> None:
+    """The codec checks the envelope of an ``emotion`` message; its values are the server's
+    to check (one emotion validator for REST and sockets, SPEC.md 5.2)."""
+    m = parse_client_message('{"type":"emotion","character":"a","evaluation":2,"activation":0}')
+    assert m == Emotion("a", evaluation=2, activation=0)
+    m = parse_client_message('{"type":"emotion","character":"a","emotions":{"joy":1.5}}')
+    assert m == Emotion("a", emotions={"joy": 1.5})
+    assert parse_client_message('{"type":"emotion","character":"a","evaluation":0}') == Emotion(
+        "a", evaluation=0
+    )
 
 
 def test_errors_carry_the_request_id() -> None:

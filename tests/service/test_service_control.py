@@ -252,7 +252,7 @@ def test_every_bad_socket_message_gets_a_precise_error(service: RunningServer) -
         (json.dumps({"type": "dance", "request_id": "r1"}), "r1", "unknown_type", "dance"),
         (emo("r2"), "r2", "missing_field", "character"),
         (msgpack.packb({"type": "emotion", "request_id": "r3", "character": target,
-                        "evaluation": 3.0, "activation": 0.0}), "r3", "invalid_field",
+                        "evaluation": 3.0, "activation": 0.0}), "r3", "invalid_emotion",
          "evaluation"),
         (emo("r4", character=target, emotions={"glee-ish": 0.5}), "r4", "invalid_emotion",
          "glee-ish"),
@@ -360,6 +360,47 @@ def test_emotion_over_the_socket(service: RunningServer) -> None:
     assert a["of"] == "emotion" and a["evaluation"] == 0.5 and a["tick"] > 0
     assert b["evaluation"] < 0 < b["activation"] and b["tick"] >= a["tick"]
     assert now["emotion"] == {"evaluation": b["evaluation"], "activation": b["activation"]}
+
+
+def test_emotion_errors_are_the_same_on_rest_and_the_socket(service: RunningServer) -> None:
+    """One emotion validator: the same bad values get the same code and message from
+    ``PUT /v1/characters/{id}/emotion`` and from an ``emotion`` message."""
+    url = service.url
+    cid = f"emoerr{uuid.uuid4().hex[:6]}"
+    _create(url, [{"id": cid}])
+    bodies: list[dict[str, Any]] = [
+        {"evaluation": 2.0, "activation": 0.0},
+        {"evaluation": 0.5},
+        {"activation": "high"},
+        {"evaluation": 0.1, "activation": 0.1, "emotions": {"joy": 0.5}},
+        {"emotions": {"glee-ish": 0.5}},
+        {"emotions": {"joy": 1.5}},
+        {"emotions": {"joy": True}},
+        {"emotions": [1, 2]},
+        {"emotions": {f"e{i}": 0.1 for i in range(40)}},
+    ]
+
+    async def run() -> list[dict[str, Any]]:
+        out = []
+        async with ws_connect(f"{url.replace('http', 'ws')}/v1/control?key={CONTROL_KEY}") as ws:
+            await _recv_until(ws, lambda m: m["type"] == "schema")
+            for i, body in enumerate(bodies):
+                await ws.send(json.dumps({"type": "emotion", "request_id": i, "character": cid,
+                                          **body}))  # fmt: skip
+                out.append(await _recv_until(ws, lambda m: m["type"] in ("error", "ack")))
+        return out
+
+    try:
+        with httpx.Client(base_url=url, headers=_h(CONTROL_KEY), timeout=20.0) as c:
+            rest = [c.put(f"/v1/characters/{cid}/emotion", json=b) for b in bodies]
+        socket = asyncio.run(run())
+    finally:
+        _delete(url, [cid])
+    for body, r, s in zip(bodies, rest, socket, strict=True):
+        assert r.status_code == 422, (body, r.text)
+        err = r.json()["error"]
+        assert err["code"] == "invalid_emotion", (body, err)
+        assert s["type"] == "error" and (s["code"], s["message"]) == (err["code"], err["message"])
 
 
 def test_socket_rate_limit(strict_service: RunningServer) -> None:

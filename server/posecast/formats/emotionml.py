@@ -54,6 +54,9 @@ JSON
     {"evaluation": -0.2, "activation": 0.6}          # both, each in [-1, 1]
     {"emotions": {"happiness": 0.7, "hope": 0.3}}    # names of engine.emotion, values in [0, 1]
 
+and ``parse_emotion_values`` the same values as arguments (a control socket's ``emotion``
+message carries them as its fields): one check, one set of messages, for REST and sockets.
+
 Errors: everything invalid raises ``EmotionError`` (a ``ValueError``) with a message
 naming the element, attribute or key.
 """
@@ -82,6 +85,8 @@ from posecast.engine.core.emotion import (
 from .xmlsafe import DEFAULT_MAX_BYTES, XMLError, parse_xml
 
 EMOTIONML_NS = "http://www.w3.org/2009/10/emotionml"
+#: Most names one ``emotions`` object may give.
+MAX_EMOTIONS = 32
 POSECAST_VOCABULARY = "http://posecast.dev/emotionml/activation-evaluation"
 
 POSECAST_VOCABULARY_XML = f"""<?xml version="1.0" encoding="UTF-8"?>
@@ -383,18 +388,23 @@ def parse_emotionml(data: str | bytes, *, max_bytes: int = DEFAULT_MAX_BYTES) ->
 
 
 # --------------------------------------------------------------------------- JSON
-def _disc_coordinate(obj: Mapping[str, Any], key: str) -> float:
-    v = obj[key]
+def _disc_coordinate(v: object, key: str) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise EmotionError(f"{key!r} must be a number in [-1, 1], got {v!r}")
+        raise EmotionError(f"{key!r} must be a number in [-1, 1], got {_show(v)}")
     x = float(v)
     if not (math.isfinite(x) and -1.0 <= x <= 1.0):
         raise EmotionError(f"{key!r} must lie in [-1, 1], got {v!r}")
     return x
 
 
+def _show(v: object) -> str:
+    s = repr(v)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
 def parse_emotion_json(obj: Any, *, extra_keys: Collection[str] = ()) -> EmotionRequest:
-    """Parse the JSON form (see the module docstring).
+    """Parse the JSON form (see the module docstring): an object with the keys of
+    :func:`parse_emotion_values`.
 
     Args:
         obj: the decoded JSON object (a ``dict``), or its text (``str`` / ``bytes``).
@@ -402,8 +412,7 @@ def parse_emotion_json(obj: Any, *, extra_keys: Collection[str] = ()) -> Emotion
             here. Any other unknown key is an error.
 
     Raises:
-        EmotionError: not an object, both or neither form, unknown keys or names, values out
-            of range.
+        EmotionError: not an object, unknown keys, or as :func:`parse_emotion_values`.
     """
     if isinstance(obj, str | bytes | bytearray):
         try:
@@ -422,43 +431,64 @@ def parse_emotion_json(obj: Any, *, extra_keys: Collection[str] = ()) -> Emotion
             f"unknown key(s) {unknown} in emotion request; expected 'evaluation' and "
             "'activation', or 'emotions'"
         )
-    has_dims = "evaluation" in obj or "activation" in obj
-    if has_dims and "emotions" in obj:
+    return parse_emotion_values(obj.get("evaluation"), obj.get("activation"), obj.get("emotions"))
+
+
+def parse_emotion_values(
+    evaluation: object = None, activation: object = None, emotions: object = None
+) -> EmotionRequest:
+    """The values of the JSON form, None where not given: ``evaluation`` and ``activation``
+    together (numbers in [-1, 1], clamped into the unit disc), or ``emotions`` (at most
+    ``MAX_EMOTIONS`` names of ``engine.emotion`` -> intensity in [0, 1]; none: neutral).
+
+    The one check of an emotion's values, whichever way they came (a REST body through
+    :func:`parse_emotion_json`, an ``emotion`` message on a control socket): the same input
+    gets the same error everywhere.
+
+    Raises:
+        EmotionError: both or neither form, half a pair, unknown or repeated names, values
+            of the wrong type or out of range.
+    """
+    has_dims = evaluation is not None or activation is not None
+    if has_dims and emotions is not None:
         raise EmotionError("give either 'evaluation'/'activation' or 'emotions', not both")
     if has_dims:
-        missing = [k for k in ("evaluation", "activation") if k not in obj]
-        if missing:
-            raise EmotionError(
-                f"'evaluation' and 'activation' go together; {missing[0]!r} is missing"
-            )
-        ev = _disc_coordinate(obj, "evaluation")
-        ac = _disc_coordinate(obj, "activation")
+        if evaluation is None or activation is None:
+            missing = "evaluation" if evaluation is None else "activation"
+            raise EmotionError(f"'evaluation' and 'activation' go together; {missing!r} is missing")
+        ev = _disc_coordinate(evaluation, "evaluation")
+        ac = _disc_coordinate(activation, "activation")
         e, a = clamp_to_disc(ev, ac)
         return EmotionRequest(e, a, "json:dimensions", {}, {"evaluation": ev, "activation": ac})
-    if "emotions" not in obj:
+    if emotions is None:
         raise EmotionError("emotion request needs 'evaluation' and 'activation', or 'emotions'")
-    emotions = obj["emotions"]
     if not isinstance(emotions, Mapping):
         raise EmotionError(
             f"'emotions' must be an object of name -> intensity, got {type(emotions).__name__}"
         )
+    if len(emotions) > MAX_EMOTIONS:
+        raise EmotionError(
+            f"'emotions' may name at most {MAX_EMOTIONS} emotions, got {len(emotions)}"
+        )
     categories: dict[str, float] = {}
     for name, value in emotions.items():
         if not isinstance(name, str):
-            raise EmotionError(f"emotion names must be strings, got {name!r}")
+            raise EmotionError(f"emotion names must be strings, got {_show(name)}")
         key = normalize_emotion_name(name)
         if key != NEUTRAL and key not in EMOTION_ANGLES:
             raise EmotionError(
-                f"unknown emotion {name!r} in 'emotions'; known: {', '.join(EMOTION_ANGLES)}, "
-                "neutral"
+                f"unknown emotion {_show(name)} in 'emotions'; known: "
+                f"{', '.join(EMOTION_ANGLES)}, neutral"
             )
         if key in categories:
             raise EmotionError(f"emotion {key!r} is given twice in 'emotions'")
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise EmotionError(f"intensity of {name!r} must be a number in [0, 1], got {value!r}")
+            raise EmotionError(
+                f"intensity of {_show(name)} must be a number in [0, 1], got {_show(value)}"
+            )
         v = float(value)
         if not (math.isfinite(v) and 0.0 <= v <= 1.0):
-            raise EmotionError(f"intensity of {name!r} must lie in [0, 1], got {value!r}")
+            raise EmotionError(f"intensity of {_show(name)} must lie in [0, 1], got {value!r}")
         categories[key] = v
     e, a = emotions_to_disc(categories)
     return EmotionRequest(e, a, "json:emotions", categories, {})

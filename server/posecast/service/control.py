@@ -35,7 +35,13 @@ from ..formats.bml import (
     parse_bml_json,
     parse_bml_xml,
 )
-from ..formats.emotionml import EmotionError, EmotionRequest, parse_emotion_json, parse_emotionml
+from ..formats.emotionml import (
+    EmotionError,
+    EmotionRequest,
+    parse_emotion_json,
+    parse_emotion_values,
+    parse_emotionml,
+)
 from .characters import Roster
 from .errors import ApiError
 from .host import DoneFn, EngineHost
@@ -305,13 +311,26 @@ class Control:
 
     # ------------------------------------------------------------------ emotion
     def parse_emotion(self, data: Any, fmt: str) -> EmotionRequest:
-        """``fmt`` "json" (a mapping or JSON text) or "emotionml". ApiError 422 / 400."""
+        """``fmt`` "json" (a mapping or JSON text, a REST body) or "emotionml" (the text).
+
+        Raises ``ApiError`` 422 ``invalid_emotion``."""
         try:
             if fmt == "emotionml":
                 if isinstance(data, Mapping):
                     raise EmotionError("EmotionML must be text")
                 return parse_emotionml(data, max_bytes=self.max_bytes)
             return parse_emotion_json(data)
+        except EmotionError as e:
+            raise ApiError(422, "invalid_emotion", str(e)) from None
+
+    def emotion_values(
+        self, evaluation: object, activation: object, emotions: object
+    ) -> EmotionRequest:
+        """The JSON form's values as a control socket's ``emotion`` message carries them,
+        checked as a REST body's are (``formats.emotionml.parse_emotion_values``: the same
+        errors). Raises ``ApiError`` 422 ``invalid_emotion``."""
+        try:
+            return parse_emotion_values(evaluation, activation, emotions)
         except EmotionError as e:
             raise ApiError(422, "invalid_emotion", str(e)) from None
 

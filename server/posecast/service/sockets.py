@@ -235,18 +235,14 @@ class SessionBase:
         ctl.submit_bml(block, chars, listener, done)
 
     def _emotion(self, m: Emotion) -> None:
+        """As ``PUT /v1/characters/{id}/emotion``: the character, then the emotion (one
+        validator for both, so the same input gets the same error)."""
         ctl = self.state.control
+        self.state.roster.get(m.character)  # 404 unknown_character
         if m.emotionml is not None:
             req = ctl.parse_emotion(m.emotionml, "emotionml")
-        elif m.emotions is not None:
-            req = ctl.parse_emotion({"emotions": m.emotions}, "json")
         else:
-            assert m.evaluation is not None and m.activation is not None
-            req = ctl.parse_emotion(
-                {"evaluation": m.evaluation, "activation": m.activation}, "json"
-            )
-        if m.character not in self.state.roster.records:
-            raise ApiError(404, "unknown_character", f"no character {m.character!r}")
+            req = ctl.emotion_values(m.evaluation, m.activation, m.emotions)
         self._emotion_submit(m, req)
 
     def _emotion_submit(self, m: Emotion, req: EmotionRequest) -> None:
