@@ -26,13 +26,13 @@ from .broadcast import PATH, BroadcastServer, bind_stream_socket, event_loop_nam
 from .demo import start_demo
 from .errors import ApiError, error_body, install_error_handlers
 from .metrics import Metrics
-from .recording import install_recordings
-from .routes import build_router
+from .recording import Recordings
+from .routes import ROUTERS
 from .settings import Settings
 from .sockets import TransportCapture, serve_socket
 from .state import ServiceState
 from .viewer import install_viewer
-from .vmc import install_vmc
+from .vmc import VmcSenders
 
 log = logging.getLogger("posecast.service")
 
@@ -190,10 +190,11 @@ def create_app(
         ],
     )
     install_error_handlers(app, metrics)
-    app.include_router(build_router())
-    install_recordings(app)
+    app.state.recordings = Recordings()
+    app.state.vmc = VmcSenders()
+    for router in ROUTERS:
+        app.include_router(router)
     install_viewer(app)
-    install_vmc(app)
 
     @app.websocket("/v1/stream")
     async def stream(ws: WebSocket) -> None:

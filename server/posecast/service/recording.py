@@ -18,17 +18,14 @@ import time
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from posecast_protocol.errors import ProtocolError
 from posecast_protocol.frames import PoseFrame
 from posecast_protocol.schema import CharacterTable
 
-from ..formats.take import MEDIA_TYPES, Take, TakeBuilder, TakeError, export_bytes
-from .errors import ApiError, error_responses
-from .routes import need
-from .settings import Scope
+from ..formats.take import MEDIA_TYPES, Take, TakeBuilder
+from .errors import ApiError
 from .state import ServiceState
 from .taps import FrameTap
 
@@ -212,142 +209,3 @@ class Recordings:
                 await rec.task
             except asyncio.CancelledError:
                 pass
-
-
-def _state(request: Request) -> ServiceState:
-    st: ServiceState = request.app.state.posecast
-    return st
-
-
-def _recordings(request: Request) -> Recordings:
-    recs: Recordings = request.app.state.recordings
-    return recs
-
-
-def build_recording_router() -> APIRouter:
-    r = APIRouter(tags=["recordings"])
-    errs = error_responses
-    stream_dep = Depends(need(Scope.STREAM))
-    control_dep = Depends(need(Scope.CONTROL))
-
-    @r.post(
-        "/v1/recordings",
-        status_code=202,
-        response_model=RecordingPublic,
-        dependencies=[control_dep],
-        responses=errs(400, 401, 403, 404, 422, 429),
-    )
-    async def create(
-        body: RecordingCreate,
-        response: Response,
-        st: Annotated[ServiceState, Depends(_state)],
-        recs: Annotated[Recordings, Depends(_recordings)],
-    ) -> RecordingPublic:
-        """Record characters (or the crowd) for ``seconds`` from the next tick."""
-        rec = recs.start(st, body)
-        response.headers["Location"] = f"/v1/recordings/{rec.id}"
-        return rec.public()
-
-    @r.get(
-        "/v1/recordings",
-        response_model=list[RecordingPublic],
-        dependencies=[stream_dep],
-        responses=errs(401, 403, 429),
-    )
-    def list_recordings(recs: Annotated[Recordings, Depends(_recordings)]) -> list[Any]:
-        return [rec.public() for rec in recs.items.values()]
-
-    @r.get(
-        "/v1/recordings/{rec_id}",
-        response_model=RecordingPublic,
-        dependencies=[stream_dep],
-        responses=errs(401, 403, 404, 429),
-    )
-    async def get_recording(
-        rec_id: str,
-        recs: Annotated[Recordings, Depends(_recordings)],
-        wait: Annotated[
-            float, Query(ge=0.0, le=MAX_SECONDS + 30, description="seconds to wait for the end")
-        ] = 0.0,
-    ) -> Any:
-        rec = recs.get(rec_id)
-        if wait > 0 and not rec.done.is_set():
-            try:
-                async with asyncio.timeout(wait):
-                    await rec.done.wait()
-            except TimeoutError:
-                pass
-        # the recorder's task has finished its bookkeeping once done is set and it returns
-        if rec.task is not None and rec.done.is_set() and not rec.task.done():
-            await asyncio.sleep(0)
-        return rec.public()
-
-    @r.get(
-        "/v1/recordings/{rec_id}/export",
-        dependencies=[stream_dep],
-        responses={
-            200: {
-                "description": "the take as a file",
-                "content": {m: {} for m in sorted(set(MEDIA_TYPES.values()))},
-            },
-            **errs(400, 401, 403, 404, 409, 429),
-        },
-    )
-    async def export(
-        rec_id: str,
-        recs: Annotated[Recordings, Depends(_recordings)],
-        format: Annotated[
-            Literal["bvh", "usda", "usdc", "usd"], Query(description="file format")
-        ] = "usda",
-        character: Annotated[
-            list[str] | None, Query(description="character id(s); BVH takes exactly one")
-        ] = None,
-    ) -> Response:
-        """The take as BVH (one character) or USD (any), at the recording's frame rate."""
-        rec = recs.get(rec_id)
-        if rec.status == "recording":
-            raise ApiError(409, "recording_in_progress", f"recording {rec_id} is not done yet")
-        if rec.status == "failed" and not rec.builder.num_frames:
-            raise ApiError(409, "recording_failed", rec.error or "the recording failed")
-        if format == "bvh" and (character is None or len(character) != 1):
-            if character is None and len(rec.builder.ids) == 1:
-                character = [rec.builder.ids[0]]
-            else:
-                raise ApiError(
-                    400,
-                    "invalid_field",
-                    "character: BVH holds one skeleton; name exactly one of "
-                    f"{', '.join(rec.builder.ids[:10])}",
-                )
-        try:
-            take = rec.take()
-            data = await asyncio.to_thread(export_bytes, take, format, character)
-        except TakeError as e:
-            raise ApiError(400, "invalid_field", str(e)) from None
-        except ImportError as e:
-            raise ApiError(501, "usd_unavailable", str(e)) from None
-        name = rec_id if not character or len(character) != 1 else f"{rec_id}-{character[0]}"
-        return Response(
-            data,
-            media_type=MEDIA_TYPES[format],
-            headers={"Content-Disposition": f'attachment; filename="{name}.{format}"'},
-        )
-
-    @r.delete(
-        "/v1/recordings/{rec_id}",
-        status_code=204,
-        dependencies=[control_dep],
-        responses=errs(401, 403, 404, 429),
-    )
-    async def delete(rec_id: str, recs: Annotated[Recordings, Depends(_recordings)]) -> Response:
-        """Stop (if running) and forget a recording."""
-        await recs.delete(rec_id)
-        return Response(status_code=204)
-
-    return r
-
-
-def install_recordings(app: FastAPI) -> None:
-    """Add ``/v1/recordings`` to an app built by ``create_app``."""
-    app.state.recordings = Recordings()
-    app.include_router(build_recording_router())

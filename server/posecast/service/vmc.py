@@ -21,9 +21,8 @@ import itertools
 import logging
 import socket
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Depends, FastAPI, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from posecast_protocol.errors import ProtocolError
@@ -31,9 +30,7 @@ from posecast_protocol.frames import PoseFrame
 from posecast_protocol.schema import CharacterTable
 
 from ..formats.vmc import encode_vmc_frame
-from .errors import ApiError, error_responses
-from .routes import need
-from .settings import Scope
+from .errors import ApiError
 from .state import ServiceState
 from .taps import FrameTap
 
@@ -231,54 +228,3 @@ class VmcSenders:
     async def stop_all(self) -> None:
         for sid in list(self.items):
             await self.items.pop(sid).stop()
-
-
-def _senders(request: Request) -> VmcSenders:
-    s: VmcSenders = request.app.state.vmc
-    return s
-
-
-# at module level: the routes' string annotations are resolved in this namespace
-Senders = Annotated[VmcSenders, Depends(_senders)]
-
-
-def build_vmc_router() -> APIRouter:
-    r = APIRouter(tags=["vmc"])
-    admin = Depends(need(Scope.ADMIN))
-
-    @r.get("/v1/vmc", dependencies=[admin], responses=error_responses(401, 403, 429))
-    def list_senders(vmc: Senders) -> list[dict[str, Any]]:
-        """The VMC senders and their counters."""
-        return [s.public() for s in vmc.items.values()]
-
-    @r.post(
-        "/v1/vmc",
-        status_code=201,
-        dependencies=[admin],
-        responses=error_responses(401, 403, 404, 422, 429),
-    )
-    async def add_sender(body: VmcTargetIn, request: Request, vmc: Senders) -> dict[str, Any]:
-        """Send a character's pose as VMC (OSC over UDP) to ``host:port``."""
-        st: ServiceState = request.app.state.posecast
-        st.roster.get(body.character)  # 404 unknown_character
-        sender = await vmc.add(st, VmcTarget(body.host, body.port, body.character))
-        return sender.public()
-
-    @r.delete(
-        "/v1/vmc/{sender_id}",
-        status_code=204,
-        dependencies=[admin],
-        responses=error_responses(401, 403, 404, 429),
-    )
-    async def delete_sender(sender_id: str, vmc: Senders) -> Response:
-        await vmc.remove(sender_id)
-        return Response(status_code=204)
-
-    return r
-
-
-def install_vmc(app: FastAPI) -> None:
-    """Add ``/v1/vmc`` to an app built by ``create_app`` (the lifespan then calls
-    ``app.state.vmc.start_configured(state)``)."""
-    app.state.vmc = VmcSenders()
-    app.include_router(build_vmc_router())

@@ -1,0 +1,35 @@
+"""The REST API under ``/v1`` (and ``/metrics``), documented by the OpenAPI page: one
+module per resource, each with a module-level ``router``.
+
+========================  =============================================================
+``health``                ``GET /v1/health``
+``characters``            ``/v1/characters``, ``/v1/characters/{id}``
+``bml``                   ``POST /v1/characters/{id}/bml``, ``GET .../bml/{block}``
+``emotion``               ``PUT /v1/characters/{id}/emotion``
+``reference``             ``/v1/database``, ``/v1/lexicon``, ``/v1/skeleton``
+``metrics``               ``GET /metrics``
+``recordings``            ``/v1/recordings`` (``service.recording`` keeps them)
+``vmc``                   ``/v1/vmc`` (``service.vmc`` keeps the senders)
+========================  =============================================================
+
+``deps`` holds what they share: the app's state as a dependency (``State``), the key and
+scope check (``StreamDep``, ``ControlDep``, ``AdminDep``), waiting on the engine.
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from . import bml, characters, emotion, health, metrics, recordings, reference, vmc
+
+#: Every router, in the order of the OpenAPI page.
+ROUTERS: tuple[APIRouter, ...] = (
+    health.router,
+    characters.router,
+    bml.router,
+    emotion.router,
+    reference.router,
+    metrics.router,
+    recordings.router,
+    vmc.router,
+)

@@ -1,0 +1,124 @@
+"""``/v1/characters``: list, create, read, change and delete the crowd's characters."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Response
+
+from posecast.engine.simulation import Simulation
+
+from ..characters import profile_from
+from ..errors import ApiError, error_responses
+from ..host import CharacterSpec
+from ..models import CharacterCreate, CharacterList, CharacterPatch, CharacterPublic
+from .deps import AdminDep, State, StreamDep, engine
+
+router = APIRouter()
+errs = error_responses
+
+
+@router.get(
+    "/v1/characters",
+    response_model=CharacterList,
+    tags=["characters"],
+    dependencies=[StreamDep],
+    responses=errs(401, 403, 429),
+)
+def list_characters(st: State) -> CharacterList:
+    recs = [rec.public() for rec in st.roster.list()]
+    return CharacterList(characters=recs, count=len(recs))
+
+
+@router.post(
+    "/v1/characters",
+    status_code=201,
+    response_model=CharacterPublic,
+    tags=["characters"],
+    dependencies=[AdminDep],
+    responses=errs(400, 401, 403, 409, 413, 422, 429),
+)
+async def create_character(body: CharacterCreate, st: State, response: Response) -> Any:
+    """Add a character; it appears in the stream from the next tick."""
+    profile = profile_from(body.profile)
+    emotion = (0.0, 0.0)
+    if body.emotion is not None:
+        emotion = st.control.parse_emotion(body.emotion, "json").point
+    cid = body.id or st.roster.new_id()
+    spec = CharacterSpec(
+        cid,
+        body.name or cid,
+        profile,
+        emotion,
+        body.position,
+        body.heading,
+        body.lod,
+        body.seed,
+    )
+    rec = st.roster.reserve(spec)
+    try:
+        rec.index = await engine(st.host.add_character(spec))
+    except ApiError:
+        st.roster.discard(cid)
+        raise
+    rec.created_tick = st.host.tick
+    response.headers["Location"] = f"/v1/characters/{cid}"
+    return rec.public()
+
+
+@router.get(
+    "/v1/characters/{char_id}",
+    response_model=CharacterPublic,
+    tags=["characters"],
+    dependencies=[StreamDep],
+    responses=errs(401, 403, 404, 429),
+)
+def get_character(char_id: str, st: State) -> Any:
+    return st.roster.get(char_id).public()
+
+
+@router.patch(
+    "/v1/characters/{char_id}",
+    response_model=CharacterPublic,
+    tags=["characters"],
+    dependencies=[AdminDep],
+    responses=errs(400, 401, 403, 404, 413, 422, 429),
+)
+async def patch_character(char_id: str, body: CharacterPatch, st: State) -> Any:
+    """Change profile, level of detail, position or heading (from the next tick)."""
+    rec = st.roster.get(char_id)
+    changes: dict[str, Any] = {}
+    if body.profile is not None:
+        changes["profile"] = profile_from(body.profile, rec.spec.profile)
+    for name in ("name", "position", "heading", "lod"):
+        v = getattr(body, name)
+        if v is not None:
+            changes[name] = v
+    await engine(st.host.call(lambda sim: _apply_patch(sim, char_id, changes)))
+    rec.update(**changes)
+    return rec.public()
+
+
+@router.delete(
+    "/v1/characters/{char_id}",
+    status_code=204,
+    tags=["characters"],
+    dependencies=[AdminDep],
+    responses=errs(401, 403, 404, 429),
+)
+async def delete_character(char_id: str, st: State) -> Response:
+    """Remove a character; it leaves the stream at the next tick."""
+    st.roster.get(char_id)
+    st.roster.discard(char_id)
+    await engine(st.host.remove_character(char_id))
+    return Response(status_code=204)
+
+
+def _apply_patch(sim: Simulation, char_id: str, changes: dict[str, Any]) -> None:
+    sim.get(char_id)
+    if "profile" in changes:
+        sim.set_profile(char_id, changes["profile"])
+    if "lod" in changes:
+        sim.set_lod(char_id, changes["lod"])
+    if "position" in changes or "heading" in changes:
+        sim.set_placement(char_id, changes.get("position"), changes.get("heading"))

@@ -1,0 +1,98 @@
+"""What the route modules share: the app's state, the key check, waiting on the engine,
+and reading bodies by content type (FastAPI dependencies and helpers)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import Awaitable, Callable
+from typing import Annotated, Any, TypeVar
+
+from fastapi import Depends, Request
+
+from ..auth import AuthError, Principal
+from ..control import engine_error
+from ..errors import ApiError
+from ..host import EngineStopped
+from ..settings import Scope
+from ..state import ServiceState
+
+T = TypeVar("T")
+
+#: How long a request waits for the tick that applies it before answering 503.
+ENGINE_TIMEOUT = 10.0
+
+
+def state_of(request: Request) -> ServiceState:
+    """The app's :class:`ServiceState` (set by the lifespan of ``create_app``)."""
+    st: ServiceState = request.app.state.posecast
+    return st
+
+
+#: A route parameter that receives the app's state.
+State = Annotated[ServiceState, Depends(state_of)]
+
+
+def need(scope: Scope | None) -> Callable[[Request], Principal]:
+    """A dependency: the request's principal, checked for ``scope`` and rate limited."""
+
+    def dep(request: Request) -> Principal:
+        st = state_of(request)
+        client = request.client.host if request.client else None
+        try:
+            principal = st.auth.authenticate(request.headers, None, client)
+            if scope is not None:
+                st.auth.require(principal, scope, f"{request.method} {request.url.path}")
+        except AuthError as e:
+            raise e.to_api_error() from None
+        wait = st.limiter.check(principal.id)
+        if wait > 0:
+            raise st.limiter.api_error(wait)
+        return principal
+
+    return dep
+
+
+StreamDep = Depends(need(Scope.STREAM))
+ControlDep = Depends(need(Scope.CONTROL))
+AdminDep = Depends(need(Scope.ADMIN))
+
+
+async def engine(fut: Awaitable[T]) -> T:
+    """Await an engine operation; its failures become REST errors."""
+    try:
+        async with asyncio.timeout(ENGINE_TIMEOUT):
+            return await fut
+    except TimeoutError:
+        raise ApiError(503, "engine_unavailable", "the engine did not tick in time") from None
+    except ApiError:
+        raise
+    except EngineStopped as e:
+        raise ApiError(503, "engine_unavailable", str(e)) from None
+    except Exception as e:
+        raise engine_error(e) from None
+
+
+def media_type(request: Request) -> str:
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+
+
+async def json_body(request: Request) -> Any:
+    raw = await request.body()
+    try:
+        return json.loads(raw, parse_constant=_no_constant)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ApiError(400, "malformed_json", f"invalid JSON: {e}") from None
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not allowed in JSON")
+
+
+def unsupported(request: Request, allowed: tuple[str, ...]) -> ApiError:
+    got = media_type(request) or "none"
+    return ApiError(
+        415,
+        "unsupported_media_type",
+        f"Content-Type {got!r} is not accepted here; use one of: {', '.join(allowed)}",
+    )
