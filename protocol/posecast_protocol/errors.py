@@ -13,7 +13,11 @@ from enum import StrEnum
 
 
 class ErrorCode(StrEnum):
-    """Error codes of ``error`` and ``bye`` messages (SPEC.md lists their meaning)."""
+    """Every code the server sends: in ``error`` and ``bye`` messages, ``warning`` messages
+    and REST error bodies (``{"error": {"code", "message"}}``). SPEC.md, section 6, lists
+    each with its meaning and where it occurs (``tests/protocol/test_error_codes.py``
+    checks that it lists them all, and that the server sends no code outside this enum).
+    """
 
     # Malformed input, detected by this package.
     MALFORMED_JSON = "malformed_json"
@@ -37,11 +41,29 @@ class ErrorCode(StrEnum):
     FORBIDDEN = "forbidden"
     INVALID_BML = "invalid_bml"
     INVALID_EMOTION = "invalid_emotion"
+    INVALID_REQUEST = "invalid_request"
+    UNKNOWN_BLOCK = "unknown_block"
+    ALREADY_EXISTS = "already_exists"
+    BML_UNAVAILABLE = "bml_unavailable"
+    ENGINE_UNAVAILABLE = "engine_unavailable"
     INTERNAL_ERROR = "internal_error"
+    # Detected by the server's REST API only.
+    UNKNOWN_RECORDING = "unknown_recording"
+    RECORDING_IN_PROGRESS = "recording_in_progress"
+    RECORDING_FAILED = "recording_failed"
+    UNKNOWN_VMC_SENDER = "unknown_vmc_sender"
+    USD_UNAVAILABLE = "usd_unavailable"
+    UNSUPPORTED_MEDIA_TYPE = "unsupported_media_type"
+    BODY_TOO_LARGE = "body_too_large"
+    NOT_FOUND = "not_found"
+    METHOD_NOT_ALLOWED = "method_not_allowed"
+    HTTP_ERROR = "http_error"
     # Reasons of a ``bye`` message.
     SHUTTING_DOWN = "shutting_down"
     TOO_SLOW = "too_slow"
     POLICY = "policy"
+    # Codes of a ``warning`` message.
+    FRAMES_DROPPED = "frames_dropped"
 
 
 class ProtocolError(Exception):

@@ -93,10 +93,10 @@ def error(code: ErrorCode, message: str, request_id: RequestId | None = None) ->
 
 
 def warning(
-    code: str, message: str, request_id: RequestId | None = None, character: str | None = None
+    code: ErrorCode, message: str, request_id: RequestId | None = None, character: str | None = None
 ) -> dict[str, Any]:
     """Something was done, but not as asked (e.g. a BML scheduling warning)."""
-    d = _with_rid({"type": "warning", "code": code, "message": message}, request_id)
+    d = _with_rid({"type": "warning", "code": code.value, "message": message}, request_id)
     if character is not None:
         d["character"] = character
     return d

@@ -19,6 +19,7 @@ from fastapi import FastAPI, WebSocket
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from posecast.engine.database.motiondb import MotionDB
+from posecast_protocol.errors import ErrorCode
 
 from .. import __version__
 from ..formats.database import open_database
@@ -55,7 +56,9 @@ Errors are `{"error": {"code": ..., "message": ...}}`.
 
 class BodyTooLarge(ApiError):
     def __init__(self, limit: int) -> None:
-        super().__init__(413, "body_too_large", f"request bodies are limited to {limit} bytes")
+        super().__init__(
+            413, ErrorCode.BODY_TOO_LARGE, f"request bodies are limited to {limit} bytes"
+        )
 
 
 class HttpGuard:
@@ -106,9 +109,10 @@ class HttpGuard:
             self.metrics.requests.inc(1.0, method, str(status["code"]))
 
     async def _refuse(self, send: Send) -> None:
-        self.metrics.errors.inc(1.0, "body_too_large")
+        code = ErrorCode.BODY_TOO_LARGE
+        self.metrics.errors.inc(1.0, code.value)
         body = json.dumps(
-            error_body("body_too_large", f"request bodies are limited to {self.limit} bytes")
+            error_body(code, f"request bodies are limited to {self.limit} bytes")
         ).encode()
         await send(
             {

@@ -17,6 +17,8 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
+from posecast_protocol.errors import ErrorCode
+
 from .errors import ApiError
 from .settings import Scope, Settings
 
@@ -37,7 +39,7 @@ class Principal:
 class AuthError(Exception):
     """Authentication failed: ``status`` 401 (no or unknown key) or 403 (scope, address)."""
 
-    def __init__(self, status: int, code: str, message: str) -> None:
+    def __init__(self, status: int, code: ErrorCode, message: str) -> None:
         super().__init__(message)
         self.status = status
         self.code = code
@@ -80,7 +82,7 @@ class Authenticator:
             if self.loopback_only and not _is_loopback(client_host):
                 raise AuthError(
                     403,
-                    "forbidden",
+                    ErrorCode.FORBIDDEN,
                     "this server has no API keys configured and serves loopback clients only",
                 )
             return Principal(f"addr:{client_host}", frozenset(Scope))
@@ -88,7 +90,7 @@ class Authenticator:
         if key is None:
             raise AuthError(
                 401,
-                "unauthorized",
+                ErrorCode.UNAUTHORIZED,
                 "an API key is required: send 'Authorization: Bearer KEY' or 'X-API-Key: KEY' "
                 "(WebSockets may use the query parameter ?key=KEY)",
             )
@@ -98,7 +100,7 @@ class Authenticator:
             if hmac.compare_digest(digest, d):
                 match = (scopes, name)
         if match is None:
-            raise AuthError(401, "unauthorized", "the API key is not known to this server")
+            raise AuthError(401, ErrorCode.UNAUTHORIZED, "the API key is not known to this server")
         return Principal(match[1], match[0])
 
     @staticmethod
@@ -107,7 +109,7 @@ class Authenticator:
             have = ", ".join(sorted(s.value for s in principal.scopes))
             raise AuthError(
                 403,
-                "forbidden",
+                ErrorCode.FORBIDDEN,
                 f"{what} needs an API key with scope '{scope.value}' (this key has: {have})",
             )
 
@@ -158,7 +160,7 @@ class RateLimiter:
     def api_error(self, wait: float) -> ApiError:
         return ApiError(
             429,
-            "rate_limited",
+            ErrorCode.RATE_LIMITED,
             f"more than {self.rate:g} requests per second (burst {self.burst:g}) with this "
             f"key; retry in {wait:.2f} s",
             {"Retry-After": str(max(1, math.ceil(wait)))},

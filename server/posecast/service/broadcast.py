@@ -198,7 +198,7 @@ class BroadcastServer:
         headers = ws.request.headers if ws.request else {}
         principal, fmt = admit(st, "stream", headers, query, client)
         if isinstance(principal, Refusal):
-            st.metrics.errors.inc(1.0, principal.code)
+            st.metrics.errors.inc(1.0, principal.code.value)
             for data in principal.messages(fmt):
                 await ws.send(data)
             await ws.close(principal.close_code, principal.bye_code.value)

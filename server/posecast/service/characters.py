@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from posecast.engine.idle.profile import PRESETS, Profile
+from posecast_protocol.errors import ErrorCode
 
 from .errors import ApiError
 from .host import CharacterSpec
@@ -29,7 +30,7 @@ def profile_from(value: str | dict[str, Any] | None, base: Profile | None = None
         if value not in PRESETS:
             raise ApiError(
                 422,
-                "invalid_field",
+                ErrorCode.INVALID_FIELD,
                 f"profile: unknown preset {value!r}; presets: {', '.join(PRESETS)}",
             )
         return PRESETS[value]
@@ -42,7 +43,7 @@ def profile_from(value: str | dict[str, Any] | None, base: Profile | None = None
     try:
         return Profile.from_dict({**start.to_dict(), **fields})
     except (TypeError, ValueError) as e:
-        raise ApiError(422, "invalid_field", f"profile: {e}") from None
+        raise ApiError(422, ErrorCode.INVALID_FIELD, f"profile: {e}") from None
 
 
 @dataclass
@@ -96,11 +97,11 @@ class Roster:
     def reserve(self, spec: CharacterSpec) -> CharacterRecord:
         """Hold ``spec.id`` for a character about to be added (409 if taken or full)."""
         if spec.id in self.records:
-            raise ApiError(409, "already_exists", f"a character with id {spec.id!r} exists")
+            raise ApiError(409, ErrorCode.ALREADY_EXISTS, f"a character with id {spec.id!r} exists")
         if len(self.records) >= self.max_characters:
             raise ApiError(
                 409,
-                "limit_exceeded",
+                ErrorCode.LIMIT_EXCEEDED,
                 f"the server holds its maximum of {self.max_characters} characters; delete "
                 "one first",
             )
@@ -111,7 +112,7 @@ class Roster:
     def get(self, char_id: str) -> CharacterRecord:
         rec = self.records.get(char_id)
         if rec is None:
-            raise ApiError(404, "unknown_character", f"no character {char_id!r}")
+            raise ApiError(404, ErrorCode.UNKNOWN_CHARACTER, f"no character {char_id!r}")
         return rec
 
     def discard(self, char_id: str) -> None:

@@ -21,6 +21,7 @@ from posecast.engine.gesture.lexicon import ALIASES, Lexicon, normalize_lexeme
 from posecast.engine.gesture.procedural import HEAD_LEXEMES
 from posecast.engine.gesture.realizer import Realizer
 from posecast.engine.simulation import Simulation, UnknownCharacter
+from posecast_protocol.errors import ErrorCode
 from posecast_protocol.server_messages import encode_server_message
 from posecast_protocol.server_messages import feedback as feedback_message
 from posecast_protocol.wire import Format
@@ -134,12 +135,13 @@ class Control:
             if f"more than {self.max_behaviours} behaviours" in str(e):  # the parser's limit
                 self.metrics.bml_rejected.inc(1.0, "limit")
                 raise ApiError(
-                    422, "limit_exceeded", f"{e}: this server allows {self.max_behaviours} "
-                    "behaviours per block"
-                ) from None  # fmt: skip
+                    422,
+                    ErrorCode.LIMIT_EXCEEDED,
+                    f"{e}: this server allows {self.max_behaviours} behaviours per block",
+                ) from None
             self.metrics.bml_rejected.inc(1.0, "invalid")
             status = 400 if e.type == "PARSING_FAILURE" else 422
-            raise ApiError(status, "invalid_bml", _bml_message(e)) from None
+            raise ApiError(status, ErrorCode.INVALID_BML, _bml_message(e)) from None
 
     def check_bml(self, block: BMLBlock, char_id: str | None) -> list[str]:
         """The characters a block addresses (the path's, the block's characterId(s)), after
@@ -149,19 +151,21 @@ class Control:
             self.metrics.bml_rejected.inc(1.0, "character")
             raise ApiError(
                 422,
-                "invalid_bml",
+                ErrorCode.INVALID_BML,
                 f"the block's characterId ({', '.join(block.character_ids)}) does not name "
                 f"the character it was sent to ({char_id!r})",
             )
         if not chars:
             self.metrics.bml_rejected.inc(1.0, "character")
             raise ApiError(
-                422, "invalid_bml", "the block names no character: set characterId or 'character'"
+                422,
+                ErrorCode.INVALID_BML,
+                "the block names no character: set characterId or 'character'",
             )
         for c in chars:
             if c not in self.roster.records:
                 self.metrics.bml_rejected.inc(1.0, "unknown_character")
-                raise ApiError(404, "unknown_character", f"no character {c!r}")
+                raise ApiError(404, ErrorCode.UNKNOWN_CHARACTER, f"no character {c!r}")
         for b in block.behaviors:
             problem = None
             if isinstance(b, GestureBehavior):
@@ -176,7 +180,7 @@ class Control:
                 )
             if problem is not None:
                 self.metrics.bml_rejected.inc(1.0, "unknown_lexeme")
-                raise ApiError(422, "unknown_lexeme", f"behaviour {b.id!r}: {problem}")
+                raise ApiError(422, ErrorCode.UNKNOWN_LEXEME, f"behaviour {b.id!r}: {problem}")
         return chars
 
     def submit_bml(
@@ -189,7 +193,7 @@ class Control:
         """Queue a checked block for the next tick. The result (future and ``on_done``) is
         ``{"block_id", "characters", "start_tick", "warnings", "predictions"}``."""
         if self.realizer is None:
-            raise ApiError(503, "bml_unavailable", "this server has no BML realizer")
+            raise ApiError(503, ErrorCode.BML_UNAVAILABLE, "this server has no BML realizer")
         realizer = self.realizer
 
         def run(sim: Simulation) -> dict[str, Any]:
@@ -233,7 +237,7 @@ class Control:
         rec = self.blocks.get((char, block_id))
         if rec is None:
             raise ApiError(
-                404, "unknown_block", f"no block {block_id!r} was submitted for {char!r}"
+                404, ErrorCode.UNKNOWN_BLOCK, f"no block {block_id!r} was submitted for {char!r}"
             )
         return rec
 
@@ -321,7 +325,7 @@ class Control:
                 return parse_emotionml(data, max_bytes=self.max_bytes)
             return parse_emotion_json(data)
         except EmotionError as e:
-            raise ApiError(422, "invalid_emotion", str(e)) from None
+            raise ApiError(422, ErrorCode.INVALID_EMOTION, str(e)) from None
 
     def emotion_values(
         self, evaluation: object, activation: object, emotions: object
@@ -332,7 +336,7 @@ class Control:
         try:
             return parse_emotion_values(evaluation, activation, emotions)
         except EmotionError as e:
-            raise ApiError(422, "invalid_emotion", str(e)) from None
+            raise ApiError(422, ErrorCode.INVALID_EMOTION, str(e)) from None
 
     def set_emotion(
         self, char_id: str, req: EmotionRequest, on_done: DoneFn | None = None
@@ -379,19 +383,19 @@ def _bml_message(e: BMLError) -> str:
 def engine_error(e: BaseException) -> ApiError:
     """The REST answer to an operation that failed in the engine."""
     if isinstance(e, UnknownCharacter):
-        return ApiError(404, "unknown_character", str(e))
+        return ApiError(404, ErrorCode.UNKNOWN_CHARACTER, str(e))
     if isinstance(e, BMLError):
-        return ApiError(422, "invalid_bml", _bml_message(e))
+        return ApiError(422, ErrorCode.INVALID_BML, _bml_message(e))
     if isinstance(e, BlockRefused):
-        return ApiError(422, "invalid_bml", str(e))
+        return ApiError(422, ErrorCode.INVALID_BML, str(e))
     if isinstance(e, ValueError | KeyError):
-        return ApiError(422, "invalid_request", str(e))
+        return ApiError(422, ErrorCode.INVALID_REQUEST, str(e))
     from .host import EngineStopped
 
     if isinstance(e, EngineStopped):
-        return ApiError(503, "engine_unavailable", str(e))
+        return ApiError(503, ErrorCode.ENGINE_UNAVAILABLE, str(e))
     log.error("engine operation failed", exc_info=e)
-    return ApiError(500, "internal_error", f"the engine failed: {type(e).__name__}: {e}")
+    return ApiError(500, ErrorCode.INTERNAL_ERROR, f"the engine failed: {type(e).__name__}: {e}")
 
 
 OnResult = Callable[[Any, BaseException | None], None]

@@ -12,6 +12,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from posecast_protocol.errors import ErrorCode
+
 from .metrics import Metrics
 
 log = logging.getLogger("posecast.api")
@@ -22,14 +24,13 @@ class ApiError(Exception):
 
     Args:
         status: the HTTP status.
-        code: a stable machine-readable code (the protocol's error codes where they fit:
-            ``unknown_character``, ``invalid_bml``, ``unauthorized`` ...).
+        code: a stable machine-readable code, one of the protocol's (SPEC.md, section 6).
         message: a precise explanation naming the offending field or limit.
         headers: extra response headers (``WWW-Authenticate``, ``Retry-After``).
     """
 
     def __init__(
-        self, status: int, code: str, message: str, headers: Mapping[str, str] | None = None
+        self, status: int, code: ErrorCode, message: str, headers: Mapping[str, str] | None = None
     ) -> None:
         super().__init__(f"{status} {code}: {message}")
         self.status = status
@@ -38,8 +39,8 @@ class ApiError(Exception):
         self.headers = dict(headers or {})
 
 
-def error_body(code: str, message: str, **extra: Any) -> dict[str, Any]:
-    return {"error": {"code": code, "message": message, **extra}}
+def error_body(code: ErrorCode, message: str, **extra: Any) -> dict[str, Any]:
+    return {"error": {"code": code.value, "message": message, **extra}}
 
 
 #: The shape of every error answer, for the OpenAPI page.
@@ -96,8 +97,10 @@ def describe_validation(errors: Sequence[Mapping[str, Any]]) -> str:
 def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
     """Answer every error in the one JSON shape, and count it."""
 
-    def answer(status: int, code: str, message: str, headers: Mapping[str, str] | None = None):
-        metrics.errors.inc(1.0, code)
+    def answer(
+        status: int, code: ErrorCode, message: str, headers: Mapping[str, str] | None = None
+    ) -> JSONResponse:
+        metrics.errors.inc(1.0, code.value)
         return JSONResponse(error_body(code, message), status_code=status, headers=headers)
 
     @app.exception_handler(ApiError)
@@ -110,12 +113,13 @@ def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
         if any(e.get("type") == "json_invalid" for e in errors):
             detail = next(e for e in errors if e.get("type") == "json_invalid")
             ctx = detail.get("ctx") or {}
-            return answer(400, "malformed_json", f"invalid JSON: {ctx.get('error', detail['msg'])}")
-        return answer(422, "invalid_field", describe_validation(errors))
+            message = f"invalid JSON: {ctx.get('error', detail['msg'])}"
+            return answer(400, ErrorCode.MALFORMED_JSON, message)
+        return answer(422, ErrorCode.INVALID_FIELD, describe_validation(errors))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        codes = {404: "not_found", 405: "method_not_allowed"}
+        codes = {404: ErrorCode.NOT_FOUND, 405: ErrorCode.METHOD_NOT_ALLOWED}
         msg = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
         if exc.status_code == 404 and msg == "Not Found":
             msg = f"no such endpoint: {request.method} {request.url.path}"
@@ -123,7 +127,7 @@ def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
             msg = f"{request.method} is not allowed on {request.url.path}"
         return answer(
             exc.status_code,
-            codes.get(exc.status_code, "http_error"),
+            codes.get(exc.status_code, ErrorCode.HTTP_ERROR),
             msg,
             getattr(exc, "headers", None),
         )
@@ -131,4 +135,4 @@ def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unexpected error on %s %s", request.method, request.url.path)
-        return answer(500, "internal_error", f"the server failed: {type(exc).__name__}")
+        return answer(500, ErrorCode.INTERNAL_ERROR, f"the server failed: {type(exc).__name__}")

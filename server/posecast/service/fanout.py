@@ -559,7 +559,7 @@ class Fanout:
         c.warned_at = now
         c.dropped_warned = c.frames_dropped
         msg = warning(
-            "frames_dropped",
+            ErrorCode.FRAMES_DROPPED,
             f"{n} frame(s) not sent since the last warning ({c.frames_dropped} in all): more "
             f"than {self.write_limit} bytes wait to be sent to this client; it is closed "
             f"after {self.slow_seconds:g} s of skipped frames",

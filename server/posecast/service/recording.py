@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from posecast_protocol.errors import ProtocolError
+from posecast_protocol.errors import ErrorCode, ProtocolError
 from posecast_protocol.frames import PoseFrame
 from posecast_protocol.schema import CharacterTable
 
@@ -130,21 +130,25 @@ class Recordings:
     def get(self, rec_id: str) -> Recording:
         rec = self.items.get(rec_id)
         if rec is None:
-            raise ApiError(404, "unknown_recording", f"no recording {rec_id!r}")
+            raise ApiError(404, ErrorCode.UNKNOWN_RECORDING, f"no recording {rec_id!r}")
         return rec
 
     def start(self, st: ServiceState, req: RecordingCreate) -> Recording:
         active = sum(1 for r in self.items.values() if r.status == "recording")
         if active >= MAX_ACTIVE:
             raise ApiError(
-                429, "limit_exceeded", f"{MAX_ACTIVE} recordings are running; wait for one to end"
+                429,
+                ErrorCode.LIMIT_EXCEEDED,
+                f"{MAX_ACTIVE} recordings are running; wait for one to end",
             )
         if req.characters == "all":
             selection: Any = "all"
             count = max(1, len(st.roster))
         else:
             if not 1 <= len(req.characters) <= 1000:
-                raise ApiError(422, "invalid_field", "characters: give 1..1000 ids or 'all'")
+                raise ApiError(
+                    422, ErrorCode.INVALID_FIELD, "characters: give 1..1000 ids or 'all'"
+                )
             for c in req.characters:
                 st.roster.get(c)  # 404 unknown_character
             selection = tuple(dict.fromkeys(req.characters))
@@ -154,7 +158,7 @@ class Recordings:
         if target * count > MAX_CHARACTER_FRAMES:
             raise ApiError(
                 422,
-                "limit_exceeded",
+                ErrorCode.LIMIT_EXCEEDED,
                 f"{count} characters x {target} frames exceeds the {MAX_CHARACTER_FRAMES} "
                 "character-frames a recording may hold; record fewer characters or seconds",
             )
@@ -167,7 +171,7 @@ class Recordings:
         try:
             tap.start()
         except ProtocolError as e:
-            raise ApiError(404, e.code.value, e.message) from None
+            raise ApiError(404, e.code, e.message) from None
         rec.tap = tap
         self._forget_old()
         self.items[rec_id] = rec

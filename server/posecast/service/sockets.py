@@ -36,6 +36,7 @@ from posecast_protocol.client_messages import (
 from posecast_protocol.errors import ErrorCode, ProtocolError
 from posecast_protocol.frames import Encoding
 from posecast_protocol.server_messages import ack, bye, encode_server_message, pong, subscribed
+from posecast_protocol.server_messages import error as error_message
 from posecast_protocol.server_messages import unsubscribed as unsubscribed_message
 from posecast_protocol.wire import Format
 
@@ -89,13 +90,6 @@ class WsPeer:
         await self._send({"type": "websocket.send", "bytes": data})
 
 
-def _error(code: str, message: str, request_id: str | int | None) -> dict[str, Any]:
-    d: dict[str, Any] = {"type": "error", "code": code, "message": message}
-    if request_id is not None:
-        d["request_id"] = request_id
-    return d
-
-
 #: WebSocket close code for an internal error (SPEC.md, 1).
 CLOSE_INTERNAL = 1011
 
@@ -129,9 +123,9 @@ class SessionBase:
     def encode(self, msg: dict[str, Any]) -> str | bytes:
         return encode_server_message(msg, self.fmt)
 
-    def error(self, code: str, message: str, request_id: str | int | None) -> None:
-        self.state.metrics.errors.inc(1.0, code)
-        self.send(self.encode(_error(code, message, request_id)))
+    def error(self, code: ErrorCode, message: str, request_id: str | int | None) -> None:
+        self.state.metrics.errors.inc(1.0, code.value)
+        self.send(self.encode(error_message(code, message, request_id)))
 
     def _set_send_buffer(self, transport: Any) -> None:
         """Set the kernel send buffer of ``transport``'s socket to
@@ -163,7 +157,7 @@ class SessionBase:
                 err = self.state.limiter.api_error(wait)
                 self.error(err.code, err.message, e.request_id)
             else:
-                self.error(e.code.value, e.message, e.request_id)
+                self.error(e.code, e.message, e.request_id)
             return
         if wait > 0:
             err = self.state.limiter.api_error(wait)
@@ -172,7 +166,7 @@ class SessionBase:
         try:
             self.handle(parsed)
         except ProtocolError as e:
-            self.error(e.code.value, e.message, e.request_id)
+            self.error(e.code, e.message, e.request_id)
         except ApiError as e:
             self.error(e.code, e.message, _rid(parsed))
         except AuthError as e:
@@ -373,7 +367,7 @@ def _rid(m: ClientMessage) -> str | int | None:
 class Refusal:
     """Why a socket is refused: the ``error`` code and message, and the ``bye`` code."""
 
-    code: str
+    code: ErrorCode
     message: str
     bye_code: ErrorCode
 
@@ -381,7 +375,7 @@ class Refusal:
         """The ``error`` and ``bye`` messages to send before closing."""
         return [
             encode_server_message(m, fmt)
-            for m in (_error(self.code, self.message, None), bye(self.bye_code, self.message))
+            for m in (error_message(self.code, self.message), bye(self.bye_code, self.message))
         ]
 
     @property
@@ -403,7 +397,7 @@ def admit(
     fmt: Format = "msgpack" if fmt_arg == "msgpack" else "json"
     if fmt_arg not in ("json", "msgpack"):
         msg = f"the query parameter format must be 'json' or 'msgpack', got {fmt_arg[:40]!r}"
-        return Refusal(ErrorCode.INVALID_FIELD.value, msg, ErrorCode.POLICY), fmt
+        return Refusal(ErrorCode.INVALID_FIELD, msg, ErrorCode.POLICY), fmt
     scope = KeyScope.STREAM if kind == "stream" else KeyScope.CONTROL
     try:
         principal = state.auth.authenticate(headers, query.get("key"), client)
@@ -413,12 +407,12 @@ def admit(
         return Refusal(e.code, e.message, code), fmt
     if state.closing:
         return Refusal(
-            ErrorCode.SHUTTING_DOWN.value, "the server is shutting down", ErrorCode.SHUTTING_DOWN
+            ErrorCode.SHUTTING_DOWN, "the server is shutting down", ErrorCode.SHUTTING_DOWN
         ), fmt
     limit = state.settings.limits.max_stream_connections
     if len(state.sessions) >= limit:
         msg = f"the server holds its maximum of {limit} sockets; try again later"
-        return Refusal(ErrorCode.LIMIT_EXCEEDED.value, msg, ErrorCode.LIMIT_EXCEEDED), fmt
+        return Refusal(ErrorCode.LIMIT_EXCEEDED, msg, ErrorCode.LIMIT_EXCEEDED), fmt
     return principal, fmt
 
 
@@ -428,7 +422,7 @@ async def serve_socket(state: ServiceState, ws: WebSocket, kind: SessionKind) ->
     principal, fmt = admit(state, kind, ws.headers, ws.query_params, client)
     await ws.accept()
     if isinstance(principal, Refusal):
-        state.metrics.errors.inc(1.0, principal.code)
+        state.metrics.errors.inc(1.0, principal.code.value)
         for data in principal.messages(fmt):
             await (ws.send_text(data) if isinstance(data, str) else ws.send_bytes(data))
         await ws.close(principal.close_code, principal.bye_code.value)

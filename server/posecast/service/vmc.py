@@ -25,7 +25,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from posecast_protocol.errors import ProtocolError
+from posecast_protocol.errors import ErrorCode, ProtocolError
 from posecast_protocol.frames import PoseFrame
 from posecast_protocol.schema import CharacterTable
 
@@ -199,11 +199,11 @@ class VmcSenders:
 
     async def add(self, state: ServiceState, target: VmcTarget) -> VmcSender:
         if len(self.items) >= MAX_SENDERS:
-            raise ApiError(429, "limit_exceeded", f"at most {MAX_SENDERS} VMC senders")
+            raise ApiError(429, ErrorCode.LIMIT_EXCEEDED, f"at most {MAX_SENDERS} VMC senders")
         try:
             check_target(target, state.settings.vmc_allow_remote)
         except VmcError as e:
-            raise ApiError(422, "invalid_field", str(e)) from None
+            raise ApiError(422, ErrorCode.INVALID_FIELD, str(e)) from None
         sender = VmcSender(f"vmc{next(self._ids)}", state, target)
         await sender.start()
         self.items[sender.id] = sender
@@ -222,7 +222,7 @@ class VmcSenders:
     async def remove(self, sender_id: str) -> None:
         sender = self.items.pop(sender_id, None)
         if sender is None:
-            raise ApiError(404, "unknown_vmc_sender", f"no VMC sender {sender_id!r}")
+            raise ApiError(404, ErrorCode.UNKNOWN_VMC_SENDER, f"no VMC sender {sender_id!r}")
         await sender.stop()
 
     async def stop_all(self) -> None:

@@ -10,6 +10,8 @@ from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, Request
 
+from posecast_protocol.errors import ErrorCode
+
 from ..auth import AuthError, Principal
 from ..control import engine_error
 from ..errors import ApiError
@@ -64,11 +66,13 @@ async def engine(fut: Awaitable[T]) -> T:
         async with asyncio.timeout(ENGINE_TIMEOUT):
             return await fut
     except TimeoutError:
-        raise ApiError(503, "engine_unavailable", "the engine did not tick in time") from None
+        raise ApiError(
+            503, ErrorCode.ENGINE_UNAVAILABLE, "the engine did not tick in time"
+        ) from None
     except ApiError:
         raise
     except EngineStopped as e:
-        raise ApiError(503, "engine_unavailable", str(e)) from None
+        raise ApiError(503, ErrorCode.ENGINE_UNAVAILABLE, str(e)) from None
     except Exception as e:
         raise engine_error(e) from None
 
@@ -82,7 +86,7 @@ async def json_body(request: Request) -> Any:
     try:
         return json.loads(raw, parse_constant=_no_constant)
     except (ValueError, UnicodeDecodeError) as e:
-        raise ApiError(400, "malformed_json", f"invalid JSON: {e}") from None
+        raise ApiError(400, ErrorCode.MALFORMED_JSON, f"invalid JSON: {e}") from None
 
 
 def _no_constant(name: str) -> Any:
@@ -93,6 +97,6 @@ def unsupported(request: Request, allowed: tuple[str, ...]) -> ApiError:
     got = media_type(request) or "none"
     return ApiError(
         415,
-        "unsupported_media_type",
+        ErrorCode.UNSUPPORTED_MEDIA_TYPE,
         f"Content-Type {got!r} is not accepted here; use one of: {', '.join(allowed)}",
     )

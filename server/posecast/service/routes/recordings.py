@@ -8,6 +8,8 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 
+from posecast_protocol.errors import ErrorCode
+
 from ...formats.take import MEDIA_TYPES, TakeError, export_bytes
 from ..errors import ApiError, error_responses
 from ..recording import MAX_SECONDS, RecordingCreate, RecordingPublic, Recordings
@@ -103,16 +105,16 @@ async def export(
     """The take as BVH (one character) or USD (any), at the recording's frame rate."""
     rec = recs.get(rec_id)
     if rec.status == "recording":
-        raise ApiError(409, "recording_in_progress", f"recording {rec_id} is not done yet")
+        raise ApiError(409, ErrorCode.RECORDING_IN_PROGRESS, f"recording {rec_id} is not done yet")
     if rec.status == "failed" and not rec.builder.num_frames:
-        raise ApiError(409, "recording_failed", rec.error or "the recording failed")
+        raise ApiError(409, ErrorCode.RECORDING_FAILED, rec.error or "the recording failed")
     if format == "bvh" and (character is None or len(character) != 1):
         if character is None and len(rec.builder.ids) == 1:
             character = [rec.builder.ids[0]]
         else:
             raise ApiError(
                 400,
-                "invalid_field",
+                ErrorCode.INVALID_FIELD,
                 "character: BVH holds one skeleton; name exactly one of "
                 f"{', '.join(rec.builder.ids[:10])}",
             )
@@ -120,9 +122,9 @@ async def export(
         take = rec.take()
         data = await asyncio.to_thread(export_bytes, take, format, character)
     except TakeError as e:
-        raise ApiError(400, "invalid_field", str(e)) from None
+        raise ApiError(400, ErrorCode.INVALID_FIELD, str(e)) from None
     except ImportError as e:
-        raise ApiError(501, "usd_unavailable", str(e)) from None
+        raise ApiError(501, ErrorCode.USD_UNAVAILABLE, str(e)) from None
     name = rec_id if not character or len(character) != 1 else f"{rec_id}-{character[0]}"
     return Response(
         data,
