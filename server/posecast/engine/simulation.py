@@ -1,9 +1,10 @@
 """The engine's front door: named characters over a ``Crowd``, one ``step`` per tick.
 
 ``Simulation`` owns the tick counter (the engine's only clock), maps character ids to
-crowd slots, queues requests so that they take effect at the next tick, and steps the whole
-crowd once per tick. It is pure: no sockets, no asyncio, no wall clock. The service layer
-calls it from its ticker; offline tools call it in a loop.
+crowd slots, and steps the whole crowd once per tick: what changes between two steps shows
+in the next step's output (the service queues its requests for that moment, ``host``). It
+is pure: no sockets, no asyncio, no wall clock. The service layer calls it from its ticker;
+offline tools call it in a loop.
 """
 
 from __future__ import annotations
@@ -91,7 +92,6 @@ class Simulation:
         # the last tick's ids and slots: reused while no character came or went
         self._ids: tuple[NDArray[np.int64], NDArray[np.object_]] | None = None
         self.layers: list[LayerProvider] = []
-        self._pending: list[Callable[[], None]] = []
 
     # ------------------------------------------------------------------ characters
     def character_seed(self, char_id: str) -> int:
@@ -174,16 +174,9 @@ class Simulation:
         return (float(p[0]), float(p[1]), float(p[2])), float(self.crowd.heading[s])
 
     # ------------------------------------------------------------------ ticking
-    def defer(self, fn: Callable[[], None]) -> None:
-        """Run ``fn`` at the start of the next tick (requests take effect at the next tick)."""
-        self._pending.append(fn)
-
     def step(self) -> TickResult:
         """Advance one tick and return every character's pose and the tick's events."""
         self.tick += 1
-        pending, self._pending = self._pending, []
-        for fn in pending:
-            fn()
         events: list[FeedbackEvent] = []
         overlays: list[Overlay] = []
         for provider in self.layers:

@@ -39,7 +39,7 @@ from posecast.engine.core.emotion import STYLES
 from posecast.engine.core.kinematics import fk_canonical
 from posecast.engine.database import annotate
 from posecast.engine.database.build import DB_FPS, ClipData, assemble
-from posecast.engine.database.motiondb import FULL_DISC, SYNC_POINTS, ClipKind, MotionDB, Posture
+from posecast.engine.database.motiondb import FULL_DISC, SYNC_POINTS, ClipKind, MotionDB
 from posecast.engine.database.segment import SegmentParams, rest_category, segment_idle
 from posecast.engine.database.shift_emotion import annotate_shift_emotions
 
@@ -671,12 +671,3 @@ def build_database(
     annotate_shift_emotions(db)
     db.meta["build_seconds"] = round(time.perf_counter() - t0, 2)
     return db
-
-
-def posture_counts(db: MotionDB) -> dict[str, int]:
-    """REST clips per resting category, keyed ``"left"``, ``"right"``, ``"both"``."""
-    rests = db.clips_of_kind(ClipKind.REST)
-    frm = np.asarray(db.clip_from)[rests]
-    return {
-        p.label: int(np.sum(frm == int(p))) for p in (Posture.LEFT, Posture.RIGHT, Posture.BOTH)
-    }

@@ -396,6 +396,3 @@ def engine_error(e: BaseException) -> ApiError:
         return ApiError(503, ErrorCode.ENGINE_UNAVAILABLE, str(e))
     log.error("engine operation failed", exc_info=e)
     return ApiError(500, ErrorCode.INTERNAL_ERROR, f"the engine failed: {type(e).__name__}: {e}")
-
-
-OnResult = Callable[[Any, BaseException | None], None]

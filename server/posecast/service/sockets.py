@@ -90,10 +90,6 @@ class WsPeer:
         await self._send({"type": "websocket.send", "bytes": data})
 
 
-#: WebSocket close code for an internal error (SPEC.md, 1).
-CLOSE_INTERNAL = 1011
-
-
 class SessionBase:
     """What both pose-stream endpoints do with a connection's messages, whatever carries
     them: rate limiting, parsing, subscriptions, ping, BML and emotion, errors.

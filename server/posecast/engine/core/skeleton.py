@@ -166,11 +166,6 @@ def posture_vector(root_pos: NDArray[Any], expmaps: NDArray[Any]) -> NDArray[Any
     return np.concatenate([root_pos, expmaps.reshape(*lead, -1)], axis=-1)
 
 
-def split_posture(v: NDArray[Any]) -> tuple[NDArray[Any], NDArray[Any]]:
-    """Inverse of ``posture_vector``: ``(..., 3 + 3J)`` -> ``(..., 3)`` and ``(..., J, 3)``."""
-    return v[..., :3], v[..., 3:].reshape(*v.shape[:-1], -1, 3)
-
-
 # ---------------------------------------------------------------------------------------
 # Alias profiles: source joint name -> canonical joint name. A source joint absent from a
 # profile is ignored (its rotation still carries its children through forward kinematics).
