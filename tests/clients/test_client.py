@@ -18,10 +18,14 @@ from posecast.engine.core.kinematics import fk_canonical
 from posecast.engine.core.skeleton import CANONICAL
 from posecast.formats.bvh import read_bvh
 from posecast.formats.retarget import retarget
-from posecast_client import Disconnected, ServerError, connect, forward_kinematics
+from posecast_client import Disconnected, Frame, ServerError, connect
 from posecast_client.client import _urls
-from posecast_protocol import decode_frame, encode_frame
+from posecast_protocol import Encoding, decode_frame, encode_frame, read_frame_header
 from posecast_protocol.quaternions import xyzw_from_wxyz
+from posecast_protocol.schema import Schema
+
+#: The stream's skeleton as a client receives it (the ``schema`` message).
+SCHEMA = Schema(CANONICAL.names, CANONICAL.parents, CANONICAL.offsets, CANONICAL.end_offsets, 0.9)
 
 EXAMPLES = REPO_ROOT / "clients" / "python" / "examples"
 
@@ -37,26 +41,24 @@ def real_motion(mocap_dir: Path) -> tuple[np.ndarray, np.ndarray]:
 def test_client_fk_matches_the_engine_on_real_motion(real_motion: tuple) -> None:
     root, q_wxyz = real_motion
     _, want = fk_canonical(root, q_wxyz)
-    got = forward_kinematics(CANONICAL.parents, CANONICAL.offsets, root, xyzw_from_wxyz(q_wxyz))
+    got = SCHEMA.forward_kinematics(root, xyzw_from_wxyz(q_wxyz))
     np.testing.assert_allclose(got, want, atol=1e-9)
     # Through the wire (q16, the default encoding): within a millimetre everywhere.
     frame = decode_frame(encode_frame(7, 0.0, 0, np.arange(root.shape[0]), root, q_wxyz))
-    wire = forward_kinematics(
-        CANONICAL.parents, CANONICAL.offsets, frame.root_positions, frame.rotations
-    )
+    wire = SCHEMA.forward_kinematics(frame.root_positions, frame.rotations)
     err = np.linalg.norm(wire - want, axis=-1)
     assert err.max() < 1e-3, err.max()
+    # A client's frame computes the same from the schema it was sent.
+    data = encode_frame(7, 0.0, 0, np.arange(5), root[:5], q_wxyz[:5], encoding=Encoding.F32)
+    f = Frame(read_frame_header(data), data, 0.0, [None] * 5, SCHEMA)
+    np.testing.assert_allclose(f.fk_positions, want[:5], atol=1e-5)
 
 
 def test_client_fk_checks_shapes() -> None:
-    with pytest.raises(ValueError, match=r"offsets must have shape \(25, 3\)"):
-        forward_kinematics(
-            CANONICAL.parents, np.zeros((24, 3)), np.zeros((1, 3)), np.zeros((1, 25, 4))
-        )
+    with pytest.raises(ValueError, match=r"offsets and end_offsets \(25, 3\)"):
+        Schema(CANONICAL.names, CANONICAL.parents, np.zeros((24, 3)), CANONICAL.end_offsets, 0.9)
     with pytest.raises(ValueError, match=r"rotations \(N, 25, 4\)"):
-        forward_kinematics(
-            CANONICAL.parents, CANONICAL.offsets, np.zeros((2, 3)), np.zeros((1, 25, 4))
-        )
+        SCHEMA.forward_kinematics(np.zeros((2, 3)), np.zeros((1, 25, 4)))
 
 
 def test_client_does_not_import_the_engine() -> None:

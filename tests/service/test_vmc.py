@@ -22,7 +22,7 @@ from posecast.engine.core.kinematics import fk_canonical
 from posecast.engine.core.skeleton import CANONICAL, HUMAN_BODY_BONES
 from posecast.formats.bvh import read_bvh
 from posecast.formats.retarget import retarget
-from posecast.formats.vmc import (
+from posecast.formats.vmc_messages import (
     VMC_BONES,
     encode_vmc_frame,
     to_unity_positions,

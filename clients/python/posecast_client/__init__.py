@@ -9,12 +9,12 @@ Needs only numpy, websockets, httpx and ``posecast_protocol`` (never the engine)
     async for frame in client.frames():
         frame.rotations      # (N, J, 4) float32 local quaternions x, y, z, w
         frame.fk_positions   # (N, J, 3) world joint positions, computed here
+                             # (client.schema.forward_kinematics: posecast_protocol.Schema)
 """
 
 from posecast_protocol.client_messages import Box, Region
 
 from .client import BlockFeedback, Disconnected, Frame, PosecastClient, ServerError, connect
-from .fk import forward_kinematics
 
 __all__ = [
     "BlockFeedback",
@@ -25,5 +25,4 @@ __all__ = [
     "Region",
     "ServerError",
     "connect",
-    "forward_kinematics",
 ]

@@ -60,8 +60,6 @@ from posecast_protocol.schema import CharacterTable, Schema
 from posecast_protocol.server_messages import parse_server_message
 from posecast_protocol.wire import BinaryKind, binary_kind
 
-from .fk import forward_kinematics
-
 
 class ServerError(Exception):
     """The server refused a request: ``code`` (e.g. ``unknown_character``) and ``message``;
@@ -152,9 +150,7 @@ class Frame:
         """``(N, J, 3)`` float64 world joint positions computed here from the schema."""
         if self.schema is None:
             raise RuntimeError("no schema received yet")
-        return forward_kinematics(
-            self.schema.parents, self.schema.offsets, self.root_positions, self.rotations
-        )
+        return self.schema.forward_kinematics(self.root_positions, self.rotations)
 
 
 @dataclass

@@ -165,7 +165,7 @@ def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
         if v is not None:
             out[name] = v
     if args.vmc:
-        from ..service.vmc import parse_vmc_target
+        from ..service.vmc_sender import parse_vmc_target
 
         remote = bool(args.vmc_allow_remote)
         out["vmc"] = [str(parse_vmc_target(t, allow_remote=remote)) for t in args.vmc]

@@ -33,7 +33,7 @@ from .settings import Settings
 from .sockets import TransportCapture, serve_socket
 from .state import ServiceState
 from .viewer import install_viewer
-from .vmc import VmcSenders
+from .vmc_sender import VmcSenders
 
 log = logging.getLogger("posecast.service")
 

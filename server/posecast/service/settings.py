@@ -156,7 +156,7 @@ class Settings(BaseSettings):
     server_name: str = Field(default="posecast", description="name sent in hello messages")
     vmc: list[str] = Field(
         default_factory=list,
-        description="VMC (OSC over UDP) outputs, HOST:PORT:CHARACTER each (service.vmc)",
+        description="VMC (OSC over UDP) outputs, HOST:PORT:CHARACTER each (service.vmc_sender)",
     )
     vmc_allow_remote: bool = Field(
         default=False, description="allow VMC targets that are not loopback addresses"

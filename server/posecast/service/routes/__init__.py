@@ -9,7 +9,7 @@ module per resource, each with a module-level ``router``.
 ``reference``             ``/v1/database``, ``/v1/lexicon``, ``/v1/skeleton``
 ``metrics``               ``GET /metrics``
 ``recordings``            ``/v1/recordings`` (``service.recording`` keeps them)
-``vmc``                   ``/v1/vmc`` (``service.vmc`` keeps the senders)
+``vmc``                   ``/v1/vmc`` (``service.vmc_sender`` keeps the senders)
 ========================  =============================================================
 
 ``deps`` holds what they share: the app's state as a dependency (``State``), the key and

@@ -1,5 +1,5 @@
 """``/v1/vmc``: the VMC (OSC over UDP) senders, added and removed at run time (admin scope;
-``service.vmc`` keeps the senders)."""
+``service.vmc_sender`` keeps the senders)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Request, Response
 
 from ..errors import error_responses
-from ..vmc import VmcSenders, VmcTarget, VmcTargetIn
+from ..vmc_sender import VmcSenders, VmcTarget, VmcTargetIn
 from .deps import AdminDep, State
 
 router = APIRouter(tags=["vmc"])

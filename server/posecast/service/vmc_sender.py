@@ -1,4 +1,4 @@
-"""VMC output: optional OSC-over-UDP senders, one per (target, character).
+"""The VMC senders: optional OSC-over-UDP streams, one per (target, character).
 
 Configured at start (``posecast serve --vmc HOST:PORT:CHARACTER``, repeatable; settings
 field ``vmc``) or at run time (``POST /v1/vmc`` ``{"host", "port", "character"}``,
@@ -8,7 +8,7 @@ trusts whatever reaches its port.
 
 Each sender is a :class:`~.taps.FrameTap` on its character (exact ``f32`` frames), so it
 runs in its own task, never in the tick: every frame it gets becomes the VMC bundles of
-``formats.vmc.encode_vmc_frame`` (``/VMC/Ext/T`` = frame number / tick rate, the bundles'
+``formats.vmc_messages.encode_vmc_frame`` (``/VMC/Ext/T`` = frame number / tick rate, the bundles'
 time tag = the frame's server timestamp), sent without waiting (UDP). A character that
 does not exist yet, or is deleted and created again, simply sends nothing meanwhile.
 """
@@ -29,7 +29,7 @@ from posecast_protocol.errors import ErrorCode, ProtocolError
 from posecast_protocol.frames import PoseFrame
 from posecast_protocol.schema import CharacterTable
 
-from ..formats.vmc import encode_vmc_frame
+from ..formats.vmc_messages import encode_vmc_frame
 from .errors import ApiError
 from .state import ServiceState
 from .taps import FrameTap

@@ -1,5 +1,6 @@
-"""VMC (virtual motion capture) output: a character's pose as OSC bundles, as VTuber tools
-(VSeeFace, VirtualMotionCapture, Warudo, EVMC4U in Unity) receive them over UDP.
+"""The VMC (virtual motion capture) messages of a pose: a character's pose as OSC bundles,
+as VTuber tools (VSeeFace, VirtualMotionCapture, Warudo, EVMC4U in Unity) receive them over
+UDP (``service.vmc_sender`` sends them).
 
 Per frame: ``/VMC/Ext/OK 1`` (model loaded), ``/VMC/Ext/T`` (time, float seconds),
 ``/VMC/Ext/Root/Pos "root" px py pz qx qy qz qw`` and one ``/VMC/Ext/Bone/Pos name px py
