@@ -10,6 +10,7 @@ canonical wire form and :func:`encode_client_message` serializes it.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal, overload
 
@@ -451,7 +452,7 @@ def _parse_emotion(f: _Fields) -> Emotion:
     )
 
 
-_PARSERS: dict[str, Any] = {
+_PARSERS: dict[str, Callable[[_Fields], ClientMessage]] = {
     "subscribe": _parse_subscribe,
     "unsubscribe": _parse_unsubscribe,
     "ping": _parse_ping,

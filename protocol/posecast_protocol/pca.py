@@ -80,11 +80,11 @@ class PcaBasis:
 
     @property
     def num_joints(self) -> int:
-        return self.mean.shape[0] // 3
+        return int(self.mean.shape[0]) // 3
 
     @property
     def num_components(self) -> int:
-        return self.components.shape[0]
+        return int(self.components.shape[0])
 
     @classmethod
     def fit(cls, rotations_wxyz: ArrayLike, num_components: int, basis_id: int = 0) -> PcaBasis:
@@ -119,7 +119,7 @@ class PcaBasis:
         components' entries of axis c, so the features are never interleaved.
         """
         comps = self.components[:k].reshape(k, self.num_joints, 3)
-        out = expmaps[0] @ comps[:, :, 0].T
+        out: NDArray[np.float32] = expmaps[0] @ comps[:, :, 0].T
         out += expmaps[1] @ comps[:, :, 1].T
         out += expmaps[2] @ comps[:, :, 2].T
         out -= self.mean @ self.components[:k].T

@@ -36,9 +36,9 @@ def wxyz_from_xyzw(q: ArrayLike) -> NDArray[Any]:
 
 def normalize(q: ArrayLike) -> F64:
     """Unit quaternions ``(..., 4)`` float64; a zero quaternion becomes the identity."""
-    q = np.asarray(q, dtype=np.float64)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    out = q / np.where(n > 0.0, n, 1.0)
+    a = np.asarray(q, dtype=np.float64)
+    n = np.linalg.norm(a, axis=-1, keepdims=True)
+    out: F64 = a / np.where(n > 0.0, n, 1.0)
     out[..., 3] = np.where(n[..., 0] > 0.0, out[..., 3], 1.0)
     return out
 
@@ -65,11 +65,12 @@ def yaw(q: ArrayLike) -> F64:
 
     ``atan2(f_x, f_z)`` of ``f = R(q) (0, 0, 1)``; 0 when ``f`` is vertical.
     """
-    q = np.asarray(q, dtype=np.float64)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    a = np.asarray(q, dtype=np.float64)
+    x, y, z, w = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     fx = 2.0 * (x * z + w * y)
     fz = 1.0 - 2.0 * (x * x + y * y)
-    return np.arctan2(fx, fz)
+    angle: F64 = np.arctan2(fx, fz)
+    return angle
 
 
 def from_yaw(angle: ArrayLike) -> F64:
@@ -297,7 +298,8 @@ def expmap_planes(p: NDArray[np.float32]) -> NDArray[np.float32]:
     np.maximum(s, np.float32(1e-30), out=s)
     theta /= s
     theta *= np.float32(1.0) - np.float32(2.0) * np.signbit(w)  # q and -q: take the w >= 0 one
-    return p[:3] * theta
+    out: NDArray[np.float32] = p[:3] * theta
+    return out
 
 
 def unpack_smallest_three(words: ArrayLike) -> F64:
@@ -325,8 +327,9 @@ def unpack_smallest_three(words: ArrayLike) -> F64:
 
 def rotate(q: ArrayLike, v: ArrayLike) -> F64:
     """Rotate vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)`` x, y, z, w."""
-    q = np.asarray(q, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
-    u = q[..., :3]
-    t = 2.0 * np.cross(u, v)
-    return v + q[..., 3:] * t + np.cross(u, t)
+    qa = np.asarray(q, dtype=np.float64)
+    va = np.asarray(v, dtype=np.float64)
+    u = qa[..., :3]
+    t = 2.0 * np.cross(u, va)
+    out: F64 = va + qa[..., 3:] * t + np.cross(u, t)
+    return out

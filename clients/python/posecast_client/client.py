@@ -534,7 +534,9 @@ def _block_id(bml: str | Mapping[str, Any]) -> str:
         return ""
 
 
-def _json_or_raise(r: httpx.Response) -> Any:
+def _json_or_raise(r: httpx.Response) -> dict[str, Any]:
+    """The JSON object of a successful answer; ``ServerError`` for an error answer (or an
+    answer that is not a JSON object)."""
     try:
         body = r.json()
     except json.JSONDecodeError:
@@ -542,6 +544,9 @@ def _json_or_raise(r: httpx.Response) -> Any:
     if r.status_code >= 400:
         err = (body or {}).get("error", {}) if isinstance(body, dict) else {}
         raise ServerError(str(err.get("code", "http_error")), str(err.get("message", r.text)),
+                          r.status_code)  # fmt: skip
+    if not isinstance(body, dict):
+        raise ServerError("http_error", f"expected a JSON object, got {r.text[:80]!r}",
                           r.status_code)  # fmt: skip
     return body
 

@@ -214,7 +214,7 @@ def load_settings(config_file: str | Path | None = None, **overrides: Any) -> Se
     if not path.is_file():
         raise SettingsError(f"config file {path} does not exist")
     cfg = SettingsConfigDict(**{**Settings.model_config, "toml_file": path})
-    file_settings = type("FileSettings", (Settings,), {"model_config": cfg})
+    file_settings: type[Settings] = type("FileSettings", (Settings,), {"model_config": cfg})
     return file_settings(**overrides)
 
 

@@ -19,7 +19,7 @@ errs = error_responses
 @router.get("/v1/database", responses=errs(401, 403, 429))
 def get_database(st: State) -> dict[str, Any]:
     """What the motion database holds."""
-    return _finite_json(database_info(st.db))
+    return {k: _finite_json(v) for k, v in database_info(st.db).items()}
 
 
 @router.get("/v1/lexicon", responses=errs(401, 403, 429))
