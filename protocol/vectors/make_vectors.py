@@ -132,7 +132,9 @@ def server_vectors(sch: Schema, basis: PcaBasis) -> dict[str, dict[str, Any]]:
         "server_ack": sm.ack("r3", "bml", block="bml1", character="ann"),
         "server_error": sm.error(ErrorCode.UNKNOWN_CHARACTER, "no character 'zed'", "r4"),
         "server_warning": sm.warning(
-            "IMPOSSIBLE_TO_SCHEDULE", "beh2 starts before its block", "r3", "ann"
+            ErrorCode.FRAMES_DROPPED,
+            "3 frame(s) not sent since the last warning (3 in all): more than 65536 bytes "
+            "wait to be sent to this client; it is closed after 5 s of skipped frames",
         ),
         "server_feedback": sm.feedback(
             character="ann",
