@@ -308,7 +308,7 @@ def _world(db: Any, doc: Doc, shared: dict[str, Any]) -> tuple[Any, Any]:
 def run_doc(db: Any, doc: Doc, shared: dict[str, Any]) -> DocResult:
     """Realize one document and measure it (see the module docstring)."""
     from posecast.formats.bml import BMLError, parse_bml
-    from posecast.formats.bmlevents import event_to_xml
+    from posecast.formats.bmlfeedback import feedback_to_xml
 
     sim, r = _world(db, doc, shared)
     outcomes: list[str] = []
@@ -354,7 +354,7 @@ def run_doc(db: Any, doc: Doc, shared: dict[str, Any]) -> DocResult:
     for ev in events:
         kind = type(ev).__name__
         try:
-            read_feedback(event_to_xml(ev))
+            read_feedback(feedback_to_xml(ev))
         except (FeedbackInvalid, ValueError) as e:
             invalid.append(f"{kind}: {e}")
         if kind == "BlockEvent" and ev.kind == "start":

@@ -19,15 +19,15 @@ from bml_suite import DOCS, score
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from posecast.engine.core.feedback import PredictionEvent, SyncEvent, WarningEvent
 from posecast.engine.database.motiondb import SYNC_POINTS, MotionDB
-from posecast.engine.gesture.feedback import PredictionEvent, SyncEvent, WarningEvent
 from posecast.engine.gesture.lexicon import Lexicon
 from posecast.engine.gesture.realizer import Realizer
 from posecast.engine.gesture.schedule import Ref, Relation, Timing, solve
 from posecast.engine.idle.library import build_library
 from posecast.engine.simulation import Simulation
 from posecast.formats.bml import BMLError, parse_bml
-from posecast.formats.bmlevents import event_to_json, event_to_xml
+from posecast.formats.bmlfeedback import feedback_to_json, feedback_to_xml
 
 NS = 'xmlns="http://www.bml-initiative.org/bml/bml-1.0"'
 SEVEN = np.array([0.0, 0.4, 0.5, 0.7, 0.8, 0.9, 1.5])
@@ -232,9 +232,9 @@ def test_every_feedback_kind_passes_the_strict_reader(starter_db: MotionDB) -> N
     kinds: dict[str, int] = {}
     predicted: set[str] = set()
     for ev in events:
-        kind, info = read_feedback(event_to_xml(ev))
+        kind, info = read_feedback(feedback_to_xml(ev))
         kinds[kind] = kinds.get(kind, 0) + 1
-        json.dumps(event_to_json(ev))
+        json.dumps(feedback_to_json(ev))
         if kind == "predictionFeedback":
             predicted |= {f"{b}:{beh}:{s}" for (b, beh), (_, t) in info["behaviours"].items()
                           for s in t}  # fmt: skip
@@ -374,9 +374,9 @@ def test_no_bml_input_makes_the_realizer_raise(fuzz_world: _Fuzz, doc: str, tick
         assert isinstance(w, WarningEvent) and w.description
     for p in res.predictions:
         assert all(0.0 <= t < 1e6 for syncs in p.behaviors.values() for t in syncs.values())
-        read_feedback(event_to_xml(p))
+        read_feedback(feedback_to_xml(p))
     for ev in _run(f.sim, ticks):
-        kind, _ = read_feedback(event_to_xml(ev))
+        kind, _ = read_feedback(feedback_to_xml(ev))
         if kind in ("syncPointProgress", "blockProgress"):
             assert ev.tick >= 0 and ev.time >= 0.0
 
@@ -385,7 +385,7 @@ def test_the_fuzzed_world_runs_out(fuzz_world: _Fuzz) -> None:
     """After the fuzz: every queued block plays out without an error (at most 60 s)."""
     for _ in range(1800):
         for ev in fuzz_world.sim.step().events:
-            read_feedback(event_to_xml(ev))
+            read_feedback(feedback_to_xml(ev))
         if not fuzz_world.r._blocks:
             break
     assert not fuzz_world.r._blocks

@@ -60,8 +60,6 @@ from posecast_protocol.schema import CharacterTable, Schema
 from posecast_protocol.server_messages import parse_server_message
 from posecast_protocol.wire import BinaryKind, binary_kind
 
-from .fk import forward_kinematics
-
 
 class ServerError(Exception):
     """The server refused a request: ``code`` (e.g. ``unknown_character``) and ``message``;
@@ -152,9 +150,7 @@ class Frame:
         """``(N, J, 3)`` float64 world joint positions computed here from the schema."""
         if self.schema is None:
             raise RuntimeError("no schema received yet")
-        return forward_kinematics(
-            self.schema.parents, self.schema.offsets, self.root_positions, self.rotations
-        )
+        return self.schema.forward_kinematics(self.root_positions, self.rotations)
 
 
 @dataclass
@@ -538,7 +534,9 @@ def _block_id(bml: str | Mapping[str, Any]) -> str:
         return ""
 
 
-def _json_or_raise(r: httpx.Response) -> Any:
+def _json_or_raise(r: httpx.Response) -> dict[str, Any]:
+    """The JSON object of a successful answer; ``ServerError`` for an error answer (or an
+    answer that is not a JSON object)."""
     try:
         body = r.json()
     except json.JSONDecodeError:
@@ -546,6 +544,9 @@ def _json_or_raise(r: httpx.Response) -> Any:
     if r.status_code >= 400:
         err = (body or {}).get("error", {}) if isinstance(body, dict) else {}
         raise ServerError(str(err.get("code", "http_error")), str(err.get("message", r.text)),
+                          r.status_code)  # fmt: skip
+    if not isinstance(body, dict):
+        raise ServerError("http_error", f"expected a JSON object, got {r.text[:80]!r}",
                           r.status_code)  # fmt: skip
     return body
 

@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     from posecast.formats.database import DatabaseError
 
     from ..formats.bml import BMLError, parse_bml
-    from ..formats.bmlevents import event_to_json, event_to_xml
+    from ..formats.bmlfeedback import feedback_to_json, feedback_to_xml
     from ..formats.bvh import write_bvh
     from ..formats.database import open_database
     from ..formats.scene import SceneError, load_scene, parse_point
@@ -161,9 +161,9 @@ def run(args: argparse.Namespace) -> int:
                       CANONICAL.offsets, CANONICAL.end_offsets, rate,
                       np.stack([f[0] for f in fr]), np.stack([f[1] for f in fr]))  # fmt: skip
     if args.feedback_format == "xml":
-        lines = [event_to_xml(e) for e in events]
+        lines = [feedback_to_xml(e) for e in events]
     else:
-        lines = [json.dumps(event_to_json(e)) for e in events]
+        lines = [json.dumps(feedback_to_json(e)) for e in events]
     if args.feedback_out == "-":
         print("\n".join(lines))
     elif args.feedback_out:

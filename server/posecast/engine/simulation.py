@@ -1,9 +1,10 @@
 """The engine's front door: named characters over a ``Crowd``, one ``step`` per tick.
 
 ``Simulation`` owns the tick counter (the engine's only clock), maps character ids to
-crowd slots, queues requests so that they take effect at the next tick, and steps the whole
-crowd once per tick. It is pure: no sockets, no asyncio, no wall clock. The service layer
-calls it from its ticker; offline tools call it in a loop.
+crowd slots, and steps the whole crowd once per tick: what changes between two steps shows
+in the next step's output (the service queues its requests for that moment, ``host``). It
+is pure: no sockets, no asyncio, no wall clock. The service layer calls it from its ticker;
+offline tools call it in a loop.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from posecast.engine.core.feedback import FeedbackEvent
 from posecast.engine.database.motiondb import MotionDB
 from posecast.engine.idle.crowd import Crowd, Overlay, Poses
 from posecast.engine.idle.library import IdleLibrary, build_library
@@ -49,12 +51,12 @@ class TickResult:
     tick: int
     poses: Poses
     ids: NDArray[np.object_]  # (N,) character ids, in the order of poses.slots (read-only)
-    events: list[Any]
+    events: list[FeedbackEvent]  # the layers' BML feedback, in the order they fired
 
 
 #: A layer provider: called each tick with (simulation, tick) and returning an Overlay
-#: (or None) plus the events (feedback) it produced. The gesture realizer is one.
-LayerProvider = Callable[["Simulation", int], tuple[Overlay | None, list[Any]]]
+#: (or None) plus the feedback events it produced. The gesture realizer is one.
+LayerProvider = Callable[["Simulation", int], tuple[Overlay | None, list[FeedbackEvent]]]
 
 
 class Simulation:
@@ -66,15 +68,21 @@ class Simulation:
         seed: the simulation's seed; each character's generator derives from it and the
             character's id unless a seed is given for that character.
         library: derived tables of ``db`` (shared when several simulations use one db).
+        backend: the crowd's pose pipeline, ``"auto"``, ``"numpy"`` or ``"numba"``
+            (``idle.kernels.backend``).
+        wide_vectors: 512-bit vectors for the compiled pipeline on AVX-512 CPUs.
+        capacity: character slots allocated at first (doubled whenever full).
     """
 
     def __init__(self, db: MotionDB, tick_rate: float = 30.0, seed: int = 0,
-                 library: IdleLibrary | None = None) -> None:  # fmt: skip
+                 library: IdleLibrary | None = None, *, backend: str = "auto",
+                 wide_vectors: bool = True, capacity: int = 16) -> None:  # fmt: skip
         self.db = db
         self.tick_rate = float(tick_rate)
         self.seed = int(seed)
         self.library = library or build_library(db)
-        self.crowd = Crowd(db, tick_rate=self.tick_rate, library=self.library)
+        self.crowd = Crowd(db, tick_rate=self.tick_rate, library=self.library, capacity=capacity,
+                           backend=backend, wide_vectors=wide_vectors)  # fmt: skip
         self.tick = 0
         self.characters: dict[str, CharacterInfo] = {}
         #: Counts additions and removals of characters (a slot may be reused by another).
@@ -84,7 +92,6 @@ class Simulation:
         # the last tick's ids and slots: reused while no character came or went
         self._ids: tuple[NDArray[np.int64], NDArray[np.object_]] | None = None
         self.layers: list[LayerProvider] = []
-        self._pending: list[Callable[[], None]] = []
 
     # ------------------------------------------------------------------ characters
     def character_seed(self, char_id: str) -> int:
@@ -167,17 +174,10 @@ class Simulation:
         return (float(p[0]), float(p[1]), float(p[2])), float(self.crowd.heading[s])
 
     # ------------------------------------------------------------------ ticking
-    def defer(self, fn: Callable[[], None]) -> None:
-        """Run ``fn`` at the start of the next tick (requests take effect at the next tick)."""
-        self._pending.append(fn)
-
     def step(self) -> TickResult:
         """Advance one tick and return every character's pose and the tick's events."""
         self.tick += 1
-        pending, self._pending = self._pending, []
-        for fn in pending:
-            fn()
-        events: list[Any] = []
+        events: list[FeedbackEvent] = []
         overlays: list[Overlay] = []
         for provider in self.layers:
             ov, ev = provider(self, self.tick)

@@ -19,6 +19,7 @@ from fastapi import FastAPI, WebSocket
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from posecast.engine.database.motiondb import MotionDB
+from posecast_protocol.errors import ErrorCode
 
 from .. import __version__
 from ..formats.database import open_database
@@ -26,13 +27,13 @@ from .broadcast import PATH, BroadcastServer, bind_stream_socket, event_loop_nam
 from .demo import start_demo
 from .errors import ApiError, error_body, install_error_handlers
 from .metrics import Metrics
-from .recording import install_recordings
-from .routes import build_router
+from .recording import Recordings
+from .routes import ROUTERS
 from .settings import Settings
 from .sockets import TransportCapture, serve_socket
 from .state import ServiceState
 from .viewer import install_docs, install_viewer
-from .vmc import install_vmc
+from .vmc_sender import VmcSenders
 
 log = logging.getLogger("posecast.service")
 
@@ -55,7 +56,9 @@ Errors are `{"error": {"code": ..., "message": ...}}`.
 
 class BodyTooLarge(ApiError):
     def __init__(self, limit: int) -> None:
-        super().__init__(413, "body_too_large", f"request bodies are limited to {limit} bytes")
+        super().__init__(
+            413, ErrorCode.BODY_TOO_LARGE, f"request bodies are limited to {limit} bytes"
+        )
 
 
 class HttpGuard:
@@ -106,9 +109,10 @@ class HttpGuard:
             self.metrics.requests.inc(1.0, method, str(status["code"]))
 
     async def _refuse(self, send: Send) -> None:
-        self.metrics.errors.inc(1.0, "body_too_large")
+        code = ErrorCode.BODY_TOO_LARGE
+        self.metrics.errors.inc(1.0, code.value)
         body = json.dumps(
-            error_body("body_too_large", f"request bodies are limited to {self.limit} bytes")
+            error_body(code, f"request bodies are limited to {self.limit} bytes")
         ).encode()
         await send(
             {
@@ -162,11 +166,12 @@ def create_app(
         gc.collect()
         gc.freeze()
         log.info(
-            "posecast %s: %d Hz, database of %d frames%s",
+            "posecast %s: %d Hz, database of %d frames%s, %s engine backend",
             __version__,
             int(settings.tick_rate),
             db.num_frames,
             " (built-in, synthetic)" if db.synthetic else "",
+            state.sim.crowd.backend,
         )
         try:
             yield
@@ -191,11 +196,12 @@ def create_app(
         ],
     )
     install_error_handlers(app, metrics)
-    app.include_router(build_router())
-    install_recordings(app)
+    app.state.recordings = Recordings()
+    app.state.vmc = VmcSenders()
+    for router in ROUTERS:
+        app.include_router(router)
     install_viewer(app)
     install_docs(app)
-    install_vmc(app)
 
     @app.websocket("/v1/stream")
     async def stream(ws: WebSocket) -> None:

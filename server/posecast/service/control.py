@@ -12,33 +12,37 @@ import dataclasses
 import logging
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from posecast.engine.core.feedback import BlockEvent, FeedbackEvent, SyncEvent, WarningEvent
 from posecast.engine.gesture.lexicon import ALIASES, Lexicon, normalize_lexeme
 from posecast.engine.gesture.procedural import HEAD_LEXEMES
-from posecast.engine.gesture.realizer import BlockEvent, PredictionEvent, SyncEvent, WarningEvent
+from posecast.engine.gesture.realizer import Realizer
 from posecast.engine.simulation import Simulation, UnknownCharacter
+from posecast_protocol.errors import ErrorCode
 from posecast_protocol.server_messages import encode_server_message
 from posecast_protocol.server_messages import feedback as feedback_message
 from posecast_protocol.wire import Format
 
 from ..formats.bml import (
-    BlockProgress,
     BMLBlock,
     BMLError,
     GestureBehavior,
     HeadBehavior,
-    PredictionFeedback,
-    SyncPointProgress,
-    WarningFeedback,
     feedback_to_json,
     feedback_to_xml,
     parse_bml_json,
     parse_bml_xml,
 )
-from ..formats.emotionml import EmotionError, EmotionRequest, parse_emotion_json, parse_emotionml
+from ..formats.emotionml import (
+    EmotionError,
+    EmotionRequest,
+    parse_emotion_json,
+    parse_emotion_values,
+    parse_emotionml,
+)
 from .characters import Roster
 from .errors import ApiError
 from .host import DoneFn, EngineHost
@@ -48,48 +52,6 @@ log = logging.getLogger("posecast.control")
 
 #: Blocks whose feedback is kept for ``GET .../bml/{block}`` (oldest forgotten first).
 MAX_BLOCK_RECORDS = 10_000
-Feedback = BlockProgress | SyncPointProgress | WarningFeedback | PredictionFeedback
-
-
-def as_feedback(ev: Any, wall_time: float | None = None) -> Feedback | None:
-    """The ``formats.bmlfeedback`` event of a realizer event (None for other events),
-    with ``wall_time`` (server clock) filled in where the realizer left it empty."""
-    if isinstance(ev, BlockEvent):
-        return BlockProgress(
-            ev.block_id,
-            ev.kind,
-            ev.character_id,
-            ev.time,
-            ev.global_time,
-            ev.tick,
-            ev.wall_time if ev.wall_time is not None else wall_time,
-        )
-    if isinstance(ev, SyncEvent):
-        return SyncPointProgress(
-            ev.block_id,
-            ev.behavior_id,
-            ev.sync,
-            ev.character_id,
-            ev.time,
-            ev.global_time,
-            ev.tick,
-            ev.wall_time if ev.wall_time is not None else wall_time,
-        )
-    if isinstance(ev, WarningEvent):
-        return WarningFeedback(ev.id, ev.type, ev.description, ev.character_id)
-    if isinstance(ev, PredictionEvent):
-        return PredictionFeedback(
-            ev.block_id,
-            ev.character_id,
-            ev.behaviors,
-            ev.behavior_types,
-            ev.global_start,
-            ev.global_end,
-            ev.behavior_attrs,
-        )
-    if isinstance(ev, BlockProgress | SyncPointProgress | WarningFeedback | PredictionFeedback):
-        return ev
-    return None
 
 
 @dataclass
@@ -136,7 +98,7 @@ class Control:
         roster: Roster,
         metrics: Metrics,
         lexicon: Lexicon,
-        realizer: Any | None,
+        realizer: Realizer | None,
         max_behaviours: int,
         max_bytes: int,
         tick_rate: float,
@@ -173,12 +135,14 @@ class Control:
             if f"more than {self.max_behaviours} behaviours" in str(e):  # the parser's limit
                 self.metrics.bml_rejected.inc(1.0, "limit")
                 raise BMLRequestError(
-                    422, "limit_exceeded", f"{e}: this server allows {self.max_behaviours} "
-                    "behaviours per block", e
-                ) from None  # fmt: skip
+                    422,
+                    ErrorCode.LIMIT_EXCEEDED,
+                    f"{e}: this server allows {self.max_behaviours} behaviours per block",
+                    e,
+                ) from None
             self.metrics.bml_rejected.inc(1.0, "invalid")
             status = 400 if e.type == "PARSING_FAILURE" else 422
-            raise BMLRequestError(status, "invalid_bml", _bml_message(e), e) from None
+            raise BMLRequestError(status, ErrorCode.INVALID_BML, _bml_message(e), e) from None
 
     def check_bml(self, block: BMLBlock, char_id: str | None) -> list[str]:
         """The characters a block addresses (the path's, the block's characterId(s)), after
@@ -188,19 +152,21 @@ class Control:
             self.metrics.bml_rejected.inc(1.0, "character")
             raise ApiError(
                 422,
-                "invalid_bml",
+                ErrorCode.INVALID_BML,
                 f"the block's characterId ({', '.join(block.character_ids)}) does not name "
                 f"the character it was sent to ({char_id!r})",
             )
         if not chars:
             self.metrics.bml_rejected.inc(1.0, "character")
             raise ApiError(
-                422, "invalid_bml", "the block names no character: set characterId or 'character'"
+                422,
+                ErrorCode.INVALID_BML,
+                "the block names no character: set characterId or 'character'",
             )
         for c in chars:
             if c not in self.roster.records:
                 self.metrics.bml_rejected.inc(1.0, "unknown_character")
-                raise ApiError(404, "unknown_character", f"no character {c!r}")
+                raise ApiError(404, ErrorCode.UNKNOWN_CHARACTER, f"no character {c!r}")
         for b in block.behaviors:
             problem = None
             if isinstance(b, GestureBehavior):
@@ -215,7 +181,7 @@ class Control:
                 )
             if problem is not None:
                 self.metrics.bml_rejected.inc(1.0, "unknown_lexeme")
-                raise ApiError(422, "unknown_lexeme", f"behaviour {b.id!r}: {problem}")
+                raise ApiError(422, ErrorCode.UNKNOWN_LEXEME, f"behaviour {b.id!r}: {problem}")
         return chars
 
     def submit_bml(
@@ -228,7 +194,7 @@ class Control:
         """Queue a checked block for the next tick. The result (future and ``on_done``) is
         ``{"block_id", "characters", "start_tick", "warnings", "predictions"}``."""
         if self.realizer is None:
-            raise ApiError(503, "bml_unavailable", "this server has no BML realizer")
+            raise ApiError(503, ErrorCode.BML_UNAVAILABLE, "this server has no BML realizer")
         realizer = self.realizer
 
         def run(sim: Simulation) -> dict[str, Any]:
@@ -236,18 +202,15 @@ class Control:
             if missing:
                 raise UnknownCharacter(missing[0])
             res = realizer.submit(block, None, character_id=chars[0])
-            warnings = [feedback_to_json(f) for w in res.warnings if (f := as_feedback(w))]
             if not res.accepted:
-                raise BlockRefused(block.id, [str(w["description"]) for w in warnings],
-                                   [f for w in res.warnings if (f := as_feedback(w))])  # fmt: skip
+                raise BlockRefused(block.id, [w.description for w in res.warnings],
+                                   list(res.warnings))  # fmt: skip
             return {
                 "block_id": res.block_id,
                 "characters": chars,
                 "start_tick": res.start_tick,
-                "warnings": warnings,
-                "predictions": [
-                    feedback_to_json(f) for p in res.predictions if (f := as_feedback(p))
-                ],
+                "warnings": [feedback_to_json(w) for w in res.warnings],
+                "predictions": [feedback_to_json(p) for p in res.predictions],
             }
 
         def done(result: Any, error: BaseException | None) -> None:
@@ -276,46 +239,46 @@ class Control:
         rec = self.blocks.get((char, block_id))
         if rec is None:
             raise ApiError(
-                404, "unknown_block", f"no block {block_id!r} was submitted for {char!r}"
+                404, ErrorCode.UNKNOWN_BLOCK, f"no block {block_id!r} was submitted for {char!r}"
             )
         return rec
 
     # ------------------------------------------------------------------ feedback
-    def route(self, events: list[Any], tick: int, timestamp: float) -> None:
+    def route(self, events: Sequence[FeedbackEvent], tick: int, timestamp: float) -> None:
         """Store each feedback event with its block and send it to the block's listeners.
 
         ``timestamp`` is the server-clock time of ``tick``; it becomes the ``wall_time``
-        (and the protocol's ``global_time``) of events fired at that tick.
+        (and the protocol's ``global_time``) of progress events fired at that tick; those
+        of other ticks get the time extrapolated from it (:meth:`wall_time`).
         """
         self.last_tick = (tick, timestamp)
-        for raw in events:
-            ev = as_feedback(raw, timestamp if getattr(raw, "tick", tick) == tick else None)
-            if ev is None:
-                continue
-            if isinstance(ev, BlockProgress | SyncPointProgress) and ev.wall_time is None:
+        for ev in events:
+            if isinstance(ev, BlockEvent | SyncEvent) and ev.wall_time is None:
                 ev = dataclasses.replace(ev, wall_time=self.wall_time(ev.tick))
             rec = self._record_of(ev)
             if rec is None:
                 continue
             js = feedback_to_json(ev)
             rec.feedback.append(js)
-            if isinstance(ev, BlockProgress) and ev.kind == "end":
+            if isinstance(ev, BlockEvent) and ev.kind == "end":
                 rec.done = True
             rec.changed.set()
             rec.changed = asyncio.Event()
             for ls in rec.listeners:
                 ls.send(self._message(ev, js, rec, ls))
 
-    def _record_of(self, ev: Any) -> BlockRecord | None:
-        block_id = ev.block_id if not isinstance(ev, WarningFeedback) else ev.id.split(":")[0]
+    def _record_of(self, ev: FeedbackEvent) -> BlockRecord | None:
+        block_id = ev.block_id if not isinstance(ev, WarningEvent) else ev.id.split(":")[0]
         if ev.character_id is not None:
             return self.blocks.get((ev.character_id, block_id))
         found = [r for (c, b), r in self.blocks.items() if b == block_id and not r.done]
         return found[-1] if found else None
 
-    def _message(self, ev: Any, js: dict[str, Any], rec: BlockRecord, ls: Listener) -> str | bytes:
+    def _message(
+        self, ev: FeedbackEvent, js: dict[str, Any], rec: BlockRecord, ls: Listener
+    ) -> str | bytes:
         kind = js["feedback"]
-        if isinstance(ev, BlockProgress | SyncPointProgress):
+        if isinstance(ev, BlockEvent | SyncEvent):
             wall = ev.wall_time if ev.wall_time is not None else self.wall_time(ev.tick)
             msg = feedback_message(
                 character=rec.character,
@@ -327,7 +290,7 @@ class Control:
                 xml=feedback_to_xml(ev) if ls.fmt == "xml" else None,
             )
             msg["tick"] = ev.tick
-        elif isinstance(ev, WarningFeedback):
+        elif isinstance(ev, WarningEvent):
             msg = feedback_message(
                 character=rec.character,
                 kind=kind,
@@ -355,7 +318,7 @@ class Control:
         before the error): the realizer's warnings, or one made from the error. None for
         failures that are not a refusal of the block (the engine stopped, a bug)."""
         if isinstance(error, BlockRefused) and error.warnings:
-            evs = [w for w in error.warnings if isinstance(w, WarningFeedback)]
+            evs = [w for w in error.warnings if isinstance(w, WarningEvent)]
         else:
             wtype = _refusal_type(error)
             if wtype is None:
@@ -363,7 +326,7 @@ class Control:
             if isinstance(error, BMLRequestError):
                 block_id = block_id or error.bml.block_id
             message = error.message if isinstance(error, ApiError) else str(error)
-            evs = [WarningFeedback(block_id or "", wtype, message, character)]
+            evs = [WarningEvent(block_id or "", wtype, message, character)]
         rec = BlockRecord(character or "", block_id or "", -1)
         return [self._message(ev, feedback_to_json(ev), rec, ls) for ev in evs]
 
@@ -373,7 +336,9 @@ class Control:
 
     # ------------------------------------------------------------------ emotion
     def parse_emotion(self, data: Any, fmt: str) -> EmotionRequest:
-        """``fmt`` "json" (a mapping or JSON text) or "emotionml". ApiError 422 / 400."""
+        """``fmt`` "json" (a mapping or JSON text, a REST body) or "emotionml" (the text).
+
+        Raises ``ApiError`` 422 ``invalid_emotion``."""
         try:
             if fmt == "emotionml":
                 if isinstance(data, Mapping):
@@ -381,7 +346,18 @@ class Control:
                 return parse_emotionml(data, max_bytes=self.max_bytes)
             return parse_emotion_json(data)
         except EmotionError as e:
-            raise ApiError(422, "invalid_emotion", str(e)) from None
+            raise ApiError(422, ErrorCode.INVALID_EMOTION, str(e)) from None
+
+    def emotion_values(
+        self, evaluation: object, activation: object, emotions: object
+    ) -> EmotionRequest:
+        """The JSON form's values as a control socket's ``emotion`` message carries them,
+        checked as a REST body's are (``formats.emotionml.parse_emotion_values``: the same
+        errors). Raises ``ApiError`` 422 ``invalid_emotion``."""
+        try:
+            return parse_emotion_values(evaluation, activation, emotions)
+        except EmotionError as e:
+            raise ApiError(422, ErrorCode.INVALID_EMOTION, str(e)) from None
 
     def set_emotion(
         self, char_id: str, req: EmotionRequest, on_done: DoneFn | None = None
@@ -407,8 +383,9 @@ class BlockRefused(Exception):
     """The realizer accepted nothing of a block; ``reasons`` are its warnings (``warnings``
     the feedback events)."""
 
-    def __init__(self, block_id: str, reasons: list[str], warnings: list[Feedback] | None = None
-                 ) -> None:  # fmt: skip
+    def __init__(
+        self, block_id: str, reasons: list[str], warnings: list[FeedbackEvent] | None = None
+    ) -> None:
         super().__init__(f"block {block_id!r} cannot run: " + ("; ".join(reasons) or "refused"))
         self.block_id = block_id
         self.reasons = reasons
@@ -418,7 +395,7 @@ class BlockRefused(Exception):
 class BMLRequestError(ApiError):
     """A block refused before the realizer saw it (``bml``: the parser's error)."""
 
-    def __init__(self, status: int, code: str, message: str, bml: BMLError) -> None:
+    def __init__(self, status: int, code: ErrorCode, message: str, bml: BMLError) -> None:
         super().__init__(status, code, message)
         self.bml = bml
 
@@ -455,19 +432,16 @@ def _bml_message(e: BMLError) -> str:
 def engine_error(e: BaseException) -> ApiError:
     """The REST answer to an operation that failed in the engine."""
     if isinstance(e, UnknownCharacter):
-        return ApiError(404, "unknown_character", str(e))
+        return ApiError(404, ErrorCode.UNKNOWN_CHARACTER, str(e))
     if isinstance(e, BMLError):
-        return ApiError(422, "invalid_bml", _bml_message(e))
+        return ApiError(422, ErrorCode.INVALID_BML, _bml_message(e))
     if isinstance(e, BlockRefused):
-        return ApiError(422, "invalid_bml", str(e))
+        return ApiError(422, ErrorCode.INVALID_BML, str(e))
     if isinstance(e, ValueError | KeyError):
-        return ApiError(422, "invalid_request", str(e))
+        return ApiError(422, ErrorCode.INVALID_REQUEST, str(e))
     from .host import EngineStopped
 
     if isinstance(e, EngineStopped):
-        return ApiError(503, "engine_unavailable", str(e))
+        return ApiError(503, ErrorCode.ENGINE_UNAVAILABLE, str(e))
     log.error("engine operation failed", exc_info=e)
-    return ApiError(500, "internal_error", f"the engine failed: {type(e).__name__}: {e}")
-
-
-OnResult = Callable[[Any, BaseException | None], None]
+    return ApiError(500, ErrorCode.INTERNAL_ERROR, f"the engine failed: {type(e).__name__}: {e}")

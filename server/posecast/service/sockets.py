@@ -36,6 +36,7 @@ from posecast_protocol.client_messages import (
 from posecast_protocol.errors import ErrorCode, ProtocolError
 from posecast_protocol.frames import Encoding
 from posecast_protocol.server_messages import ack, bye, encode_server_message, pong, subscribed
+from posecast_protocol.server_messages import error as error_message
 from posecast_protocol.server_messages import unsubscribed as unsubscribed_message
 from posecast_protocol.wire import Format
 
@@ -45,6 +46,7 @@ from .control import Listener, engine_error
 from .errors import ApiError
 from .fanout import BroadcastConnection, StreamConnection
 from .outbox import Outbox, Overflow
+from .sessions import CLOSE_NORMAL, CLOSE_POLICY, SessionKind
 from .settings import Scope as KeyScope
 from .state import ServiceState
 
@@ -88,19 +90,6 @@ class WsPeer:
         await self._send({"type": "websocket.send", "bytes": data})
 
 
-def _error(code: str, message: str, request_id: str | int | None) -> dict[str, Any]:
-    d: dict[str, Any] = {"type": "error", "code": code, "message": message}
-    if request_id is not None:
-        d["request_id"] = request_id
-    return d
-
-
-#: WebSocket close codes (SPEC.md, 1): normal shutdown, policy violation, internal error.
-CLOSE_NORMAL = 1000
-CLOSE_POLICY = 1008
-CLOSE_INTERNAL = 1011
-
-
 class SessionBase:
     """What both pose-stream endpoints do with a connection's messages, whatever carries
     them: rate limiting, parsing, subscriptions, ping, BML and emotion, errors.
@@ -111,12 +100,14 @@ class SessionBase:
 
     conn: StreamConnection | BroadcastConnection | None
 
-    def __init__(self, state: ServiceState, principal: Principal, kind: str, fmt: Format) -> None:
+    def __init__(
+        self, state: ServiceState, principal: Principal, kind: SessionKind, fmt: Format
+    ) -> None:
         self.state = state
         self.fmt: Format = fmt
         self.principal = principal
-        self.kind = kind
-        self.id = state.next_session_id()
+        self.kind: SessionKind = kind
+        self.id = state.sessions.next_id()
         self.conn = None
 
     def send(self, msg: str | bytes) -> None:
@@ -128,9 +119,9 @@ class SessionBase:
     def encode(self, msg: dict[str, Any]) -> str | bytes:
         return encode_server_message(msg, self.fmt)
 
-    def error(self, code: str, message: str, request_id: str | int | None) -> None:
-        self.state.metrics.errors.inc(1.0, code)
-        self.send(self.encode(_error(code, message, request_id)))
+    def error(self, code: ErrorCode, message: str, request_id: str | int | None) -> None:
+        self.state.metrics.errors.inc(1.0, code.value)
+        self.send(self.encode(error_message(code, message, request_id)))
 
     def _set_send_buffer(self, transport: Any) -> None:
         """Set the kernel send buffer of ``transport``'s socket to
@@ -162,7 +153,7 @@ class SessionBase:
                 err = self.state.limiter.api_error(wait)
                 self.error(err.code, err.message, e.request_id)
             else:
-                self.error(e.code.value, e.message, e.request_id)
+                self.error(e.code, e.message, e.request_id)
             return
         if wait > 0:
             err = self.state.limiter.api_error(wait)
@@ -171,7 +162,7 @@ class SessionBase:
         try:
             self.handle(parsed)
         except ProtocolError as e:
-            self.error(e.code.value, e.message, e.request_id)
+            self.error(e.code, e.message, e.request_id)
         except ApiError as e:
             self.error(e.code, e.message, _rid(parsed))
         except AuthError as e:
@@ -243,18 +234,14 @@ class SessionBase:
         ctl.submit_bml(block, chars, listener, done)
 
     def _emotion(self, m: Emotion) -> None:
+        """As ``PUT /v1/characters/{id}/emotion``: the character, then the emotion (one
+        validator for both, so the same input gets the same error)."""
         ctl = self.state.control
+        self.state.roster.get(m.character)  # 404 unknown_character
         if m.emotionml is not None:
             req = ctl.parse_emotion(m.emotionml, "emotionml")
-        elif m.emotions is not None:
-            req = ctl.parse_emotion({"emotions": m.emotions}, "json")
         else:
-            assert m.evaluation is not None and m.activation is not None
-            req = ctl.parse_emotion(
-                {"evaluation": m.evaluation, "activation": m.activation}, "json"
-            )
-        if m.character not in self.state.roster.records:
-            raise ApiError(404, "unknown_character", f"no character {m.character!r}")
+            req = ctl.emotion_values(m.evaluation, m.activation, m.emotions)
         self._emotion_submit(m, req)
 
     def _emotion_submit(self, m: Emotion, req: EmotionRequest) -> None:
@@ -283,7 +270,12 @@ class Session(SessionBase):
     conn: StreamConnection | None
 
     def __init__(
-        self, state: ServiceState, ws: WebSocket, principal: Principal, kind: str, fmt: Format
+        self,
+        state: ServiceState,
+        ws: WebSocket,
+        principal: Principal,
+        kind: SessionKind,
+        fmt: Format,
     ) -> None:
         super().__init__(state, principal, kind, fmt)
         self.ws = ws
@@ -380,7 +372,7 @@ def _rid(m: ClientMessage) -> str | int | None:
 class Refusal:
     """Why a socket is refused: the ``error`` code and message, and the ``bye`` code."""
 
-    code: str
+    code: ErrorCode
     message: str
     bye_code: ErrorCode
 
@@ -388,7 +380,7 @@ class Refusal:
         """The ``error`` and ``bye`` messages to send before closing."""
         return [
             encode_server_message(m, fmt)
-            for m in (_error(self.code, self.message, None), bye(self.bye_code, self.message))
+            for m in (error_message(self.code, self.message), bye(self.bye_code, self.message))
         ]
 
     @property
@@ -398,7 +390,7 @@ class Refusal:
 
 def admit(
     state: ServiceState,
-    kind: str,
+    kind: SessionKind,
     headers: Mapping[str, str],
     query: Mapping[str, str],
     client: str | None,
@@ -410,7 +402,7 @@ def admit(
     fmt: Format = "msgpack" if fmt_arg == "msgpack" else "json"
     if fmt_arg not in ("json", "msgpack"):
         msg = f"the query parameter format must be 'json' or 'msgpack', got {fmt_arg[:40]!r}"
-        return Refusal(ErrorCode.INVALID_FIELD.value, msg, ErrorCode.POLICY), fmt
+        return Refusal(ErrorCode.INVALID_FIELD, msg, ErrorCode.POLICY), fmt
     scope = KeyScope.STREAM if kind == "stream" else KeyScope.CONTROL
     try:
         principal = state.auth.authenticate(headers, query.get("key"), client)
@@ -420,22 +412,22 @@ def admit(
         return Refusal(e.code, e.message, code), fmt
     if state.closing:
         return Refusal(
-            ErrorCode.SHUTTING_DOWN.value, "the server is shutting down", ErrorCode.SHUTTING_DOWN
+            ErrorCode.SHUTTING_DOWN, "the server is shutting down", ErrorCode.SHUTTING_DOWN
         ), fmt
     limit = state.settings.limits.max_stream_connections
     if len(state.sessions) >= limit:
         msg = f"the server holds its maximum of {limit} sockets; try again later"
-        return Refusal(ErrorCode.LIMIT_EXCEEDED.value, msg, ErrorCode.LIMIT_EXCEEDED), fmt
+        return Refusal(ErrorCode.LIMIT_EXCEEDED, msg, ErrorCode.LIMIT_EXCEEDED), fmt
     return principal, fmt
 
 
-async def serve_socket(state: ServiceState, ws: WebSocket, kind: str) -> None:
+async def serve_socket(state: ServiceState, ws: WebSocket, kind: SessionKind) -> None:
     """Authenticate, accept, and run a session until the socket closes."""
     client = ws.client.host if ws.client else None
     principal, fmt = admit(state, kind, ws.headers, ws.query_params, client)
     await ws.accept()
     if isinstance(principal, Refusal):
-        state.metrics.errors.inc(1.0, principal.code)
+        state.metrics.errors.inc(1.0, principal.code.value)
         for data in principal.messages(fmt):
             await (ws.send_text(data) if isinstance(data, str) else ws.send_bytes(data))
         await ws.close(principal.close_code, principal.bye_code.value)

@@ -1,4 +1,4 @@
-"""VMC output: optional OSC-over-UDP senders, one per (target, character).
+"""The VMC senders: optional OSC-over-UDP streams, one per (target, character).
 
 Configured at start (``posecast serve --vmc HOST:PORT:CHARACTER``, repeatable; settings
 field ``vmc``) or at run time (``POST /v1/vmc`` ``{"host", "port", "character"}``,
@@ -8,7 +8,7 @@ trusts whatever reaches its port.
 
 Each sender is a :class:`~.taps.FrameTap` on its character (exact ``f32`` frames), so it
 runs in its own task, never in the tick: every frame it gets becomes the VMC bundles of
-``formats.vmc.encode_vmc_frame`` (``/VMC/Ext/T`` = frame number / tick rate, the bundles'
+``formats.vmc_messages.encode_vmc_frame`` (``/VMC/Ext/T`` = frame number / tick rate, the bundles'
 time tag = the frame's server timestamp), sent without waiting (UDP). A character that
 does not exist yet, or is deleted and created again, simply sends nothing meanwhile.
 """
@@ -21,19 +21,16 @@ import itertools
 import logging
 import socket
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Depends, FastAPI, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
 
-from posecast_protocol.errors import ProtocolError
+from posecast_protocol.errors import ErrorCode, ProtocolError
 from posecast_protocol.frames import PoseFrame
 from posecast_protocol.schema import CharacterTable
 
-from ..formats.vmc import encode_vmc_frame
-from .errors import ApiError, error_responses
-from .routes import need
-from .settings import Scope
+from ..formats.vmc_messages import encode_vmc_frame
+from .errors import ApiError
 from .state import ServiceState
 from .taps import FrameTap
 
@@ -202,11 +199,11 @@ class VmcSenders:
 
     async def add(self, state: ServiceState, target: VmcTarget) -> VmcSender:
         if len(self.items) >= MAX_SENDERS:
-            raise ApiError(429, "limit_exceeded", f"at most {MAX_SENDERS} VMC senders")
+            raise ApiError(429, ErrorCode.LIMIT_EXCEEDED, f"at most {MAX_SENDERS} VMC senders")
         try:
             check_target(target, state.settings.vmc_allow_remote)
         except VmcError as e:
-            raise ApiError(422, "invalid_field", str(e)) from None
+            raise ApiError(422, ErrorCode.INVALID_FIELD, str(e)) from None
         sender = VmcSender(f"vmc{next(self._ids)}", state, target)
         await sender.start()
         self.items[sender.id] = sender
@@ -225,60 +222,9 @@ class VmcSenders:
     async def remove(self, sender_id: str) -> None:
         sender = self.items.pop(sender_id, None)
         if sender is None:
-            raise ApiError(404, "unknown_vmc_sender", f"no VMC sender {sender_id!r}")
+            raise ApiError(404, ErrorCode.UNKNOWN_VMC_SENDER, f"no VMC sender {sender_id!r}")
         await sender.stop()
 
     async def stop_all(self) -> None:
         for sid in list(self.items):
             await self.items.pop(sid).stop()
-
-
-def _senders(request: Request) -> VmcSenders:
-    s: VmcSenders = request.app.state.vmc
-    return s
-
-
-# at module level: the routes' string annotations are resolved in this namespace
-Senders = Annotated[VmcSenders, Depends(_senders)]
-
-
-def build_vmc_router() -> APIRouter:
-    r = APIRouter(tags=["vmc"])
-    admin = Depends(need(Scope.ADMIN))
-
-    @r.get("/v1/vmc", dependencies=[admin], responses=error_responses(401, 403, 429))
-    def list_senders(vmc: Senders) -> list[dict[str, Any]]:
-        """The VMC senders and their counters."""
-        return [s.public() for s in vmc.items.values()]
-
-    @r.post(
-        "/v1/vmc",
-        status_code=201,
-        dependencies=[admin],
-        responses=error_responses(401, 403, 404, 422, 429),
-    )
-    async def add_sender(body: VmcTargetIn, request: Request, vmc: Senders) -> dict[str, Any]:
-        """Send a character's pose as VMC (OSC over UDP) to ``host:port``."""
-        st: ServiceState = request.app.state.posecast
-        st.roster.get(body.character)  # 404 unknown_character
-        sender = await vmc.add(st, VmcTarget(body.host, body.port, body.character))
-        return sender.public()
-
-    @r.delete(
-        "/v1/vmc/{sender_id}",
-        status_code=204,
-        dependencies=[admin],
-        responses=error_responses(401, 403, 404, 429),
-    )
-    async def delete_sender(sender_id: str, vmc: Senders) -> Response:
-        await vmc.remove(sender_id)
-        return Response(status_code=204)
-
-    return r
-
-
-def install_vmc(app: FastAPI) -> None:
-    """Add ``/v1/vmc`` to an app built by ``create_app`` (the lifespan then calls
-    ``app.state.vmc.start_configured(state)``)."""
-    app.state.vmc = VmcSenders()
-    app.include_router(build_vmc_router())
