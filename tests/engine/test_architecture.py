@@ -20,7 +20,7 @@ SOURCE_ROOTS = {
 }
 
 #: Engine wings in import order: each may import itself and the wings before it.
-ENGINE_ORDER = ["core", "database", "idle", "simulation", "gesture"]
+ENGINE_ORDER = ["core", "database", "idle", "face", "simulation", "gesture"]
 #: Standard-library modules the engine may not use: it does no I/O, has no clock and no
 #: event loop, and takes its configuration as parameters (no environment).
 ENGINE_FORBIDDEN_STDLIB = {
@@ -125,7 +125,7 @@ def _wing(module: str) -> str | None:
 
 
 def test_the_engine_wings_exist() -> None:
-    for wing in ("core", "database", "idle", "gesture"):
+    for wing in ("core", "database", "idle", "face", "gesture"):
         assert f"posecast.engine.{wing}" in MODULES, wing
     assert "posecast.engine.simulation" in MODULES
     assert "posecast.engine.idle.kernels.types" in MODULES

@@ -120,8 +120,8 @@ def test_solver_reports_what_it_cannot_do() -> None:
 # --------------------------------------------------------------------------- feedback
 def test_feedback_order_and_forms(starter_db: MotionDB) -> None:
     sim, r = make(starter_db)
-    res = r.submit(bml('<gesture id="g1" lexeme="BEAT" stroke="1.0"/><faceLexeme id="f1" '
-                       'lexeme="smile"/><gesture id="g2" lexeme="juggle"/>'))  # fmt: skip
+    res = r.submit(bml('<gesture id="g1" lexeme="BEAT" stroke="1.0"/><locomotion id="f1" '
+                       'target="door"/><gesture id="g2" lexeme="juggle"/>'))  # fmt: skip
     assert res.accepted and res.start_tick == 1
     kinds = {w.type for w in res.warnings}
     assert kinds == {"BEHAVIOR_TYPE_NOT_SUPPORTED", "CANNOT_CREATE_BEHAVIOR"}
@@ -718,7 +718,7 @@ def test_posecast_realize_writes_bvh_and_feedback(tmp_path: Path) -> None:
     (tmp_path / "a.xml").write_text(
         f'<bml {NS} id="b1" characterId="alice bob"><gesture id="g1" lexeme="BOW" '
         'stroke="1.0"/><head id="h1" lexeme="NOD" posecast:character="bob" '
-        'stroke="g1:stroke"/><faceLexeme id="f1" lexeme="smile"/></bml>'
+        'stroke="g1:stroke"/><locomotion id="f1" target="door"/></bml>'
     )
     (tmp_path / "b.json").write_text(json.dumps(
         {"id": "b2", "characterId": "alice", "composition": "APPEND",

@@ -157,7 +157,7 @@ SMARTBODY = """<?xml version="1.0" encoding="UTF-8"?>
   <head id="h1" lexeme="NOD" repetition="2" amount="0.3" stroke_start="g1:stroke_start"/>
   <gaze id="gz1" target="camera" influence="neck" sbm:joint-speed="300" start="0"/>
   <sbm:event id="ev1" message="vrAgentBML brad done"/>
-  <faceLexeme id="f1" lexeme="RAISE_BROWS" start="g1:stroke"/>
+  <locomotion id="f1" target="door" start="g1:stroke"/>
 </bml>"""
 
 
@@ -192,7 +192,7 @@ def test_smartbody_style_block() -> None:
         ("CUSTOM_BEHAVIOUR_NOT_SUPPORTED", "sb1:ev1"),
         ("BEHAVIOR_TYPE_NOT_SUPPORTED", "sb1:f1"),
     ]
-    assert "faceLexeme" in b.warnings[3].message
+    assert "locomotion" in b.warnings[3].message
 
 
 SPEECH = f"""<bml {NS} id="bml2" characterId="alice">
@@ -348,7 +348,7 @@ def test_no_namespace_document_reads_the_same() -> None:
 
 
 def test_references_to_dropped_behaviours() -> None:
-    body = """<faceLexeme id="f1" lexeme="SMILE"/>
+    body = """<locomotion id="f1" target="window"/>
       <locomotion id="l1" target="door"/>
       <gesture id="g1" lexeme="BEAT" stroke="f1:attackPeak" end="3"/>
       <constraint id="c1"><synchronize><sync ref="f1:end"/><sync ref="g1:end"/></synchronize>
@@ -371,12 +371,12 @@ def test_references_to_dropped_behaviours() -> None:
 
 def test_required_unsupported_fails_the_block() -> None:
     with pytest.raises(BMLError, match="required behaviour type is not supported") as info:
-        parse_bml_xml(bml('<required><faceLexeme id="f1" lexeme="SMILE"/></required>'))
+        parse_bml_xml(bml('<required><locomotion id="f1" target="door"/></required>'))
     assert info.value.type == "BEHAVIOR_TYPE_NOT_SUPPORTED" and info.value.block_id == "bml1"
     with pytest.raises(BMLError, match="dropped") as info:
         parse_bml_xml(
             bml(
-                '<faceLexeme id="f1" lexeme="SMILE"/><required><gesture id="g" lexeme="B" '
+                '<locomotion id="f1" target="door"/><required><gesture id="g" lexeme="B" '
                 'start="f1:end"/></required>'
             )
         )
@@ -775,7 +775,7 @@ def test_limits() -> None:
     with pytest.raises(BMLError, match="more than 19 behaviours"):
         parse_bml_xml(bml(many), max_behaviors=19)
     with pytest.raises(BMLError, match="more than 3 behaviours"):  # dropped ones count too
-        parse_bml_xml(bml("<faceLexeme/>" * 4), max_behaviors=3)
+        parse_bml_xml(bml("<locomotion/>" * 4), max_behaviors=3)
     cons = "".join(
         f'<constraint id="c{i}"><synchronize><sync ref="g0:end"/><sync ref="g1:end"/>'
         "</synchronize></constraint>"
@@ -1004,7 +1004,7 @@ def bml_docs(draw: st.DrawFn) -> str:
             parts.append(f'<constraint id="c{i}"><{kind}{r}>{inner}</{kind}></constraint>')
             continue
         if roll > 0.82:
-            other = rnd.choice(["faceLexeme", "locomotion", "banana", "x:thing"])
+            other = rnd.choice(["face", "locomotion", "banana", "x:thing"])
             xmlns = ' xmlns:x="http://example.org/x"' if other.startswith("x:") else ""
             parts.append(f'<{other}{xmlns} id="o{i}" lexeme="SMILE"/>')
             known.append((f"o{i}", ("start", "end")))  # references to it are dropped

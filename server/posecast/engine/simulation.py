@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from posecast.engine.core.feedback import FeedbackEvent
 from posecast.engine.database.motiondb import MotionDB
+from posecast.engine.face.model import Face, FaceParams, Faces
 from posecast.engine.idle.crowd import Crowd, Overlay, Poses
 from posecast.engine.idle.library import IdleLibrary, build_library
 from posecast.engine.idle.profile import Profile
@@ -52,6 +53,7 @@ class TickResult:
     poses: Poses
     ids: NDArray[np.object_]  # (N,) character ids, in the order of poses.slots (read-only)
     events: list[FeedbackEvent]  # the layers' BML feedback, in the order they fired
+    face: Faces | None = None  # the faces of the same characters (None: faces are off)
 
 
 #: A layer provider: called each tick with (simulation, tick) and returning an Overlay
@@ -69,20 +71,25 @@ class Simulation:
             character's id unless a seed is given for that character.
         library: derived tables of ``db`` (shared when several simulations use one db).
         backend: the crowd's pose pipeline, ``"auto"``, ``"numpy"`` or ``"numba"``
-            (``idle.kernels.backend``).
+            (``idle.kernels.backend``); the faces' too.
         wide_vectors: 512-bit vectors for the compiled pipeline on AVX-512 CPUs.
         capacity: character slots allocated at first (doubled whenever full).
+        faces: animate faces (``face.model.Face``, stepped after the body; ``TickResult.
+            face``).
     """
 
     def __init__(self, db: MotionDB, tick_rate: float = 30.0, seed: int = 0,
                  library: IdleLibrary | None = None, *, backend: str = "auto",
-                 wide_vectors: bool = True, capacity: int = 16) -> None:  # fmt: skip
+                 wide_vectors: bool = True, capacity: int = 16,
+                 faces: bool = True) -> None:  # fmt: skip
         self.db = db
         self.tick_rate = float(tick_rate)
         self.seed = int(seed)
         self.library = library or build_library(db)
         self.crowd = Crowd(db, tick_rate=self.tick_rate, library=self.library, capacity=capacity,
                            backend=backend, wide_vectors=wide_vectors)  # fmt: skip
+        self.face: Face | None = (Face(self.tick_rate, capacity=capacity, backend=backend)
+                                  if faces else None)  # fmt: skip
         self.tick = 0
         self.characters: dict[str, CharacterInfo] = {}
         #: Counts additions and removals of characters (a slot may be reused by another).
@@ -109,14 +116,18 @@ class Simulation:
         heading: float = 0.0,
         lod: int = 0,
         name: str = "",
+        face: FaceParams | None = None,
     ) -> CharacterInfo:
-        """Add a character now (it appears in the next tick's output)."""
+        """Add a character now (it appears in the next tick's output); ``face``: its face
+        settings (default ``FaceParams()``, the asymmetry drawn from its seed)."""
         if char_id in self.characters:
             raise ValueError(f"character {char_id!r} already exists")
         s = self.character_seed(char_id) if seed is None else int(seed)
         prof = profile or Profile()
         slot = self.crowd.add(s, prof, emotion=emotion, position=position, heading=heading,
                               lod=lod, tick=self.tick)  # fmt: skip
+        if self.face is not None:
+            self.face.add(slot, s, self.tick, face)
         info = CharacterInfo(char_id, slot, s, prof, name or char_id, self.tick)
         self.characters[char_id] = info
         self._slot_ids[slot] = char_id
@@ -138,6 +149,8 @@ class Simulation:
     def remove_character(self, char_id: str) -> None:
         info = self.get(char_id)
         self.crowd.remove(info.slot)
+        if self.face is not None:
+            self.face.remove(info.slot)
         del self.characters[char_id]
         del self._slot_ids[info.slot]
         self._ids_by_slot[info.slot] = None
@@ -186,7 +199,10 @@ class Simulation:
                 overlays.append(ov)
         overlay = _merge_overlays(overlays)
         poses = self.crowd.step(self.tick, overlay)
-        return TickResult(self.tick, poses, self._ids_of(poses.slots), events)
+        faces = None
+        if self.face is not None:
+            faces = self.face.step(self.tick, poses.slots, self.crowd.emotion)
+        return TickResult(self.tick, poses, self._ids_of(poses.slots), events, faces)
 
     def _ids_of(self, slots: NDArray[np.int64]) -> NDArray[np.object_]:
         """``(N,)`` read-only object array, the ids of the characters in ``slots (N,)``;

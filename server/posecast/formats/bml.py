@@ -21,12 +21,26 @@ gaze                  target (required), influence, offsetAngle,   start, ready,
 gazeShift             as gaze                                      start, end
 posture               ``<stance type>``, ``<pose part lexeme>``    start, ready, relax, end
 postureShift          as posture                                   start, end
-speech                ``<text>`` with ``<sync id>`` marks          start, end, and the marks
+speech                ``<text>`` with ``<sync id>`` marks;         start, end, and the marks
+                      ``posecast:visemes`` (TTS visemes)
 wait                  max-wait (seconds)                           start, end
+faceLexeme            lexeme (required), amount=0.5                start, attackPeak, ready,
+faceFacs              au (required, integer), side=BOTH, amount    strokeStart, stroke,
+                                                                   strokeEnd, relax, end
+faceShift             lexeme or au (one), side, amount             start, end
 ====================  ===========================================  ==============================
 
-Anything else is not an error: core behaviours posecast does not realize (faceLexeme,
-faceFacs, face, faceShift, locomotion, unknown BML elements) give a ``BMLWarning``
+TTS visemes: the visemes a TTS engine gave for the speech, so that the mouth follows the
+audio: a JSON array, in XML the text of a ``<posecast:visemes>`` child of ``<speech>``
+(namespace ``POSECAST_NS``), in JSON the key ``"posecast:visemes"`` of the speech. Each
+element is ``{"time": seconds, "viseme": name}`` (an OVR viseme: sil, PP, FF, TH, DD, kk,
+CH, SS, nn, RR, aa, E, ih, oh, ou) or an Amazon Polly speech mark as Polly writes it,
+``{"time": milliseconds, "type": "viseme", "value": symbol}`` (Polly's symbols p, t, S, T,
+f, k, i, r, s, u, @, a, e, E, o, O, sil); times from the speech's start, non-decreasing, at
+most ``MAX_VISEMES`` of them. The speech then lasts until its last viseme.
+
+Anything else is not an error: core behaviours posecast does not realize (face,
+locomotion, unknown BML elements) give a ``BMLWarning``
 BEHAVIOR_TYPE_NOT_SUPPORTED, elements of other namespaces CUSTOM_BEHAVIOUR_NOT_SUPPORTED,
 attributes that are not part of the behaviour CUSTOM_ATTRIBUTE_NOT_SUPPORTED; the behaviour
 (or attribute) is dropped (an unknown attribute stays in ``Behavior.attrs`` as given).
@@ -116,6 +130,8 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
+from posecast.engine.face.speech import viseme_name
+
 from .bmlfeedback import (
     BlockProgress,
     PredictionFeedback,
@@ -143,6 +159,10 @@ from .bmltypes import (
     Composition,
     Constraint,
     ConstraintKind,
+    FaceFacsBehavior,
+    FaceLexemeBehavior,
+    FaceShiftBehavior,
+    FaceSide,
     GazeBehavior,
     GazeInfluence,
     GestureBehavior,
@@ -157,6 +177,7 @@ from .bmltypes import (
     SpeechMark,
     Stance,
     SyncRef,
+    VisemeMark,
     WaitBehavior,
     normalize_sync_name,
     parse_sync_ref,
@@ -177,6 +198,10 @@ __all__ = [
     "Composition",
     "Constraint",
     "ConstraintKind",
+    "FaceFacsBehavior",
+    "FaceLexemeBehavior",
+    "FaceShiftBehavior",
+    "FaceSide",
     "GazeBehavior",
     "GazeInfluence",
     "GestureBehavior",
@@ -193,6 +218,7 @@ __all__ = [
     "Stance",
     "SyncPointProgress",
     "SyncRef",
+    "VisemeMark",
     "WaitBehavior",
     "WarningFeedback",
     "WarningType",
@@ -227,6 +253,7 @@ class _Raw:
     texts: int = 0
     stances: list[str] = field(default_factory=list)
     poses: list[tuple[str | None, str]] = field(default_factory=list)
+    visemes: Any = None  # the decoded JSON array of posecast:visemes, or its text (XML)
 
 
 @dataclass
@@ -370,6 +397,10 @@ def _xml_behavior(el: ET.Element, required: bool, ctx: _Ctx) -> None:
             continue  # alternative realizations (BML 1.0): not used
         if local == "speech" and _is_core(cns) and clocal == "text":
             _xml_speech_text(child, raw, ctx)
+        elif local == "speech" and cns == POSECAST_NS and clocal == "visemes":
+            if raw.visemes is not None:
+                raise ctx.error("a speech takes one <posecast:visemes>", element=raw.where)
+            raw.visemes = child.text or ""
         elif local in ("posture", "postureShift") and _is_core(cns) and clocal == "stance":
             if "type" not in ca:
                 raise ctx.error("<stance> needs a type attribute", element=raw.where)
@@ -549,6 +580,8 @@ def _json_behavior(obj: Any, index: int, ctx: _Ctx) -> None:
             continue
         if btype == "speech" and key == "text":
             _json_text(value, raw)
+        elif btype == "speech" and key == "posecast:visemes":
+            raw.visemes = value
         elif btype in ("posture", "postureShift") and key == "stance":
             raw.stances.append(_json_scalar(value, f"{where} stance"))
         elif btype in ("posture", "postureShift") and key == "poses":
@@ -758,7 +791,12 @@ _TYPED_ATTRS: Mapping[str, tuple[str, ...]] = {
     "postureShift": (),
     "speech": (),
     "wait": ("max-wait", "maxWait", "max_wait"),
+    "faceLexeme": ("lexeme", "amount"),
+    "faceFacs": ("au", "side", "amount"),
+    "faceShift": ("lexeme", "au", "side", "amount"),
 }
+#: At most this many TTS visemes in one speech.
+MAX_VISEMES = 20_000
 
 
 class _Builder:
@@ -880,7 +918,26 @@ class _Builder:
             return PostureBehavior(type=t, stance=stance, poses=tuple(poses), **common)
         if t == "speech":
             text, marks = self._speech(raw)
-            return SpeechBehavior(text=text, marks=marks, **common)
+            return SpeechBehavior(text=text, marks=marks, visemes=self._visemes(raw), **common)
+        if t == "faceLexeme":
+            return FaceLexemeBehavior(lexeme=self._req(raw, "lexeme"),
+                                      amount=self._number(raw, "amount", 0.5, 0.0, 1.0),
+                                      **common)  # fmt: skip
+        if t == "faceFacs":
+            self._req(raw, "au")
+            side = self._enum(raw, "side", FaceSide) or FaceSide.BOTH
+            amount = self._number(raw, "amount", 0.5, 0.0, 1.0)
+            unit = self._integer(raw, "au", 0, 0, 999)
+            return FaceFacsBehavior(au=unit, side=side, amount=amount, **common)
+        if t == "faceShift":
+            lex = self._attr(raw, "lexeme")
+            au = self._integer(raw, "au", -1, 0, 999) if "au" in raw.attrs else None
+            if (lex is None) == (au is None):
+                raise self.ctx.error("a faceShift needs a lexeme or an au (one of them)",
+                                     element=raw.where)  # fmt: skip
+            side = self._enum(raw, "side", FaceSide) or FaceSide.BOTH
+            amount = self._number(raw, "amount", 0.5, 0.0, 1.0)
+            return FaceShiftBehavior(lexeme=lex, au=au, side=side, amount=amount, **common)
         if t == "wait":
             names = [n for n in ("max-wait", "maxWait", "max_wait") if n in raw.attrs]
             if len(names) > 1:
@@ -890,6 +947,52 @@ class _Builder:
             mw = self._number(raw, names[0], 0.0, 0.0, MAX_TIME) if names else None
             return WaitBehavior(max_wait=mw, **common)
         raise AssertionError(t)  # pragma: no cover - guarded by BEHAVIOR_SYNC_POINTS
+
+    def _visemes(self, raw: _Raw) -> tuple[VisemeMark, ...]:
+        """The speech's TTS visemes (module docstring), checked."""
+        v = raw.visemes
+        if v is None:
+            return ()
+        where = f"{raw.where} posecast:visemes"
+        if isinstance(v, str):
+            try:
+                v = json.loads(v)
+            except (ValueError, RecursionError) as e:
+                raise self.ctx.error(f"{where} is not a JSON array: {e}",
+                                     element=raw.where) from None  # fmt: skip
+        if not isinstance(v, list) or not v:
+            raise self.ctx.error(f"{where} must be a non-empty JSON array", element=raw.where)
+        if len(v) > MAX_VISEMES:
+            raise self.ctx.error(f"{where} has {len(v)} visemes, over {MAX_VISEMES}",
+                                 element=raw.where)  # fmt: skip
+        out: list[VisemeMark] = []
+        last = 0.0
+        for i, item in enumerate(v):
+            what = f"{where}[{i}]"
+            if not isinstance(item, Mapping):
+                raise self.ctx.error(f"{what} must be an object, got {item!r}", element=raw.where)
+            polly = "value" in item
+            name = item.get("value" if polly else "viseme")
+            t = item.get("time")
+            if polly and item.get("type", "viseme") != "viseme":
+                continue  # other Polly speech marks (word, sentence, ssml): not visemes
+            if not isinstance(name, str):
+                raise self.ctx.error(f"{what} needs a {'value' if polly else 'viseme'} string",
+                                     element=raw.where)  # fmt: skip
+            if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+                raise self.ctx.error(f"{what} needs a finite numeric 'time', got {t!r}",
+                                     element=raw.where)  # fmt: skip
+            sec = float(t) / 1000.0 if polly else float(t)
+            if not 0.0 <= sec <= MAX_TIME or sec < last:
+                raise self.ctx.error(f"{what}: time {t!r} must be >= 0 and not before the "
+                                     "previous viseme's", element=raw.where)  # fmt: skip
+            try:
+                viseme_name(name)
+            except ValueError as e:
+                raise self.ctx.error(f"{what}: {e}", element=raw.where) from None
+            last = sec
+            out.append(VisemeMark(sec, name))
+        return tuple(out)
 
     def _speech(self, raw: _Raw) -> tuple[str, tuple[SpeechMark, ...]]:
         if raw.texts != 1 or raw.text is None:
@@ -1171,6 +1274,15 @@ def _behavior_json(b: Behavior) -> dict[str, Any]:
         out["text"] = segs
     elif isinstance(b, WaitBehavior) and b.max_wait is not None:
         out["max-wait"] = b.max_wait
+    elif isinstance(b, FaceLexemeBehavior):
+        out.update(lexeme=b.lexeme, amount=b.amount)
+    elif isinstance(b, FaceFacsBehavior):
+        out.update(au=b.au, side=str(b.side), amount=b.amount)
+    elif isinstance(b, FaceShiftBehavior):
+        out.update({"lexeme": b.lexeme} if b.lexeme is not None else {"au": b.au})
+        out.update(side=str(b.side), amount=b.amount)
+    if isinstance(b, SpeechBehavior) and b.visemes:
+        out["posecast:visemes"] = [{"time": m.time, "viseme": m.viseme} for m in b.visemes]
     out.update({k: str(v) for k, v in b.sync.items()})
     out.update(b.attrs)
     if b.required:

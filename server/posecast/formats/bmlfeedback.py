@@ -72,6 +72,10 @@ class WarningType(StrEnum):
 
 #: The seven BML 1.0 sync points of gestures, pointing and head, in order.
 SEVEN_SYNC_POINTS = SYNC_POINTS
+#: Sync points of faceLexeme and faceFacs: BML 1.0's start, attackPeak, relax, end, and the
+#: gesture's ready and stroke phase between them (so a face can peak on a stroke).
+FACE_SYNC_POINTS = ("start", "attackPeak", "ready", "strokeStart", "stroke", "strokeEnd",
+                    "relax", "end")  # fmt: skip
 #: Sync points of each behaviour type posecast realizes (speech adds its marks).
 BEHAVIOR_SYNC_POINTS: Mapping[str, tuple[str, ...]] = {
     "gesture": SEVEN_SYNC_POINTS,
@@ -84,6 +88,9 @@ BEHAVIOR_SYNC_POINTS: Mapping[str, tuple[str, ...]] = {
     "postureShift": ("start", "end"),
     "speech": ("start", "end"),
     "wait": ("start", "end"),
+    "faceLexeme": FACE_SYNC_POINTS,
+    "faceFacs": FACE_SYNC_POINTS,
+    "faceShift": ("start", "end"),
 }
 #: Attributes a behaviour's element in a predictionFeedback may carry besides its id and
 #: sync points, and those BML 1.0 requires (its reference parser refuses the element
@@ -95,10 +102,15 @@ PREDICTION_ATTRIBUTES: Mapping[str, tuple[str, ...]] = {
     "headDirectionShift": ("target",),
     "gaze": ("target",),
     "gazeShift": ("target",),
+    "faceLexeme": ("lexeme", "amount"),
+    "faceFacs": ("au", "side", "amount"),
+    "faceShift": ("lexeme", "au", "side", "amount"),
 }
 REQUIRED_PREDICTION_ATTRIBUTES: Mapping[str, tuple[str, ...]] = {
     "gesture": ("lexeme",),
     "head": ("lexeme",),
+    "faceLexeme": ("lexeme",),
+    "faceFacs": ("au",),
     "pointing": ("target",),
     "headDirectionShift": ("target",),
 }

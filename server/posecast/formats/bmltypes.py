@@ -14,6 +14,7 @@ from posecast.engine.database.motiondb import SYNC_POINTS as SYNC_POINTS
 
 # the namespaces and the behaviours' sync points live with the feedback forms
 from .bmlfeedback import BEHAVIOR_SYNC_POINTS as BEHAVIOR_SYNC_POINTS
+from .bmlfeedback import FACE_SYNC_POINTS as FACE_SYNC_POINTS
 from .bmlfeedback import BML_NS as BML_NS
 from .bmlfeedback import POSECAST_NS as POSECAST_NS
 from .bmlfeedback import SEVEN_SYNC_POINTS as SEVEN_SYNC_POINTS
@@ -24,7 +25,7 @@ DEFAULT_MAX_CONSTRAINTS = 256
 #: Largest time or offset accepted, seconds (about 11.6 days).
 MAX_TIME = 1.0e6
 #: BML 1.0 core behaviours posecast does not realize (warned and dropped).
-UNSUPPORTED_BEHAVIORS = ("faceLexeme", "faceFacs", "face", "faceShift", "locomotion")
+UNSUPPORTED_BEHAVIORS = ("face", "locomotion")
 _KNOWN_SYNC_NAMES = (*SEVEN_SYNC_POINTS, "attackPeak")
 _SYNC_KEYS = {n.lower(): n for n in _KNOWN_SYNC_NAMES}
 
@@ -67,6 +68,12 @@ class OffsetDirection(StrEnum):
     UPLEFT = "UPLEFT"
     DOWNLEFT = "DOWNLEFT"
     DOWNRIGHT = "DOWNRIGHT"
+
+
+class FaceSide(StrEnum):
+    LEFT = "LEFT"
+    RIGHT = "RIGHT"
+    BOTH = "BOTH"
 
 
 class ConstraintKind(StrEnum):
@@ -339,13 +346,24 @@ class SpeechMark:
     time: float | None = None
 
 
+@dataclass(frozen=True)
+class VisemeMark:
+    """A viseme of a TTS engine: ``time`` seconds after the speech's start, ``viseme`` an
+    OVR viseme name or an Amazon Polly viseme symbol (``engine.face.speech``)."""
+
+    time: float
+    viseme: str
+
+
 @dataclass(frozen=True, kw_only=True)
 class SpeechBehavior(Behavior):
-    """Speech timing only (no audio): the text and its marks."""
+    """Speech (no audio): the text, its marks and, when a TTS engine gave them, its visemes
+    with their times (``posecast:visemes``); the mouth follows them."""
 
     type: str = "speech"
     text: str
     marks: tuple[SpeechMark, ...] = ()
+    visemes: tuple[VisemeMark, ...] = ()
 
     @property
     def text_length(self) -> int:
@@ -354,6 +372,38 @@ class SpeechBehavior(Behavior):
     @property
     def sync_points(self) -> tuple[str, ...]:
         return ("start", *(m.id for m in self.marks), "end")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FaceLexemeBehavior(Behavior):
+    """``faceLexeme``: a lexeme of the face lexicon (``engine.face.expressions``) at
+    ``amount`` in [0, 1] (default 0.5)."""
+
+    type: str = "faceLexeme"
+    lexeme: str
+    amount: float = 0.5
+
+
+@dataclass(frozen=True, kw_only=True)
+class FaceFacsBehavior(Behavior):
+    """``faceFacs``: action unit ``au`` on ``side`` at ``amount`` in [0, 1] (default 0.5)."""
+
+    type: str = "faceFacs"
+    au: int
+    side: FaceSide = FaceSide.BOTH
+    amount: float = 0.5
+
+
+@dataclass(frozen=True, kw_only=True)
+class FaceShiftBehavior(Behavior):
+    """``faceShift``: a lasting change of the face, a ``lexeme`` or an ``au`` (with
+    ``side``), at ``amount``; it holds until the character's next faceShift."""
+
+    type: str = "faceShift"
+    lexeme: str | None = None
+    au: int | None = None
+    side: FaceSide = FaceSide.BOTH
+    amount: float = 0.5
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -91,6 +91,11 @@ class Streams(SlotArrays):
         ``Generator.random()``."""
         return (self._next64(slots) >> np.uint64(11)).astype(np.float64) * (1.0 / 2.0**53)
 
+    def uint64(self, slots: NDArray[np.int64]) -> NDArray[np.uint64]:
+        """``(R,)`` uint64: each of ``slots (R,)`` (distinct) draws the next 64-bit output
+        of its generator (``bit_generator.random_raw()``)."""
+        return self._next64(slots)
+
     def integers(self, slots: NDArray[np.int64], n: NDArray[np.int64]) -> NDArray[np.int64]:
         """``(R,)`` int64: each of ``slots (R,)`` (distinct) draws ``Generator.integers(n)``
         for its ``n (R,)`` in 1 .. 2^32 - 1.

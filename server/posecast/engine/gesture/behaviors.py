@@ -35,9 +35,15 @@ Behaviours
   or any emotion word of ``emotion.EMOTION_ANGLES`` at intensity ``POSTURE_INTENSITY``)
   set the character's emotion, whose resting postures and shifts the idle engine then
   plays (section 3.3). A held posture restores the previous posture / emotion at relax.
-* ``speech``: timing only. It lasts ``len(text) / speech_rate`` seconds (14 characters per
-  second by default, about 150 words a minute); a mark sits at its character offset
-  over the rate unless the sender gave its time.
+* ``speech``: it lasts ``len(text) / speech_rate`` seconds (14 characters per second by
+  default, about 150 words a minute); a mark sits at its character offset over the rate
+  unless the sender gave its time. With TTS visemes (``posecast:visemes``) it lasts until
+  the last viseme (0.1 s more if that is not a silence) and an untimed mark sits at its
+  share of the text. The mouth moves with it (``face_speech``: ``face.speech``).
+* ``faceLexeme`` / ``faceFacs`` / ``faceShift`` (``face``): a lexeme of
+  ``face.expressions.FACE_LEXEMES`` or an action unit of ``face.units.AUS`` on a side, at
+  ``amount``; natural timing ``FACE_TIMING`` (start, attackPeak, ready, strokeStart, stroke,
+  strokeEnd, relax, end) or ``FACE_SHIFT_TIME`` for a shift, which then holds.
 * ``wait``: ``max-wait`` seconds (0 if not given), stretchable by constraints.
 
 Targets (pointing, gaze): ``"x,y,z"`` (commas or spaces) is a *direction* in the scene
@@ -77,11 +83,16 @@ from posecast.engine.core.emotion import (
 from posecast.engine.core.feedback import BehaviorLike, WarningEvent
 from posecast.engine.core.skeleton import NUM_JOINTS, UPPER_MASK
 from posecast.engine.database.motiondb import SYNC_POINTS, Posture
+from posecast.engine.face.expressions import lexeme_au
+from posecast.engine.face.speech import viseme_name
+from posecast.engine.face.units import au_vector, to_arkit
 from posecast.engine.gesture.layers import KNOTS
 from posecast.engine.gesture.lexicon import OP_NONE, Choice, Gesture, Lexicon, UnknownLexeme
 from posecast.engine.gesture.pcafilter import FilterSpec, joint_mask
 from posecast.engine.gesture.procedural import (
+    EYES_SHARE,
     GAZE_INFLUENCE,
+    GAZE_LIMITS,
     HEAD_LEXEMES,
     KeyedGesture,
     aim_arm,
@@ -98,6 +109,7 @@ __all__ = [
     "EMOTIONAL_POSTURE_ALIASES",
     "POSTURE_LEXEMES",
     "BehaviorBuilder",
+    "FacePlan",
     "Motion",
     "PostureTiming",
     "Settings",
@@ -113,6 +125,9 @@ POINT_TIMING = (0.5, 1.0, 0.6)  # reach, hold, return
 GAZE_TIMING = (0.4, 1.5, 0.4)
 POSTURE_TIMING = (1.0, 2.0, 1.0)  # ready, held until relax, end
 SHIFT_TIME = 0.4
+#: Natural timing of faceLexeme / faceFacs (the eight sync points), and a faceShift's.
+FACE_TIMING = (0.0, 0.3, 0.3, 0.3, 0.45, 0.6, 1.6, 2.0)
+FACE_SHIFT_TIME = 0.5
 #: Emotional posture intensity of a plain emotion word.
 POSTURE_INTENSITY = 0.7
 
@@ -189,6 +204,18 @@ class Motion:
     additive: bool = False
     persistent: bool = False
     dynamic: bool = False
+    eyes: tuple[float, float, float, float] | None = None  # gaze: eye yaw, pitch, head's
+
+
+@dataclass
+class FacePlan:
+    """A face behaviour: sync names, natural times, the blendshape target ``(52,)`` at its
+    peak, and whether it lasts (faceShift)."""
+
+    names: tuple[str, ...]
+    natural: NDArray[np.float64]
+    target: NDArray[np.float32]
+    persistent: bool
 
 
 @dataclass
@@ -439,25 +466,51 @@ class BehaviorBuilder:
         if angle and od is not None:
             d = offset_direction(d, math.radians(angle), str(od))
         pose = aim_spine(d, influence)
+        eyes = gaze_eyes(d, influence)
         filt = False if s.filter_on is None else s.filter_on
         if kind == "gaze":
             ready, hold, back = GAZE_TIMING
             k = hold_gesture("gaze", "HEAD", pose, ready, s.hold or hold, back)
-            return self.keyed_motion(k, filt)  # its relax is the end of the hold
+            return self.keyed_motion(k, filt, eyes=eyes)  # its relax is the end of the hold
         exp, keyed = bake_keys([0.0, SHIFT_TIME], [{}, pose])
         sync = np.array([0.0, SHIFT_TIME, SHIFT_TIME, SHIFT_TIME, SHIFT_TIME, SHIFT_TIME,
                          SHIFT_TIME])  # fmt: skip
         k = KeyedGesture(kind, "HEAD", exp, sync, keyed)
-        return self.keyed_motion(k, filt, persistent=True)
+        return self.keyed_motion(k, filt, persistent=True, eyes=eyes)
+
+    def face(self, beh: BehaviorLike) -> FacePlan:
+        """The target and timing of a faceLexeme, faceFacs or faceShift."""
+        kind = str(beh.type)
+        amount = float(getattr(beh, "amount", 0.5))
+        lexeme = getattr(beh, "lexeme", None)
+        try:
+            if lexeme is not None:
+                au = lexeme_au(str(lexeme), amount)
+            else:
+                side = str(getattr(beh, "side", "BOTH") or "BOTH")
+                au = au_vector({int(getattr(beh, "au", -1)): amount}, side)
+        except ValueError as e:
+            what = f"lexeme={lexeme!r}" if lexeme is not None else f"au={getattr(beh, 'au', None)}"
+            raise Skip("CANNOT_CREATE_BEHAVIOR", f"{kind} {what}: {e}") from None
+        target = to_arkit(au)
+        if kind == "faceShift":
+            return FacePlan(("start", "end"), np.array([0.0, FACE_SHIFT_TIME]), target, True)
+        return FacePlan(FACE_SYNC, np.array(FACE_TIMING), target, False)
 
     def speech(self, beh: BehaviorLike) -> tuple[tuple[str, ...], NDArray[np.float64]]:
         text = str(getattr(beh, "text", "") or "")
         marks = list(getattr(beh, "marks", ()) or ())
+        visemes = list(getattr(beh, "visemes", ()) or ())
         dur = len(text) / self.speech_rate
+        per_char = 1.0 / self.speech_rate
+        if visemes:
+            last = visemes[-1]
+            dur = float(last.time) + (0.0 if viseme_name(str(last.viseme)) == "sil" else 0.1)
+            per_char = dur / max(len(text), 1)
         names = ["start"]
         times = [0.0]
         for m in marks:
-            t = m.time if m.time is not None else m.offset / self.speech_rate
+            t = m.time if m.time is not None else m.offset * per_char
             names.append(str(m.id))
             times.append(max(float(t), times[-1]))
         names.append("end")
@@ -526,6 +579,22 @@ class BehaviorBuilder:
                 acts.append(("relax", restore))
             plan.actions[c] = acts
         return plan
+
+
+#: The sync points of faceLexeme and faceFacs (``formats.bmltypes.FACE_SYNC_POINTS``).
+FACE_SYNC = ("start", "attackPeak", "ready", "strokeStart", "stroke", "strokeEnd", "relax", "end")
+
+
+def gaze_eyes(d: NDArray[np.float64], influence: str) -> tuple[float, float, float, float]:
+    """Eye yaw and pitch (+ up) toward the character-space unit direction ``d`` from the
+    head, and the part of it the head turns (what ``aim_spine`` gives), radians."""
+    yaw = math.atan2(float(d[0]), float(d[2]))
+    pitch = math.asin(max(-1.0, min(1.0, float(d[1]))))
+    ly, lp = GAZE_LIMITS[influence]
+    hy, hp = max(-ly, min(ly, yaw)), max(-lp, min(lp, pitch))
+    if influence == "EYES":
+        hy, hp = EYES_SHARE * hy, EYES_SHARE * hp
+    return yaw, pitch, hy, hp
 
 
 def numbers(text: str) -> NDArray[np.float64] | None:

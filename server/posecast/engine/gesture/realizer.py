@@ -64,7 +64,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -85,8 +85,11 @@ from posecast.engine.core.feedback import (
 )
 from posecast.engine.core.skeleton import NUM_JOINTS, UPPER_MASK
 from posecast.engine.database.motiondb import MotionDB
+from posecast.engine.face import speech as face_speech
+from posecast.engine.face.layers import LEXEME_LEVELS
 from posecast.engine.gesture.behaviors import (
     BehaviorBuilder,
+    FacePlan,
     Motion,
     Settings,
     Skip,
@@ -149,6 +152,7 @@ class _Plan:
     settings: Settings
     motions: dict[str, Motion]  # per character (overlay behaviours only)
     actions: dict[str, list[tuple[str, Callable[[int], None]]]] = field(default_factory=dict)
+    face: FacePlan | None = None  # faceLexeme, faceFacs, faceShift
 
 
 @dataclass
@@ -164,6 +168,7 @@ class _Block:
     restores: list[Callable[[int], None]] = field(default_factory=list)
     cancel_tick: int | None = None
     infos: dict[str, CharacterInfo] = field(default_factory=dict)  # the characters, as submitted
+    face_rows: list[tuple[int, int]] = field(default_factory=list)  # sim.face.layers handles
 
 
 class Realizer:
@@ -179,6 +184,9 @@ class Realizer:
         filter: default PCA filter shape (PC 20 of 48, ramp over 4).
         filter_mocap: filter motion-capture gestures too (default: only procedural ones).
         speech_rate: characters per second for speech timing.
+        pronunciations: word (lower case) -> ARPAbet phonemes for lip sync (e.g.
+            ``posecast.formats.pronunciation.load_cmudict()``); words it lacks, or all
+            without it, are spelled by rule (``face.speech.letter_to_sound``).
     """
 
     def __init__(
@@ -192,6 +200,7 @@ class Realizer:
         filter: FilterSpec | None = None,
         filter_mocap: bool = False,
         speech_rate: float = SPEECH_RATE,
+        pronunciations: Mapping[str, Sequence[str]] | None = None,
     ) -> None:
         if isinstance(sim_or_db, Simulation):
             self.sim: Simulation | None = sim_or_db
@@ -213,6 +222,7 @@ class Realizer:
         self.filter = filter or FilterSpec()
         self.filter_mocap = bool(filter_mocap)
         self.speech_rate = float(speech_rate)
+        self.pronunciations = pronunciations
         self.layers = GestureLayers(db.pca_upper)
         self._offsets = [self.layers.bank.add(g.expmap, static=True)
                          for g in self.lexicon.gestures]  # fmt: skip
@@ -467,6 +477,11 @@ class Realizer:
         elif kind == "speech":
             names, nat = bb.speech(beh)
             return _Plan(beh, names, nat, False, False, mine, s, {})
+        elif kind in ("faceLexeme", "faceFacs", "faceShift"):
+            if self._require_sim().face is None:
+                raise Skip("CANNOT_CREATE_BEHAVIOR", f"{kind}: faces are off in this simulation")
+            fp = bb.face(beh)
+            return _Plan(beh, fp.names, fp.natural, True, False, mine, s, {}, face=fp)
         elif kind == "wait":
             mw = getattr(beh, "max_wait", None)
             nat = np.array([0.0, float(mw) if mw is not None else 0.0])
@@ -561,6 +576,51 @@ class Realizer:
             row = self._add_row(p, m, c, blk, times, rate)
             blk.rows.append(row)
             self._pending_align.append((row, m, self._require_sim().get(c).slot))
+        self._instantiate_face(p, blk, times, rate)
+
+    def _instantiate_face(self, p: _Plan, blk: _Block, times: dict[str, float],
+                          rate: float) -> None:  # fmt: skip
+        """The face rows of a plan: an expression, a speech's mouth track, a gaze's eyes."""
+        sim = self._require_sim()
+        face = sim.face
+        if face is None:
+            return
+        kind = str(p.beh.type)
+
+        def tick_of(name: str) -> float:
+            return blk.t0 + times[name] * rate
+
+        if p.face is not None:
+            kt = np.array([tick_of(n) for n in p.face.names])
+            levels = np.array((0.0, 1.0) if p.face.persistent else LEXEME_LEVELS)
+            for c in p.chars:
+                r = face.layers.add_expression(sim.get(c).slot, p.face.target, kt, levels,
+                                               persistent=p.face.persistent)  # fmt: skip
+                blk.face_rows.append(face.layers.handle(r))
+        elif kind == "speech":
+            t0, t1 = times["start"], times["end"]
+            weights = face_speech.speech_track(p.beh, {n: t - t0 for n, t in times.items()},
+                                               t1 - t0, rate, self._lookup)  # fmt: skip
+            first = blk.t0 + math.ceil(t0 * rate - 1e-9)
+            for c in p.chars:
+                r = face.layers.add_track(sim.get(c).slot, weights, first)
+                blk.face_rows.append(face.layers.handle(r))
+        else:
+            for c, m in p.motions.items():
+                if m.eyes is None:
+                    continue
+                e = m.eyes
+                if m.persistent:
+                    knots = (tick_of("start"), tick_of("end"), np.inf, np.inf)
+                else:
+                    knots = (tick_of("start"), tick_of("ready"), tick_of("relax"), tick_of("end"))
+                r = face.layers.add_gaze(sim.get(c).slot, (e[0], e[1]), (e[2], e[3]), knots,
+                                         rate, persistent=m.persistent)  # fmt: skip
+                blk.face_rows.append(face.layers.handle(r))
+
+    def _lookup(self, word: str) -> Sequence[str] | None:
+        d = self.pronunciations
+        return None if d is None else d.get(word)
 
     def _clip(self, g: Gesture | KeyedGesture, dynamic: bool) -> tuple[int, int, float]:
         if not dynamic:
@@ -810,6 +870,10 @@ class Realizer:
             if self.layers.a["used"][r]:
                 s_fade = max(1.0, min(self.fade * rate, self.layers.stop_tick(r) - tick))
                 self.layers.interrupt(r, float(tick), s_fade)
+        face = self._require_sim().face
+        if face is not None:
+            for r, use in b.face_rows:
+                face.layers.interrupt(r, float(tick), self.fade * rate, use)
         for fn in b.restores:
             self._push(tick, -1, 0.0, 0, ("restore", fn))
         for c in b.chars:  # also for a block that had not started (an APPEND in wait)
@@ -897,7 +961,7 @@ def _performed_mode(m: Motion) -> str:
 
 #: Behaviour attributes a predictionFeedback repeats (BML 1.0 requires lexeme on gesture
 #: and head, target on pointing and headDirectionShift).
-PREDICTION_ATTRIBUTES = ("lexeme", "target", "mode")
+PREDICTION_ATTRIBUTES = ("lexeme", "target", "mode", "au")
 
 
 def _prediction_attrs(beh: BehaviorLike) -> dict[str, str]:
