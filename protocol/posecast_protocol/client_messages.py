@@ -70,9 +70,15 @@ def _selection_to_wire(sel: CharacterSelection) -> Any:
     return sel if sel == "all" else list(sel)
 
 
+#: The channels a subscription may ask for (SPEC.md 4.5): the body's pose, the face's
+#: blendshape weights and eye rotations.
+CHANNELS = ("body", "face")
+
+
 @dataclass(frozen=True)
 class Subscribe:
-    """Ask for a pose stream. ``k`` (pca only) None lets the server pick its basis's K."""
+    """Ask for a pose stream. ``k`` (pca only) None lets the server pick its basis's K;
+    ``channels``: what the frames carry, a non-empty subset of ``CHANNELS`` in that order."""
 
     type: ClassVar[str] = "subscribe"
     characters: CharacterSelection = "all"
@@ -81,6 +87,15 @@ class Subscribe:
     k: int | None = None
     world_positions: bool = False
     request_id: RequestId | None = None
+    channels: tuple[str, ...] = ("body",)
+
+    @property
+    def body(self) -> bool:
+        return "body" in self.channels
+
+    @property
+    def face(self) -> bool:
+        return "face" in self.channels
 
     def to_dict(self) -> dict[str, Any]:
         d = _head(self)
@@ -90,6 +105,8 @@ class Subscribe:
         if self.k is not None:
             d["k"] = self.k
         d["world_positions"] = self.world_positions
+        if self.channels != ("body",):
+            d["channels"] = list(self.channels)
         return d
 
 
@@ -390,7 +407,21 @@ def _parse_subscribe(f: _Fields) -> Subscribe:
         k=k,
         world_positions=f.get_bool("world_positions", False),
         request_id=f.rid,
+        channels=_parse_channels(f),
     )
+
+
+def _parse_channels(f: _Fields) -> tuple[str, ...]:
+    v = f.raw("channels", False)
+    if v is None:
+        return ("body",)
+    if not isinstance(v, list) or not v or not all(isinstance(c, str) for c in v):
+        raise f.fail("channels", f"must be a non-empty list of {', '.join(CHANNELS)}")
+    bad = [c for c in v if c not in CHANNELS]
+    if bad or len(set(v)) != len(v):
+        raise f.fail("channels", f"must name each of {', '.join(CHANNELS)} at most once, got "
+                     f"{v!r}"[:200])  # fmt: skip
+    return tuple(c for c in CHANNELS if c in v)
 
 
 def _parse_unsubscribe(f: _Fields) -> Unsubscribe:

@@ -9,7 +9,11 @@ then sections that each start at a 4-byte aligned offset (zero padding between t
 4. rotations, by encoding: ``f32`` ``(N, J, 4)`` float32 x, y, z, w; ``q16`` ``(N, J, 3)``
    uint16 smallest-three words; ``pca`` ``k`` float32 scales, ``N`` int16 headings and
    ``(N, k)`` int16 coefficients;
-5. world joint positions ``(N, J, 3)`` float32 metres, when flag bit 1 is set.
+5. world joint positions ``(N, J, 3)`` float32 metres, when flag bit 1 is set;
+6. the face, when flag bit 2 is set: a shape mask (two uint32), ``(N, 2, 2)`` int8 eye yaw
+   and pitch, ``(N, M)`` uint8 weights of the M shapes the mask names (``face``).
+
+Flag bit 3: the frame has no body (sections 3-5 absent; a subscription of the face alone).
 
 The engine's quaternions are w, x, y, z; the wire's are x, y, z, w. :func:`encode_frame`
 takes w, x, y, z; :class:`PoseFrame` holds x, y, z, w (``rotations_wxyz()`` converts).
@@ -27,6 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import quaternions as quat
 from .errors import ErrorCode, ProtocolError
+from .face import EYE_STEP, NUM_SHAPES
 from .pca import PcaBasis
 
 MAGIC = b"PC"
@@ -38,6 +43,8 @@ HEADER_SIZE = 40
 SUBSCRIPTION_OFFSET = 38
 FLAG_INDEX_U32 = 0x01
 FLAG_WORLD_POSITIONS = 0x02
+FLAG_FACE = 0x04
+FLAG_NO_BODY = 0x08
 _HEADER = struct.Struct("<2sBBHBBQdIIHHHH")
 assert _HEADER.size == HEADER_SIZE
 _I16_MAX = 32767
@@ -97,6 +104,12 @@ class PoseFrame:
         basis_id: the PCA basis of a ``pca`` frame (0 otherwise).
         pca_coefficients: ``(N, k)`` float32 dequantized coefficients (``pca`` only).
         root_heading: ``(N,)`` float32 root heading about +Y, radians (``pca`` only).
+        face_weights: ``(N, 52)`` float32 ARKit weights (``face.ARKIT_NAMES`` order),
+            dequantized (multiples of 1/255; 0 for shapes the frame left out), or None.
+        eyes: ``(N, 2, 2)`` float32 left and right eye (yaw, pitch) radians in the head
+            (yaw + toward the character's left, pitch + up), or None.
+        body: False for a frame of the face alone (``root_positions`` then zeros and
+            ``rotations`` of shape ``(N, 0, 4)``).
     """
 
     frame_number: int
@@ -112,6 +125,9 @@ class PoseFrame:
     basis_id: int = 0
     pca_coefficients: NDArray[np.float32] | None = None
     root_heading: NDArray[np.float32] | None = None
+    face_weights: NDArray[np.float32] | None = None
+    eyes: NDArray[np.float32] | None = None
+    body: bool = True
 
     @property
     def num_characters(self) -> int:
@@ -137,9 +153,15 @@ class PoseFrame:
             "joints": self.num_joints,
             "char_indices": self.char_indices.tolist(),
             "valid": self.valid.tolist(),
-            "root_positions": self.root_positions.tolist(),
-            "rotations_xyzw": self.rotations.tolist(),
         }
+        if self.body:
+            d["root_positions"] = self.root_positions.tolist()
+            d["rotations_xyzw"] = self.rotations.tolist()
+        else:
+            d["body"] = False
+        if self.face_weights is not None and self.eyes is not None:
+            d["face_weights"] = self.face_weights.tolist()
+            d["eyes"] = self.eyes.tolist()
         if self.world_positions is not None:
             d["world_positions"] = self.world_positions.tolist()
         if self.pca_coefficients is not None and self.root_heading is not None:
@@ -157,6 +179,9 @@ class PoseFrame:
         wp = d.get("world_positions")
         pc = d.get("pca_coefficients")
         rh = d.get("root_heading")
+        fw = d.get("face_weights")
+        ey = d.get("eyes")
+        body = bool(d.get("body", True))
         return cls(
             frame_number=int(d["frame_number"]),
             timestamp=float(d["timestamp"]),
@@ -165,12 +190,19 @@ class PoseFrame:
             encoding=Encoding(d["encoding"]),
             char_indices=np.asarray(d["char_indices"], dtype=np.int64).reshape(n),
             valid=np.asarray(d["valid"], dtype=bool).reshape(n),
-            root_positions=np.asarray(d["root_positions"], dtype=np.float32).reshape(n, 3),
-            rotations=np.asarray(d["rotations_xyzw"], dtype=np.float32).reshape(n, j, 4),
+            root_positions=np.asarray(d["root_positions"], dtype=np.float32).reshape(n, 3)
+            if body
+            else np.zeros((n, 3), np.float32),
+            rotations=np.asarray(d["rotations_xyzw"], dtype=np.float32).reshape(n, j, 4)
+            if body
+            else np.zeros((n, 0, 4), np.float32),
             world_positions=None if wp is None else np.asarray(wp, np.float32).reshape(n, j, 3),
             basis_id=int(d.get("basis_id", 0)),
             pca_coefficients=None if pc is None else np.asarray(pc, np.float32).reshape(n, d["k"]),
             root_heading=None if rh is None else np.asarray(rh, np.float32).reshape(n),
+            face_weights=None if fw is None else np.asarray(fw, np.float32).reshape(n, NUM_SHAPES),
+            eyes=None if ey is None else np.asarray(ey, np.float32).reshape(n, 2, 2),
+            body=body,
         )
 
 
@@ -179,12 +211,18 @@ def _pad4(n: int) -> int:
 
 
 def frame_layout(
-    count: int, joints: int, encoding: Encoding | str, k: int = 0, flags: int = 0
+    count: int,
+    joints: int,
+    encoding: Encoding | str,
+    k: int = 0,
+    flags: int = 0,
+    face_shapes: int = 0,
 ) -> dict[str, tuple[int, int]]:
     """Byte ranges ``{section: (offset, size)}`` of a frame; ``"total"`` is its length.
 
-    Sections: ``indices``, ``valid``, ``root``, then ``rotations`` (f32, q16) or
-    ``scales``, ``heading``, ``coefficients`` (pca), then ``world`` (flag bit 1).
+    Sections: ``indices``, ``valid``, then (unless flag bit 3) ``root``, ``rotations``
+    (f32, q16) or ``scales``, ``heading``, ``coefficients`` (pca), ``world`` (flag bit 1),
+    then (flag bit 2) ``face_mask``, ``eyes``, ``face`` (``face_shapes`` = M per character).
     """
     enc = Encoding(encoding)
     out: dict[str, tuple[int, int]] = {}
@@ -197,17 +235,22 @@ def frame_layout(
 
     add("indices", count * (4 if flags & FLAG_INDEX_U32 else 2))
     add("valid", (count + 7) // 8)
-    add("root", count * 12)
-    if enc is Encoding.F32:
-        add("rotations", count * joints * 16)
-    elif enc is Encoding.Q16:
-        add("rotations", count * joints * 6)
-    else:
-        add("scales", 4 * k)
-        add("heading", 2 * count)
-        add("coefficients", 2 * count * k)
-    if flags & FLAG_WORLD_POSITIONS:
-        add("world", count * joints * 12)
+    if not flags & FLAG_NO_BODY:
+        add("root", count * 12)
+        if enc is Encoding.F32:
+            add("rotations", count * joints * 16)
+        elif enc is Encoding.Q16:
+            add("rotations", count * joints * 6)
+        else:
+            add("scales", 4 * k)
+            add("heading", 2 * count)
+            add("coefficients", 2 * count * k)
+        if flags & FLAG_WORLD_POSITIONS:
+            add("world", count * joints * 12)
+    if flags & FLAG_FACE:
+        add("face_mask", 8)
+        add("eyes", 4 * count)
+        add("face", count * face_shapes)
     out["total"] = (0, off)
     return out
 
@@ -219,10 +262,17 @@ def frame_nbytes(
     k: int = 0,
     world_positions: bool = False,
     index_u32: bool = False,
+    face_shapes: int | None = None,
+    body: bool = True,
 ) -> int:
-    """Length in bytes of a frame of ``count`` characters with ``joints`` joints."""
+    """Length in bytes of a frame of ``count`` characters with ``joints`` joints; with
+    ``face_shapes`` (M, 0..52) the face channel of M shapes; ``body=False`` the face alone."""
     flags = (FLAG_WORLD_POSITIONS if world_positions else 0) | (FLAG_INDEX_U32 if index_u32 else 0)
-    return frame_layout(count, joints, encoding, k, flags)["total"][1]
+    if face_shapes is not None:
+        flags |= FLAG_FACE
+    if not body:
+        flags |= FLAG_NO_BODY
+    return frame_layout(count, joints, encoding, k, flags, face_shapes or 0)["total"][1]
 
 
 def _as(a: ArrayLike, shape: tuple[int, ...], name: str, dtype: Any = None) -> NDArray[Any]:
@@ -238,8 +288,8 @@ def encode_frame(
     timestamp: float,
     table_version: int,
     char_indices: ArrayLike,
-    root_positions: ArrayLike,
-    rotations_wxyz: ArrayLike,
+    root_positions: ArrayLike | None,
+    rotations_wxyz: ArrayLike | None,
     encoding: Encoding | str = Encoding.Q16,
     *,
     pca: PcaBasis | None = None,
@@ -248,6 +298,9 @@ def encode_frame(
     world_positions: ArrayLike | None = None,
     subscription: int = 0,
     rotations_q16: ArrayLike | None = None,
+    face_weights: ArrayLike | None = None,
+    eyes: ArrayLike | None = None,
+    body: bool = True,
 ) -> bytes:
     """Encode one pose frame of N characters (SPEC.md, "Pose frames").
 
@@ -256,9 +309,10 @@ def encode_frame(
         timestamp: the tick's server time, Unix seconds (float64).
         table_version: character table version, 0 .. 2**32 - 1.
         char_indices: ``(N,)`` integer indices into the character table.
-        root_positions: ``(N, 3)`` root positions in the world, metres.
+        root_positions: ``(N, 3)`` root positions in the world, metres (None without body).
         rotations_wxyz: ``(N, J, 4)`` local joint rotations, unit quaternions in the
-            engine's **w, x, y, z** order (the root's is its world orientation).
+            engine's **w, x, y, z** order (the root's is its world orientation); None
+            without body.
         encoding: ``"q16"`` (default), ``"f32"`` or ``"pca"``.
         pca: the basis, required for ``"pca"``; its joint count must be J.
         k: number of PCA coefficients sent (1 .. K, default K); ``"pca"`` only.
@@ -271,6 +325,12 @@ def encode_frame(
             ``"q16"`` only. Written as they are (not checked against the rotations, which
             are still checked for finite values); ignored when some character is not
             valid (the rotations are packed then).
+        face_weights: ``(N, 52)`` ARKit weights (``face.ARKIT_NAMES`` order), clipped to
+            [0, 1] and sent as u8 (the face channel, SPEC.md 4.5); any memory layout (the
+            transpose of ``(52, N)`` component planes is read as fast).
+        eyes: ``(N, 2, 2)`` eye (yaw, pitch) radians, sent with the face (default zeros).
+        body: False sends the face alone (``face_weights`` required; the rotations and
+            positions are not read).
 
     Returns:
         The frame's bytes. Raises ``ValueError`` for wrong shapes, out-of-range header
@@ -281,15 +341,26 @@ def encode_frame(
     if idx.ndim != 1:
         raise ValueError(f"char_indices must have shape (N,), got {idx.shape}")
     n = idx.shape[0]
+    ok = np.ones(n, dtype=bool) if valid is None else _as(valid, (n,), "valid", bool)
+    bad = ~ok
+    any_bad = bool(bad.any())
+    sections: dict[str, NDArray[Any] | _Q16Rotations] = {}
+    face_m = 0
+    if face_weights is not None:
+        face_m = _face_sections(sections, face_weights, eyes, ok, any_bad, n)
+    elif not body:
+        raise ValueError("a frame without the body needs face_weights")
+    if not body:
+        return _pack(frame_number, timestamp, table_version, subscription, enc, idx, ok, 0, 0,
+                     0, sections, face_m)  # fmt: skip
+    if rotations_wxyz is None or root_positions is None:
+        raise ValueError("a frame with the body needs root_positions and rotations_wxyz")
     q = np.asarray(rotations_wxyz)
     if q.ndim != 3 or q.shape[0] != n or q.shape[2] != 4:
         raise ValueError(f"rotations_wxyz must have shape ({n}, J, 4), got {q.shape}")
     j = q.shape[1]
     root = _as(root_positions, (n, 3), "root_positions")
-    ok = np.ones(n, dtype=bool) if valid is None else _as(valid, (n,), "valid", bool)
     wp = None if world_positions is None else _as(world_positions, (n, j, 3), "world_positions")
-    bad = ~ok
-    any_bad = bool(bad.any())
     for name, arr in (("root_positions", root), ("rotations_wxyz", q), ("world_positions", wp)):
         # the whole-array sum is finite when every value is (one pass, no temporary); only
         # when it is not (a non-finite value, or an overflow) look at valid rows alone
@@ -304,7 +375,7 @@ def encode_frame(
         q = np.where(ok[:, None, None], q, np.array([1.0, 0.0, 0.0, 0.0]))
         if wp is not None:
             wp = np.where(ok[:, None, None], wp, 0.0)
-    sections: dict[str, NDArray[Any] | _Q16Rotations] = {"root": root}
+    sections["root"] = root
     kk = 0
     basis_id = 0
     if enc is Encoding.F32:
@@ -350,7 +421,31 @@ def encode_frame(
         kk,
         basis_id,
         sections,
+        face_m,
     )
+
+
+def _face_sections(sections: dict[str, Any], face_weights: ArrayLike, eyes: ArrayLike | None,
+                   ok: NDArray[np.bool_], any_bad: bool, n: int) -> int:  # fmt: skip
+    """Put the face sections (mask, eyes, weights) into ``sections``; returns M."""
+    fw = _as(face_weights, (n, NUM_SHAPES), "face_weights")
+    ey = np.zeros((n, 2, 2)) if eyes is None else _as(eyes, (n, 2, 2), "eyes")
+    for name, arr in (("face_weights", fw), ("eyes", ey)):
+        with np.errstate(over="ignore", invalid="ignore"):
+            total = np.sum(arr)
+        if not np.isfinite(total) and not np.isfinite(arr[ok]).all():
+            raise ValueError(f"{name} holds non-finite values for valid characters")
+    w = np.clip(fw, 0.0, 1.0) if not any_bad else np.where(ok[:, None], np.clip(fw, 0.0, 1.0), 0)
+    qf = np.rint(w * 255.0).astype(np.uint8)
+    present = qf.T.any(axis=1)  # (52,): shapes some character has
+    e = ey if not any_bad else np.where(ok[:, None, None], ey, 0.0)
+    with np.errstate(invalid="ignore"):
+        eq = np.clip(np.rint(e / EYE_STEP), -127, 127).astype(np.int8)
+    bits = sum(1 << i for i in np.flatnonzero(present).tolist())
+    sections["face_mask"] = np.array([bits & 0xFFFFFFFF, bits >> 32], "<u4")
+    sections["eyes"] = eq
+    sections["face"] = np.ascontiguousarray(qf[:, present])
+    return int(present.sum())
 
 
 @dataclass(frozen=True)
@@ -364,7 +459,7 @@ def encode_pose_frame(frame: PoseFrame) -> bytes:
     """Encode a decoded :class:`PoseFrame` again; for every golden vector the bytes equal
     the original. A ``pca`` frame is written from its ``pca_coefficients`` and
     ``root_heading`` (its ``rotations`` are not read)."""
-    if frame.encoding is not Encoding.PCA:
+    if frame.encoding is not Encoding.PCA or not frame.body:
         return encode_frame(
             frame.frame_number,
             frame.timestamp,
@@ -376,6 +471,9 @@ def encode_pose_frame(frame: PoseFrame) -> bytes:
             valid=frame.valid,
             world_positions=frame.world_positions,
             subscription=frame.subscription,
+            face_weights=frame.face_weights,
+            eyes=frame.eyes,
+            body=frame.body,
         )
     if frame.pca_coefficients is None or frame.root_heading is None:
         raise ValueError("a pca PoseFrame needs pca_coefficients and root_heading")
@@ -383,6 +481,10 @@ def encode_pose_frame(frame: PoseFrame) -> bytes:
     sections: dict[str, NDArray[Any] | _Q16Rotations] = {
         "root": np.where(ok[:, None], frame.root_positions, 0.0).astype("<f4")
     }
+    face_m = 0
+    if frame.face_weights is not None:
+        face_m = _face_sections(sections, frame.face_weights, frame.eyes, ok, bool((~ok).any()),
+                                frame.num_characters)  # fmt: skip
     coeffs = np.where(ok[:, None], frame.pca_coefficients.astype(np.float64), 0.0)
     heading_q = np.where(ok, _quantize_heading(frame.root_heading.astype(np.float64)), 0)
     sections.update(_pca_sections(coeffs, heading_q.astype(np.int16)))
@@ -400,6 +502,7 @@ def encode_pose_frame(frame: PoseFrame) -> bytes:
         frame.pca_coefficients.shape[1],
         frame.basis_id,
         sections,
+        face_m,
     )
 
 
@@ -435,6 +538,7 @@ def _pack(
     k: int,
     basis_id: int,
     sections: dict[str, NDArray[Any] | _Q16Rotations],
+    face_shapes: int = 0,
 ) -> bytes:
     """Write header and sections into one buffer; each array is cast as it is copied."""
     n = idx.shape[0]
@@ -445,6 +549,10 @@ def _pack(
     flags = FLAG_INDEX_U32 if n and idx.max() > 0xFFFF else 0
     if "world" in sections:
         flags |= FLAG_WORLD_POSITIONS
+    if "face" in sections:
+        flags |= FLAG_FACE
+    if "root" not in sections:
+        flags |= FLAG_NO_BODY
     checks = (
         ("frame_number", frame_number, 2**64 - 1),
         ("table_version", table_version, 2**32 - 1),
@@ -459,7 +567,7 @@ def _pack(
         raise ValueError(f"timestamp must be finite, got {timestamp}")
     sections["indices"] = idx
     sections["valid"] = np.packbits(ok, bitorder="little")
-    layout = frame_layout(n, joints, enc, k, flags)
+    layout = frame_layout(n, joints, enc, k, flags, face_shapes)
     out = bytearray(layout["total"][1])
     _HEADER.pack_into(
         out,
@@ -509,6 +617,9 @@ _DTYPES = {
     "heading": "<i2",
     "coefficients": "<i2",
     "world": "<f4",
+    "face_mask": "<u4",
+    "eyes": "i1",
+    "face": "u1",
 }
 
 
@@ -558,8 +669,17 @@ def decode_frame(data: bytes | bytearray | memoryview, pca: PcaBasis | None = No
     """
     h = read_frame_header(data)
     n, j, k = h.count, h.joints, h.k
-    layout = frame_layout(n, j, h.encoding, k, h.flags)
     shift = h.header_size - HEADER_SIZE
+    face_m = 0
+    if h.flags & FLAG_FACE:  # M, the count of shapes, is in the mask: read it first
+        off, _ = frame_layout(n, j, h.encoding, k, h.flags)["face_mask"]
+        if len(data) < off + shift + 8:
+            raise ProtocolError(ErrorCode.MALFORMED_FRAME,
+                                f"a frame with a face needs at least {off + shift + 8} bytes, "
+                                f"got {len(data)}")  # fmt: skip
+        lo, hi = struct.unpack_from("<II", data, off + shift)
+        face_m = lo.bit_count() + hi.bit_count()
+    layout = frame_layout(n, j, h.encoding, k, h.flags, face_m)
     total = layout["total"][1] + shift
     if len(data) < total:
         raise ProtocolError(
@@ -576,37 +696,54 @@ def decode_frame(data: bytes | bytearray | memoryview, pca: PcaBasis | None = No
 
     idx = arr("indices", "<u4" if h.flags & FLAG_INDEX_U32 else "<u2", (n,)).astype(np.int64)
     valid = np.unpackbits(arr("valid", "u1", (-1,)), count=n, bitorder="little").astype(bool)
-    root = arr("root", "<f4", (n, 3)).astype(np.float32)
     coeffs: NDArray[np.float32] | None = None
     heading: NDArray[np.float32] | None = None
-    if h.encoding is Encoding.F32:
-        rot = arr("rotations", "<f4", (n, j, 4)).astype(np.float32)
-    elif h.encoding is Encoding.Q16:
-        rot = quat.unpack_smallest_three(arr("rotations", "<u2", (n, j, 3))).astype(np.float32)
-    else:
-        if pca is None or pca.basis_id != h.basis_id:
-            raise ProtocolError(
-                ErrorCode.PCA_BASIS_MISSING,
-                f"this pca frame needs PCA basis {h.basis_id}"
-                + ("" if pca is None else f", got basis {pca.basis_id}"),
-            )
-        if pca.num_joints != j or pca.num_components < k:
-            raise ProtocolError(
-                ErrorCode.MALFORMED_FRAME,
-                f"frame has {j} joints and k={k}; basis {pca.basis_id} has "
-                f"{pca.num_joints} joints and {pca.num_components} components",
-            )
-        scales = arr("scales", "<f4", (k,)).astype(np.float64)
-        if not np.isfinite(scales).all():
-            raise ProtocolError(ErrorCode.MALFORMED_FRAME, "pca scales are not finite")
-        h64 = arr("heading", "<i2", (n,)).astype(np.float64) * (np.pi / 32768.0)
-        c64 = arr("coefficients", "<i2", (n, k)).astype(np.float64) * (scales / _I16_MAX)
-        coeffs = c64.astype(np.float32)
-        heading = h64.astype(np.float32)
-        rot = pca.reconstruct(coeffs, h64).astype(np.float32)
     world = None
-    if h.flags & FLAG_WORLD_POSITIONS:
-        world = arr("world", "<f4", (n, j, 3)).astype(np.float32)
+    body = not h.flags & FLAG_NO_BODY
+    if not body:
+        root = np.zeros((n, 3), np.float32)
+        rot = np.zeros((n, 0, 4), np.float32)
+    else:
+        root = arr("root", "<f4", (n, 3)).astype(np.float32)
+        if h.encoding is Encoding.F32:
+            rot = arr("rotations", "<f4", (n, j, 4)).astype(np.float32)
+        elif h.encoding is Encoding.Q16:
+            rot = quat.unpack_smallest_three(arr("rotations", "<u2", (n, j, 3))).astype(
+                np.float32)  # fmt: skip
+        else:
+            if pca is None or pca.basis_id != h.basis_id:
+                raise ProtocolError(
+                    ErrorCode.PCA_BASIS_MISSING,
+                    f"this pca frame needs PCA basis {h.basis_id}"
+                    + ("" if pca is None else f", got basis {pca.basis_id}"),
+                )
+            if pca.num_joints != j or pca.num_components < k:
+                raise ProtocolError(
+                    ErrorCode.MALFORMED_FRAME,
+                    f"frame has {j} joints and k={k}; basis {pca.basis_id} has "
+                    f"{pca.num_joints} joints and {pca.num_components} components",
+                )
+            scales = arr("scales", "<f4", (k,)).astype(np.float64)
+            if not np.isfinite(scales).all():
+                raise ProtocolError(ErrorCode.MALFORMED_FRAME, "pca scales are not finite")
+            h64 = arr("heading", "<i2", (n,)).astype(np.float64) * (np.pi / 32768.0)
+            c64 = arr("coefficients", "<i2", (n, k)).astype(np.float64) * (scales / _I16_MAX)
+            coeffs = c64.astype(np.float32)
+            heading = h64.astype(np.float32)
+            rot = pca.reconstruct(coeffs, h64).astype(np.float32)
+        if h.flags & FLAG_WORLD_POSITIONS:
+            world = arr("world", "<f4", (n, j, 3)).astype(np.float32)
+    face_w: NDArray[np.float32] | None = None
+    eyes: NDArray[np.float32] | None = None
+    if h.flags & FLAG_FACE:
+        lo, hi = (int(v) for v in arr("face_mask", "<u4", (2,)))
+        bits = lo | hi << 32
+        cols = [i for i in range(64) if bits >> i & 1]
+        q = arr("face", "u1", (n, face_m))
+        face_w = np.zeros((n, NUM_SHAPES), np.float32)
+        keep = [c < NUM_SHAPES for c in cols]  # shapes of a later minor version: ignored
+        face_w[:, [c for c in cols if c < NUM_SHAPES]] = q[:, keep].astype(np.float32) / 255.0
+        eyes = (arr("eyes", "i1", (n, 2, 2)).astype(np.float64) * EYE_STEP).astype(np.float32)
     return PoseFrame(
         frame_number=h.frame_number,
         timestamp=h.timestamp,
@@ -621,4 +758,7 @@ def decode_frame(data: bytes | bytearray | memoryview, pca: PcaBasis | None = No
         basis_id=h.basis_id,
         pca_coefficients=coeffs,
         root_heading=heading,
+        face_weights=face_w,
+        eyes=eyes,
+        body=body,
     )

@@ -104,6 +104,24 @@ def frame_vectors(rng: np.random.Generator, sch: Schema, basis: PcaBasis) -> dic
         k=8,
         valid=[True, True, False, True],
     )
+    q = poses(rng, 3, [0.2, -1.2, 2.0])
+    face = np.zeros((3, 52))
+    face[:, [0, 7]] = rng.uniform(0.0, 1.0, size=(3, 2))  # eyeBlink
+    face[:, 17] = [0.6, 0.0, 0.25]  # jawOpen
+    face[:, 43] = rng.uniform(0.0, 0.5, size=3)  # browInnerUp
+    face[1, 23:25] = 0.9  # mouthSmile
+    eyes = rng.uniform(-0.4, 0.4, size=(3, 2, 2))
+    out["frame_q16_face"] = encode_frame(
+        126, T0 + 4.4, 9, [0, 2, 5], roots(3), q, "q16", valid=[True, True, False],
+        face_weights=face, eyes=eyes, subscription=2,
+    )  # fmt: skip
+    face2 = np.zeros((2, 52))
+    face2[0, 51] = 0.5  # tongueOut
+    face2[1, [18, 31, 32]] = [0.3, 0.7, 1.0]  # mouthClose, mouthRoll*
+    out["frame_face_only"] = encode_frame(
+        127, T0 + 4.5, 9, [1, 4], None, None, face_weights=face2,
+        eyes=rng.uniform(-0.2, 0.2, size=(2, 2, 2)), body=False,
+    )  # fmt: skip
     out["frame_empty"] = encode_frame(
         125, T0 + 4.3, 9, np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, j, 4)), "q16"
     )
@@ -163,6 +181,7 @@ def client_vectors() -> dict[str, Any]:
             Region(1.5, -2.0, 4.0), 1, Encoding.PCA, 8, world_positions=True, request_id="r2"
         ),
         "client_subscribe_box": Subscribe(Box(-5.0, -5.0, 5.0, 5.0)),
+        "client_subscribe_face": Subscribe(("ann",), channels=("body", "face"), request_id="f1"),
         "client_unsubscribe": Unsubscribe(0, "r6"),
         "client_ping": Ping(3, T0 + 5.49),
         "client_bml_xml": Bml(xml=xml, request_id="r3"),

@@ -11,6 +11,24 @@ export const HEADER_SIZE = 40;
 export const FRAME_VERSION = 1;
 export const FLAG_INDEX_U32 = 0x01;
 export const FLAG_WORLD_POSITIONS = 0x02;
+export const FLAG_FACE = 0x04;
+export const FLAG_NO_BODY = 0x08;
+/** Eye angle step of the face channel, radians (SPEC.md 4.5). */
+export const EYE_STEP = Math.PI / 360;
+/** The 52 ARKit blendshapes in wire order (bit i of a face mask is shape i). */
+export const ARKIT_NAMES = [
+  "eyeBlinkLeft", "eyeLookDownLeft", "eyeLookInLeft", "eyeLookOutLeft", "eyeLookUpLeft",
+  "eyeSquintLeft", "eyeWideLeft", "eyeBlinkRight", "eyeLookDownRight", "eyeLookInRight",
+  "eyeLookOutRight", "eyeLookUpRight", "eyeSquintRight", "eyeWideRight", "jawForward",
+  "jawLeft", "jawRight", "jawOpen", "mouthClose", "mouthFunnel", "mouthPucker", "mouthLeft",
+  "mouthRight", "mouthSmileLeft", "mouthSmileRight", "mouthFrownLeft", "mouthFrownRight",
+  "mouthDimpleLeft", "mouthDimpleRight", "mouthStretchLeft", "mouthStretchRight",
+  "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper", "mouthPressLeft",
+  "mouthPressRight", "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
+  "mouthUpperUpRight", "browDownLeft", "browDownRight", "browInnerUp", "browOuterUpLeft",
+  "browOuterUpRight", "cheekPuff", "cheekSquintLeft", "cheekSquintRight", "noseSneerLeft",
+  "noseSneerRight", "tongueOut",
+];
 /** Encoding code (header byte 6) -> name. */
 export const ENCODINGS = Object.freeze({ 0: "f32", 1: "q16", 2: "pca" });
 
@@ -240,6 +258,9 @@ function safe(v) {
  * @property {number} basisId
  * @property {Float32Array | null} pcaCoefficients (N * k), pca only
  * @property {Float32Array | null} rootHeading (N) radians about +Y, pca only
+ * @property {boolean} body false for a frame of the face alone (rootPositions zeros, no rotations)
+ * @property {Float32Array | null} faceWeights (N * 52) ARKit weights in ARKIT_NAMES order, with the face
+ * @property {Float32Array | null} eyes (N * 4) left yaw, left pitch, right yaw, right pitch, radians
  */
 
 /**
@@ -259,7 +280,7 @@ const pad4 = (/** @type {number} */ n) => Math.ceil(n / 4) * 4;
  * @param {number} n @param {number} j @param {string} encoding @param {number} k @param {number} flags
  * @returns {Record<string, [number, number]>} name -> [offset, size]; "total" -> [0, length]
  */
-export function frameLayout(n, j, encoding, k, flags) {
+export function frameLayout(n, j, encoding, k, flags, faceShapes = 0) {
   /** @type {Record<string, [number, number]>} */
   const out = {};
   let off = HEADER_SIZE;
@@ -269,18 +290,31 @@ export function frameLayout(n, j, encoding, k, flags) {
   };
   add("indices", n * (flags & FLAG_INDEX_U32 ? 4 : 2));
   add("valid", Math.ceil(n / 8));
-  add("root", n * 12);
-  if (encoding === "f32") add("rotations", n * j * 16);
-  else if (encoding === "q16") add("rotations", n * j * 6);
-  else {
-    add("scales", 4 * k);
-    add("heading", 2 * n);
-    add("coefficients", 2 * n * k);
+  if (!(flags & FLAG_NO_BODY)) {
+    add("root", n * 12);
+    if (encoding === "f32") add("rotations", n * j * 16);
+    else if (encoding === "q16") add("rotations", n * j * 6);
+    else {
+      add("scales", 4 * k);
+      add("heading", 2 * n);
+      add("coefficients", 2 * n * k);
+    }
+    if (flags & FLAG_WORLD_POSITIONS) add("world", n * j * 12);
   }
-  if (flags & FLAG_WORLD_POSITIONS) add("world", n * j * 12);
+  if (flags & FLAG_FACE) {
+    add("face_mask", 8);
+    add("eyes", 4 * n);
+    add("face", n * faceShapes);
+  }
   out.total = [0, off];
   return out;
 }
+
+const popcount = (/** @type {number} */ v) => {
+  let c = 0;
+  for (let x = v >>> 0; x; x >>>= 1) c += x & 1;
+  return c;
+};
 
 /**
  * Read and check a pose frame's 40-byte header.
@@ -357,8 +391,21 @@ export function decodeFrame(data, options = {}) {
   const b = bytesOf(data);
   const h = readFrameHeader(b);
   const { count: n, joints: j, k } = h;
-  const layout = frameLayout(n, j, h.encoding, k, h.flags);
   const shift = h.headerSize - HEADER_SIZE;
+  let faceShapes = 0;
+  let maskLo = 0;
+  let maskHi = 0;
+  if (h.flags & FLAG_FACE) { // the shape count is in the mask: read it first
+    const off = frameLayout(n, j, h.encoding, k, h.flags).face_mask[0] + shift;
+    if (b.length < off + 8) {
+      throw new ProtocolError("malformed_frame", `a frame with a face needs at least ${off + 8} bytes, got ${b.length}`);
+    }
+    const dv = new DataView(b.buffer, b.byteOffset, b.byteLength);
+    maskLo = dv.getUint32(off, true);
+    maskHi = dv.getUint32(off + 4, true);
+    faceShapes = popcount(maskLo) + popcount(maskHi);
+  }
+  const layout = frameLayout(n, j, h.encoding, k, h.flags, faceShapes);
   const total = layout.total[1] + shift;
   if (b.length < total) {
     throw new ProtocolError("malformed_frame", `a ${h.encoding} frame of ${n} characters and ${j} joints needs ${total} bytes, got ${b.length}`);
@@ -369,11 +416,14 @@ export function decodeFrame(data, options = {}) {
     : Uint32Array.from(readArray(b, at("indices"), n, Uint16Array, "getUint16"));
   const valid = new Uint8Array(n);
   for (let i = 0; i < n; i++) valid[i] = (b[at("valid") + (i >> 3)] >> (i & 7)) & 1;
-  const rootPositions = readArray(b, at("root"), n * 3, Float32Array, "getFloat32");
+  const body = !(h.flags & FLAG_NO_BODY);
+  const rootPositions = body ? readArray(b, at("root"), n * 3, Float32Array, "getFloat32") : new Float32Array(n * 3);
   let rotations;
   let pcaCoefficients = null;
   let rootHeading = null;
-  if (h.encoding === "f32") {
+  if (!body) {
+    rotations = new Float32Array(0);
+  } else if (h.encoding === "f32") {
     rotations = readArray(b, at("rotations"), n * j * 4, Float32Array, "getFloat32");
   } else if (h.encoding === "q16") {
     rotations = unpackSmallestThree(readArray(b, at("rotations"), n * j * 3, Uint16Array, "getUint16"));
@@ -394,9 +444,28 @@ export function decodeFrame(data, options = {}) {
     for (let i = 0; i < n * k; i++) pcaCoefficients[i] = (cq[i] * scales[i % k]) / 32767;
     rotations = reconstructPca(basis, pcaCoefficients, rootHeading, n, k);
   }
-  const worldPositions = h.flags & FLAG_WORLD_POSITIONS
+  const worldPositions = body && h.flags & FLAG_WORLD_POSITIONS
     ? readArray(b, at("world"), n * j * 3, Float32Array, "getFloat32")
     : null;
+  let faceWeights = null;
+  let eyes = null;
+  if (h.flags & FLAG_FACE) {
+    /** @type {number[]} */
+    const cols = [];
+    for (let i = 0; i < 32; i++) if ((maskLo >>> i) & 1) cols.push(i);
+    for (let i = 0; i < 32; i++) if ((maskHi >>> i) & 1) cols.push(32 + i);
+    faceWeights = new Float32Array(n * ARKIT_NAMES.length);
+    const fo = at("face");
+    for (let c = 0; c < n; c++) {
+      for (let m = 0; m < cols.length; m++) {
+        // shapes of a later minor version (bits >= 52) are skipped
+        if (cols[m] < ARKIT_NAMES.length) faceWeights[c * ARKIT_NAMES.length + cols[m]] = b[fo + c * cols.length + m] / 255;
+      }
+    }
+    eyes = new Float32Array(n * 4);
+    const eo = at("eyes");
+    for (let i = 0; i < n * 4; i++) eyes[i] = ((b[eo + i] << 24) >> 24) * EYE_STEP; // int8
+  }
   return {
     frameNumber: h.frameNumber,
     timestamp: h.timestamp,
@@ -413,6 +482,9 @@ export function decodeFrame(data, options = {}) {
     basisId: h.basisId,
     pcaCoefficients,
     rootHeading,
+    body,
+    faceWeights,
+    eyes,
   };
 }
 

@@ -66,10 +66,19 @@ for (const entry of manifest) {
     assert.equal(got.joints, want.joints);
     assert.deepEqual([...got.charIndices], want.char_indices);
     assert.deepEqual([...got.valid].map(Boolean), want.valid);
-    assertClose(got.rootPositions, want.root_positions, 0, "root_positions");
-    // f32 is exact; q16 and pca are computed in float64 here, float32 in Python
-    const tol = want.encoding === "f32" ? 0 : 2e-6;
-    assertClose(got.rotations, want.rotations_xyzw, tol, "rotations_xyzw");
+    assert.equal(got.body, want.body !== false);
+    if (want.body !== false) {
+      assertClose(got.rootPositions, want.root_positions, 0, "root_positions");
+      // f32 is exact; q16 and pca are computed in float64 here, float32 in Python
+      const tol = want.encoding === "f32" ? 0 : 2e-6;
+      assertClose(got.rotations, want.rotations_xyzw, tol, "rotations_xyzw");
+    }
+    if (want.face_weights) {
+      assertClose(got.faceWeights, want.face_weights, 1e-7, "face_weights");
+      assertClose(got.eyes, want.eyes, 1e-7, "eyes");
+    } else {
+      assert.equal(got.faceWeights, null);
+    }
     if (want.world_positions) assertClose(got.worldPositions, want.world_positions, 0, "world");
     else assert.equal(got.worldPositions, null);
     if (want.encoding === "pca") {
