@@ -66,7 +66,7 @@ def test_subscribe_channels() -> None:
     s = parse('{"type": "subscribe", "channels": ["face", "body"]}')
     assert s.channels == ("body", "face") and s.face and s.body  # type: ignore[union-attr]
     assert parse('{"type": "subscribe"}').channels == ("body",)  # type: ignore[union-attr]
-    for bad in ('[]', '["body", "body"]', '["hands"]', '"face"'):
-        with pytest.raises(ProtocolError, match="subscribe.channels") as e:
+    for bad in ("[]", '["body", "body"]', '["hands"]', '"face"'):
+        with pytest.raises(ProtocolError, match=r"subscribe\.channels") as e:
             parse(f'{{"type": "subscribe", "channels": {bad}}}')
         assert e.value.code == "invalid_field"

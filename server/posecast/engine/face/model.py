@@ -314,13 +314,14 @@ class Face:
         if due.size:
             # one 64-bit draw: three 21-bit uniforms (size, direction, interval)
             bits = self.streams.uint64(due)
-            u, v, w = ((bits >> np.uint64(21 * i)) & np.uint64(0x1FFFFF) for i in range(3))
             scale = 1.0 / float(1 << 21)
-            size = np.minimum(-np.log1p(-u * scale) * SACCADE_SIZE, SACCADE_MAX)
-            ang = (2.0 * np.pi * scale) * v
+            u, v, w = (((bits >> np.uint64(21 * i)) & np.uint64(0x1FFFFF)).astype(np.float64)
+                       * scale for i in range(3))  # fmt: skip
+            size = np.minimum(-np.log1p(-u) * SACCADE_SIZE, SACCADE_MAX)
+            ang = 2.0 * np.pi * v
             self.saccade[due, 0] = size * np.cos(ang)
             self.saccade[due, 1] = size * np.sin(ang)
-            gap = SACCADE_MIN - np.log1p(-w * scale) * SACCADE_MEAN
+            gap = SACCADE_MIN - np.log1p(-w) * SACCADE_MEAN
             self.next_saccade[due] = tick + np.maximum(1, np.rint(gap * self.tick_rate)).astype(
                 np.int64)  # fmt: skip
         sac = self.saccade[rows]
