@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -128,7 +129,7 @@ def test_speech_moves_the_jaw_only_while_speaking_in_phoneme_order(starter_db: M
 
     vi = {v: i for i, v in enumerate(VISEMES)}
     checked = 0
-    for s0, s1 in zip(segs, segs[1:], strict=False):
+    for s0, s1 in itertools.pairwise(segs):
         a_, b_ = VISEME_TARGETS[vi[s0.viseme]][mouth], VISEME_TARGETS[vi[s1.viseme]][mouth]
         if s0.viseme == s1.viseme or "kk" in (s0.viseme, s1.viseme):
             continue  # kk borrows its neighbours' lips

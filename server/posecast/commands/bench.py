@@ -401,6 +401,8 @@ def bench_engine(
     res["frame_bytes"] = len(last[0])
     res["idle"] = _per_char(t_idle, n)
     res["full"] = _per_char(t_full, n)
+    if sim.face is not None:
+        res["face"] = bench_face(sim, n, seconds, guess)
 
     if gesture and n >= 1:
         realizer = Realizer(sim)
@@ -442,6 +444,40 @@ def bench_engine(
     res["baseline_us_per_character_tick"] = res["baseline"]["full"]["us"]
     res["speedup_vs_baseline"] = res["baseline"]["full"]["us"] / max(res["full"]["us"], 1e-9)
     return res
+
+
+def bench_face(sim: Simulation, n: int, seconds: float, guess: float) -> dict[str, Any]:
+    """The face stage alone (``Face.step``: expressions, layers, noise, eyes, blinks) per
+    character-tick, and the face channel's bytes per character-frame (with the body, and
+    alone) on the crowd's faces as they are."""
+    from posecast_protocol import encode_frame
+
+    face = sim.face
+    assert face is not None
+    crowd = sim.crowd
+    slots = crowd.slots()
+    tick = [sim.tick]
+
+    def step() -> None:
+        tick[0] += 1
+        face.step(tick[0], slots, crowd.emotion)
+
+    with _one_blas_thread():
+        t = time_batches(step, seconds, max(guess / 20, 1e-5))
+    out = _per_char(t, n)
+    r = sim.step()
+    p, f = r.poses, r.face
+    assert f is not None
+    body = encode_frame(r.tick, time.time(), 0, p.slots, p.root_pos, p.rotations,
+                        rotations_q16=p.q16)  # fmt: skip
+    both = encode_frame(r.tick, time.time(), 0, p.slots, p.root_pos, p.rotations,
+                        rotations_q16=p.q16, face_weights=f.weights, eyes=f.eyes)  # fmt: skip
+    alone = encode_frame(r.tick, time.time(), 0, p.slots, None, None, face_weights=f.weights,
+                         eyes=f.eyes, body=False)  # fmt: skip
+    out["shapes_sent"] = int((np.rint(np.clip(f.planes, 0, 1) * 255) > 0).any(axis=1).sum())
+    out["bytes_per_character_frame"] = (len(both) - len(body)) / max(n, 1)
+    out["face_only_bytes_per_character_frame"] = len(alone) / max(n, 1)
+    return out
 
 
 def _per_char(t: dict[str, float], n: int) -> dict[str, Any]:
@@ -527,6 +563,12 @@ def _engine_lines(r: dict[str, Any]) -> list[str]:
             m = r[mode]
             out.append(f"  {mode:8s} {m['us']:9.3f} us  (cpu {m['cpu_us']:.3f}, median "
                        f"{m['median_us']:.3f}; tick {m['tick_ms']:.2f} ms)")  # fmt: skip
+    if "face" in r:
+        f = r["face"]
+        out.append(f"  face     {f['us']:9.3f} us  (the face stage alone; cpu {f['cpu_us']:.3f}; "
+                   f"{f['bytes_per_character_frame']:.1f} bytes per character-frame beside the "
+                   f"body, {f['face_only_bytes_per_character_frame']:.1f} alone, "
+                   f"{f['shapes_sent']} shapes sent)")  # fmt: skip
     if "gesture" in r:
         g = r["gesture"]
         out.append(f"  (gesture: {g['gesturing']} characters; submission between ticks "

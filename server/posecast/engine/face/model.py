@@ -368,15 +368,20 @@ class Face:
             self.blink_len[due] = BLINK_DURATION * (1.0 - BLINK_LENGTHEN * act) * self.tick_rate
             self.next_blink[due] = tick + np.maximum(1, np.rint(gap * self.tick_rate)).astype(
                 np.int64)  # fmt: skip
-        ph = (tick - self.blink_start[rows]) / self.blink_len[rows]
+        # only the characters in a blink (about 6% of a crowd) are computed
+        on = np.flatnonzero(tick - self.blink_start[rows] < self.blink_len[rows])
+        if on.size == 0:
+            return
+        sl = slots[on]
+        ph = (tick - self.blink_start[sl]) / self.blink_len[sl]
         c = BLINK_CLOSING
         closing = np.clip(ph / c, 0.0, 1.0)
         opening = np.clip((ph - c) / (1.0 - c), 0.0, 1.0)
         lid = np.where(ph < c, closing * closing * (3.0 - 2.0 * closing),
                        1.0 - opening * opening * (3.0 - 2.0 * opening))  # fmt: skip
-        lid = np.where((ph >= 0.0) & (ph < 1.0), lid, 0.0).astype(np.float32)
+        lid = np.where(ph >= 0.0, lid, 0.0).astype(np.float32)
         for r in _BLINK:
-            planes[r] += lid
+            planes[r, on] += lid
 
 
 def _positions(slots: NDArray[np.int64], want: NDArray[np.int64]) -> NDArray[np.int64]:
