@@ -193,7 +193,7 @@ def test_activation_raises_the_blink_rate() -> None:
 
 
 def test_bad_face_bml_gets_precise_warnings(starter_db: MotionDB) -> None:
-    sim, r = make(starter_db)
+    _sim, r = make(starter_db)
     res = r.submit(bml('<faceLexeme id="f1" lexeme="GRIN_WIDELY"/><faceFacs id="f2" au="3"/>'
                        '<faceFacs id="f3" au="12" side="LEFT" amount="0.4"/>'))  # fmt: skip
     assert res.accepted

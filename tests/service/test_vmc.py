@@ -29,6 +29,7 @@ from posecast.formats.vmc_messages import (
     to_unity_quaternions,
 )
 from posecast_client import connect
+from posecast_protocol.face import ARKIT_NAMES
 
 #: Unity's humanoid hierarchy (HumanBodyBones parents), as Unity's Avatar defines it.
 UNITY_PARENT = {
@@ -180,8 +181,13 @@ def test_server_sends_the_streamed_pose(vmc_server: RunningServer, vmc_receiver:
     matched = 0
     worst = 0.0
     for tag, msgs in by_tag.items():
-        if tag not in stamps or len(msgs) != 3 + 22:
+        if tag not in stamps or len(msgs) != 3 + 22 + 52 + 1:
             continue
+        # the face: every ARKit blendshape by name, then Apply
+        blends = [m for m in msgs if m.address == "/VMC/Ext/Blend/Val"]
+        assert [m.params[0] for m in blends] == list(ARKIT_NAMES)
+        assert all(0.0 <= m.params[1] <= 1.0 for m in blends)
+        assert msgs[-1].address == "/VMC/Ext/Blend/Apply"
         number, root, rot = frames[stamps[tag]]
         t = next(m for m in msgs if m.address == "/VMC/Ext/T").params[0]
         assert t == pytest.approx(number / 30.0, rel=1e-6)

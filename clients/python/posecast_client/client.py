@@ -145,6 +145,17 @@ class Frame:
         """``(N, J, 3)`` world joint positions as the server computed them (if asked)."""
         return self.decoded.world_positions
 
+    @property
+    def face_weights(self) -> NDArray[np.float32] | None:
+        """``(N, 52)`` ARKit blendshape weights (``posecast_protocol.face.ARKIT_NAMES``), when
+        the subscription asked for the face."""
+        return self.decoded.face_weights
+
+    @property
+    def eyes(self) -> NDArray[np.float32] | None:
+        """``(N, 2, 2)`` eye (yaw, pitch) radians, with the face."""
+        return self.decoded.eyes
+
     @cached_property
     def fk_positions(self) -> NDArray[np.float64]:
         """``(N, J, 3)`` float64 world joint positions computed here from the schema."""
@@ -348,9 +359,11 @@ class PosecastClient:
         divisor: int = 1,
         k: int | None = None,
         world_positions: bool = False,
+        channels: tuple[str, ...] | list[str] = ("body",),
     ) -> dict[str, Any]:
         """Subscribe; returns the server's ``subscribed`` message (its ``subscription``
-        number appears in the frames). ``characters``: "all", ids, ``Region`` or ``Box``."""
+        number appears in the frames). ``characters``: "all", ids, ``Region`` or ``Box``;
+        ``channels``: "body", "face" or both (the face: ``Frame.face_weights``, ``eyes``)."""
         sel: CharacterSelection
         if isinstance(characters, list):
             sel = tuple(characters)
@@ -358,7 +371,11 @@ class PosecastClient:
             sel = characters
         if not (sel == "all" or isinstance(sel, tuple | Region | Box)):
             raise ValueError("characters must be 'all', a list of ids, a Region or a Box")
-        msg = Subscribe(sel, divisor, Encoding(encoding), k, world_positions, self._rid())
+        chans = tuple(c for c in ("body", "face") if c in channels)
+        if not chans or len(chans) != len(set(channels)) or len(channels) != len(set(channels)):
+            raise ValueError("channels must name 'body' and/or 'face', each once")
+        msg = Subscribe(sel, divisor, Encoding(encoding), k, world_positions, self._rid(),
+                        channels=chans)  # fmt: skip
         return await self._request(msg)
 
     async def unsubscribe(self, subscription: int | None = None) -> dict[str, Any]:

@@ -9,6 +9,11 @@ from a client's WebSocket), frame numbers telling where ticks were missed.
 Export: ``export_take(take, path)`` picks the format from the suffix: ``.bvh`` (one
 character: BVH holds one skeleton; metres, root with 6 channels, ZXY Euler), ``.usda``,
 ``.usdc``, ``.usd`` (any number of characters, ``formats.usd.write_usd``; needs usd-core).
+``.csv`` (one character's face: a row per tick, ``frame,time`` then the 52 ARKit blendshape
+weights by name and the eyes' yaw and pitch in radians, ``leftEyeYaw, leftEyePitch,
+rightEyeYaw, rightEyePitch``; the file to put beside the BVH). USD takes the face too, as
+the ``blendShapes`` / ``blendShapeWeights`` of each ``SkelAnimation``, when it was recorded.
+
 Ticks a character missed inside its range (dropped frames) hold its previous pose; its
 range runs from the first to the last tick it had a pose in, and in USD its samples start
 at that tick's time code (frame 0 = the take's first tick).
@@ -42,13 +47,15 @@ __all__ = [
 ]
 
 #: Export formats by file suffix.
-FORMATS: dict[str, str] = {".bvh": "bvh", ".usda": "usda", ".usdc": "usdc", ".usd": "usd"}
+FORMATS: dict[str, str] = {".bvh": "bvh", ".usda": "usda", ".usdc": "usdc", ".usd": "usd",
+                           ".csv": "csv"}  # fmt: skip
 #: Media types of the formats (``GET /v1/recordings/{id}/export``).
 MEDIA_TYPES: dict[str, str] = {
     "bvh": "application/x-bvh",
     "usda": "model/vnd.usda",
     "usdc": "model/vnd.usd",
     "usd": "model/vnd.usd",
+    "csv": "text/csv",
 }
 _J = CANONICAL.num_joints
 
@@ -70,6 +77,9 @@ class Take:
         root_pos: ``(F, N, 3)`` float32, metres, root positions in the scene (Y up).
         rotations: ``(F, N, 25, 4)`` float32, local unit quaternions w, x, y, z.
         valid: ``(F, N)`` bool, whether the character had a pose that tick.
+        face: ``(F, N, 52)`` float32 ARKit weights (``engine.face.units.ARKIT_NAMES``), or
+            None when the face was not recorded.
+        eyes: ``(F, N, 2, 2)`` float32 eye (yaw, pitch) radians, with ``face``.
     """
 
     ids: tuple[str, ...]
@@ -79,6 +89,8 @@ class Take:
     root_pos: NDArray[np.float32]
     rotations: NDArray[np.float32]
     valid: NDArray[np.bool_]
+    face: NDArray[np.float32] | None = None
+    eyes: NDArray[np.float32] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.ids)
@@ -132,6 +144,33 @@ def _held(take: Take, col: int) -> tuple[int, NDArray[np.float64], NDArray[np.fl
     return s, root, rot
 
 
+def _held_face(take: Take, col: int) -> tuple[int, NDArray[np.float32], NDArray[np.float32]]:
+    """Start row, face ``(F, 52)`` and eyes ``(F, 2, 2)`` of one character over its range
+    (missed ticks hold); TakeError when the take has no face."""
+    if take.face is None or take.eyes is None:
+        raise TakeError("this take has no face (it was recorded without the face channel)")
+    s, e = character_range(take, col)
+    last = np.maximum.accumulate(np.where(take.valid[s:e, col], np.arange(e - s), 0))
+    return s, take.face[s:e, col][last], take.eyes[s:e, col][last]
+
+
+def _csv(take: Take, character: str | None, out: IO[str]) -> None:
+    from posecast.engine.face.units import ARKIT_NAMES
+
+    if character is None:
+        if len(take.ids) != 1:
+            raise TakeError(f"a face CSV holds one character: choose one of the take's "
+                            f"{len(take.ids)}")  # fmt: skip
+        character = take.ids[0]
+    s, face, eyes = _held_face(take, take.column(character))
+    out.write(",".join(["frame", "time", *ARKIT_NAMES, "leftEyeYaw", "leftEyePitch",
+                        "rightEyeYaw", "rightEyePitch"]) + "\n")  # fmt: skip
+    for f in range(face.shape[0]):
+        vals = [f"{v:.4f}" for v in face[f].tolist()] + [f"{v:.5f}" for v in
+                                                          eyes[f].reshape(-1).tolist()]  # fmt: skip
+        out.write(f"{take.first_frame + s + f},{(s + f) / take.fps:.6f}," + ",".join(vals) + "\n")
+
+
 def format_of(path: str | os.PathLike[str]) -> str:
     """The export format of a file name's suffix; TakeError for others."""
     suffix = Path(path).suffix.lower()
@@ -177,6 +216,7 @@ def _usd(take: Take, characters: Sequence[str] | None, path: Path) -> None:
         s, root, rot = _held(take, c)
         tr = np.broadcast_to(CANONICAL.offsets, (root.shape[0], _J, 3)).copy()
         tr[:, 0] = root
+        face = None if take.face is None else _held_face(take, c)[1]
         anims.append(
             usd.SkelAnimationData(
                 names=CANONICAL.names,
@@ -192,6 +232,7 @@ def _usd(take: Take, characters: Sequence[str] | None, path: Path) -> None:
                 display_name=take.names[c],
                 start=float(s),
                 source=f"posecast character {take.ids[c]}",
+                blend_weights=face,
             )
         )
     usd.write_usd(path, anims)
@@ -206,11 +247,11 @@ def export_take(
     one character). Raises TakeError (format, characters) or ``formats.usd.UsdError``.
     """
     fmt = format_of(path)
-    if fmt == "bvh":
+    if fmt in ("bvh", "csv"):
         if characters is not None and len(characters) != 1:
-            raise TakeError(f"BVH holds one skeleton, got {len(characters)} characters")
+            raise TakeError(f"{fmt.upper()} holds one character, got {len(characters)}")
         with open(path, "w", encoding="utf-8", newline="\n") as f:
-            _bvh(take, characters[0] if characters else None, f)
+            (_bvh if fmt == "bvh" else _csv)(take, characters[0] if characters else None, f)
     else:
         _usd(take, characters, Path(path))
 
@@ -245,6 +286,7 @@ class TakeBuilder:
         self._col = {c: i for i, c in enumerate(self.ids)}
         self._frames: list[int] = []
         self._rows: list[tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.float32]]] = []
+        self._faces: dict[int, tuple[NDArray[np.float32], NDArray[np.float32]]] = {}
         self.dropped = 0
 
     @property
@@ -266,9 +308,12 @@ class TakeBuilder:
         root_pos: ArrayLike,
         rotations_wxyz: ArrayLike,
         valid: ArrayLike | None = None,
+        face_weights: ArrayLike | None = None,
+        eyes: ArrayLike | None = None,
     ) -> None:
         """Add one frame: ``ids`` (N) of its characters (None for unknown ones, skipped),
-        ``root_pos (N, 3)`` metres, ``rotations_wxyz (N, 25, 4)``, ``valid (N,)``.
+        ``root_pos (N, 3)`` metres, ``rotations_wxyz (N, 25, 4)``, ``valid (N,)``, and
+        when the face is recorded ``face_weights (N, 52)`` and ``eyes (N, 2, 2)``.
 
         Frames must come in increasing frame-number order (others are ignored)."""
         if self._frames and frame_number <= self._frames[-1]:
@@ -294,6 +339,11 @@ class TakeBuilder:
         self._frames.append(frame_number)
         r = np.array(rows, dtype=np.int64)
         self._rows.append((np.array(cols, dtype=np.int64), root[r], rot[r]))
+        if face_weights is not None:
+            fw = np.asarray(face_weights, np.float32)[r]
+            ey = np.zeros((r.size, 2, 2), np.float32) if eyes is None else \
+                np.asarray(eyes, np.float32)[r]  # fmt: skip
+            self._faces[len(self._rows) - 1] = (fw, ey)
 
     def build(self) -> Take:
         """The take so far; TakeError if no frame was added."""
@@ -304,12 +354,17 @@ class TakeBuilder:
         rot = np.zeros((f, n, _J, 4), np.float32)
         rot[..., 0] = 1.0
         valid = np.zeros((f, n), bool)
+        face = np.zeros((f, n, 52), np.float32) if self._faces else None
+        eyes = np.zeros((f, n, 2, 2), np.float32) if self._faces else None
         first = self._frames[0]
-        for number, (cols, r, q) in zip(self._frames, self._rows, strict=True):
+        for k, (number, (cols, r, q)) in enumerate(zip(self._frames, self._rows, strict=True)):
             row = (number - first) // self.divisor
             root[row, cols] = r
             rot[row, cols] = q
             valid[row, cols] = True
+            got = self._faces.get(k)
+            if got is not None and face is not None and eyes is not None:
+                face[row, cols], eyes[row, cols] = got
         return Take(
             ids=tuple(self.ids),
             names=tuple(self.names.get(c, c) for c in self.ids),
@@ -318,4 +373,6 @@ class TakeBuilder:
             root_pos=root,
             rotations=rot,
             valid=valid,
+            face=face,
+            eyes=eyes,
         )

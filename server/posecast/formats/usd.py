@@ -103,6 +103,8 @@ class SkelAnimationData:
         display_name: a human-readable name ("" if none).
         start: time code of frame 0 (export).
         source: where it came from (a file name).
+        blend_weights: ``(F, 52)`` ARKit blendshape weights per frame (export: written as
+            the SkelAnimation's ``blendShapes`` / ``blendShapeWeights``), or None.
     """
 
     names: tuple[str, ...]
@@ -118,6 +120,7 @@ class SkelAnimationData:
     display_name: str = ""
     start: float = 0.0
     source: str = ""
+    blend_weights: NDArray[np.float32] | None = None
 
     def __post_init__(self) -> None:
         nj = len(self.names)
@@ -370,6 +373,16 @@ def _write_one(
         t_attr.Set(Vt.Vec3fArray.FromNumpy(tf32[f]), t)
         r_attr.Set(Vt.QuatfArray.FromNumpy(xyzw[f]), t)
         s_attr.Set(ones, t)
+    if a.blend_weights is not None:
+        from posecast.engine.face.units import ARKIT_NAMES
+
+        bw = np.ascontiguousarray(a.blend_weights, dtype=np.float32)
+        if bw.shape != (nf, len(ARKIT_NAMES)):
+            raise ValueError(f"blend_weights must be ({nf}, {len(ARKIT_NAMES)}), got {bw.shape}")
+        anim.CreateBlendShapesAttr(Vt.TokenArray(list(ARKIT_NAMES)))
+        w_attr = anim.CreateBlendShapeWeightsAttr()
+        for f in range(nf):
+            w_attr.Set(Vt.FloatArray.FromNumpy(bw[f]), Usd.TimeCode(a.start + f))
     binding = UsdSkel.BindingAPI.Apply(skel.GetPrim())
     binding.CreateAnimationSourceRel().SetTargets([anim.GetPath()])
     root.GetPrim().SetCustomDataByKey("posecast:source", a.source or a.prim_name)

@@ -43,6 +43,7 @@ from numpy.typing import ArrayLike, NDArray
 from posecast.engine.core import rotations as R
 from posecast.engine.core.kinematics import fk_canonical
 from posecast.engine.core.skeleton import CANONICAL, HUMAN_BODY_BONES
+from posecast.engine.face.units import ARKIT_NAMES
 
 __all__ = [
     "NTP_EPOCH_OFFSET",
@@ -185,8 +186,11 @@ def encode_vmc_frame(
     rotations_wxyz: ArrayLike,
     timestamp: float | None = None,
     max_packet: int = DEFAULT_MAX_PACKET,
+    blendshapes: ArrayLike | None = None,
 ) -> list[bytes]:
-    """One character's frame as VMC OSC bundles (see the module docstring).
+    """One character's frame as VMC OSC bundles (see the module docstring); with
+    ``blendshapes`` ``(52,)`` ARKit weights (``engine.face.units.ARKIT_NAMES`` order), one
+    ``/VMC/Ext/Blend/Val name weight`` per shape, then ``/VMC/Ext/Blend/Apply``.
 
     Args:
         time_seconds: the ``/VMC/Ext/T`` value (seconds; posecast sends frame / tick rate).
@@ -204,6 +208,13 @@ def encode_vmc_frame(
     ]
     for b, p, q in zip(VMC_BONES, up, uq, strict=True):
         msgs.append(osc_message("/VMC/Ext/Bone/Pos", b.name, *p, *q))
+    if blendshapes is not None:
+        w = np.asarray(blendshapes, np.float32).reshape(-1)
+        if w.shape != (len(ARKIT_NAMES),) or not np.isfinite(w).all():
+            raise ValueError(f"blendshapes must be ({len(ARKIT_NAMES)},) finite weights")
+        for name, v in zip(ARKIT_NAMES, w.tolist(), strict=True):
+            msgs.append(osc_message("/VMC/Ext/Blend/Val", name, float(v)))
+        msgs.append(osc_message("/VMC/Ext/Blend/Apply"))
     tag = 1 if timestamp is None else ntp_timetag(timestamp)
     bundles: list[bytes] = []
     cur: list[bytes] = []

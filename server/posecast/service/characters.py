@@ -71,6 +71,7 @@ class CharacterRecord:
             lod=s.lod,
             seed=s.seed,
             created_tick=self.created_tick,
+            face=None,
         )
 
     def update(self, **changes: Any) -> None:

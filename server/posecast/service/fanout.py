@@ -72,6 +72,7 @@ class StreamSpec:
     k: int
     world_positions: bool
     rate_divisor: int
+    channels: tuple[str, ...] = ("body",)
 
     @classmethod
     def of(cls, sub: Subscribe, basis: PcaBasis | None) -> StreamSpec:
@@ -91,7 +92,8 @@ class StreamSpec:
                     f"basis), got {k}",
                     sub.request_id,
                 )
-        return cls(sub.characters, sub.encoding, k, sub.world_positions, sub.rate_divisor)
+        return cls(sub.characters, sub.encoding, k, sub.world_positions, sub.rate_divisor,
+                   sub.channels)  # fmt: skip
 
 
 class TableMirror:
@@ -452,7 +454,8 @@ class Fanout:
                 rows = _area_rows(sel, out.root_pos)
             words = out.rotations_q16 if spec.encoding is Encoding.Q16 else None
             wp = None
-            if spec.world_positions:
+            face = "face" in spec.channels and out.face_weights is not None
+            if spec.world_positions and "body" in spec.channels:
                 if world is None:
                     world = fk_canonical(out.root_pos, out.rotations)[1].astype(np.float32)
                 wp = world[rows]
@@ -468,6 +471,9 @@ class Fanout:
                 pca=self.basis if spec.encoding is Encoding.PCA else None,
                 k=spec.k or None,
                 world_positions=wp,
+                face_weights=out.face_weights[rows] if face else None,  # type: ignore[index]
+                eyes=out.eyes[rows] if face and out.eyes is not None else None,
+                body="body" in spec.channels or not face,
             )
             self.metrics.frames_encoded.inc()
             patched: dict[int, bytes] = {0: frame}

@@ -80,6 +80,9 @@ class TickOutput:
             made them.
         table_delta: the table change this tick made, or None.
         step_seconds: wall time of the engine step.
+        face_weights: ``(N, 52)`` float32 ARKit weights (a view of the engine's planes),
+            or None when faces are off.
+        eyes: ``(N, 2, 2)`` float32 eye yaw and pitch, radians, or None.
     """
 
     tick: int
@@ -93,6 +96,8 @@ class TickOutput:
     events: list[FeedbackEvent]
     table_delta: TableDelta | None
     step_seconds: float
+    face_weights: NDArray[np.float32] | None = None
+    eyes: NDArray[np.float32] | None = None
 
 
 #: Called on the loop, in submission order, when an operation has run: (result, error).
@@ -293,6 +298,8 @@ class EngineHost:
             events=res.events,
             table_delta=delta,
             step_seconds=time.perf_counter() - t0,
+            face_weights=None if res.face is None else res.face.weights,
+            eyes=None if res.face is None else res.face.eyes,
         )
         if delta is not None:
             self.table_entries = self._table.entries()

@@ -94,6 +94,12 @@ class CharacterPublic(BaseModel):
     lod: int
     seed: int | None
     created_tick: int
+    face: dict[str, Any] | None = Field(
+        None,
+        description="the face at the last tick: weights (the 52 ARKit blendshapes by name, "
+        "0..1) and eyes ([[yaw, pitch] of the left eye, of the right], radians); only in "
+        "GET /v1/characters/{id}",
+    )
 
 
 class CharacterList(BaseModel):

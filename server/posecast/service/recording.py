@@ -1,10 +1,12 @@
 """Recording the stream on the server, and exporting takes: ``/v1/recordings``.
 
 ``POST /v1/recordings`` ``{"characters": "all" | [ids], "seconds": S}`` starts a recorder:
-a :class:`~.taps.FrameTap` subscribed with exact ``f32`` rotations, kept by a
+a :class:`~.taps.FrameTap` subscribed with exact ``f32`` rotations and the face, kept by a
 ``formats.take.TakeBuilder`` for S seconds of ticks. ``GET /v1/recordings/{id}`` tells how
 far it got (``?wait=`` long-polls until it is done); ``GET /v1/recordings/{id}/export
-?format=bvh|usda|usdc|usd[&character=ID]`` returns the file (BVH holds one character).
+?format=bvh|usda|usdc|usd|csv[&character=ID]`` returns the file (BVH holds one character;
+csv is that character's face, ARKit blendshape weights per tick, to go beside the BVH; USD
+carries the faces as the animations' blendShapes).
 Recordings live in memory, bounded: a few at once, the oldest finished one forgotten
 first, and a cap on character-frames per take (a take that reaches it ends early and
 says ``truncated``).
@@ -89,8 +91,9 @@ class Recording:
             if c is not None and c not in self.builder.names:
                 self.builder.names[c] = table.entries[i].name
         self.builder.add(
-            frame.frame_number, ids, frame.root_positions, frame.rotations_wxyz(), frame.valid
-        )
+            frame.frame_number, ids, frame.root_positions, frame.rotations_wxyz(), frame.valid,
+            face_weights=frame.face_weights, eyes=frame.eyes,
+        )  # fmt: skip
         if self.builder.num_frames >= self.target_frames:
             self.done.set()
         elif self.builder.num_frames * max(1, len(self.builder.ids)) >= MAX_CHARACTER_FRAMES:
@@ -167,7 +170,8 @@ class Recordings:
             fps, None if selection == "all" else list(selection), req.rate_divisor
         )
         rec = Recording(rec_id, req, builder, target)
-        tap = FrameTap(st, rec.on_frame, selection, rate_divisor=req.rate_divisor)
+        tap = FrameTap(st, rec.on_frame, selection, rate_divisor=req.rate_divisor,
+                       channels=("body", "face"))  # fmt: skip
         try:
             tap.start()
         except ProtocolError as e:

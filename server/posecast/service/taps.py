@@ -63,12 +63,14 @@ class FrameTap:
         characters: CharacterSelection = "all",
         encoding: Encoding = Encoding.F32,
         rate_divisor: int = 1,
+        channels: tuple[str, ...] = ("body",),
     ) -> None:
         self.state = state
         self.on_frame = on_frame
         self.request = Subscribe(
-            characters=characters, encoding=encoding, rate_divisor=rate_divisor
-        )
+            characters=characters, encoding=encoding, rate_divisor=rate_divisor,
+            channels=channels,
+        )  # fmt: skip
         self.table = CharacterTable()
         self.outbox = Outbox(_Peer(self))
         self.conn: StreamConnection | None = None

@@ -120,7 +120,7 @@ class VmcSender:
         self.state = state
         self.target = target
         self.tick_rate = state.settings.tick_rate
-        self.tap = FrameTap(state, self.on_frame, (target.character,))
+        self.tap = FrameTap(state, self.on_frame, (target.character,), channels=("body", "face"))
         self.transport: asyncio.DatagramTransport | None = None
         self.frames_sent = 0
         self.packets_sent = 0
@@ -137,7 +137,7 @@ class VmcSender:
         try:
             self.tap.start()
         except ProtocolError:  # not created yet: watch the whole table for it
-            self.tap = FrameTap(self.state, self.on_frame, "all")
+            self.tap = FrameTap(self.state, self.on_frame, "all", channels=("body", "face"))
             self.tap.start()
 
     async def stop(self) -> None:
@@ -163,6 +163,7 @@ class VmcSender:
             frame.root_positions[row],
             frame.rotations_wxyz()[row],
             timestamp=frame.timestamp,
+            blendshapes=None if frame.face_weights is None else frame.face_weights[row],
         )
         for b in bundles:
             self.transport.sendto(b)

@@ -173,6 +173,7 @@ class Face:
         self.tick_rate = float(tick_rate)
         self.kernels = kernels.backend(backend)
         self.layers = FaceLayers()
+        self.last: Faces | None = None  # the last step's output
         n = max(1, capacity)
         self.capacity = n
         self._alloc(n)
@@ -277,7 +278,19 @@ class Face:
             np.clip(planes[r], 0.0, 1.0, out=planes[r])
         if pos.size:
             planes[:, pos[0]] = np.clip(planes[:, pos[0]], 0.0, 1.0)
-        return Faces(tick, slots, planes, eyes)
+        self.last = Faces(tick, slots, planes, eyes)
+        return self.last
+
+    def of(self, slot: int) -> dict[str, object] | None:
+        """The last output of the character in ``slot``: ``{"weights": {ARKit name:
+        weight}, "eyes": [[yaw, pitch] left, right]}``, or None (not stepped yet)."""
+        f = self.last
+        if f is None or f.slots.size == 0:
+            return None
+        row = int(np.searchsorted(f.slots, slot))
+        if row >= f.slots.size or f.slots[row] != slot:
+            return None
+        return {"weights": f.named(row), "eyes": f.eyes[row].tolist()}
 
     def _expressions(self, slots: NDArray[np.int64], rows: slice | NDArray[np.int64],
                      emotion: NDArray[np.float64]) -> None:  # fmt: skip

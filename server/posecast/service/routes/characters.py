@@ -73,8 +73,17 @@ async def create_character(body: CharacterCreate, st: State, response: Response)
     dependencies=[StreamDep],
     responses=errs(401, 403, 404, 429),
 )
-def get_character(char_id: str, st: State) -> Any:
-    return st.roster.get(char_id).public()
+async def get_character(char_id: str, st: State) -> Any:
+    """The character's requested state, and its face at the last tick (``face``)."""
+    pub = st.roster.get(char_id).public()
+
+    def face_of(sim: Simulation) -> Any:
+        if sim.face is None or char_id not in sim.characters:
+            return None
+        return sim.face.of(sim.get(char_id).slot)
+
+    pub.face = await engine(st.host.call(face_of))
+    return pub
 
 
 @router.patch(

@@ -96,26 +96,28 @@ async def export(
     rec_id: str,
     recs: Recs,
     format: Annotated[
-        Literal["bvh", "usda", "usdc", "usd"], Query(description="file format")
+        Literal["bvh", "usda", "usdc", "usd", "csv"],
+        Query(description="file format (csv: one character's face, beside its BVH)"),
     ] = "usda",
     character: Annotated[
         list[str] | None, Query(description="character id(s); BVH takes exactly one")
     ] = None,
 ) -> Response:
-    """The take as BVH (one character) or USD (any), at the recording's frame rate."""
+    """The take as BVH (one character), USD (any; the faces as blendShapes) or CSV (one
+    character's face), at the recording's frame rate."""
     rec = recs.get(rec_id)
     if rec.status == "recording":
         raise ApiError(409, ErrorCode.RECORDING_IN_PROGRESS, f"recording {rec_id} is not done yet")
     if rec.status == "failed" and not rec.builder.num_frames:
         raise ApiError(409, ErrorCode.RECORDING_FAILED, rec.error or "the recording failed")
-    if format == "bvh" and (character is None or len(character) != 1):
+    if format in ("bvh", "csv") and (character is None or len(character) != 1):
         if character is None and len(rec.builder.ids) == 1:
             character = [rec.builder.ids[0]]
         else:
             raise ApiError(
                 400,
                 ErrorCode.INVALID_FIELD,
-                "character: BVH holds one skeleton; name exactly one of "
+                f"character: {format.upper()} holds one character; name exactly one of "
                 f"{', '.join(rec.builder.ids[:10])}",
             )
     try:
