@@ -257,3 +257,23 @@ def test_letter_to_sound_spells_unknown_words() -> None:
     assert letter_to_sound("shine") == ("SH", "AY", "N")
     assert letter_to_sound("phone") == ("F", "OW", "N")
     assert letter_to_sound("thing") == ("TH", "IH", "NG")
+
+
+def test_the_compiled_composition_equals_numpy() -> None:
+    pytest.importorskip("numba")
+    n = 300
+    rng = np.random.default_rng(5)
+    emo = rng.uniform(-0.8, 0.8, (n, 2))
+    faces = [Face(30.0, backend=b) for b in ("numpy", "numba")]
+    for f in faces:
+        for s in range(n):
+            f.add(s, 7 + s)
+        f.layers.add_gaze(3, (0.3, -0.2), (0.1, 0.0), (5.0, 10.0, 40.0, 50.0), 30.0)
+    slots = np.arange(n)
+    sub = slots[::3]  # also a tick of non-contiguous slots
+    for tick in range(1, 120):
+        sel = slots if tick % 2 else sub
+        a, b = (f.step(tick, sel, emo) for f in faces)
+        # the two backends' Perlin noise agrees to float32 rounding, the rest exactly
+        np.testing.assert_allclose(a.planes, b.planes, rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(a.eyes, b.eyes)

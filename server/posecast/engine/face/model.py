@@ -36,13 +36,13 @@ tick is the clock. Python runs per character only when it is added.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from posecast.engine.core.noise import FRACTAL_STD
 from posecast.engine.core.rng import Streams
+from posecast.engine.face.compose import ComposeConstants, compose_backend
 from posecast.engine.face.expressions import PROTOTYPE_AU, prototype_weights
 from posecast.engine.face.layers import FaceLayers
 from posecast.engine.face.units import ARKIT_INDEX, ARKIT_NAMES, AU_TO_ARKIT, NUM_AU, NUM_SHAPES
@@ -104,7 +104,19 @@ _NOISE_TERMS: tuple[tuple[int, int, np.float32], ...] = tuple(
 _BLINK = (ARKIT_INDEX["eyeBlinkLeft"], ARKIT_INDEX["eyeBlinkRight"])
 #: rows something is added to each tick (the eyeLook rows are set, within [0, 1])
 _CLIP_ROWS: tuple[int, ...] = tuple(sorted({*_NOISE_ROWS, *_BLINK}))
-_LOOK = {k: ARKIT_INDEX[k] for k in ARKIT_NAMES if k.startswith("eyeLook")}
+_LOOK_ROWS = ("eyeLookOutLeft", "eyeLookInRight", "eyeLookInLeft", "eyeLookOutRight",
+              "eyeLookUpLeft", "eyeLookUpRight", "eyeLookDownLeft", "eyeLookDownRight")  # fmt: skip
+_CONSTANTS = ComposeConstants(
+    term_row=np.array([t[0] for t in _NOISE_TERMS], np.int64),
+    term_channel=np.array([t[1] for t in _NOISE_TERMS], np.int64),
+    term_gain=np.array([t[2] for t in _NOISE_TERMS], np.float32),
+    look=np.array([ARKIT_INDEX[k] for k in _LOOK_ROWS], np.int64),
+    blink=np.array(_BLINK, np.int64),
+    clip=np.array(_CLIP_ROWS, np.int64),
+    limits=np.array(EYE_LIMITS, np.float64),
+    lid_follow=LID_FOLLOW,
+    closing=BLINK_CLOSING,
+)
 # each side's prototypes: the AUs of one side only, mapped (the asymmetry scales them)
 _PROTO_L = (np.where(np.arange(2 * NUM_AU) < NUM_AU, PROTOTYPE_AU, 0.0) @ AU_TO_ARKIT).astype(
     np.float32)  # fmt: skip
@@ -172,6 +184,7 @@ class Face:
     def __init__(self, tick_rate: float = 30.0, capacity: int = 16, backend: str = "auto") -> None:
         self.tick_rate = float(tick_rate)
         self.kernels = kernels.backend(backend)
+        self._compose = compose_backend(self.kernels.name, _CONSTANTS)
         self.layers = FaceLayers()
         self.last: Faces | None = None  # the last step's output
         n = max(1, capacity)
@@ -262,22 +275,26 @@ class Face:
         n = slots.size
         rows: slice | NDArray[np.int64] = slice(0, n) if n == 0 or slots[-1] == n - 1 else slots
         self._expressions(slots, rows, emotion)
-        planes = self.base[:, rows].copy() if isinstance(rows, slice) else self.base[:, rows]
         ls = self.layers.sample(float(tick))
-        pos = _positions(slots, ls.slots)
-        if pos.size:
-            planes[:, pos[0]] += ls.weights[pos[1]].T
         self.speaking[rows] = False
         if ls.speaking.size:
             self.speaking[ls.speaking] = True
-        self._noise(tick, rows, n, planes)
-        eyes = self._eyes(tick, slots, rows, ls, planes)
-        self._blinks(tick, slots, rows, emotion, planes)
-        # the base is within [0, 1]; clip what was added to it (rows and columns)
-        for r in _CLIP_ROWS:
-            np.clip(planes[r], 0.0, 1.0, out=planes[r])
+        self._draw_saccades(tick, slots, rows)
+        self._draw_blinks(tick, slots, rows, emotion)
+        noise = self._noise_values(tick, rows, n)
+        gaze = np.zeros((n, 2), np.float32)
+        gp = _positions(slots, ls.gaze_slots)
+        if gp.size:
+            gaze[gp[0]] += ls.gaze[gp[1]]
+        planes = np.empty((NUM_SHAPES, n), np.float32)
+        eyes = np.empty((n, 2, 2), np.float32)
+        idx = np.ascontiguousarray(slots, np.int64)
+        self._compose(self.base, idx, noise, self.saccade, gaze, self.blink_start,
+                      self.blink_len, float(tick), planes, eyes)  # fmt: skip
+        # the timed behaviours, then their columns clipped (the rest is within [0, 1])
+        pos = _positions(slots, ls.slots)
         if pos.size:
-            planes[:, pos[0]] = np.clip(planes[:, pos[0]], 0.0, 1.0)
+            planes[:, pos[0]] = np.clip(planes[:, pos[0]] + ls.weights[pos[1]].T, 0.0, 1.0)
         self.last = Faces(tick, slots, planes, eyes)
         return self.last
 
@@ -308,93 +325,48 @@ class Face:
         self.base[:, s] = np.clip(base, 0.0, 1.0).T
         self.seen[s] = e
 
-    def _noise(self, tick: int, rows: slice | NDArray[np.int64], n: int,
-               planes: NDArray[np.float32]) -> None:  # fmt: skip
-        if n == 0:
-            return
-        out = np.empty((n, len(NOISE_CHANNELS)), np.float32)
-        phase, amp = self.noise_phase[rows], self.noise_amp[rows]
-        self.kernels.noise_coefficients(tick / self.tick_rate, _NOISE_FREQ, np.ones(n), phase,
-                                        amp, out)  # fmt: skip
-        ch = np.ascontiguousarray(out.T)  # (K, n); no BLAS for a product this small
-        tmp = np.empty(n, np.float32)
-        for r, k, g in _NOISE_TERMS:
-            planes[r] += np.multiply(ch[k], g, out=tmp)
+    def _noise_values(self, tick: int, rows: slice | NDArray[np.int64], n: int
+                      ) -> NDArray[np.float32]:  # fmt: skip
+        """``(n, K)`` float32 the noise channels of the tick's characters."""
+        out = np.zeros((n, len(NOISE_CHANNELS)), np.float32)
+        if n:
+            phase, amp = self.noise_phase[rows], self.noise_amp[rows]
+            self.kernels.noise_coefficients(tick / self.tick_rate, _NOISE_FREQ, np.ones(n),
+                                            phase, amp, out)  # fmt: skip
+        return out
 
-    def _eyes(self, tick: int, slots: NDArray[np.int64], rows: slice | NDArray[np.int64],
-              ls: Any, planes: NDArray[np.float32]) -> NDArray[np.float32]:  # fmt: skip
+    def _draw_saccades(self, tick: int, slots: NDArray[np.int64],
+                       rows: slice | NDArray[np.int64]) -> None:  # fmt: skip
         due = slots[self.next_saccade[rows] <= tick]
-        if due.size:
-            # one 64-bit draw: three 21-bit uniforms (size, direction, interval)
-            bits = self.streams.uint64(due)
-            scale = 1.0 / float(1 << 21)
-            u, v, w = (((bits >> np.uint64(21 * i)) & np.uint64(0x1FFFFF)).astype(np.float64)
-                       * scale for i in range(3))  # fmt: skip
-            size = np.minimum(-np.log1p(-u) * SACCADE_SIZE, SACCADE_MAX)
-            ang = 2.0 * np.pi * v
-            self.saccade[due, 0] = size * np.cos(ang)
-            self.saccade[due, 1] = size * np.sin(ang)
-            gap = SACCADE_MIN - np.log1p(-w) * SACCADE_MEAN
-            self.next_saccade[due] = tick + np.maximum(1, np.rint(gap * self.tick_rate)).astype(
-                np.int64)  # fmt: skip
-        sac = self.saccade[rows]
-        yaw, pitch = sac[:, 0].copy(), sac[:, 1].copy()
-        pos = _positions(slots, ls.gaze_slots)
-        if pos.size:
-            yaw[pos[0]] += ls.gaze[pos[1], 0]
-            pitch[pos[0]] += ls.gaze[pos[1], 1]
-        ylim, up, down = EYE_LIMITS
-        np.clip(yaw, -ylim, ylim, out=yaw)
-        np.clip(pitch, -down, up, out=pitch)
-        lk = _LOOK
-        # the eyeLook rows have nothing else in them: set, already within [0, 1]
-        left = np.maximum(yaw, 0.0, out=planes[lk["eyeLookOutLeft"]])
-        left *= np.float32(1.0 / ylim)  # toward the character's left
-        planes[lk["eyeLookInRight"]] = left
-        right = np.minimum(yaw, 0.0, out=planes[lk["eyeLookInLeft"]])
-        right *= np.float32(-1.0 / ylim)
-        planes[lk["eyeLookOutRight"]] = right
-        lu = np.maximum(pitch, 0.0, out=planes[lk["eyeLookUpLeft"]])
-        lu *= np.float32(1.0 / up)
-        planes[lk["eyeLookUpRight"]] = lu
-        ld = np.minimum(pitch, 0.0, out=planes[lk["eyeLookDownLeft"]])
-        ld *= np.float32(-1.0 / down)
-        planes[lk["eyeLookDownRight"]] = ld
-        for r in _BLINK:
-            planes[r] += np.float32(LID_FOLLOW) * ld
-        eyes = np.empty((slots.size, 2, 2), np.float32)
-        eyes[:, :, 0] = yaw[:, None]
-        eyes[:, :, 1] = pitch[:, None]
-        return eyes
-
-    def _blinks(self, tick: int, slots: NDArray[np.int64], rows: slice | NDArray[np.int64],
-                emotion: NDArray[np.float64], planes: NDArray[np.float32]) -> None:  # fmt: skip
-        due = slots[self.next_blink[rows] <= tick]
-        if due.size:
-            act = emotion[due, 1]
-            rate = np.where(self.speaking[due], BLINK_RATE_SPEAKING, BLINK_RATE_REST)
-            rate = rate * np.maximum(1.0 + BLINK_AROUSAL * act, 0.1) * self.blink_scale[due]
-            mean = 60.0 / rate
-            u = self.streams.random(due)
-            gap = BLINK_MIN_GAP - np.log1p(-u) * np.maximum(mean - BLINK_MIN_GAP, 0.05)
-            self.blink_start[due] = tick
-            self.blink_len[due] = BLINK_DURATION * (1.0 - BLINK_LENGTHEN * act) * self.tick_rate
-            self.next_blink[due] = tick + np.maximum(1, np.rint(gap * self.tick_rate)).astype(
-                np.int64)  # fmt: skip
-        # only the characters in a blink (about 6% of a crowd) are computed
-        on = np.flatnonzero(tick - self.blink_start[rows] < self.blink_len[rows])
-        if on.size == 0:
+        if due.size == 0:
             return
-        sl = slots[on]
-        ph = (tick - self.blink_start[sl]) / self.blink_len[sl]
-        c = BLINK_CLOSING
-        closing = np.clip(ph / c, 0.0, 1.0)
-        opening = np.clip((ph - c) / (1.0 - c), 0.0, 1.0)
-        lid = np.where(ph < c, closing * closing * (3.0 - 2.0 * closing),
-                       1.0 - opening * opening * (3.0 - 2.0 * opening))  # fmt: skip
-        lid = np.where(ph >= 0.0, lid, 0.0).astype(np.float32)
-        for r in _BLINK:
-            planes[r, on] += lid
+        # one 64-bit draw: three 21-bit uniforms (size, direction, interval)
+        bits = self.streams.uint64(due)
+        scale = 1.0 / float(1 << 21)
+        u, v, w = (((bits >> np.uint64(21 * i)) & np.uint64(0x1FFFFF)).astype(np.float64)
+                   * scale for i in range(3))  # fmt: skip
+        size = np.minimum(-np.log1p(-u) * SACCADE_SIZE, SACCADE_MAX)
+        ang = 2.0 * np.pi * v
+        self.saccade[due, 0] = size * np.cos(ang)
+        self.saccade[due, 1] = size * np.sin(ang)
+        gap = SACCADE_MIN - np.log1p(-w) * SACCADE_MEAN
+        self.next_saccade[due] = tick + np.maximum(1, np.rint(gap * self.tick_rate)).astype(
+            np.int64)  # fmt: skip
+
+    def _draw_blinks(self, tick: int, slots: NDArray[np.int64], rows: slice | NDArray[np.int64],
+                     emotion: NDArray[np.float64]) -> None:  # fmt: skip
+        due = slots[self.next_blink[rows] <= tick]
+        if due.size == 0:
+            return
+        act = emotion[due, 1]
+        rate = np.where(self.speaking[due], BLINK_RATE_SPEAKING, BLINK_RATE_REST)
+        rate = rate * np.maximum(1.0 + BLINK_AROUSAL * act, 0.1) * self.blink_scale[due]
+        mean = 60.0 / rate
+        u = self.streams.random(due)
+        gap = BLINK_MIN_GAP - np.log1p(-u) * np.maximum(mean - BLINK_MIN_GAP, 0.05)
+        self.blink_start[due] = tick
+        self.blink_len[due] = BLINK_DURATION * (1.0 - BLINK_LENGTHEN * act) * self.tick_rate
+        self.next_blink[due] = tick + np.maximum(1, np.rint(gap * self.tick_rate)).astype(np.int64)
 
 
 def _positions(slots: NDArray[np.int64], want: NDArray[np.int64]) -> NDArray[np.int64]:

@@ -1,0 +1,213 @@
+"""The per-tick composition of every face: one pass per character, numpy or compiled.
+
+``Face.step`` draws the tick's saccades and blinks (sparse, per due character) and samples
+the timed behaviours, then calls a *compose* function that, for each character i of the
+tick (slot ``idx[i]``), in this order:
+
+1. copies its emotional expression ``base[:, idx[i]]`` into ``planes[:, i]``;
+2. adds each noise term ``gain * noise[i, channel]`` to its shape;
+3. sets the eye angles (its saccade plus its gaze, clipped to the limits) and the eight
+   ``eyeLook*`` shapes from them, and adds the lid's share of a downward look to the blinks;
+4. adds the blink lid (closing over ``closing`` of the blink, then opening) while a blink
+   runs;
+5. clips the rows it added to (noise and blink shapes) to [0, 1].
+
+``compose_numpy`` does it as array operations over the characters; ``compose_numba`` (the
+``fast`` extra) as one compiled loop, the same float32 arithmetic in the same order (the
+tests hold them equal). Both write ``planes (52, n)`` and ``eyes (n, 2, 2)`` in place.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["ComposeConstants", "compose_backend"]
+
+
+@dataclass(frozen=True)
+class ComposeConstants:
+    """What every tick's composition reads besides the state.
+
+    Attributes:
+        term_row, term_channel: ``(T,)`` int64 the shape and noise channel of each term;
+        term_gain: ``(T,)`` float32 its gain.
+        look: ``(8,)`` int64 rows eyeLookOutLeft, eyeLookInRight (both: toward the left),
+            eyeLookInLeft, eyeLookOutRight (toward the right), eyeLookUpLeft, eyeLookUpRight,
+            eyeLookDownLeft, eyeLookDownRight.
+        blink: ``(2,)`` int64 rows eyeBlinkLeft, eyeBlinkRight.
+        clip: ``(R,)`` int64 rows to clip (noise and blink shapes).
+        limits: ``(3,)`` float64 eye yaw, pitch up, pitch down limits, radians.
+        lid_follow: the lid's share of a downward look; closing: the closing share of a blink.
+    """
+
+    term_row: NDArray[np.int64]
+    term_channel: NDArray[np.int64]
+    term_gain: NDArray[np.float32]
+    look: NDArray[np.int64]
+    blink: NDArray[np.int64]
+    clip: NDArray[np.int64]
+    limits: NDArray[np.float64]
+    lid_follow: float
+    closing: float
+
+
+ComposeFn = Callable[..., None]
+
+
+def compose_numpy(c: ComposeConstants, base: NDArray[np.float32], idx: NDArray[np.int64],
+                  noise: NDArray[np.float32], sacc: NDArray[np.float32],
+                  gaze: NDArray[np.float32], bstart: NDArray[np.float64],
+                  blen: NDArray[np.float64], tick: float, planes: NDArray[np.float32],
+                  eyes: NDArray[np.float32]) -> None:  # fmt: skip
+    """The composition as array operations (see the module docstring). ``base (52, C)``
+    float32, ``idx (n,)`` the slots, ``noise (n, K)`` float32, ``sacc (C, 2)`` float32,
+    ``gaze (n, 2)`` float32, ``bstart``/``blen (C,)`` float64 ticks."""
+    n = idx.size
+    dense = n == 0 or int(idx[-1]) == n - 1
+    planes[...] = base[:, :n] if dense else base[:, idx]
+    if n == 0:
+        return
+    ch = np.ascontiguousarray(noise.T)
+    tmp = np.empty(n, np.float32)
+    for r, k, g in zip(c.term_row.tolist(), c.term_channel.tolist(), c.term_gain, strict=True):
+        planes[r] += np.multiply(ch[k], g, out=tmp)
+    s = sacc[:n] if dense else sacc[idx]
+    yaw = s[:, 0] + gaze[:, 0]
+    pitch = s[:, 1] + gaze[:, 1]
+    ylim, up, down = (float(v) for v in c.limits)
+    np.clip(yaw, np.float32(-ylim), np.float32(ylim), out=yaw)
+    np.clip(pitch, np.float32(-down), np.float32(up), out=pitch)
+    lk = c.look.tolist()
+    left = np.maximum(yaw, np.float32(0.0), out=planes[lk[0]])
+    left *= np.float32(1.0 / ylim)
+    planes[lk[1]] = left
+    right = np.maximum(-yaw, np.float32(0.0), out=planes[lk[2]])
+    right *= np.float32(1.0 / ylim)
+    planes[lk[3]] = right
+    lu = np.maximum(pitch, np.float32(0.0), out=planes[lk[4]])
+    lu *= np.float32(1.0 / up)
+    planes[lk[5]] = lu
+    ld = np.maximum(-pitch, np.float32(0.0), out=planes[lk[6]])
+    ld *= np.float32(1.0 / down)
+    planes[lk[7]] = ld
+    follow = np.float32(c.lid_follow) * ld
+    for r in c.blink.tolist():
+        planes[r] += follow
+    bs = bstart[:n] if dense else bstart[idx]
+    bl = blen[:n] if dense else blen[idx]
+    on = np.flatnonzero(tick - bs < bl)
+    if on.size:
+        ph = (tick - bs[on]) / bl[on]
+        cl = c.closing
+        closing = np.clip(ph / cl, 0.0, 1.0)
+        opening = np.clip((ph - cl) / (1.0 - cl), 0.0, 1.0)
+        lid = np.where(ph < cl, closing * closing * (3.0 - 2.0 * closing),
+                       1.0 - opening * opening * (3.0 - 2.0 * opening))  # fmt: skip
+        lid = np.where(ph >= 0.0, lid, 0.0).astype(np.float32)
+        for r in c.blink.tolist():
+            planes[r, on] += lid
+    for r in c.clip.tolist():
+        np.clip(planes[r], np.float32(0.0), np.float32(1.0), out=planes[r])
+    eyes[:, :, 0] = yaw[:, None]
+    eyes[:, :, 1] = pitch[:, None]
+
+
+_KERNEL: Any = None
+
+
+def _kernel() -> Any:
+    """The compiled loop (numba, cached next to this module), built on first use."""
+    global _KERNEL
+    if _KERNEL is not None:
+        return _KERNEL
+    import numba as nb
+
+    @nb.njit(cache=True, nogil=True, error_model="numpy")  # exact float32, no fastmath
+    def kernel(base, idx, noise, sacc, gaze, bstart, blen, tick, t_row, t_ch, t_gain, look,
+               blink, clip, limits, lid_follow, closing, planes, eyes):  # fmt: skip
+        n = idx.size
+        ns = planes.shape[0]
+        f0 = np.float32(0.0)
+        f1 = np.float32(1.0)
+        ylim, up, down = limits[0], limits[1], limits[2]
+        iy, iu, idn = np.float32(1.0 / ylim), np.float32(1.0 / up), np.float32(1.0 / down)
+        fy, fu, fd = np.float32(ylim), np.float32(up), np.float32(down)
+        follow = np.float32(lid_follow)
+        for k in range(ns):
+            for i in range(n):
+                planes[k, i] = base[k, idx[i]]
+        for t in range(t_row.size):
+            r, ch, g = t_row[t], t_ch[t], t_gain[t]
+            for i in range(n):
+                planes[r, i] += noise[i, ch] * g
+        for i in range(n):
+            s = idx[i]
+            yaw = sacc[s, 0] + gaze[i, 0]
+            pitch = sacc[s, 1] + gaze[i, 1]
+            yaw = min(max(yaw, -fy), fy)
+            pitch = min(max(pitch, -fd), fu)
+            left = max(yaw, f0) * iy
+            right = max(-yaw, f0) * iy
+            lu = max(pitch, f0) * iu
+            ld = max(-pitch, f0) * idn
+            planes[look[0], i] = left
+            planes[look[1], i] = left
+            planes[look[2], i] = right
+            planes[look[3], i] = right
+            planes[look[4], i] = lu
+            planes[look[5], i] = lu
+            planes[look[6], i] = ld
+            planes[look[7], i] = ld
+            fl = follow * ld
+            planes[blink[0], i] += fl
+            planes[blink[1], i] += fl
+            el = tick - bstart[s]
+            if el < blen[s]:
+                ph = el / blen[s]
+                if ph < 0.0:
+                    lid = 0.0
+                elif ph < closing:
+                    x = min(max(ph / closing, 0.0), 1.0)
+                    lid = x * x * (3.0 - 2.0 * x)
+                else:
+                    x = min(max((ph - closing) / (1.0 - closing), 0.0), 1.0)
+                    lid = 1.0 - x * x * (3.0 - 2.0 * x)
+                lf = np.float32(lid)
+                planes[blink[0], i] += lf
+                planes[blink[1], i] += lf
+            eyes[i, 0, 0] = yaw
+            eyes[i, 1, 0] = yaw
+            eyes[i, 0, 1] = pitch
+            eyes[i, 1, 1] = pitch
+        for r in clip:
+            for i in range(n):
+                planes[r, i] = min(max(planes[r, i], f0), f1)
+
+    _KERNEL = kernel
+    return kernel
+
+
+def compose_numba(c: ComposeConstants, base: NDArray[np.float32], idx: NDArray[np.int64],
+                  noise: NDArray[np.float32], sacc: NDArray[np.float32],
+                  gaze: NDArray[np.float32], bstart: NDArray[np.float64],
+                  blen: NDArray[np.float64], tick: float, planes: NDArray[np.float32],
+                  eyes: NDArray[np.float32]) -> None:  # fmt: skip
+    """``compose_numpy``, compiled (same arguments, same results)."""
+    _kernel()(base, idx, np.ascontiguousarray(noise, np.float32), sacc, gaze, bstart, blen,
+              float(tick), c.term_row, c.term_channel, c.term_gain, c.look, c.blink, c.clip,
+              c.limits, float(c.lid_follow), float(c.closing), planes, eyes)  # fmt: skip
+
+
+def compose_backend(name: str, constants: ComposeConstants) -> ComposeFn:
+    """The composition of backend ``name`` ("numpy" or "numba") bound to ``constants``."""
+    fn = compose_numba if name == "numba" else compose_numpy
+
+    def bound(*args: Any) -> None:
+        fn(constants, *args)
+
+    return bound
