@@ -6,7 +6,8 @@ kinematics (a Python subscriber asking for ``f32`` frames with world positions) 
 1 mm, frame by frame; clicking a character selects it, a gesture button's BML gets its
 ack and feedback in the log, the emotion disc sets the emotion on the server; three.js's
 BVHLoader loads a BVH exported by ``/v1/recordings`` to the positions our BVH reader
-gives. The screenshot is left in ``test-artifacts/viewer.png``.
+gives; the BML box's speech and faceLexeme move the drawn face's mouth and brows. The
+screenshots are left in ``test-artifacts/viewer.png`` and ``viewer-face.png``.
 """
 
 from __future__ import annotations
@@ -141,6 +142,7 @@ def test_viewer_in_chromium(viewer_server: RunningServer, record_property: Any) 
             {
                 "url": url + "/",
                 "screenshot": str(shot),
+                "faceShot": str(ARTIFACTS / "viewer-face.png"),
                 "character": "demo03",
                 "lexeme": "wave",
                 "bvh": bvh_path,
@@ -203,6 +205,13 @@ def test_viewer_in_chromium(viewer_server: RunningServer, record_property: Any) 
     png = shot.read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
     record_property("page_stats", report["stats"])
+
+    # 5. the BML box's speech and faceLexeme: the drawn face speaks and raises its brows
+    faces = report["faces"]
+    assert len(faces) >= 8  # sampled in the page; software WebGL on a busy machine is slow
+    assert max(f["jawOpen"] for f in faces) > 0.25
+    assert max(f["brow"] for f in faces) > 0.4
+    assert report.get("faceShot") and Path(report["faceShot"]).read_bytes()[:4] == b"\x89PNG"
 
 
 @pytest.mark.browser

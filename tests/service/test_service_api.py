@@ -68,7 +68,11 @@ def test_character_lifecycle(api: httpx.Client) -> None:
     assert c["position"] == [1.5, 0.0, -2.0] and c["heading"] == 0.7 and c["lod"] == 1
     assert c["emotion"] == {"evaluation": 0.5, "activation": -0.2}
     assert isinstance(c["index"], int)
-    assert api.get(f"/v1/characters/{cid}").json() == c
+    got = api.get(f"/v1/characters/{cid}").json()
+    assert _requested(got) == _requested(c) and c["face"] is None  # POST has no face yet
+    assert (
+        set(got["face"]["weights"]) >= {"jawOpen", "eyeBlinkLeft"} and len(got["face"]["eyes"]) == 2
+    )
     assert cid in [x["id"] for x in api.get("/v1/characters").json()["characters"]]
 
     r = api.patch(
@@ -129,13 +133,13 @@ def test_emotionml_and_bml_xml(api: httpx.Client) -> None:
     assert syncs["start"] < syncs["stroke"] < syncs["end"]
     # An unsupported behaviour is a BML warning, not an error.
     bml2 = (
-        f'<bml xmlns="{BML_NS}" id="x2"><faceLexeme id="f1" lexeme="smile"/>'
+        f'<bml xmlns="{BML_NS}" id="x2"><locomotion id="f1" target="door"/>'
         '<head id="h1" lexeme="NOD"/></bml>'
     )
     r = api.post(f"/v1/characters/{cid}/bml", content=bml2, headers={"content-type": "text/xml"})
     assert r.status_code == 202, r.text
     (w,) = r.json()["warnings"]
-    assert w["type"] == "BEHAVIOR_TYPE_NOT_SUPPORTED" and "faceLexeme" in w["description"]
+    assert w["type"] == "BEHAVIOR_TYPE_NOT_SUPPORTED" and "locomotion" in w["description"]
     status = api.get(f"/v1/characters/{cid}/bml/x1", params={"wait": 10}).json()
     assert status["done"] is True
     kinds = [f["feedback"] for f in status["feedback"]]
@@ -257,8 +261,13 @@ def test_not_found_and_methods(api: httpx.Client) -> None:
     _error(api.put("/v1/health"), 405, "method_not_allowed")
 
 
+def _requested(c: dict[str, Any]) -> dict[str, Any]:
+    """A character's requested state: its GET without the live ``face``."""
+    return {k: v for k, v in c.items() if k != "face"}
+
+
 def _snapshot(api: httpx.Client, ids: list[str]) -> dict[str, Any]:
-    return {c: api.get(f"/v1/characters/{c}").json() for c in ids}
+    return {c: _requested(api.get(f"/v1/characters/{c}").json()) for c in ids}
 
 
 def _metric(api: httpx.Client, name: str) -> float:

@@ -239,6 +239,7 @@ def test_every_bad_socket_message_gets_a_precise_error(service: RunningServer) -
         )
 
     before = httpx.get(f"{url}/v1/characters/{target}", headers=_h(ADMIN_KEY)).json()
+    before.pop("face")  # live output, not requested state
     n_accepted = accepted()
     big = json.dumps({"type": "ping", "id": "big", "pad": "x" * 70_000})
     bml = lambda rid, **kw: json.dumps({"type": "bml", "request_id": rid, **kw})  # noqa: E731
@@ -321,6 +322,7 @@ def test_every_bad_socket_message_gets_a_precise_error(service: RunningServer) -
     try:
         answers, numbers, extra, pong = asyncio.run(run())
         after = httpx.get(f"{url}/v1/characters/{target}", headers=_h(ADMIN_KEY)).json()
+        after.pop("face")
         n_after = accepted()
     finally:
         _delete(url, [target, bystander])

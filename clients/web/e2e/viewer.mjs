@@ -8,7 +8,7 @@
 // default the third of the table); lexeme ("wave"); bvh (URL of a BVH file to load with
 // three.js's BVHLoader); bvhFrames (frame indices to report); executable
 // ("/usr/bin/chromium"); timeoutMs (30000).
-import { mkdtempSync, rmSync } from "node:fs";
+import { mkdtempSync, rmSync, writeFileSync } from "node:fs";
 import { tmpdir } from "node:os";
 import { join } from "node:path";
 import { chromium } from "playwright-core";
@@ -79,6 +79,33 @@ try {
   if (opts.screenshot) await page.screenshot({ path: opts.screenshot });
   step("screenshot", { path: opts.screenshot || null });
   await page.waitForFunction(() => window.__posecast.log.some((e) => e.kind === "feedback" && / blockProgress \S+:end/.test(e.text)), null, { timeout: 15000, polling: 100 });
+  // the BML box's example (speech with a mark, a faceLexeme on it): the drawn face moves
+  await page.evaluate(() => {
+    // sampled in the page (a round trip to the driver takes longer than a frame)
+    window.__faceSamples = [];
+    const t0 = performance.now();
+    window.__faceTimer = setInterval(() => {
+      const f = window.__posecast.face;
+      if (f) window.__faceSamples.push({ t: performance.now() - t0, jawOpen: f.weights.jawOpen, brow: f.weights.browOuterUpLeft, blink: f.weights.eyeBlinkLeft });
+    }, 25);
+  });
+  await page.click("#send-bml");
+  await page.waitForTimeout(3500);
+  const faces = await page.evaluate(() => { clearInterval(window.__faceTimer); return window.__faceSamples; });
+  report.faces = faces;
+  if (opts.faceShot) {
+    // a lasting smile and a long vowel, then the drawn face while the mouth is open
+    await page.evaluate((id) => window.__posecast.control.sendBml(id, { id: "webface", behaviors: [
+      { type: "faceShift", id: "f1", lexeme: "SMILE", amount: 1.0 },
+      { type: "speech", id: "s1", "posecast:visemes": [{ time: 0, viseme: "sil" }, { time: 0.2, viseme: "aa" }, { time: 6.0, viseme: "sil" }], text: "Aaaaah" }] }), target);
+    await page.waitForFunction(() => { const f = window.__posecast.face; return f && f.weights.jawOpen > 0.3 && f.weights.mouthSmileLeft > 0.4; }, null, { timeout: 10000, polling: 40 });
+    // the canvas's own pixels, as drawn with these weights
+    const shot = await page.evaluate(() => ({ face: window.__posecast.face, png: document.getElementById("face").toDataURL("image/png") }));
+    report.faceAtShot = shot.face;
+    writeFileSync(opts.faceShot, Buffer.from(shot.png.split(",")[1], "base64"));
+    report.faceShot = opts.faceShot;
+  }
+  step("face", { samples: faces.length });
   report.log = await page.evaluate(() => window.__posecast.log);
   report.emotion = await page.evaluate((id) => window.__posecast.emotion(id), target);
   report.stats = await page.evaluate(() => window.__posecast.stats);

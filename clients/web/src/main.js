@@ -7,6 +7,7 @@
 import { ControlSocket, PoseStream } from "./stream.js";
 import { CrowdView } from "./scene.js";
 import { Panel } from "./panel.js";
+import { FaceView } from "./face.js";
 
 const params = new URLSearchParams(window.location.search);
 const key = params.get("key") || "";
@@ -31,6 +32,7 @@ const stream = new PoseStream({ key, encoding: params.get("encoding") || "q16" }
 const control = new ControlSocket({ key });
 const view = new CrowdView(document.getElementById("view"), document.getElementById("labels"));
 const panel = new Panel(document.getElementById("panel"));
+const face = new FaceView(document.getElementById("face"));
 let characters = [];
 let pending = null;
 let rendered = 0;
@@ -124,9 +126,18 @@ async function loadLexicon() {
   }
 }
 
+function drawFace(last) {
+  const f = last.frame;
+  const row = panel.selected ? last.ids.indexOf(panel.selected) : -1;
+  if (row < 0 || !f.faceWeights) return;
+  const n = 52;
+  face.draw(f.faceWeights.subarray(row * n, row * n + n), f.eyes.subarray(row * 4, row * 4 + 4));
+}
+
 function loop() {
   if (pending) {
     view.update(pending.frame, pending.ids, pending.positions);
+    drawFace(pending);
     pending = null;
   }
   view.render();
@@ -162,6 +173,8 @@ window.__posecast = {
   },
   get drawCalls() { return view.renderer.info.render.calls; },
   emotion(id) { return view.emotions.get(id) || null; },
+  /** The selected character's face as last drawn: {weights: {name: w}, eyes: [4]} or null. */
+  get face() { return face.weights ? { weights: face.weights, eyes: face.eyes } : null; },
   /** The newest frame and the world joint positions (N * J * 3, metres) the page drew. */
   snapshot() {
     const last = stream.last;

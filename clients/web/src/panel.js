@@ -5,8 +5,9 @@
 import { emotionColor } from "./scene.js";
 
 const EXAMPLE_BML = `<bml xmlns="http://www.bml-initiative.org/bml/bml-1.0" id="bml1">
-  <gesture id="g1" lexeme="beat" mode="RIGHT_HAND"/>
-  <head id="h1" lexeme="NOD" start="g1:stroke"/>
+  <speech id="s1"><text>Hello there! <sync id="w1"/>Nice to see you.</text></speech>
+  <faceLexeme id="f1" lexeme="RAISE_BROWS" amount="0.8" stroke="s1:w1"/>
+  <head id="h1" lexeme="NOD" stroke="s1:w1"/>
 </bml>`;
 
 // Words placed on the disc (evaluation x, activation y), after Russell's circumplex.
@@ -46,6 +47,7 @@ export class Panel {
       <section><h2>Characters</h2><select id="characters" size="4"></select></section>
       <section id="selected-section">
         <h2>Selected: <span id="selected-name">none</span></h2>
+        <canvas id="face" width="160" height="180" title="the character's face (ARKit blendshapes from the stream)"></canvas>
         <canvas id="disc" width="220" height="220" title="click an emotion"></canvas>
         <div id="emotion-value" class="hint">activation-evaluation disc: click to set the emotion</div>
         <h2>Gestures</h2>

@@ -129,7 +129,7 @@ export class PoseStream extends EventTarget {
         break;
       case "schema":
         this.schema = m;
-        this.ws.send(encodeClientMessage({ type: "subscribe", request_id: "viewer", characters: "all", encoding: this.encoding }));
+        this.ws.send(encodeClientMessage({ type: "subscribe", request_id: "viewer", characters: "all", encoding: this.encoding, channels: ["body", "face"] }));
         this.dispatchEvent(new CustomEvent("schema", { detail: m }));
         break;
       case "characters":
