@@ -55,6 +55,30 @@ class ComposeConstants:
     lid_follow: float
     closing: float
 
+    @property
+    def term_start(self) -> NDArray[np.int64]:
+        """``(53,)`` the terms by shape row (stable in term order): row k's are
+        ``term_*_sorted[term_start[k] : term_start[k + 1]]``."""
+        return self._csr()[0]
+
+    @property
+    def term_ch_sorted(self) -> NDArray[np.int64]:
+        return self._csr()[1]
+
+    @property
+    def term_gain_sorted(self) -> NDArray[np.float32]:
+        return self._csr()[2]
+
+    def _csr(self) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]:
+        got = self.__dict__.get("_csr_cache")
+        if got is None:
+            order = np.argsort(self.term_row, kind="stable")
+            counts = np.bincount(self.term_row, minlength=52)
+            start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+            got = (start, self.term_channel[order].copy(), self.term_gain[order].copy())
+            object.__setattr__(self, "_csr_cache", got)
+        return got
+
 
 ComposeFn = Callable[..., None]
 
@@ -128,23 +152,39 @@ def _kernel() -> Any:
     import numba as nb
 
     @nb.njit(cache=True, nogil=True, error_model="numpy")  # exact float32, no fastmath
-    def kernel(base, idx, noise, sacc, gaze, bstart, blen, tick, t_row, t_ch, t_gain, look,
+    def kernel(base, idx, noise, sacc, gaze, bstart, blen, tick, t_start, t_ch, t_gain, look,
                blink, clip, limits, lid_follow, closing, planes, eyes):  # fmt: skip
+        # rows first (the copy, then a noise row's terms and its clip), then one loop over
+        # the characters for the eyes and the blinks; noise is (K, n) here
         n = idx.size
         ns = planes.shape[0]
         f0 = np.float32(0.0)
         f1 = np.float32(1.0)
+        dense = n == 0 or idx[n - 1] == n - 1  # slots 0 .. n - 1: contiguous rows
+        for k in range(ns):
+            if k == blink[0] or k == blink[1]:
+                continue  # written by the character loop
+            row = planes[k]
+            if dense:
+                row[:] = base[k, :n]
+            else:
+                for i in range(n):
+                    row[i] = base[k, idx[i]]
+            a, b = t_start[k], t_start[k + 1]
+            if a == b:
+                continue
+            for t in range(a, b):
+                ch = noise[t_ch[t]]
+                g = t_gain[t]
+                for i in range(n):
+                    row[i] += ch[i] * g
+            for i in range(n):
+                row[i] = min(max(row[i], f0), f1)
         ylim, up, down = limits[0], limits[1], limits[2]
         iy, iu, idn = np.float32(1.0 / ylim), np.float32(1.0 / up), np.float32(1.0 / down)
         fy, fu, fd = np.float32(ylim), np.float32(up), np.float32(down)
         follow = np.float32(lid_follow)
-        for k in range(ns):
-            for i in range(n):
-                planes[k, i] = base[k, idx[i]]
-        for t in range(t_row.size):
-            r, ch, g = t_row[t], t_ch[t], t_gain[t]
-            for i in range(n):
-                planes[r, i] += noise[i, ch] * g
+        b0, b1 = blink[0], blink[1]
         for i in range(n):
             s = idx[i]
             yaw = sacc[s, 0] + gaze[i, 0]
@@ -164,8 +204,8 @@ def _kernel() -> Any:
             planes[look[6], i] = ld
             planes[look[7], i] = ld
             fl = follow * ld
-            planes[blink[0], i] += fl
-            planes[blink[1], i] += fl
+            v0 = base[b0, s] + fl
+            v1 = base[b1, s] + fl
             el = tick - bstart[s]
             if el < blen[s]:
                 ph = el / blen[s]
@@ -178,15 +218,14 @@ def _kernel() -> Any:
                     x = min(max((ph - closing) / (1.0 - closing), 0.0), 1.0)
                     lid = 1.0 - x * x * (3.0 - 2.0 * x)
                 lf = np.float32(lid)
-                planes[blink[0], i] += lf
-                planes[blink[1], i] += lf
+                v0 += lf
+                v1 += lf
+            planes[b0, i] = min(max(v0, f0), f1)
+            planes[b1, i] = min(max(v1, f0), f1)
             eyes[i, 0, 0] = yaw
             eyes[i, 1, 0] = yaw
             eyes[i, 0, 1] = pitch
             eyes[i, 1, 1] = pitch
-        for r in clip:
-            for i in range(n):
-                planes[r, i] = min(max(planes[r, i], f0), f1)
 
     _KERNEL = kernel
     return kernel
@@ -198,9 +237,9 @@ def compose_numba(c: ComposeConstants, base: NDArray[np.float32], idx: NDArray[n
                   blen: NDArray[np.float64], tick: float, planes: NDArray[np.float32],
                   eyes: NDArray[np.float32]) -> None:  # fmt: skip
     """``compose_numpy``, compiled (same arguments, same results)."""
-    _kernel()(base, idx, np.ascontiguousarray(noise, np.float32), sacc, gaze, bstart, blen,
-              float(tick), c.term_row, c.term_channel, c.term_gain, c.look, c.blink, c.clip,
-              c.limits, float(c.lid_follow), float(c.closing), planes, eyes)  # fmt: skip
+    _kernel()(base, idx, np.ascontiguousarray(noise.T, np.float32), sacc, gaze, bstart, blen,
+              float(tick), c.term_start, c.term_ch_sorted, c.term_gain_sorted, c.look, c.blink,
+              c.clip, c.limits, float(c.lid_follow), float(c.closing), planes, eyes)  # fmt: skip
 
 
 def compose_backend(name: str, constants: ComposeConstants) -> ComposeFn:

@@ -65,6 +65,13 @@ class LayerSample:
     speaking: NDArray[np.int64]
 
 
+_NO = np.zeros(0, np.int64)
+_EMPTY = LayerSample(_NO, np.zeros((0, NUM_SHAPES), np.float32), _NO, np.zeros((0, 2), np.float32),
+                     _NO)  # fmt: skip
+for _a in (_NO, _EMPTY.weights, _EMPTY.gaze):
+    _a.setflags(write=False)
+
+
 def _smooth(x: NDArray[np.float64]) -> NDArray[np.float64]:
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
@@ -231,6 +238,8 @@ class FaceLayers:
 
     def sample(self, tick: float) -> LayerSample:
         """Every row at ``tick`` (see ``LayerSample``); rows that have ended are freed."""
+        if not self.used.any():  # nothing timed (the usual tick of most crowds)
+            return _EMPTY
         if self._bank_dirty:
             self._bank_rebuild()
         self._finish(tick)

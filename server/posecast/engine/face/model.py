@@ -187,6 +187,7 @@ class Face:
         self._compose = compose_backend(self.kernels.name, _CONSTANTS)
         self.layers = FaceLayers()
         self.last: Faces | None = None  # the last step's output
+        self._ones = np.ones(0)
         n = max(1, capacity)
         self.capacity = n
         self._alloc(n)
@@ -328,10 +329,12 @@ class Face:
     def _noise_values(self, tick: int, rows: slice | NDArray[np.int64], n: int
                       ) -> NDArray[np.float32]:  # fmt: skip
         """``(n, K)`` float32 the noise channels of the tick's characters."""
-        out = np.zeros((n, len(NOISE_CHANNELS)), np.float32)
+        out = np.empty((n, len(NOISE_CHANNELS)), np.float32)
         if n:
+            if self._ones.size != n:
+                self._ones = np.ones(n)
             phase, amp = self.noise_phase[rows], self.noise_amp[rows]
-            self.kernels.noise_coefficients(tick / self.tick_rate, _NOISE_FREQ, np.ones(n),
+            self.kernels.noise_coefficients(tick / self.tick_rate, _NOISE_FREQ, self._ones,
                                             phase, amp, out)  # fmt: skip
         return out
 
