@@ -465,6 +465,28 @@ def bench_face(sim: Simulation, n: int, seconds: float, guess: float) -> dict[st
     with _one_blas_thread():
         t = time_batches(step, seconds, max(guess / 20, 1e-5))
     out = _per_char(t, n)
+    # the trivial baseline: one-character faces stepped one after the other
+    from posecast.engine.face.model import Face
+
+    b = min(n, 100)
+    singles = []
+    for i in range(b):
+        f1 = Face(sim.tick_rate, capacity=1, backend=face.kernels.name)
+        f1.add(0, 1000 + i)
+        singles.append(f1)
+    one = np.zeros(1, np.int64)
+    emo = crowd.emotion[slots[:b]]
+
+    def loop() -> None:
+        tick[0] += 1
+        for i, f1 in enumerate(singles):
+            f1.step(tick[0], one, emo[i : i + 1])
+
+    loop()
+    with _one_blas_thread():
+        tb = time_batches(loop, seconds / 2, 1e-3)
+    out["baseline"] = _per_char(tb, b)
+    out["speedup_vs_baseline"] = out["baseline"]["us"] / max(out["us"], 1e-9)
     r = sim.step()
     p, f = r.poses, r.face
     assert f is not None
@@ -568,7 +590,8 @@ def _engine_lines(r: dict[str, Any]) -> list[str]:
         out.append(f"  face     {f['us']:9.3f} us  (the face stage alone; cpu {f['cpu_us']:.3f}; "
                    f"{f['bytes_per_character_frame']:.1f} bytes per character-frame beside the "
                    f"body, {f['face_only_bytes_per_character_frame']:.1f} alone, "
-                   f"{f['shapes_sent']} shapes sent)")  # fmt: skip
+                   f"{f['shapes_sent']} shapes sent; one-by-one baseline "
+                   f"{f['baseline']['us']:.2f} us, {f['speedup_vs_baseline']:.0f}x)")  # fmt: skip
     if "gesture" in r:
         g = r["gesture"]
         out.append(f"  (gesture: {g['gesturing']} characters; submission between ticks "
