@@ -50,6 +50,10 @@ def test_engine_json_has_the_headline_figures(capsys: pytest.CaptureFixture[str]
         assert m["tick_ms"] == pytest.approx(m["us"] * 10 / 1000)
     assert r["gesture"]["gesturing"] == 3 and r["gesture"]["blocks_submitted"] >= 0
     assert r["frame_bytes"] > 10 * 100  # ten characters of q16 rotations
+    f = r["face"]
+    assert _positive(f["us"]) and _positive(f["baseline"]["us"]) and f["ticks"] >= 6
+    assert 4 < f["bytes_per_character_frame"] <= 4 + 52 + 1
+    assert 0 < f["shapes_sent"] <= 52 and _positive(f["encode_us_per_character"])
     assert r["machine"]["cpu_count"] >= 1 and "load_average" in r["machine"]
 
 

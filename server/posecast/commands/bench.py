@@ -497,6 +497,18 @@ def bench_face(sim: Simulation, n: int, seconds: float, guess: float) -> dict[st
     alone = encode_frame(r.tick, time.time(), 0, p.slots, None, None, face_weights=f.weights,
                          eyes=f.eyes, body=False)  # fmt: skip
     out["shapes_sent"] = int((np.rint(np.clip(f.planes, 0, 1) * 255) > 0).any(axis=1).sum())
+
+    def best(fn: Callable[[], Any], reps: int = 20) -> float:
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return min(ts)
+
+    alone_s = best(lambda: encode_frame(r.tick, 0.0, 0, p.slots, None, None, face_weights=f.weights,
+                                        eyes=f.eyes, body=False))  # fmt: skip
+    out["encode_us_per_character"] = alone_s / max(n, 1) * 1e6
     out["bytes_per_character_frame"] = (len(both) - len(body)) / max(n, 1)
     out["face_only_bytes_per_character_frame"] = len(alone) / max(n, 1)
     return out
@@ -590,7 +602,8 @@ def _engine_lines(r: dict[str, Any]) -> list[str]:
         out.append(f"  face     {f['us']:9.3f} us  (the face stage alone; cpu {f['cpu_us']:.3f}; "
                    f"{f['bytes_per_character_frame']:.1f} bytes per character-frame beside the "
                    f"body, {f['face_only_bytes_per_character_frame']:.1f} alone, "
-                   f"{f['shapes_sent']} shapes sent; one-by-one baseline "
+                   f"{f['shapes_sent']} shapes sent, encoded in "
+                   f"{f['encode_us_per_character']:.3f} us; one-by-one baseline "
                    f"{f['baseline']['us']:.2f} us, {f['speedup_vs_baseline']:.0f}x)")  # fmt: skip
     if "gesture" in r:
         g = r["gesture"]
