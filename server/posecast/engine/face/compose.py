@@ -151,7 +151,9 @@ def _kernel() -> Any:
         return _KERNEL
     import numba as nb
 
-    @nb.njit(cache=True, nogil=True, error_model="numpy")  # exact float32, no fastmath
+    # exact float32: no fastmath contraction or reassociation (the numpy path's roundings);
+    # no NaN or infinity can occur (finite inputs, clipped), which lets min/max vectorize
+    @nb.njit(cache=True, nogil=True, error_model="numpy", fastmath={"nnan", "ninf", "nsz"})
     def kernel(base, idx, noise, sacc, gaze, bstart, blen, tick, t_start, t_ch, t_gain, look,
                blink, clip, limits, lid_follow, closing, planes, eyes):  # fmt: skip
         # rows first (the copy, then a noise row's terms and its clip), then one loop over
@@ -165,11 +167,13 @@ def _kernel() -> Any:
             if k == blink[0] or k == blink[1]:
                 continue  # written by the character loop
             row = planes[k]
-            if dense:
-                row[:] = base[k, :n]
+            brow = base[k]
+            if dense:  # an explicit loop: numba's slice assignment is several times slower
+                for i in range(n):
+                    row[i] = brow[i]
             else:
                 for i in range(n):
-                    row[i] = base[k, idx[i]]
+                    row[i] = brow[idx[i]]
             a, b = t_start[k], t_start[k + 1]
             if a == b:
                 continue
@@ -185,27 +189,49 @@ def _kernel() -> Any:
         fy, fu, fd = np.float32(ylim), np.float32(up), np.float32(down)
         follow = np.float32(lid_follow)
         b0, b1 = blink[0], blink[1]
+        # the eyes: angles, then each eyeLook row in its own pass
+        yaw = np.empty(n, np.float32)
+        pitch = np.empty(n, np.float32)
         for i in range(n):
             s = idx[i]
-            yaw = sacc[s, 0] + gaze[i, 0]
-            pitch = sacc[s, 1] + gaze[i, 1]
-            yaw = min(max(yaw, -fy), fy)
-            pitch = min(max(pitch, -fd), fu)
-            left = max(yaw, f0) * iy
-            right = max(-yaw, f0) * iy
-            lu = max(pitch, f0) * iu
-            ld = max(-pitch, f0) * idn
-            planes[look[0], i] = left
-            planes[look[1], i] = left
-            planes[look[2], i] = right
-            planes[look[3], i] = right
-            planes[look[4], i] = lu
-            planes[look[5], i] = lu
-            planes[look[6], i] = ld
-            planes[look[7], i] = ld
-            fl = follow * ld
-            v0 = base[b0, s] + fl
-            v1 = base[b1, s] + fl
+            y = min(max(sacc[s, 0] + gaze[i, 0], -fy), fy)
+            p = min(max(sacc[s, 1] + gaze[i, 1], -fd), fu)
+            yaw[i] = y
+            pitch[i] = p
+            eyes[i, 0, 0] = y
+            eyes[i, 1, 0] = y
+            eyes[i, 0, 1] = p
+            eyes[i, 1, 1] = p
+        r0, r1, r2, r3 = planes[look[0]], planes[look[1]], planes[look[2]], planes[look[3]]
+        r4, r5, r6, r7 = planes[look[4]], planes[look[5]], planes[look[6]], planes[look[7]]
+        for i in range(n):
+            v = max(yaw[i], f0) * iy
+            r0[i] = v
+            r1[i] = v
+        for i in range(n):
+            v = max(-yaw[i], f0) * iy
+            r2[i] = v
+            r3[i] = v
+        for i in range(n):
+            v = max(pitch[i], f0) * iu
+            r4[i] = v
+            r5[i] = v
+        for i in range(n):
+            v = max(-pitch[i], f0) * idn
+            r6[i] = v
+            r7[i] = v
+        # the lids: the base and the downward look's share, then the blinks running
+        for bk in (b0, b1):
+            row = planes[bk]
+            brow = base[bk]
+            if dense:
+                for i in range(n):
+                    row[i] = brow[i] + follow * r6[i]
+            else:
+                for i in range(n):
+                    row[i] = brow[idx[i]] + follow * r6[i]
+        for i in range(n):
+            s = idx[i]
             el = tick - bstart[s]
             if el < blen[s]:
                 ph = el / blen[s]
@@ -218,14 +244,12 @@ def _kernel() -> Any:
                     x = min(max((ph - closing) / (1.0 - closing), 0.0), 1.0)
                     lid = 1.0 - x * x * (3.0 - 2.0 * x)
                 lf = np.float32(lid)
-                v0 += lf
-                v1 += lf
-            planes[b0, i] = min(max(v0, f0), f1)
-            planes[b1, i] = min(max(v1, f0), f1)
-            eyes[i, 0, 0] = yaw
-            eyes[i, 1, 0] = yaw
-            eyes[i, 0, 1] = pitch
-            eyes[i, 1, 1] = pitch
+                planes[b0, i] += lf
+                planes[b1, i] += lf
+        for bk in (b0, b1):
+            row = planes[bk]
+            for i in range(n):
+                row[i] = min(max(row[i], f0), f1)
 
     _KERNEL = kernel
     return kernel
