@@ -277,3 +277,27 @@ def test_the_compiled_composition_equals_numpy() -> None:
         # the two backends' Perlin noise agrees to float32 rounding, the rest exactly
         np.testing.assert_allclose(a.planes, b.planes, rtol=0, atol=1e-6)
         np.testing.assert_array_equal(a.eyes, b.eyes)
+
+
+def test_expressiveness_scales_and_asymmetry_tilts_the_expression(starter_db: MotionDB) -> None:
+    sim, _ = make(starter_db)
+    sim.face.noise_amp[:] = 0.0  # type: ignore[union-attr]
+    e, a = emotion_direction("happiness")
+    sim.set_emotion("ann", e, a, immediate=True)
+    smile = J["mouthSmileLeft"], J["mouthSmileRight"]
+
+    def now() -> np.ndarray:
+        f = sim.step().face
+        assert f is not None
+        return f.planes[list(smile), 0]
+
+    full = now()
+    sim.set_face("ann", FaceParams(expressiveness=0.5, asymmetry=0.0))
+    half = now()
+    np.testing.assert_allclose(half, 0.5 * full, atol=1e-6)
+    sim.set_face("ann", FaceParams(expressiveness=0.5, asymmetry=0.2))
+    left, right = now()
+    assert left == pytest.approx(1.2 * half[0], abs=1e-6)
+    assert right == pytest.approx(0.8 * half[1], abs=1e-6)
+    with pytest.raises(ValueError, match="expressiveness must lie in"):
+        sim.set_face("ann", FaceParams(expressiveness=3.0))

@@ -169,6 +169,16 @@ class Simulation:
         e = self.crowd.emotion[self.get(char_id).slot]
         return float(e[0]), float(e[1])
 
+    def set_face(self, char_id: str, params: FaceParams) -> None:
+        """Change a character's face settings (expressiveness, asymmetry, blink rate).
+
+        Raises:
+            ValueError: a setting out of range; RuntimeError: faces are off.
+        """
+        if self.face is None:
+            raise RuntimeError("faces are off in this simulation (Simulation(faces=False))")
+        self.face.set_params(self.get(char_id).slot, params)
+
     def set_profile(self, char_id: str, profile: Profile) -> None:
         info = self.get(char_id)
         self.crowd.set_profile(info.slot, profile)
