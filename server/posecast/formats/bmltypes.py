@@ -14,8 +14,8 @@ from posecast.engine.database.motiondb import SYNC_POINTS as SYNC_POINTS
 
 # the namespaces and the behaviours' sync points live with the feedback forms
 from .bmlfeedback import BEHAVIOR_SYNC_POINTS as BEHAVIOR_SYNC_POINTS
-from .bmlfeedback import FACE_SYNC_POINTS as FACE_SYNC_POINTS
 from .bmlfeedback import BML_NS as BML_NS
+from .bmlfeedback import FACE_SYNC_POINTS as FACE_SYNC_POINTS
 from .bmlfeedback import POSECAST_NS as POSECAST_NS
 from .bmlfeedback import SEVEN_SYNC_POINTS as SEVEN_SYNC_POINTS
 from .bmlfeedback import WarningFeedback, WarningType

@@ -114,11 +114,13 @@ async def export(
         if character is None and len(rec.builder.ids) == 1:
             character = [rec.builder.ids[0]]
         else:
+            holds = (
+                "BVH holds one skeleton" if format == "bvh" else "a face CSV holds one character"
+            )
             raise ApiError(
                 400,
                 ErrorCode.INVALID_FIELD,
-                f"character: {format.upper()} holds one character; name exactly one of "
-                f"{', '.join(rec.builder.ids[:10])}",
+                f"character: {holds}; name exactly one of {', '.join(rec.builder.ids[:10])}",
             )
     try:
         take = rec.take()
