@@ -178,7 +178,8 @@ def test_control_routes_the_engine_events_as_they_are(sim_factory: Any) -> None:
     ctl._open("alice", "b1", 5, Listener(sent.append, "xml", "r1"))
     warning = WarningEvent("b1:g1", "IMPOSSIBLE_TO_SCHEDULE", "too late", "alice")
     prediction = PredictionEvent("b1", "alice", {"g1": {"start": 0.0, "end": 1.0}},
-                                 {"g1": "gesture"}, 1.0, 2.0)  # fmt: skip
+                                 {"g1": "gesture"}, 1.0, 2.0,
+                                 {"g1": {"lexeme": "BEAT"}})  # fmt: skip
     ended = BlockEvent("b1", "end", "alice", 1.0, 2.0, 7, interrupted=True)
     started = BlockEvent("b1", "start", "alice", 0.0, 1.0, 5)
     ctl.route([started, warning, prediction, ended], 7, 100.0)

@@ -88,7 +88,8 @@ class Simulation:
         self.library = library or build_library(db)
         self.crowd = Crowd(db, tick_rate=self.tick_rate, library=self.library, capacity=capacity,
                            backend=backend, wide_vectors=wide_vectors)  # fmt: skip
-        self.face: Face | None = (Face(self.tick_rate, capacity=capacity, backend=backend)
+        self.face: Face | None = (Face(self.tick_rate, capacity=capacity, backend=backend,
+                                       wide_vectors=wide_vectors)
                                   if faces else None)  # fmt: skip
         self.tick = 0
         self.characters: dict[str, CharacterInfo] = {}

@@ -179,11 +179,14 @@ class Face:
         tick_rate: ticks per second.
         capacity: slots allocated at first (grown as needed).
         backend: the noise kernel's backend (``idle.kernels``: auto, numpy, numba).
+        wide_vectors: the compiled kernels' vector width choice (``kernels.backend``): must
+            be the body's, since the process compiles them once.
     """
 
-    def __init__(self, tick_rate: float = 30.0, capacity: int = 16, backend: str = "auto") -> None:
+    def __init__(self, tick_rate: float = 30.0, capacity: int = 16, backend: str = "auto",
+                 wide_vectors: bool = True) -> None:  # fmt: skip
         self.tick_rate = float(tick_rate)
-        self.kernels = kernels.backend(backend)
+        self.kernels = kernels.backend(backend, wide_vectors=wide_vectors)
         self._compose = compose_backend(self.kernels.name, _CONSTANTS)
         self.layers = FaceLayers()
         self.last: Faces | None = None  # the last step's output
