@@ -10,8 +10,8 @@ import pytest
 
 from posecast.cli import main
 from posecast.engine.core import rotations as R
-from posecast.engine.core.skeleton import CANONICAL
-from posecast.formats.bvh import read_bvh
+from posecast.engine.core.skeleton import CANONICAL, REST_ROOT_HEIGHT
+from posecast.formats.bvh import read_bvh, write_bvh
 from posecast.formats.retarget import retarget
 
 STAND = "accad-female1/Female1_A01_Stand.bvh"
@@ -48,7 +48,51 @@ def test_several_inputs_into_a_folder(
     # a converted file converts again onto itself (H-Anim names, metres)
     again = tmp_path / "again.bvh"
     assert main(["convert", str(out / written[0]), "-o", str(again)]) == 0
-    assert "profile hanim" in capsys.readouterr().out
+    assert "already on the canonical skeleton: copied exactly" in capsys.readouterr().out
+    np.testing.assert_array_equal(read_bvh(again).rotations.shape, read_bvh(out / written[0])
+                                  .rotations.shape)  # fmt: skip
+
+
+def _canonical_file(path: Path, locals_q: np.ndarray, root: np.ndarray, root_offset: float) -> None:
+    offsets = np.array(CANONICAL.offsets)
+    offsets[0] = (0.0, root_offset, 0.0)
+    write_bvh(path, list(CANONICAL.names), CANONICAL.parents, offsets, CANONICAL.end_offsets,
+              30.0, root, locals_q)  # fmt: skip
+
+
+@pytest.mark.parametrize("root_offset", [0.0, REST_ROOT_HEIGHT])
+def test_a_canonical_file_converts_onto_itself_exactly(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], root_offset: float
+) -> None:
+    """Frame 0 with raised, twisted arms and a turned root (no standing reference): every
+    rotation, the root's twist included, and the root translation come back as written."""
+    rng = np.random.default_rng(4)
+    t = np.linspace(0, 1, 40)[:, None, None]
+    q = R.quat_from_expmap(rng.normal(0, 0.8, (1, 25, 3)) + t * rng.normal(0, 0.5, (1, 25, 3)))
+    root = np.stack([np.linspace(2, 3, 40), 0.9 + 0.02 * np.sin(np.arange(40)),
+                     np.full(40, -1.5)], 1)  # fmt: skip
+    src, out = tmp_path / "canonical.bvh", tmp_path / "out.bvh"
+    _canonical_file(src, q, root, root_offset)
+    assert main(["convert", str(src), "-o", str(out)]) == 0
+    assert "copied exactly" in capsys.readouterr().out
+    a, b = read_bvh(src), read_bvh(out)
+    assert b.names == list(CANONICAL.names)
+    assert float(np.degrees(R.quat_angle(a.rotations, b.rotations)).max()) < 0.01
+    assert float(np.degrees(R.quat_angle(q, b.rotations)).max()) < 0.01
+    np.testing.assert_allclose(b.root_positions, root, atol=2e-6)
+
+
+def test_simulate_output_converts_onto_itself_exactly(tmp_path: Path) -> None:
+    sim = tmp_path / "sim"
+    assert main(["simulate", "--characters", "2", "--seconds", "8", "--seed", "3",
+                 "--bvh-out", str(sim)]) == 0  # fmt: skip
+    for f in sorted(sim.glob("*.bvh")):
+        out = tmp_path / f"conv_{f.name}"
+        assert main(["convert", str(f), "-o", str(out)]) == 0
+        a, b = read_bvh(f), read_bvh(out)
+        err = np.degrees(R.quat_angle(a.rotations, b.rotations))
+        assert float(err.max()) < 0.01, (f.name, float(err.max()))
+        np.testing.assert_allclose(b.root_positions, a.root_positions, atol=2e-6)
 
 
 def test_one_input_into_a_folder_given_with_a_slash(mocap_dir: Path, tmp_path: Path) -> None:

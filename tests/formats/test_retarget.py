@@ -103,13 +103,43 @@ def test_recovers_the_canonical_motion_from_a_reoriented_skeleton() -> None:
     orients = R.quat_from_expmap(rng.normal(0, 1.5, (NC, 3)))
     src = _as_source(truth, root, orients)
     res = retarget(src)
-    assert res.profile == "hanim" and res.scale == pytest.approx(1.0)
+    assert res.profile == "hanim" and res.scale == pytest.approx(1.0) and not res.exact
     assert res.rotations.dtype == np.float32 and res.root_pos.dtype == np.float32
     err = _angle(res.rotations.astype(np.float64), truth)
     assert float(err.max()) < 1e-5
     np.testing.assert_allclose(res.root_pos[:, [0, 2]], root[:, [0, 2]], atol=1e-6)
     lift = res.root_pos[:, 1] - root[:, 1]
     np.testing.assert_allclose(lift, lift[0], atol=1e-6)  # only the floor offset differs
+
+
+def test_a_canonical_source_is_copied_exactly() -> None:
+    """Our own skeleton needs no correspondence: whatever frame 0 is (here raised, twisted
+    arms and a turned root), the rotations come back as given and the root unlifted; at
+    other proportions the root is scaled by the leg ratio; a bone turned by more than the
+    tolerance makes it another skeleton."""
+    rng = np.random.default_rng(12)
+    truth = R.quat_from_expmap(rng.normal(0, 0.9, (30, NC, 3)))
+    root = np.stack([np.linspace(1, 2, 30), np.full(30, 0.5), np.zeros(30)], 1)
+    src = _as_source(truth, root, R.quat_identity((NC,)))
+    res = retarget(src)
+    assert res.exact and res.scale == 1.0 and res.profile == "hanim"
+    assert float(_angle(res.rotations.astype(np.float64), truth).max()) < 1e-6
+    np.testing.assert_allclose(res.root_pos, root, atol=1e-6)
+    big = BVHMotion(**{**src.__dict__, "offsets": 1.3 * src.offsets,
+                       "positions": 1.3 * src.positions})  # fmt: skip
+    res = retarget(big)
+    assert res.exact and res.scale == pytest.approx(1 / 1.3)
+    np.testing.assert_allclose(res.root_pos, root, atol=1e-6)
+    assert float(_angle(res.rotations.astype(np.float64), truth).max()) < 1e-6
+    bent = src.offsets.copy()
+    bent[I["l_elbow"]] = R.quat_rotate(R.quat_from_expmap([0.0, 0.0, np.radians(3)]),
+                                       bent[I["l_elbow"]])  # fmt: skip
+    pos = np.broadcast_to(bent, src.positions.shape).copy()
+    pos[:, 0] = root
+    assert not retarget(BVHMotion(**{**src.__dict__, "offsets": bent, "positions": pos})).exact
+    moving = src.positions.copy()
+    moving[5:, I["vt6"], 1] += 0.01  # an animated translation below the root
+    assert not retarget(BVHMotion(**{**src.__dict__, "positions": moving})).exact
 
 
 def test_joint_orients_do_not_change_the_result_on_real_data(mocap_dir: Path) -> None:

@@ -3,7 +3,9 @@
 One input and ``-o x.bvh`` writes that file; several inputs, or ``-o`` naming a folder
 (an existing one, or a path ending in ``/``), write ``<folder>/<input stem>.bvh`` each.
 The output is the canonical 25-joint H-Anim skeleton in metres, root with 6 channels,
-so anyone can compare our view of a clip with the source in a BVH viewer.
+so anyone can compare our view of a clip with the source in a BVH viewer. A file already
+on the canonical skeleton (our own output) is copied exactly: converting it is the
+identity.
 """
 
 from __future__ import annotations
@@ -145,9 +147,13 @@ def run(args: argparse.Namespace) -> int:
             return _fail(str(exc))
         except OSError as exc:
             return _fail(f"{exc.filename or src}: {exc.strerror or exc}")
+        how = (
+            "already on the canonical skeleton: copied exactly"
+            if result.exact
+            else f"profile {result.profile}, {len(result.mapping)} joints mapped"
+        )
         print(
-            f"{src} -> {dst}: {result.num_frames} frames at {result.fps:g} fps, "
-            f"profile {result.profile}, {len(result.mapping)} joints mapped, "
+            f"{src} -> {dst}: {result.num_frames} frames at {result.fps:g} fps, {how}, "
             f"units x{motion.scale:g}, scale {result.scale:.3f}"
         )
     return 0

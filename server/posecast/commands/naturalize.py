@@ -8,6 +8,9 @@ from typing import Any
 
 import numpy as np
 
+#: A joint that moved less than this (degrees, in any frame) is unchanged.
+UNCHANGED_DEG = 1e-3
+
 
 def register(sub: Any) -> None:
     p = sub.add_parser(
@@ -72,7 +75,7 @@ def _fail(msg: str) -> int:
 
 def run(args: argparse.Namespace) -> int:
     from posecast.engine.core import rotations as R
-    from posecast.engine.core.skeleton import CANONICAL, LOWER_MASK
+    from posecast.engine.core.skeleton import CANONICAL, LOWER_MASK, UPPER_MASK
     from posecast.engine.database.pca import upper_body_vectors
     from posecast.engine.gesture.pcafilter import (
         DEFAULT_NOISE,
@@ -116,9 +119,18 @@ def run(args: argparse.Namespace) -> int:
         est = dependent_mask(exp, tol=1e-4) if free is None else free
         if keep is not None:
             est = est & ~keep
+        if not est.any():
+            return _fail(
+                "nothing to estimate: the input animates every dependent joint (spine, neck, "
+                "clavicles)"
+                + (" or --keep protects it" if keep is not None else "")
+                + "; name joints to estimate with --free"
+            )
         keep = ~est  # every joint not estimated stays exactly as keyed
     else:
         est = None
+        if keep is not None and np.all(keep[UPPER_MASK]):
+            return _fail("nothing to filter: --keep protects every upper-body joint")
     out = apply_matrix(exp, model, spec.matrix(model, est), keep)
     q_out = R.quat_from_expmap(out)
     q_out[:, LOWER_MASK] = q[:, LOWER_MASK]  # bit-exact root and legs
@@ -133,6 +145,9 @@ def run(args: argparse.Namespace) -> int:
     before = pc_energy_above(pc_coefficients(upper_body_vectors(exp), model), k)
     after = pc_energy_above(pc_coefficients(upper_body_vectors(out), model), k)
     moved = np.degrees(R.quat_angle(q_out, q)).max(axis=0)
+    if float(moved.max()) < UNCHANGED_DEG:
+        print(f"posecast naturalize: warning: the output is the input: no joint moved by "
+              f"{UNCHANGED_DEG:g} deg or more", file=sys.stderr)  # fmt: skip
     top = np.argsort(moved)[::-1][:5]
     how = (
         f"filter from PC {k} of {model.num_components}, {spec.shape}"

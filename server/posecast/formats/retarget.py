@@ -47,6 +47,16 @@ Method:
    (1st percentile over frames): the source's floor need not be at 0 (ReActIdle's is at
    -0.67 m).
 
+A source that *is* the canonical skeleton (every canonical joint by its H-Anim name, the
+same hierarchy, every bone within ``CANONICAL_TOLERANCE_DEG`` of the canonical direction
+in the rest pose, no animated joint translations below the root: what ``posecast
+convert``, ``simulate`` and ``naturalize`` write) needs no correspondence: its local
+rotations are the canonical ones. It is copied exactly (``RetargetResult.exact``): the
+rotations as given (whatever frame 0 is: a reference frame would reset twists that the
+file does have), the root translation scaled by the leg-length ratio (1 for our own
+proportions) and not lifted onto the floor, so that converting such a file is the
+identity.
+
 ``bone_direction_errors`` measures the result: the angle between each canonical bone
 (or chain chord) and its source counterpart, per frame.
 """
@@ -83,6 +93,10 @@ _REST = CANONICAL.rest_positions()
 _CHILDREN = [CANONICAL.children(j) for j in range(_NC)]
 _LEG = ("hip", "knee", "talocrural")
 _FOOT = ("talocrural", "metatarsophalangeal")
+#: A source bone within this angle of the canonical one (rest pose) counts as canonical.
+CANONICAL_TOLERANCE_DEG = 1.0
+#: Leg-length ratios within this of 1 are taken as exactly 1 (BVH lengths have 6 decimals).
+_SCALE_SNAP = 1e-4
 #: An End Site shorter than this share of the canonical bone it would aim is a marker.
 MIN_TIP_RATIO = 0.3
 #: Re-aiming iterations stop when the correction falls below this angle (radians).
@@ -107,6 +121,8 @@ class RetargetResult:
         scale: canonical leg length / source leg length, applied to the root translation.
         profile: the alias profile used (``"bandai"``, ``"accad"``, ...).
         source: the source's ``BVHMotion.source``.
+        exact: the source is the canonical skeleton: rotations copied as given, the root
+            translation only scaled (see the module docstring).
     """
 
     root_pos: NDArray[np.float32]
@@ -116,6 +132,7 @@ class RetargetResult:
     scale: float
     profile: str
     source: str
+    exact: bool = False
 
     @property
     def num_frames(self) -> int:
@@ -493,7 +510,8 @@ def retarget(
         reference: ``(clip, frame)`` whose pose defines the correspondence between source
             and canonical bones, so a whole family can share one; the clip must have the
             same joint names and hierarchy. Default: frame 0 of ``motion`` (ReActIdle,
-            Bandai and ACCAD clips start standing).
+            Bandai and ACCAD clips start standing). Not used for a source on the
+            canonical skeleton, which is copied exactly (``RetargetResult.exact``).
         profile: alias profile name (``skeleton.PROFILES``); detected from names if None.
 
     Returns:
@@ -518,6 +536,8 @@ def retarget(
             f"{ref_motion.source}'s {ref_motion.num_frames} frames"
         )
     plan = _plan(motion, profile)
+    if _is_canonical(motion, plan):
+        return _copy_canonical(motion, plan)
     gs, ps, ts = _source_fk(motion)
     if ref_motion is motion:
         sl = slice(ref_frame, ref_frame + 1)
@@ -562,6 +582,50 @@ def retarget(
         scale=float(scale),
         profile=plan.profile,
         source=motion.source,
+    )
+
+
+def _is_canonical(motion: BVHMotion, plan: _Plan) -> bool:
+    """The source is the canonical skeleton (module docstring): all 25 joints mapped, the
+    same parents, rest bones along the canonical ones, rigid bones below the root."""
+    src = plan.src
+    if np.any(src < 0):
+        return False
+    par = CANONICAL.parents
+    if np.any(motion.parents[src[1:]] != src[par[1:]]):
+        return False
+    off = motion.offsets[src[1:]]
+    can = np.asarray(CANONICAL.offsets[1:], dtype=np.float64)
+    n_off, n_can = np.linalg.norm(off, axis=-1), np.linalg.norm(can, axis=-1)
+    if np.any(n_off <= 1e-9):
+        return False
+    cos = np.sum(off * can, axis=-1) / (n_off * n_can)
+    if np.any(cos < np.cos(np.radians(CANONICAL_TOLERANCE_DEG))):
+        return False
+    moved = motion.positions[:, src[1:]] - off
+    return bool(np.all(np.abs(moved) <= 1e-6 * max(float(n_off.max()), 1.0)))
+
+
+def _copy_canonical(motion: BVHMotion, plan: _Plan) -> RetargetResult:
+    """The canonical source as it is: local rotations copied, the root scaled."""
+    src = plan.src
+    # the bones are rigid: a leg is its knee's and ankle's offsets
+    shin = [CANONICAL.index[f"{s}_{n}"] for s in "lr" for n in _LEG[1:]]
+    src_leg = 0.5 * float(np.linalg.norm(motion.offsets[src[shin]], axis=-1).sum())
+    can_leg = 0.5 * float(np.linalg.norm(CANONICAL.offsets[shin], axis=-1).sum())
+    scale = can_leg / src_leg
+    if abs(scale - 1.0) <= _SCALE_SNAP:
+        scale = 1.0
+    rot = R.quat_fix(R.quat_normalize(motion.rotations[:, src]), axis=0)
+    return RetargetResult(
+        root_pos=(scale * motion.root_positions).astype(np.float32),
+        rotations=np.asarray(rot, dtype=np.float32),
+        fps=motion.fps,
+        mapping=dict(plan.mapping),
+        scale=float(scale),
+        profile=plan.profile,
+        source=motion.source,
+        exact=True,
     )
 
 

@@ -359,12 +359,15 @@ def quat_pow(q: ArrayLike, t: ArrayLike) -> FloatArray:
 
 
 def quat_angle(a: ArrayLike, b: ArrayLike | None = None) -> FloatArray:
-    """Rotation angle in radians of ``a`` (or of ``a^-1 b``), ``(...)``, in [0, pi]."""
+    """Rotation angle in radians of ``a`` (or of ``a^-1 b``), ``(...)``, in [0, pi].
+
+    ``2 atan2(|xyz|, |w|)``: accurate near 0 and independent of the quaternions' norm
+    (``2 arccos(w)`` reads a float32 round trip's norm error of 1e-7 as 0.05 degrees).
+    """
     a = _as_float(a)
     if b is not None:
         a = quat_mul(quat_conj(a), b)
-    w = np.clip(np.abs(a[..., 0]), 0.0, 1.0)
-    return 2.0 * np.arccos(w)
+    return 2.0 * np.arctan2(np.linalg.norm(a[..., 1:], axis=-1), np.abs(a[..., 0]))
 
 
 def quat_yaw(q: ArrayLike) -> FloatArray:
