@@ -39,7 +39,7 @@ def _out_rotations(path: Path) -> np.ndarray:
     return m.rotations[:, [m.names.index(n) for n in CANONICAL.names]]
 
 
-@pytest.mark.parametrize("mode", ["scale", "map"])
+@pytest.mark.parametrize("mode", ["regress", "scale", "map"])
 def test_kept_joints_stay_exactly_as_given(tmp_path: Path, mode: str) -> None:
     q = _keyed()
     src, out = tmp_path / "keyed.bvh", tmp_path / "out.bvh"
@@ -49,7 +49,7 @@ def test_kept_joints_stay_exactly_as_given(tmp_path: Path, mode: str) -> None:
                  "--keep", "l_shoulder,r_elbow,skullbase"]) == 0  # fmt: skip
     d = np.degrees(R.quat_angle(_out_rotations(out), q))
     assert float(d[:, keep].max()) < 1e-3 and float(d[:, LOWER_MASK].max()) < 1e-3
-    if mode == "map":  # every joint it does not estimate is held exactly
+    if mode != "scale":  # every joint it does not estimate is held exactly
         assert float(d[:, ~TRUNK].max()) < 1e-3
     assert float(d[:, TRUNK].max()) > 0.1
     np.testing.assert_allclose(read_bvh(out).root_positions, np.tile([0.3, 0.93, -0.2], (30, 1)),
@@ -63,13 +63,39 @@ def test_a_mode_with_nothing_to_do_fails_or_warns(
     full = R.quat_from_expmap(rng.normal(0, 0.3, (20, 25, 3)))  # every joint animated
     src, out = tmp_path / "full.bvh", tmp_path / "out.bvh"
     _write(src, full)
-    assert main(["naturalize", str(src), "-o", str(out), "--mode", "map"]) == 2
-    err = capsys.readouterr().err
-    assert "nothing to estimate: the input animates every dependent joint" in err
-    assert not out.exists()
+    for mode in ("regress", "map"):
+        assert main(["naturalize", str(src), "-o", str(out), "--mode", mode]) == 2
+        err = capsys.readouterr().err
+        assert "nothing to estimate: the input animates every dependent joint" in err
+        assert not out.exists()
     upper = " ".join(CANONICAL.names[9:])
-    assert main(["naturalize", str(src), "-o", str(out), "--keep", upper]) == 2
+    assert main(["naturalize", str(src), "-o", str(out), "--mode", "scale", "--keep",
+                 upper]) == 2  # fmt: skip
     assert "nothing to filter: --keep protects every upper-body joint" in capsys.readouterr().err
     # a filter that keeps every component changes nothing: said, not silent
-    assert main(["naturalize", str(src), "-o", str(out), "--filter-start", "48"]) == 0
+    assert main(["naturalize", str(src), "-o", str(out), "--mode", "scale",
+                 "--filter-start", "48"]) == 0  # fmt: skip
     assert "warning: the output is the input" in capsys.readouterr().err
+
+
+def test_regress_estimates_free_joints_only_and_checks_its_options(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    q = _keyed()
+    src, out = tmp_path / "keyed.bvh", tmp_path / "out.bvh"
+    _write(src, q)
+    assert main(["naturalize", str(src), "-o", str(out), "--free", "vc4 vc2"]) == 0
+    assert "learned estimate of vc4 vc2" in capsys.readouterr().err
+    d = np.degrees(R.quat_angle(_out_rotations(out), q))
+    free = joint_mask("vc4 vc2")
+    assert float(d[:, ~free].max()) < 1e-3 and float(d[:, free].max()) > 0.01
+    for bad, msg in (
+        (["--free", "l_elbow"], "--mode regress estimates vl5"),
+        (["--free", "vl5", "--mode", "scale"], "--free needs --mode regress or map"),
+        (["--family", "synthetic", "--mode", "map"], "--family needs --mode regress"),
+        (["--family", "nobody"], "--family 'nobody' is not a family of the database"),
+    ):
+        assert main(["naturalize", str(src), "-o", str(out), *bad]) == 2, bad
+        assert msg in capsys.readouterr().err, bad
+    assert main(["naturalize", str(src), "-o", str(out), "--family", "synthetic"]) == 0
+    assert "rest posture of synthetic" in capsys.readouterr().err

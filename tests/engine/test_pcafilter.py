@@ -216,7 +216,9 @@ def test_map_matrix_holds_everything_without_free_joints_and_validates() -> None
     with pytest.raises(ValueError, match="num_components must be >= 1"):
         map_matrix(m, joint_mask("vl5"), num_components=0)
     with pytest.raises(ValueError, match="filter mode must be one of"):
-        FilterSpec(mode="regress")
+        FilterSpec(mode="nearest")
+    with pytest.raises(ValueError, match="the regress mode is not a matrix"):
+        FilterSpec(mode="regress").matrix(m)
     with pytest.raises(ValueError, match="filter noise must be"):
         FilterSpec(mode="map", noise=-1.0)
     with pytest.raises(ValueError, match=r"matrix must have shape \(48, 48\)"):
@@ -453,7 +455,7 @@ def test_posecast_naturalize(tmp_path: Path, mocap_db: Path) -> None:
               CANONICAL.end_offsets, 30.0, root, q)  # fmt: skip
     out = tmp_path / "out.bvh"
     rc = main(["naturalize", str(src), "-o", str(out), "--database", str(mocap_db),
-               "--keep", "r_shoulder,r_elbow"])  # fmt: skip
+               "--mode", "scale", "--keep", "r_shoulder,r_elbow"])  # fmt: skip
     assert rc == 0
     # the root is the retargeted input's (retarget puts the feet on the floor), unfiltered
     m = read_bvh(out)
@@ -482,7 +484,8 @@ def test_posecast_naturalize(tmp_path: Path, mocap_db: Path) -> None:
     assert dq[:, ~free].max() < 1e-3 and dq[:, free].max() > 0.1
     assert main(["naturalize", str(src), "-o", str(out), "--keep", "elbow"]) == 2
     assert main(["naturalize", str(tmp_path / "none.bvh"), "-o", str(out)]) == 2
-    assert main(["naturalize", str(src), "-o", str(out), "--free", "vl5"]) == 2  # needs map
+    assert main(["naturalize", str(src), "-o", str(out), "--free", "vl5",
+                 "--mode", "scale"]) == 2  # fmt: skip
     assert main(["naturalize", str(src), "-o", str(out), "--mode", "map",
                  "--free", "l_knee"]) == 2  # fmt: skip
     assert main(["naturalize", str(src), "-o", str(out), "--mode", "map",

@@ -17,19 +17,35 @@ def register(sub: Any) -> None:
         "naturalize",
         help="add dependent joint motion (spine, shoulders) to a BVH keyed for a few joints",
         description="Read a BVH animated for a few joints (arms, hands, head), retarget it "
-        "onto the canonical skeleton, apply the PCA scaling filter of the database's "
-        "upper-body PCA to every frame (section 4 of Egges & Magnenat-Thalmann 2005) and "
-        "write the result on the canonical skeleton. The root and legs are unchanged. "
-        "--mode map instead estimates only the dependent joints (spine, neck, clavicles "
-        "the input leaves at neutral, or --free) by a MAP projection on the PCA and keeps "
-        "every other joint exactly as keyed: on real gestures held out of the PCA it "
-        "recovers the dependent joints better (26% below the neutral error against 16% "
-        "for the filter) but it estimates absolute postures like the database's, so a "
-        "neutral input gets the data's typical shoulder girdle (clavicles ~20 deg).",
+        "onto the canonical skeleton (a file already on it is taken exactly as it is), "
+        "estimate the dependent joints (spine, neck, clavicles) and write the result on "
+        "the canonical skeleton. The default, --mode regress, estimates the dependent "
+        "joints the input leaves at neutral (or --free) from the arms and head with a "
+        "model fitted on the database's gestures and keeps every other joint exactly as "
+        "given (on held-out lexemes of ../shared/mocap 5-54% below the error of leaving "
+        "them at neutral: `posecast evaluate naturalize`). --mode scale is the paper's "
+        "PC-scaling filter (section 4 of Egges & Magnenat-Thalmann 2005: every upper-body "
+        "joint changes, the keyed ones too); --mode map the Gaussian conditional mean "
+        "under the upper-body PCA. The root and legs are never changed.",
     )
     p.add_argument("input", metavar="IN.bvh", help="the keyed animation")
     p.add_argument("-o", "--output", required=True, metavar="OUT.bvh", help="where to write")
     p.add_argument("--database", default=None, help="database file (default: built-in)")
+    p.add_argument(
+        "--mode",
+        default="regress",
+        choices=("regress", "scale", "map"),
+        help="regress: the learned dependent-joint model (default); scale: the paper's "
+        "filter; map: the PCA conditional mean",
+    )
+    p.add_argument(
+        "--family",
+        default=None,
+        metavar="NAME",
+        help="regress mode: the input was retargeted from this skeleton family of the "
+        "database (e.g. bandai-namco): estimate relative to its rest posture (default: "
+        "the canonical neutral posture, for motion keyed on our skeleton)",
+    )
     p.add_argument(
         "--filter-start", type=float, default=None, help="components kept whole (default 20 of 48)"
     )
@@ -41,12 +57,6 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--filter-shape", default="ramp", choices=("step", "ramp", "cosine"))
     p.add_argument(
-        "--mode",
-        default="scale",
-        choices=("scale", "map"),
-        help="scale: the paper's filter (default); map: estimate the dependent joints only",
-    )
-    p.add_argument(
         "--noise",
         type=float,
         default=None,
@@ -56,14 +66,14 @@ def register(sub: Any) -> None:
         "--free",
         default="",
         metavar="JOINTS",
-        help="map mode: the joints to estimate (default: spine, neck and clavicles that "
-        "stay at neutral in the input)",
+        help="regress and map modes: the joints to estimate (default: spine, neck and "
+        "clavicles that stay at neutral in the input)",
     )
     p.add_argument(
         "--keep",
         default="",
         metavar="JOINTS",
-        help="protected joints, unchanged by the filter (e.g. 'l_elbow,l_wrist')",
+        help="protected joints, returned exactly as given (e.g. 'l_elbow,l_wrist')",
     )
     p.set_defaults(func=run)
 
@@ -77,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     from posecast.engine.core import rotations as R
     from posecast.engine.core.skeleton import CANONICAL, LOWER_MASK, UPPER_MASK
     from posecast.engine.database.pca import upper_body_vectors
+    from posecast.engine.gesture.dependent import DEPENDENT_JOINTS, dependent_model
     from posecast.engine.gesture.pcafilter import (
         DEFAULT_NOISE,
         FilterSpec,
@@ -98,10 +109,15 @@ def run(args: argparse.Namespace) -> int:
                           noise)  # fmt: skip
         keep = joint_mask(args.keep) if args.keep.strip() else None
         free = joint_mask(args.free) if args.free.strip() else None
-        if free is not None and args.mode != "map":
-            raise ValueError("--free needs --mode map")
+        if free is not None and args.mode == "scale":
+            raise ValueError("--free needs --mode regress or map")
         if free is not None and np.any(free & LOWER_MASK):
             raise ValueError("--free takes upper-body joints only (vl5 and above)")
+        if free is not None and args.mode == "regress" and np.any(free & ~joint_mask(
+                DEPENDENT_JOINTS)):  # fmt: skip
+            raise ValueError(f"--mode regress estimates {', '.join(DEPENDENT_JOINTS)} only")
+        if args.family is not None and args.mode != "regress":
+            raise ValueError("--family needs --mode regress")
     except ValueError as e:
         return _fail(str(e))
     try:
@@ -115,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     q = R.quat_fix(np.asarray(rt.rotations, np.float64), axis=0)
     exp = R.expmap_unwrap(R.expmap_from_quat(q), axis=0)
     model = db.pca_upper
-    if spec.mode == "map":
+    if spec.mode in ("map", "regress"):
         est = dependent_mask(exp, tol=1e-4) if free is None else free
         if keep is not None:
             est = est & ~keep
@@ -131,7 +147,15 @@ def run(args: argparse.Namespace) -> int:
         est = None
         if keep is not None and np.all(keep[UPPER_MASK]):
             return _fail("nothing to filter: --keep protects every upper-body joint")
-    out = apply_matrix(exp, model, spec.matrix(model, est), keep)
+    if spec.mode == "regress":
+        dep = dependent_model(db)
+        if args.family is not None and args.family not in dep.rests:
+            known = ", ".join(sorted(dep.rests)) or "none"
+            return _fail(f"--family {args.family!r} is not a family of the database "
+                         f"(families with rest postures: {known})")  # fmt: skip
+        out = dep.apply(exp, est, args.family)
+    else:
+        out = apply_matrix(exp, model, spec.matrix(model, est), keep)
     q_out = R.quat_from_expmap(out)
     q_out[:, LOWER_MASK] = q[:, LOWER_MASK]  # bit-exact root and legs
     if keep is not None:
@@ -141,22 +165,25 @@ def run(args: argparse.Namespace) -> int:
                   CANONICAL.end_offsets, rt.fps, rt.root_pos, q_out)  # fmt: skip
     except OSError as err:
         return _fail(f"{args.output}: {err.strerror or err}")
-    k = int(spec.resolved_start(model.dim))
-    before = pc_energy_above(pc_coefficients(upper_body_vectors(exp), model), k)
-    after = pc_energy_above(pc_coefficients(upper_body_vectors(out), model), k)
     moved = np.degrees(R.quat_angle(q_out, q)).max(axis=0)
     if float(moved.max()) < UNCHANGED_DEG:
         print(f"posecast naturalize: warning: the output is the input: no joint moved by "
               f"{UNCHANGED_DEG:g} deg or more", file=sys.stderr)  # fmt: skip
     top = np.argsort(moved)[::-1][:5]
-    how = (
-        f"filter from PC {k} of {model.num_components}, {spec.shape}"
-        if est is None
-        else "MAP estimate of " + " ".join(CANONICAL.names[j] for j in np.flatnonzero(est))
-    )
-    print(f"naturalized {rt.num_frames} frames ({rt.profile} skeleton, {how}): energy above "
-          f"PC {k} median "
-          f"{np.median(before):.4f} -> {np.median(after):.4f}; most changed joints: "
-          + ", ".join(f"{CANONICAL.names[j]} {moved[j]:.1f} deg" for j in top),
-          file=sys.stderr)  # fmt: skip
+    changed = ", ".join(f"{CANONICAL.names[j]} {moved[j]:.1f} deg" for j in top)
+    skel = "canonical skeleton, taken as is" if rt.exact else f"{rt.profile} skeleton"
+    if spec.mode == "scale":
+        k = int(spec.resolved_start(model.dim))
+        before = pc_energy_above(pc_coefficients(upper_body_vectors(exp), model), k)
+        after = pc_energy_above(pc_coefficients(upper_body_vectors(out), model), k)
+        how = (f"filter from PC {k} of {model.num_components}, {spec.shape}: energy above "
+               f"PC {k} median {np.median(before):.4f} -> {np.median(after):.4f}")  # fmt: skip
+    else:
+        assert est is not None
+        names = " ".join(CANONICAL.names[j] for j in np.flatnonzero(est))
+        what = "learned estimate" if spec.mode == "regress" else "MAP estimate"
+        rest = f", rest posture of {args.family}" if args.family else ""
+        how = f"{what} of {names}{rest}"
+    print(f"naturalized {rt.num_frames} frames ({skel}, {how}); most changed joints: "
+          f"{changed}", file=sys.stderr)  # fmt: skip
     return 0

@@ -48,12 +48,15 @@ behaviour is created.
 
 Overrides (``posecast:`` attributes of a behaviour, or of the block for all of its
 behaviours; JSON keys of the same name), ``parse_settings``: ``upperWeight`` (0..1,
-default 0.75), ``fade`` (seconds, default 0.5), ``filter`` (on / off), ``filterStart``,
-``filterWidth``, ``filterShape`` (step / ramp / cosine), ``protect`` (joint names: not
-mixed with idle, weight 1, and not filtered), ``scale`` (amplitude, (0, 3]), ``flip``
-(true / false), ``style`` (force a style), ``source`` (mocap / starter / procedural),
-``hold`` (seconds a pointing or gaze holds when nothing else decides), ``character``
-(ids: the behaviour runs on these characters of the block only).
+default 0.75), ``fade`` (seconds, default 0.5), ``filter`` (on / off), ``filterMode``
+(regress: the learned dependent-joint model, the default; scale: the paper's PC-scaling
+filter; map), ``filterStart``, ``filterWidth``, ``filterShape`` (step / ramp / cosine:
+the scaling filter's shape, so they select "scale" unless ``filterMode`` is given),
+``protect`` (joint names: not mixed with idle, weight 1, and not filtered or estimated),
+``scale`` (amplitude, (0, 3]), ``flip`` (true / false), ``style`` (force a style),
+``source`` (mocap / starter / procedural), ``hold`` (seconds a pointing or gaze holds
+when nothing else decides), ``character`` (ids: the behaviour runs on these characters of
+the block only).
 """
 
 from __future__ import annotations
@@ -79,7 +82,7 @@ from posecast.engine.database.motiondb import SYNC_POINTS, Posture
 from posecast.engine.gesture.feedback import BehaviorLike, WarningEvent
 from posecast.engine.gesture.layers import KNOTS
 from posecast.engine.gesture.lexicon import OP_NONE, Choice, Gesture, Lexicon, UnknownLexeme
-from posecast.engine.gesture.pcafilter import FilterSpec, joint_mask
+from posecast.engine.gesture.pcafilter import MODES, FilterSpec, joint_mask
 from posecast.engine.gesture.procedural import (
     GAZE_INFLUENCE,
     HEAD_LEXEMES,
@@ -220,7 +223,8 @@ def parse_settings(attrs: Mapping[str, str], base: Settings, ident: str, chars: 
     s = copy.copy(base)
     if not any(key.startswith("posecast:") for key in attrs):
         return s
-    start, width, shape = s.spec.start, s.spec.width, s.spec.shape
+    start, width, shape, mode = s.spec.start, s.spec.width, s.spec.shape, s.spec.mode
+    shaped = False  # a filterStart/Width/Shape asks for the paper's filter
     for key, value in attrs.items():
         if not key.startswith("posecast:"):
             continue
@@ -239,11 +243,15 @@ def parse_settings(attrs: Mapping[str, str], base: Settings, ident: str, chars: 
             elif name == "filter":
                 s.filter_on = _is_true(value)
             elif name == "filterStart":
-                start = float(value)
+                start, shaped = float(value), True
             elif name == "filterWidth":
-                width = float(value)
+                width, shaped = float(value), True
             elif name == "filterShape":
-                shape = value.strip().lower()
+                shape, shaped = value.strip().lower(), True
+            elif name == "filterMode":
+                if value.strip().lower() not in MODES:
+                    raise ValueError(f"must be one of {', '.join(MODES)}")
+                mode = value.strip().lower()
             elif name == "protect":
                 s.protect = s.protect | joint_mask(value)
             elif name == "scale":
@@ -274,8 +282,10 @@ def parse_settings(attrs: Mapping[str, str], base: Settings, ident: str, chars: 
             warns += [WarningEvent(ident, "CUSTOM_ATTRIBUTE_NOT_SUPPORTED",
                                    f"{key}={value!r}: {e}; the default is used", c)
                       for c in chars]  # fmt: skip
+    if shaped and "posecast:filterMode" not in attrs:
+        mode = "scale"
     try:
-        s.spec = FilterSpec(start, width, shape)
+        s.spec = FilterSpec(start, width, shape, mode)
     except ValueError as e:
         warns += [
             WarningEvent(

@@ -11,9 +11,12 @@ tick for all rows at once with array operations:
    stretched so that sync points land where the schedule put them);
 2. sample both clips at that time (linear between frames), blend them by ``alpha``
    (exp-map space), apply the mode operation and the amplitude scale;
-3. filter: rows with a filter get ``pcafilter``'s upper-body scaling (additive rows the
-   filter of their offset from neutral, ``x -> x C^T S C``, so they add nothing at rest);
-   protected joints get their unfiltered rotation back;
+3. filter: rows with a PCA filter get ``pcafilter``'s upper-body scaling (additive rows
+   the filter of their offset from neutral, ``x -> x C^T S C``, so they add nothing at
+   rest); protected joints get their unfiltered rotation back. Rows with an *estimate*
+   mask get those dependent joints (spine, neck, clavicles) from ``dependent``'s model of
+   their keyed arms and head (additive rows the estimate's change from the neutral
+   posture's), every other joint as sampled;
 4. weights: activation ``a`` = smoothstep fades (in, out before the end, out after an
    interruption), ``w_j = a * W_j`` with the row's base weight per joint
    (0 for the lower body: 100% idle; ``upperWeight`` = 0.75 for the joints it drives; 1
@@ -45,8 +48,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from posecast.engine.core.skeleton import NUM_JOINTS, UPPER_DIM, UPPER_INDEX
+from posecast.engine.core.skeleton import CANONICAL, NUM_JOINTS, UPPER_DIM, UPPER_INDEX
 from posecast.engine.database.motiondb import PCAModel
+from posecast.engine.gesture.dependent import DEPENDENT_JOINTS, DependentModel
 from posecast.engine.gesture.lexicon import apply_mode_ops
 from posecast.engine.idle.crowd import Overlay
 
@@ -57,6 +61,7 @@ KNOTS = 16
 #: The upper body is one run of joints (``skeleton.UPPER_INDEX``): a slice, not a gather.
 _UP = slice(int(UPPER_INDEX[0]), int(UPPER_INDEX[-1]) + 1)
 assert np.array_equal(np.arange(NUM_JOINTS)[_UP], UPPER_INDEX)
+_DEP = np.array([CANONICAL.index[n] for n in DEPENDENT_JOINTS], dtype=np.int64)
 
 
 class ClipBank:
@@ -151,6 +156,9 @@ class RowSpec:
         mode_op: ``gesture.OP_*``.
         filter_scales: ``(K,)`` PCA filter scales, or None for no filter.
         keep: ``(25,)`` bool protected joints (not filtered; weight 1 set in ``weight``).
+        estimate: ``(25,)`` bool dependent joints to estimate from the keyed ones with the
+            layers' ``DependentModel`` (a subset of ``dependent.DEPENDENT_JOINTS``), or
+            None for none.
         priority: ``(25,)`` combination priority.
         weight: ``(25,)`` base weight per joint.
         additive: added on top of base rows (head gestures).
@@ -177,6 +185,7 @@ class RowSpec:
     additive: bool = False
     persistent: bool = False
     fade_start: float | None = None
+    estimate: NDArray[np.bool_] | None = None
 
 
 def _smoothstep(x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -198,6 +207,7 @@ _FIELDS: dict[str, tuple[tuple[int, ...], Any, Any]] = {
     "additive": ((), bool, False), "persistent": ((), bool, False),
     "keep": ((NUM_JOINTS,), bool, False), "prio": ((NUM_JOINTS,), np.float64, 0.0),
     "w": ((NUM_JOINTS,), np.float64, 0.0),
+    "hasest": ((), bool, False), "est": ((len(_DEP),), bool, False),
 }  # fmt: skip
 
 
@@ -207,14 +217,18 @@ class GestureLayers:
     Args:
         pca: the upper-body PCA the filter uses (``MotionDB.pca_upper``).
         capacity: initial number of rows (grows by doubling).
+        dependent: the dependent-joint model for rows with an ``estimate`` mask.
     """
 
-    def __init__(self, pca: PCAModel, capacity: int = 64) -> None:
+    def __init__(self, pca: PCAModel, capacity: int = 64,
+                 dependent: DependentModel | None = None) -> None:  # fmt: skip
         if pca.dim != UPPER_DIM:
             raise ValueError(f"pca must be the upper-body model of dimension {UPPER_DIM}")
         self.pca = pca
         self._comp = pca.components.astype(np.float64)
         self._mean = pca.mean.astype(np.float64)
+        self.dependent = dependent
+        self._dep_neutral = dependent.neutral_prediction() if dependent is not None else None
         self.bank = ClipBank()
         self.capacity = 0
         self.a: dict[str, NDArray[Any]] = {}
@@ -269,6 +283,13 @@ class GestureLayers:
             a["fid"][r] = self._filter_id(spec.filter_scales)
         a["additive"][r], a["persistent"][r] = spec.additive, spec.persistent
         a["keep"][r], a["prio"][r], a["w"][r] = spec.keep, spec.priority, spec.weight
+        if spec.estimate is not None:
+            est = np.asarray(spec.estimate, dtype=bool)
+            if est.shape != (NUM_JOINTS,) or np.any(np.delete(est, _DEP)):
+                raise ValueError("estimate must be a (25,) mask of dependent joints")
+            if self.dependent is None and est.any():
+                raise ValueError("a row with an estimate needs layers with a dependent model")
+            a["hasest"][r], a["est"][r] = bool(est.any()), est[_DEP]
         return r
 
     def _filter_id(self, scales: NDArray[np.float64]) -> int:
@@ -392,6 +413,16 @@ class GestureLayers:
             if keep.any():
                 y3 = np.where(keep[:, :, None], up.reshape(filt.size, -1, 3), y3)
             x[filt, _UP] = y3
+        est = np.flatnonzero(a["hasest"][rows])
+        if est.size:
+            assert self.dependent is not None and self._dep_neutral is not None
+            re = rows[est]
+            pred = self.dependent.predict(x[est])  # (n, 9, 3)
+            adde = a["additive"][re]
+            if adde.any():  # an offset from neutral: the estimate's change from neutral's
+                pred[adde] -= self._dep_neutral
+            sel = a["est"][re][:, :, None]
+            x[est[:, None], _DEP[None, :]] = np.where(sel, pred, x[est][:, _DEP])
         return x
 
     def sample(self, tick: int) -> Overlay | None:

@@ -42,22 +42,18 @@ Two estimators (``MODES``):
   ``y = m + (x - m) M`` with the ``(48, 48)`` matrix ``map_matrix``, so it costs the
   same per frame.
 
-Measured on ``../shared/mocap`` (``tests/engine/test_pcafilter.py``; the basis as ``dbbuild``
-fits it, gesture frames balanced per source family): each of the 15 Bandai styles held
-out of the fit, its gesture frames' spine, neck and clavicles put at neutral and
-estimated, the mean error falls from 7.05 deg (neutral) to 5.92 deg with "scale" (16%,
-the keyed arm joints move 1.8 deg) and to 5.21 deg with "map" (26%, arms exact). This
-holds within a skeleton family: ACCAD's conversation gestures estimated from a fit on
-Bandai's alone gain nothing (12.98 deg neutral, 13.19 scale, 13.38 map; ACCAD's
-retargeted trunk carries offsets of its own). Where
-to use which: "map" estimates *absolute* postures like the database's, extrapolating
-linearly; on postures far from the data it moves the free joints a lot. The canonical
-neutral posture (arms hanging, identity everywhere) gets clavicles of ~21 deg (ACCAD's
-retargeted clavicles sit ~30 deg from the canonical ones), and the procedural lexicon's
-neck and clavicles move up to 18-24 deg. So the realizer keeps the paper's filter (it
-moves the neutral posture 3.4 deg, the lexicon's trunk 1-11 deg); "map" is for motion
-close to the data, e.g. motion capture whose spine was lost (``posecast naturalize
---mode map``).
+A third mode, ``"regress"``, is not a filter of the PCA but the learned estimator of
+``dependent`` (``DependentModel``): the default of ``posecast naturalize`` and of the
+realizer's keyed gestures. ``FilterSpec(mode="regress")`` names it; ``matrix`` refuses it
+(it is not linear in the exp maps).
+
+Measured with ``posecast evaluate naturalize`` (``dependent_eval``: leave one lexeme or
+one style of the Bandai and ACCAD gestures of ``../shared/mocap`` out of the fit, put its
+spine, neck and clavicles at neutral, estimate them; BENCHMARKS.md has the table): the
+scaling filter removes 1-17% of the neutral error on held-out lexemes (worse than neutral
+on two of seven) and moves the keyed joints ~3 degrees; "map" ranges from 32% better
+(bow) to 104% worse (byebye: raised arms, outside the data's range, extrapolated
+linearly); "regress" 5-54% better. "map" and "scale" stay selectable.
 
 ``scale_matrix`` gives the scaling filter as the same kind of matrix, and
 ``apply_matrix`` applies either to whole poses.
@@ -107,8 +103,9 @@ DEFAULT_START = 20
 DEFAULT_WIDTH = 4
 #: Filter shapes.
 SHAPES = ("step", "ramp", "cosine")
-#: Estimators: the paper's scaling filter, or the MAP constrained projection.
-MODES = ("scale", "map")
+#: Estimators: the paper's scaling filter, the MAP constrained projection, or the learned
+#: dependent-joint model (``dependent``; not a matrix).
+MODES = ("scale", "map", "regress")
 #: Observation noise variance of the held joints in "map" mode, rad^2 (0.57 deg std):
 #: the best of 1e-5 .. 3e-3 on held-out Bandai styles (1e-5 and 1e-4 within 0.1%).
 DEFAULT_NOISE = 1e-4
@@ -132,9 +129,10 @@ class FilterSpec:
             dimension D.
         width: components over which the scale falls to 0 (``> 0``; ignored by "step").
         shape: "step", "ramp" or "cosine".
-        mode: "scale" (the paper's filter: start, width and shape apply) or "map" (the
+        mode: "scale" (the paper's filter: start, width and shape apply), "map" (the
             constrained projection, ``map_matrix``: noise applies, and ``start`` caps
-            the number of components of the prior when given).
+            the number of components of the prior when given) or "regress" (the learned
+            estimator of ``dependent``; no parameter here applies).
         noise: observation noise variance of the held joints in "map" mode, rad^2, > 0.
     """
 
@@ -178,6 +176,8 @@ class FilterSpec:
         """
         if self.mode == "scale":
             return scale_matrix(model, self.scales(model))
+        if self.mode == "regress":
+            raise ValueError("the regress mode is not a matrix (see dependent.DependentModel)")
         k = None if self.start is None else max(1, int(np.ceil(self.start)))
         return map_matrix(model, dependent_mask() if free is None else free, self.noise, k)
 

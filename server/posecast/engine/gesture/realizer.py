@@ -74,6 +74,7 @@ from posecast.engine.gesture.behaviors import (
     Skip,
     parse_settings,
 )
+from posecast.engine.gesture.dependent import dependent_joint_mask, dependent_model
 from posecast.engine.gesture.feedback import (
     BehaviorLike,
     BlockEvent,
@@ -120,6 +121,7 @@ __all__ = [
 
 #: Default per-request settings (section 5 of the paper).
 UPPER_WEIGHT = 0.75
+_DEPENDENT = dependent_joint_mask()
 FADE = 0.5
 #: Speaking rate for speech without mark times, characters per second.
 SPEECH_RATE = 14.0
@@ -169,7 +171,9 @@ class Realizer:
         seed: seeds the choice among several takes of a gesture.
         upper_weight: default upper-body weight of a gesture over idle (0.75).
         fade: default fade-in and fade-out, seconds (0.5).
-        filter: default PCA filter shape (PC 20 of 48, ramp over 4).
+        filter: default dependent-joint estimator of keyed gestures (default
+            ``FilterSpec(mode="regress")``: the learned model of ``dependent``, fitted on
+            the database when the realizer is made; ``mode="scale"``: the paper's filter).
         filter_mocap: filter motion-capture gestures too (default: only procedural ones).
         speech_rate: characters per second for speech timing.
     """
@@ -203,10 +207,11 @@ class Realizer:
         self.rng = np.random.default_rng(seed)
         self.upper_weight = float(upper_weight)
         self.fade = float(fade)
-        self.filter = filter or FilterSpec()
+        self.filter = filter or FilterSpec(mode="regress")
         self.filter_mocap = bool(filter_mocap)
         self.speech_rate = float(speech_rate)
-        self.layers = GestureLayers(db.pca_upper)
+        self.dependent = dependent_model(db)
+        self.layers = GestureLayers(db.pca_upper, dependent=self.dependent)
         self._offsets = [self.layers.bank.add(g.expmap, static=True)
                          for g in self.lexicon.gestures]  # fmt: skip
         self._gesture_ids = {id(g): i for i, g in enumerate(self.lexicon.gestures)}
@@ -554,7 +559,10 @@ class Realizer:
         w = np.where(keep, 1.0, w)
         if m.drop_side:
             w = np.where(side_mask(m.drop_side), 0.0, w)
-        filt = s.spec.scales(self.db.pca_upper) if m.filtered else None
+        regress = m.filtered and s.spec.mode == "regress"
+        filt = s.spec.scales(self.db.pca_upper) if m.filtered and not regress else None
+        # the dependent joints the gesture leaves free (not keyed, not protected)
+        estimate = (_DEPENDENT & ~keyed & ~keep) if regress else None
         persistent = m.persistent
         if str(p.beh.type) in ("gaze", "gazeShift", "headDirectionShift"):
             old = self._persistent.pop(char, None)
@@ -566,6 +574,7 @@ class Realizer:
             fade_out=0.0 if persistent else fade, scale=m.scale, mode_op=m.mode_op,
             filter_scales=filt, keep=keep, priority=prio, weight=w.astype(np.float32),
             additive=m.additive, persistent=persistent, fade_start=fade_start,
+            estimate=estimate,
         )  # fmt: skip
         row = self.layers.add(spec)
         self._row_block[row] = blk.id
