@@ -20,6 +20,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "db",
     "realize",
     "naturalize",
+    "evaluate",
     "record",
     "bench",
     "loadtest",
