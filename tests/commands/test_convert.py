@@ -108,7 +108,7 @@ def test_one_input_into_a_folder_given_with_a_slash(mocap_dir: Path, tmp_path: P
         ("ok", ["-o", "{tmp}/x.txt"], r"error: output file .*x\.txt' must end in \.bvh"),
         ("ok", ["--units", "furlong", "-o", "{tmp}/x.bvh"], r"error: --units must be auto"),
         ("ok", ["--units", "-1", "-o", "{tmp}/x.bvh"], r"error: --units must be a positive"),
-        ("noroot", ["-o", "{tmp}/x.bvh"], r"error: bad\.bvh: no joint maps to humanoid_root"),
+        ("nohuman", ["-o", "{tmp}/x.bvh"], r"error: bad\.bvh: profile 'hanim' maps no legs"),
         ("clash", ["-o", "{tmp}/out/"], r"error: .* and .* would both write .*bad\.bvh$"),
     ],
 )
@@ -127,8 +127,8 @@ def test_bad_input_exits_nonzero_with_one_line(
         src.write_text(real[:2000])
     elif make == "missing":
         inputs = [str(tmp_path / "nope.bvh")]
-    elif make == "noroot":
-        src.write_text(real.replace("Hips", "Pelvis").replace("UpLeg", "Thigh"))
+    elif make == "nohuman":
+        src.write_text(_CHAIN)
     else:
         src.write_text(real)
         if make == "clash":
@@ -140,6 +140,43 @@ def test_bad_input_exits_nonzero_with_one_line(
     line = _err_line(capsys)
     assert re.search(match, line), line
     assert not (tmp_path / "x.bvh").exists()
+
+
+_CHAIN = """HIERARCHY
+ROOT a
+{
+	OFFSET 0 0 0
+	CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+	JOINT b
+	{
+		OFFSET 0 1 0
+		CHANNELS 3 Zrotation Xrotation Yrotation
+		End Site
+		{
+			OFFSET 0 1 0
+		}
+	}
+}
+MOTION
+Frames: 1
+Frame Time: 0.0333333
+0 0 0 0 0 0 0 0 0
+"""
+
+
+def test_names_no_profile_knows_convert_by_structure(
+    mocap_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """ACCAD's skeleton with its hips and thighs renamed: no profile maps the legs, the
+    structure does, and the result is the original's."""
+    src = tmp_path / "renamed.bvh"
+    src.write_text((mocap_dir / STAND).read_text().replace("Hips", "Pelvis")
+                   .replace("UpLeg", "Thigh"))  # fmt: skip
+    assert main(["convert", str(src), "-o", str(tmp_path / "r.bvh")]) == 0
+    assert "mapped by the structure" in capsys.readouterr().out
+    want = retarget(read_bvh(mocap_dir / STAND))
+    got = read_bvh(tmp_path / "r.bvh")
+    assert float(np.degrees(R.quat_angle(got.rotations, want.rotations)).max()) < 0.01
 
 
 def test_frame_count_mismatch_is_a_warning_not_an_error(

@@ -354,8 +354,14 @@ def _tiny(names: list[str], parents: list[int], frames: int = 3) -> BVHMotion:
 
 
 def test_errors() -> None:
-    with pytest.raises(RetargetError, match=r"tiny\.bvh: no joint maps to humanoid_root"):
+    with pytest.raises(
+        RetargetError,
+        match=r"tiny\.bvh: profile 'hanim' maps no legs .*"
+        r"the structure does not help: no pelvis",
+    ):
         retarget(_tiny(["a", "b"], [-1, 0]))
+    with pytest.raises(RetargetError, match=r"tiny\.bvh: no joint maps to humanoid_root"):
+        retarget(_tiny(["a", "b"], [-1, 0]), profile="hanim")
     with pytest.raises(RetargetError, match=r"unknown skeleton profile 'nope'"):
         retarget(_tiny(["a", "b"], [-1, 0]), profile="nope")
     with pytest.raises(RetargetError, match=r"tiny\.bvh: the motion has no frames"):

@@ -3,7 +3,10 @@
 One input and ``-o x.bvh`` writes that file; several inputs, or ``-o`` naming a folder
 (an existing one, or a path ending in ``/``), write ``<folder>/<input stem>.bvh`` each.
 The output is the canonical 25-joint H-Anim skeleton in metres, root with 6 channels,
-so anyone can compare our view of a clip with the source in a BVH viewer. A file already
+so anyone can compare our view of a clip with the source in a BVH viewer. Which source
+joint is which canonical one comes from the names where the skeleton's structure agrees,
+else from the structure (``formats.bonemap``); ``--save-bone-map`` writes the mapping
+used, ``--bone-map`` imposes one. A file already
 on the canonical skeleton (our own output) is copied exactly: converting it is the
 identity.
 """
@@ -53,8 +56,24 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--profile",
         default=None,
-        choices=sorted(PROFILES),
-        help="joint-name profile of the sources (default: detected per file)",
+        choices=[*sorted(PROFILES), "structure"],
+        help="joint-name profile of the sources, or 'structure' (the skeleton's chains and "
+        "geometry decide); default: the detected profile where the structure agrees with "
+        "it, else the structure",
+    )
+    p.add_argument(
+        "--bone-map",
+        default=None,
+        metavar="MAP.toml",
+        help="which source joint is which canonical joint (a [joints] table of "
+        '"source" = "canonical", as --save-bone-map writes it): used instead of names',
+    )
+    p.add_argument(
+        "--save-bone-map",
+        default=None,
+        metavar="MAP.toml",
+        help="write the mapping used for the (first) input, to check or edit and pass back "
+        "with --bone-map",
     )
     p.set_defaults(func=run)
 
@@ -95,6 +114,7 @@ def plan_outputs(inputs: list[Path], output: str) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..formats.bonemap import BoneMapError, load_bone_map, save_bone_map
     from ..formats.bvh import UNIT_FACTORS, BVHError, read_bvh, write_bvh
     from ..formats.retarget import RetargetError, retarget
 
@@ -110,6 +130,14 @@ def run(args: argparse.Namespace) -> int:
             )
     except ValueError as exc:
         return _fail(str(exc))
+    bone_map = None
+    if args.bone_map is not None:
+        if args.profile is not None:
+            return _fail("give --bone-map or --profile, not both")
+        try:
+            bone_map = load_bone_map(args.bone_map)
+        except BoneMapError as exc:
+            return _fail(f"--bone-map: {exc}")
     reference = None
     if args.reference is not None:
         path, _, frame = args.reference.rpartition(":")
@@ -130,7 +158,8 @@ def run(args: argparse.Namespace) -> int:
                 motion = read_bvh(src, units=units)
             for w in caught:
                 print(f"posecast convert: warning: {w.message}", file=sys.stderr)
-            result = retarget(motion, reference=reference, profile=args.profile)
+            result = retarget(motion, reference=reference, profile=args.profile,
+                              bone_map=bone_map)  # fmt: skip
             dst.parent.mkdir(parents=True, exist_ok=True)
             write_bvh(
                 dst,
@@ -147,11 +176,20 @@ def run(args: argparse.Namespace) -> int:
             return _fail(str(exc))
         except OSError as exc:
             return _fail(f"{exc.filename or src}: {exc.strerror or exc}")
-        how = (
-            "already on the canonical skeleton: copied exactly"
-            if result.exact
-            else f"profile {result.profile}, {len(result.mapping)} joints mapped"
-        )
+        if result.exact:
+            how = "already on the canonical skeleton: copied exactly"
+        elif result.profile in ("structure", "bone-map"):
+            how = f"mapped by the {result.profile}, {len(result.mapping)} joints"
+        else:
+            how = f"profile {result.profile}, {len(result.mapping)} joints mapped"
+        if result.note:
+            how += f" ({result.note})"
+        if args.save_bone_map is not None and src == inputs[0]:
+            try:
+                save_bone_map(args.save_bone_map, result.mapping, str(src), result.profile)
+            except OSError as exc:
+                return _fail(f"--save-bone-map: {exc.filename or args.save_bone_map}: "
+                             f"{exc.strerror or exc}")  # fmt: skip
         print(
             f"{src} -> {dst}: {result.num_frames} frames at {result.fps:g} fps, {how}, "
             f"units x{motion.scale:g}, scale {result.scale:.3f}"

@@ -51,6 +51,12 @@ def register(sub: Any) -> None:
     b.add_argument("--starter", action="store_true", help="write the built-in starter database")
     b.add_argument("--workers", type=int, default=None, help="worker processes (default: CPUs)")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument(
+        "--bone-map",
+        metavar="MAP.toml",
+        help="source joint -> canonical joint (posecast convert --save-bone-map), for the "
+        "files whose skeleton has every joint it names",
+    )
     b.set_defaults(func=run_build)
 
     i = dsub.add_parser(
@@ -75,6 +81,7 @@ def _fail(action: str, msg: str) -> int:
 
 
 def run_build(args: argparse.Namespace) -> int:
+    from ..formats.bonemap import BoneMapError, load_bone_map
     from ..formats.bvh import BVHError
     from ..formats.mocapdb import BuildError, build_database
 
@@ -91,11 +98,13 @@ def run_build(args: argparse.Namespace) -> int:
                 return _fail("build", "give at least one SOURCE (or --starter)")
             if args.workers is not None and args.workers < 1:
                 return _fail("build", "--workers must be at least 1")
+            bone_map = load_bone_map(args.bone_map) if args.bone_map else None
             db = build_database(
-                args.sources, args.manifest, progress=not args.no_progress, workers=args.workers
-            )
+                args.sources, args.manifest, progress=not args.no_progress, workers=args.workers,
+                bone_map=bone_map,
+            )  # fmt: skip
         save_database(db, args.output)
-    except (BuildError, BVHError, DatabaseError) as e:
+    except (BuildError, BVHError, DatabaseError, BoneMapError) as e:
         return _fail("build", str(e).splitlines()[0] if str(e) else type(e).__name__)
     except OSError as e:
         return _fail("build", f"{e.filename or args.output}: {e.strerror or e}")

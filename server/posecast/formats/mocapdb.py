@@ -321,6 +321,7 @@ class _Job:
     groups: dict[str, str]
     reference: BVHMotion | None
     segment: SegmentParams
+    bone_map: dict[str, str] | None = None
 
 
 @dataclass
@@ -376,13 +377,16 @@ def _process(job: _Job) -> _FileResult:
     if job.rule.kind == "exclude":
         return _FileResult(job.index, [], info)
     try:
-        res = retarget(motion, reference=(job.reference, 0) if job.reference else None)
+        # a bone map applies to the skeletons that have every joint it names
+        bm = job.bone_map if job.bone_map and set(job.bone_map) <= set(motion.names) else None
+        res = retarget(motion, reference=(job.reference, 0) if job.reference else None,
+                       bone_map=bm)  # fmt: skip
     except RetargetError as e:
         if job.reference is None:
             raise BuildError(f"{job.name}: {e}") from e
         info["warnings"].append(f"reference not usable ({e}); retargeted on its own frame 0")
         try:
-            res = retarget(motion)
+            res = retarget(motion, bone_map=bm)
         except RetargetError as e2:
             raise BuildError(f"{job.name}: {e2}") from e2
     root = np.asarray(res.root_pos, dtype=np.float64)
@@ -575,6 +579,7 @@ def build_database(
     progress: bool = True,
     workers: int | None = None,
     fps: float = DB_FPS,
+    bone_map: dict[str, str] | None = None,
 ) -> MotionDB:
     """Build a database from BVH files (see the module docstring).
 
@@ -585,6 +590,8 @@ def build_database(
         workers: worker processes (default: the CPU count, at most the number of files;
             1 runs everything in this process).
         fps: database frame rate.
+        bone_map: source joint -> canonical joint (``bonemap.load_bone_map``), used for
+            every file whose skeleton has all the joints it names.
 
     Raises:
         BuildError: a missing path, no BVH files, a bad manifest, a file that cannot be
@@ -616,7 +623,7 @@ def build_database(
                 else:
                     refs[fam.name] = _one_frame(read_bvh(rp), fam.frame)
             ref = refs[fam.name]
-        jobs.append(_Job(i, str(path), name, rule, groups, ref, man.segment))
+        jobs.append(_Job(i, str(path), name, rule, groups, ref, man.segment, bone_map))
 
     n_workers = workers or min(len(jobs), os.cpu_count() or 1)
     results: list[_FileResult] = []

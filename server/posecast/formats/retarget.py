@@ -7,7 +7,11 @@ rotations and *bone directions* at a reference frame where the source stands.
 
 Method:
 
-1. Joints are mapped by alias (``skeleton.resolve_aliases``, profile detected per family).
+1. Joints are mapped by ``bonemap.choose_mapping``: a user's bone map, else the name
+   profile (``skeleton.resolve_aliases``, detected per family) when the skeleton's
+   structure at the reference frame agrees with it, else the structure itself (chains,
+   geometry and sides: ``bonemap.infer_mapping``), so that unknown or misleading names
+   (an upper arm called ``LeftShoulder``) still map.
 2. Forward kinematics of the source gives global rotations ``G_s (F, J, 4)`` and positions.
 3. At the reference frame each mapped canonical joint gets a global rotation ``R_j``:
 
@@ -63,6 +67,7 @@ identity.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -76,8 +81,9 @@ from posecast.engine.core.kinematics import (
     forward_kinematics,
     local_from_global,
 )
-from posecast.engine.core.skeleton import CANONICAL, detect_profile, resolve_aliases
+from posecast.engine.core.skeleton import CANONICAL
 
+from .bonemap import BoneMapError, StructureError, choose_mapping
 from .bvh import BVHMotion
 
 __all__ = [
@@ -123,6 +129,7 @@ class RetargetResult:
         source: the source's ``BVHMotion.source``.
         exact: the source is the canonical skeleton: rotations copied as given, the root
             translation only scaled (see the module docstring).
+        note: why the skeleton's structure was preferred to its names, or "".
     """
 
     root_pos: NDArray[np.float32]
@@ -133,6 +140,7 @@ class RetargetResult:
     profile: str
     source: str
     exact: bool = False
+    note: str = ""
 
     @property
     def num_frames(self) -> int:
@@ -173,25 +181,21 @@ class _Plan:
     tips: dict[int, tuple[NDArray[np.float64], str]]  # end joints: canonical tip dir, src
 
 
-def _plan(motion: BVHMotion, profile: str | None) -> _Plan:
-    prof = profile or detect_profile(motion.names)
-    try:
-        mapping = resolve_aliases(motion.names, prof)
-    except KeyError as e:
-        raise RetargetError(str(e.args[0])) from None
+def _plan(motion: BVHMotion, mapping: dict[str, str], prof: str) -> _Plan:
     src = np.full(_NC, -1, dtype=np.int64)
     for s_name, c_name in mapping.items():
         src[CANONICAL.index[c_name]] = motion.names.index(s_name)
+    by = f"profile {prof!r}" if prof not in ("structure", "bone-map") else f"the {prof}"
     if src[0] < 0:
         raise RetargetError(
-            f"{motion.source}: no joint maps to humanoid_root with profile {prof!r} "
+            f"{motion.source}: no joint maps to humanoid_root with {by} "
             f"(joints: {', '.join(motion.names[:8])}, ...)"
         )
     for side in "lr":
         leg = [src[CANONICAL.index[f"{side}_{n}"]] for n in _LEG]
         if min(leg) < 0:
             raise RetargetError(
-                f"{motion.source}: profile {prof!r} maps no {side}_hip, {side}_knee and "
+                f"{motion.source}: {by} maps no {side}_hip, {side}_knee and "
                 f"{side}_talocrural: both legs are needed (for the left-right axis and scale)"
             )
     # Each mapped joint must sit below its nearest mapped canonical ancestor in the source.
@@ -214,7 +218,7 @@ def _plan(motion: BVHMotion, profile: str | None) -> _Plan:
             if len(led) > 1:
                 raise RetargetError(
                     f"{motion.source}: canonical branch joint {CANONICAL.names[c]} has no source "
-                    f"joint (profile {prof!r})"
+                    f"joint ({by})"
                 )
     return _Plan(src, mapping, prof, next_mapped, {})
 
@@ -502,6 +506,7 @@ def retarget(
     *,
     reference: tuple[BVHMotion, int] | None = None,
     profile: str | None = None,
+    bone_map: Mapping[str, str] | None = None,
 ) -> RetargetResult:
     """Retarget ``motion`` onto ``skeleton.CANONICAL`` (see the module docstring).
 
@@ -512,7 +517,11 @@ def retarget(
             same joint names and hierarchy. Default: frame 0 of ``motion`` (ReActIdle,
             Bandai and ACCAD clips start standing). Not used for a source on the
             canonical skeleton, which is copied exactly (``RetargetResult.exact``).
-        profile: alias profile name (``skeleton.PROFILES``); detected from names if None.
+        profile: alias profile name (``skeleton.PROFILES``: the names decide),
+            ``"structure"`` (the skeleton's structure decides), or None (automatic: see
+            ``bonemap.choose_mapping``).
+        bone_map: source joint name -> canonical joint name (``bonemap.load_bone_map``):
+            used as it is, instead of names and structure.
 
     Returns:
         ``RetargetResult`` with float32 root translation ``(F, 3)`` and local rotations
@@ -535,7 +544,8 @@ def retarget(
             f"{motion.source}: reference frame {ref_frame} is outside "
             f"{ref_motion.source}'s {ref_motion.num_frames} frames"
         )
-    plan = _plan(motion, profile)
+    choice = _choose(ref_motion, ref_frame, profile, bone_map)
+    plan = _plan(motion, choice.mapping, choice.how)
     if _is_canonical(motion, plan):
         return _copy_canonical(motion, plan)
     gs, ps, ts = _source_fk(motion)
@@ -582,7 +592,27 @@ def retarget(
         scale=float(scale),
         profile=plan.profile,
         source=motion.source,
+        note=choice.note,
     )
+
+
+def _choose(
+    ref: BVHMotion, frame: int, profile: str | None, bone_map: Mapping[str, str] | None
+) -> Any:
+    """``bonemap.choose_mapping`` on the geometry of ``ref`` at ``frame``."""
+    _, p, t = _source_fk(_frame(ref, frame))
+    rest_pos = np.zeros((ref.num_joints, 3))
+    for j, par in enumerate(ref.parents):
+        if par >= 0:
+            rest_pos[j] = rest_pos[par] + ref.offsets[j]
+    rest = (rest_pos, rest_pos + ref.end_offsets)
+    try:
+        return choose_mapping(ref.names, ref.parents, p[0], t[0], ref.has_end, profile,
+                              bone_map, rest)  # fmt: skip
+    except (StructureError, BoneMapError) as e:
+        raise RetargetError(f"{ref.source}: {e}") from None
+    except KeyError as e:
+        raise RetargetError(str(e.args[0])) from None
 
 
 def _is_canonical(motion: BVHMotion, plan: _Plan) -> bool:
@@ -664,7 +694,7 @@ def bone_direction_errors(
     Directions are world-space, from forward kinematics of both skeletons. Pass the same
     ``reference`` as to ``retarget``.
     """
-    plan = _plan(motion, result.profile)
+    plan = _plan(motion, dict(result.mapping), result.profile)
     _, ps, ts = _source_fk(motion)
     ref_motion, ref_frame = reference if reference is not None else (motion, 0)
     _, p_ref, t_ref = _source_fk(_frame(ref_motion, ref_frame))
