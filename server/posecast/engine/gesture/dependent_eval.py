@@ -17,6 +17,8 @@ Candidates (``CANDIDATES``):
   taken out, ridge; the default of ``naturalize`` and of the realizer); a test frame of
   a family the model knows (from other recordings of it) is estimated relative to that
   family's rest posture;
+* ``regress-canonical``: the same model applied as to motion of an unknown rig (the
+  rest posture the canonical neutral one: ``naturalize`` without ``--family``);
 * ``regress-raw``: the same without the family rest postures (absolute postures);
 * ``scale``: the paper's PC-scaling filter (section 4) on an upper-body PCA fitted the
   way the database fits it (gesture frames, families weighted equally), start 20 of 48;
@@ -173,14 +175,15 @@ class _Data:
 Candidate = Callable[[_Data], NDArray[np.float64]]
 
 
-def _regress(normalize: bool) -> Candidate:
+def _regress(normalize: bool, use_family: bool = True) -> Candidate:
     def run(d: _Data) -> NDArray[np.float64]:
         model = fit_dependent_model(d.db, exclude=d.exclude, normalize_families=normalize)
         out = d.keyed.copy()
         fams = np.array(d.families, dtype=object)
         for f in sorted(set(d.families)):
             sel = fams == f
-            out[sel] = model.apply(d.keyed[sel], family=f if f in model.rests else None)
+            known = use_family and f in model.rests
+            out[sel] = model.apply(d.keyed[sel], family=f if known else None)
         return out
 
     return run
@@ -259,6 +262,7 @@ def _knn(d: _Data) -> NDArray[np.float64]:
 CANDIDATES: dict[str, Candidate] = {
     "neutral": lambda d: d.keyed.copy(),
     "regress": _regress(True),
+    "regress-canonical": _regress(True, use_family=False),
     "regress-raw": _regress(False),
     "scale": _scale,
     "map": _map,
