@@ -34,13 +34,20 @@ The model (``DependentModel``, fitted by ``fit_dependent_model``):
   realizer's keyed gestures do not start bent).
 
 Everything is deterministic (no random numbers; the same database gives the same model)
-and cheap: fitting on ``../shared/mocap``'s 11,000 gesture frames takes ~0.1 s, a frame
+and cheap: fitting on ``../shared/mocap``'s 11,000 gesture frames (and the rest postures of
+its 44,000 REST frames) takes ~0.3 s, a frame
 costs a few quaternion products and a ``(30, 27)`` matrix product, batched over any
 leading axes. The realizer fits the model when it is created (``dependent_model`` caches
 one per database object).
 
-Measured (``posecast evaluate naturalize``, BENCHMARKS.md): leave-one-lexeme-out and
-leave-one-style-out on the Bandai and ACCAD gestures of ``../shared/mocap``.
+Measured (``posecast evaluate naturalize``, ``dependent_eval``, BENCHMARKS.md): leave one
+lexeme or one style of the Bandai and ACCAD gestures of ``../shared/mocap`` out of the fit, put
+its dependent joints at neutral and estimate them: 40-54% below the neutral error on the held-out
+lexemes bow, bye, byebye, guide and conversation, 10% on call and 5% on respond (2 and 1
+recordings), 26-62% on every held-out style, keyed joints exact. Geometric features beat exp maps
+of the same joints (ridge on exp maps: -47% to +39%, worse than neutral on raised arms), taking
+the family rest postures out adds 5-40 points (most on ACCAD), and a bigger ridge, an intercept,
+quadratic terms of every direction, the idle frames or k nearest neighbours did not help.
 """
 
 from __future__ import annotations
