@@ -45,9 +45,10 @@ lexeme or one style of the Bandai and ACCAD gestures of ``../shared/mocap`` out 
 its dependent joints at neutral and estimate them: 40-54% below the neutral error on the held-out
 lexemes bow, bye, byebye, guide and conversation, 10% on call and 5% on respond (2 and 1
 recordings), 26-62% on every held-out style, keyed joints exact. Geometric features beat exp maps
-of the same joints (ridge on exp maps: -47% to +39%, worse than neutral on raised arms), taking
-the family rest postures out adds 5-40 points (most on ACCAD), and a bigger ridge, an intercept,
-quadratic terms of every direction, the idle frames or k nearest neighbours did not help.
+of the same joints (ridge on exp maps: -47% to +39%, worse than neutral on raised arms); taking
+the family rest postures out adds up to 40 points on held-out lexemes (ACCAD's conversation: its
+clavicles' rig offset) and costs 3 on call and respond; k nearest neighbours in the same feature
+space stay near neutral (-22% to +33%).
 """
 
 from __future__ import annotations
