@@ -226,10 +226,12 @@ DOCS: list[Doc] = [
          '<headDirectionShift id="hd" target="-1,0,1" start="5"/>'
          '<posture id="ps" start="0.1"><pose lexeme="DEJECTED"/></posture>'
          '<postureShift id="pz" start="1"><stance type="STANDING"/></postureShift>'
-         '<wait id="w1" max-wait="0.5" start="2"/><faceLexeme id="f1" lexeme="smile"/>',
+         '<wait id="w1" max-wait="0.5" start="2"/>'
+         '<faceLexeme id="f1" lexeme="smile" attackPeak="speech1:tm2"/>',
          [("bml1:g1:stroke", "==", "bml1:speech1:tm2"), ("bml1:h1:stroke", "==",
                                                           "bml1:speech1:tm3"),
-          ("bml1:p1:start", "==", 3.0), ("bml1:w1:end", "==", 2.5)], dropped=("bml1:f1",)),
+          ("bml1:p1:start", "==", 3.0), ("bml1:w1:end", "==", 2.5),
+          ("bml1:f1:attackPeak", "==", "bml1:speech1:tm2")]),
     _one("a required behaviour that cannot be created: refused", "feedback",
          '<gesture id="g1" lexeme="BEAT"/><required><gesture id="g2" lexeme="juggle"/>'
          '</required>', [], outcome=("rejected",)),

@@ -442,7 +442,8 @@ class Realizer:
         preds = []
         for c in chars:
             mine = {p.beh.id: {n: sol.times[p.beh.id][n] for n in p.names
-                               if ":" not in n} for p in plans if c in p.chars}  # fmt: skip
+                               if _reported(str(p.beh.type), n)}
+                    for p in plans if c in p.chars}  # fmt: skip
             preds.append(PredictionEvent(bid, c, mine, {k: types[k] for k in mine},
                                          t0 / rate, t0 / rate + end_t,
                                          {k: attrs[k] for k in mine}))  # fmt: skip
@@ -566,7 +567,7 @@ class Realizer:
         order = {n: i for i, n in enumerate(p.names)}
         for c in p.chars:
             for name in p.names:
-                if ":" in name:  # a repeated stroke (stroke:2...): not in the prediction
+                if not _reported(str(p.beh.type), name):  # not in the prediction
                     continue
                 t = times[name]
                 tick = blk.t0 + math.ceil(t * rate - 1e-9)
@@ -913,6 +914,21 @@ class Realizer:
             raise RuntimeError("the realizer has no simulation: Realizer(sim), attach(sim) "
                                "or add it to sim.layers and step once")  # fmt: skip
         return self.sim
+
+
+#: The sync points BML 1.0 gives faceLexeme and faceFacs: the only ones a prediction and
+#: progress feedback report for them (posecast also schedules ready and the stroke phase
+#: on faces, so that an expression can peak on a gesture's stroke, and lets blocks refer to
+#: them, but a BML 1.0 reader refuses them in feedback).
+_BML_FACE_SYNC_POINTS = frozenset(("start", "attackPeak", "relax", "end"))
+
+
+def _reported(kind: str, name: str) -> bool:
+    """Whether feedback reports sync point ``name`` of a behaviour of type ``kind``: not a
+    repeated stroke (``stroke:2``...), and for faces only BML 1.0's own sync points."""
+    if ":" in name:
+        return False
+    return kind not in ("faceLexeme", "faceFacs") or name in _BML_FACE_SYNC_POINTS
 
 
 def stroke_window(speed: NDArray[np.float64], ticks: NDArray[np.float64], stroke: float,
