@@ -49,6 +49,24 @@ def test_simulate_is_deterministic(capsys: pytest.CaptureFixture[str]) -> None:
         (["--profile", "sleepy"], "--profile must be a preset"),
         (["--profile", '{"alpha": 0.2}'], "alpha must be >= 1"),
         (["--database", "/nonexistent/x.db"], "x.db"),
+        # issue 17, finding 8: huge, infinite and NaN numbers end in a precise error (not a
+        # 335 GiB allocation or a traceback); emotions outside the disc are refused
+        (["--seconds", "1e9"], "--seconds must be > 0 and <= 3600"),
+        (["--seconds", "inf"], "--seconds must be > 0 and <= 3600"),
+        (["--seconds", "nan"], "--seconds must be > 0 and <= 3600"),
+        (["--characters", "1000", "--seconds", "3600"], "character-ticks"),
+        (["--tick-rate", "1e9"], "--tick-rate must lie in [1, 120]"),
+        (["--emotion", "nan,0"], "--emotion must be two finite numbers"),
+        (["--emotion", "inf,0"], "--emotion must be two finite numbers"),
+        (["--emotion", "5,5"], "activation-evaluation disc"),
+        (["--emotion", "0.1,0.2,0.3"], "--emotion must be"),
+        (["--lod", "9"], "--lod must be 0..3"),
+        # issue 17, findings 1 and 3: NaN, huge values and wrong types in profiles
+        (["--profile", '{"speed": NaN}'], "speed must be a finite number"),
+        (["--profile", '{"noise_amplitude": 1e300}'], "noise_amplitude must be <= 10"),
+        (["--profile", '{"pause_min": true}'], "pause_min must be a number"),
+        (["--profile", '{"performers": [1, 2, {"a": 1}]}'], "performers[0] must be a name"),
+        (["--profile", '{"preset": "sleepy"}'], "--profile preset must be one of"),
     ],
 )
 def test_simulate_rejects_bad_input(

@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
+import os
 import sys
+from pathlib import Path
 from typing import Any
 
 from ..formats.take import Take, TakeBuilder, TakeError, export_take, format_of
@@ -74,6 +77,20 @@ async def record(
         await client.close()
 
 
+def check_output(path: Path) -> str | None:
+    """Why the take could not be written to ``path`` (checked before recording), or None."""
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        return f"-o {path}: is a directory"
+    if not parent.is_dir():
+        return f"-o {path}: the directory {parent} does not exist"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"-o {path}: the directory {parent} is not writable"
+    if path.exists() and not os.access(path, os.W_OK):
+        return f"-o {path}: the file exists and is not writable"
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     def fail(msg: str) -> int:
         print(f"posecast record: error: {msg}", file=sys.stderr)
@@ -83,12 +100,15 @@ def run(args: argparse.Namespace) -> int:
         fmt = format_of(args.output)
     except TakeError as e:
         return fail(str(e))
-    if not 0 < args.seconds <= 3600:
+    if not (math.isfinite(args.seconds) and 0 < args.seconds <= 3600):
         return fail(f"--seconds must be in (0, 3600], got {args.seconds}")
     if not 1 <= args.divisor <= 120:
         return fail(f"--divisor must be in 1..120, got {args.divisor}")
     if fmt == "bvh" and (args.character is None or len(args.character) != 1):
         return fail("a .bvh file holds one character: give exactly one --character")
+    problem = check_output(Path(args.output))
+    if problem is not None:  # before recording, not after the whole take
+        return fail(problem)
     from posecast_client import Disconnected, ServerError
 
     try:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,13 @@ def register(sub: Any) -> None:
     p.set_defaults(func=run)
 
 
+#: Bounds of the command's numbers (the output arrays are held in memory: at most
+#: ``MAX_CHARACTER_TICKS`` character-ticks, about 0.5 GB).
+MAX_SECONDS = 3600.0
+MAX_CHARACTERS = 1000
+MAX_CHARACTER_TICKS = 1_200_000
+
+
 def _fail(msg: str) -> int:
     print(f"posecast simulate: error: {msg}", file=sys.stderr)
     return 2
@@ -50,25 +58,68 @@ def parse_profile(text: str) -> Profile:
         return PRESETS[text]
     try:
         obj = json.loads(text)
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, RecursionError):
         raise ValueError(
             f"--profile must be a preset ({', '.join(PRESETS)}) or a JSON object"
         ) from None
     if not isinstance(obj, dict):
         raise ValueError("--profile JSON must be an object")
-    base = PRESETS.get(str(obj.pop("preset", "default")), Profile())
-    return Profile.from_dict({**base.to_dict(), **obj})
+    preset = obj.pop("preset", "default")
+    if preset not in PRESETS:
+        raise ValueError(f"--profile preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+    return Profile.from_dict({**PRESETS[preset].to_dict(), **obj})
+
+
+def parse_emotion(text: str) -> tuple[float, float]:
+    """``"evaluation,activation"``: two finite numbers in the unit disc; ValueError."""
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        e, a = (float(v) for v in parts)
+    except ValueError:
+        raise ValueError(f"--emotion must be 'evaluation,activation', got {text!r}") from None
+    if not (math.isfinite(e) and math.isfinite(a)):
+        raise ValueError(f"--emotion must be two finite numbers, got {text!r}")
+    if math.hypot(e, a) > 1.0 + 1e-9:
+        raise ValueError(
+            f"--emotion must lie in the activation-evaluation disc (e^2 + a^2 <= 1), got {text!r}"
+        )
+    return e, a
+
+
+def check_args(args: argparse.Namespace) -> str | None:
+    """The first problem of the numeric arguments, or None."""
+    if not 1 <= args.characters <= MAX_CHARACTERS:
+        return f"--characters must be >= 1 and <= {MAX_CHARACTERS}, got {args.characters}"
+    if not (math.isfinite(args.seconds) and 0 < args.seconds <= MAX_SECONDS):
+        return f"--seconds must be > 0 and <= {MAX_SECONDS:g}, got {args.seconds}"
+    if not (math.isfinite(args.tick_rate) and 1 <= args.tick_rate <= 120):
+        return f"--tick-rate must lie in [1, 120], got {args.tick_rate}"
+    if not 0 <= args.lod <= 3:
+        return f"--lod must be 0..3, got {args.lod}"
+    if not 0 <= args.seed <= 2**31 - 1:
+        return f"--seed must lie in 0..{2**31 - 1}, got {args.seed}"
+    ticks = round(args.seconds * args.tick_rate)
+    if ticks * args.characters > MAX_CHARACTER_TICKS:
+        return (
+            f"{args.characters} characters x {ticks} ticks exceed the "
+            f"{MAX_CHARACTER_TICKS:,} character-ticks one run may hold in memory; "
+            "simulate fewer characters or seconds"
+        )
+    return None
 
 
 def run(args: argparse.Namespace) -> int:
     from ..formats.database import open_database
 
     try:
-        e, a = (float(v) for v in args.emotion.split(","))
-    except ValueError:
-        return _fail(f"--emotion must be 'evaluation,activation', got {args.emotion!r}")
-    if args.characters < 1 or args.seconds <= 0:
-        return _fail("--characters must be >= 1 and --seconds > 0")
+        e, a = parse_emotion(args.emotion)
+    except ValueError as exc:
+        return _fail(str(exc))
+    problem = check_args(args)
+    if problem is not None:
+        return _fail(problem)
     try:
         profile = parse_profile(args.profile)
         db = open_database(args.database)

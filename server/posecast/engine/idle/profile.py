@@ -2,8 +2,39 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
+
+import numpy as np
+
+#: The documented range of every numeric field, inclusive (``[lo, hi]``): a profile
+#: outside them is refused with ValueError naming the field. Besides the paper's own
+#: constraints (alpha >= 1, beta >= 0, rates in [0, 1]), the bounds keep every derived
+#: quantity finite and of a sensible size: a rest of at most 20 minutes, clips played
+#: between 1/20 and 10 times their recorded speed.
+RANGES: dict[str, tuple[float, float]] = {
+    "pause_min": (0.0, 600.0),
+    "pause_offset": (0.0, 600.0),
+    "alpha": (1.0, 100.0),
+    "beta": (0.0, 100.0),
+    "noise_amplitude": (0.0, 10.0),
+    "noise_speed": (0.01, 10.0),
+    "speed": (0.05, 10.0),
+    "supplemental_rate": (0.0, 1.0),
+    "blend_time": (0.0, 60.0),
+    "emotion_tau": (0.0, 3600.0),
+    "emotional_posture": (0.0, 1.0),
+}
+#: Longest ``name`` and performer name; most performers one profile may name.
+MAX_NAME_LENGTH = 128
+MAX_PERFORMERS = 64
+_RANGE_TEXT = {"alpha": "equation 2; ", "beta": "equation 2; "}
+
+
+def _show(v: Any) -> str:
+    s = type(v).__name__ if isinstance(v, dict | list | tuple) else repr(v)
+    return s if len(s) <= 40 else s[:37] + "..."
 
 
 @dataclass(frozen=True)
@@ -46,22 +77,37 @@ class Profile:
     emotional_posture: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.pause_min < 0 or self.pause_offset < 0:
-            raise ValueError("pause_min and pause_offset must be >= 0 seconds")
-        if self.alpha < 1:
-            raise ValueError(f"alpha must be >= 1 (equation 2), got {self.alpha}")
-        if self.beta < 0:
-            raise ValueError(f"beta must be >= 0 (equation 2), got {self.beta}")
-        if not 0 <= self.supplemental_rate <= 1:
-            raise ValueError("supplemental_rate must lie in [0, 1]")
-        if self.speed <= 0 or self.noise_speed <= 0:
-            raise ValueError("speed and noise_speed must be > 0")
-        if self.noise_amplitude < 0:
-            raise ValueError("noise_amplitude must be >= 0")
-        if self.blend_time < 0 or self.emotion_tau < 0:
-            raise ValueError("blend_time and emotion_tau must be >= 0 seconds")
-        if not 0 <= self.emotional_posture <= 1:
-            raise ValueError("emotional_posture must lie in [0, 1]")
+        if not isinstance(self.name, str) or len(self.name) > MAX_NAME_LENGTH:
+            raise ValueError(f"name must be a string of at most {MAX_NAME_LENGTH} characters")
+        if not isinstance(self.adapt_pause, bool | np.bool_):
+            raise ValueError(f"adapt_pause must be true or false, got {_show(self.adapt_pause)}")
+        for name, (lo, hi) in RANGES.items():
+            v = getattr(self, name)
+            if isinstance(v, bool | np.bool_) or not isinstance(v, int | float | np.number):
+                raise ValueError(f"{name} must be a number, got {_show(v)}")
+            try:
+                ok = math.isfinite(v)
+            except OverflowError:  # an integer beyond float range
+                ok = False
+            if not ok:
+                raise ValueError(f"{name} must be a finite number, got {_show(v)}")
+            if not lo <= v <= hi:
+                bound = f">= {lo:g}" if v < lo else f"<= {hi:g}"
+                raise ValueError(f"{name} must be {bound} ({_RANGE_TEXT.get(name, '')}range "
+                                 f"[{lo:g}, {hi:g}]), got {v:g}")  # fmt: skip
+            object.__setattr__(self, name, float(v))
+        perf = self.performers
+        if isinstance(perf, str) or not isinstance(perf, tuple | list):
+            raise ValueError(f"performers must be a list of names, got {_show(perf)}")
+        if len(perf) > MAX_PERFORMERS:
+            raise ValueError(f"performers must list at most {MAX_PERFORMERS} names")
+        for i, who in enumerate(perf):
+            if not isinstance(who, str) or not 0 < len(who) <= MAX_NAME_LENGTH:
+                raise ValueError(
+                    f"performers[{i}] must be a name of 1..{MAX_NAME_LENGTH} characters, "
+                    f"got {_show(who)}"
+                )
+        object.__setattr__(self, "performers", tuple(perf))
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -75,9 +121,6 @@ class Profile:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"unknown profile field(s): {', '.join(unknown)}")
-        d = dict(d)
-        if "performers" in d:
-            d["performers"] = tuple(d["performers"])
         return cls(**d)
 
     def updated(self, **changes: Any) -> Profile:
