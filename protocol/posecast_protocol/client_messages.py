@@ -16,6 +16,8 @@ from typing import Any, ClassVar, Literal, overload
 
 from .errors import ErrorCode, ProtocolError
 from .frames import Encoding
+from .limits import FLOOR_EXTENT, MAX_CLOCK, MAX_REGION_RADIUS
+from .limits import MAX_BML_BYTES as MAX_BML_BYTES
 from .wire import MAX_MESSAGE_BYTES, Data, Format, check_json_value, dump_object, load_object
 
 RequestId = str | int
@@ -25,7 +27,6 @@ MAX_ID_LENGTH = 128
 MAX_SUBSCRIBE_IDS = 10_000
 MAX_RATE_DIVISOR = 120
 MAX_PCA_K = 3 * 0xFFFF
-MAX_BML_BYTES = 256 * 1024
 
 
 @dataclass(frozen=True)
@@ -362,10 +363,13 @@ def _parse_selection(f: _Fields) -> CharacterSelection:
         return tuple(v)
     if isinstance(v, dict) and len(v) == 1 and isinstance(v.get("region"), dict):
         g = _Fields(v["region"], f"{f.mtype}.characters.region", f.rid)
-        return Region(g.req_num("x"), g.req_num("z"), g.req_num("radius", 0.0))
+        x = g.req_num("x", -FLOOR_EXTENT, FLOOR_EXTENT)
+        z = g.req_num("z", -FLOOR_EXTENT, FLOOR_EXTENT)
+        return Region(x, z, g.req_num("radius", 0.0, MAX_REGION_RADIUS))
     if isinstance(v, dict) and len(v) == 1 and isinstance(v.get("box"), dict):
         g = _Fields(v["box"], f"{f.mtype}.characters.box", f.rid)
-        box = Box(g.req_num("min_x"), g.req_num("min_z"), g.req_num("max_x"), g.req_num("max_z"))
+        lo, hi = -FLOOR_EXTENT, FLOOR_EXTENT
+        box = Box(*(g.req_num(n, lo, hi) for n in ("min_x", "min_z", "max_x", "max_z")))
         if box.min_x > box.max_x or box.min_z > box.max_z:
             raise f.fail("characters.box", "must have min_x <= max_x and min_z <= max_z")
         return box
@@ -398,11 +402,13 @@ def _parse_unsubscribe(f: _Fields) -> Unsubscribe:
 
 
 def _parse_ping(f: _Fields) -> Ping:
-    return Ping(id=f.ident("id", False), client_time=f.get_num("client_time"))
+    t = f.get_num("client_time", -MAX_CLOCK, MAX_CLOCK)
+    return Ping(id=f.ident("id", False), client_time=t)
 
 
 def _parse_pong(f: _Fields) -> Pong:
-    return Pong(id=f.ident("id", False), server_time=f.get_num("server_time"))
+    t = f.get_num("server_time", -MAX_CLOCK, MAX_CLOCK)
+    return Pong(id=f.ident("id", False), server_time=t)
 
 
 def _parse_bml(f: _Fields) -> Bml:

@@ -458,12 +458,13 @@ def _client_messages() -> st.SearchStrategy[Any]:
     ids = st.text(st.characters(codec="utf-8"), min_size=1, max_size=20)
     rid = st.none() | ids | st.integers(-(2**63), 2**63 - 1)
     num = st.floats(-1e6, 1e6)
+    floor = st.floats(-1e3, 1e3)  # the floor's extent (posecast_protocol.limits)
     sel = st.one_of(
         st.just("all"),
         st.lists(ids, min_size=1, max_size=5).map(tuple),
-        st.builds(Region, num, num, st.floats(0, 1e3)),
-        st.builds(lambda a, b, c, d: Box(min(a, c), min(b, d), max(a, c), max(b, d)), num, num,
-                  num, num),
+        st.builds(Region, floor, floor, st.floats(0, 1e3)),
+        st.builds(lambda a, b, c, d: Box(min(a, c), min(b, d), max(a, c), max(b, d)), floor,
+                  floor, floor, floor),
     )  # fmt: skip
     sub = st.builds(
         lambda s, d, e, k, w, r: Subscribe(s, d, e, k if e is Encoding.PCA else None, w, r),
@@ -521,7 +522,7 @@ def test_defaults_are_filled_in() -> None:
         ('{"type":"subscribe","characters":["a",3]}', ErrorCode.INVALID_FIELD,
          r"subscribe.characters\[1\] must be an id"),
         ('{"type":"subscribe","characters":{"region":{"x":0,"z":0,"radius":-1}}}',
-         ErrorCode.INVALID_FIELD, r"region.radius must lie in \[0, inf\], got -1"),
+         ErrorCode.INVALID_FIELD, r"region.radius must lie in \[0, 4000\], got -1"),
         ('{"type":"subscribe","characters":{"region":{"x":0,"radius":1}}}',
          ErrorCode.MISSING_FIELD, "subscribe.characters.region.z is required"),
         ('{"type":"subscribe","characters":{"box":{"min_x":1,"min_z":0,"max_x":0,"max_z":1}}}',
@@ -731,3 +732,55 @@ def test_codecs_on_real_motion_capture(mocap_dir: Path) -> None:
         }
     )
     assert np.mean(err["pca"]) < 0.03 and np.percentile(err["pca"], 99) < 0.12
+
+
+#: Every number a client message carries: (a valid message, the path of one number in it).
+CLIENT_NUMBERS: list[tuple[dict[str, Any], tuple[str, ...], str]] = [
+    ({"type": "subscribe", "rate_divisor": 2}, ("rate_divisor",), "subscribe.rate_divisor"),
+    ({"type": "subscribe", "encoding": "pca", "k": 8}, ("k",), "subscribe.k"),
+    *[
+        ({"type": "subscribe", "characters": {"region": {"x": 0, "z": 0, "radius": 1}}},
+         ("characters", "region", n), f"subscribe.characters.region.{n}")
+        for n in ("x", "z", "radius")
+    ],
+    *[
+        ({"type": "subscribe",
+          "characters": {"box": {"min_x": -1, "min_z": -1, "max_x": 1, "max_z": 1}}},
+         ("characters", "box", n), f"subscribe.characters.box.{n}")
+        for n in ("min_x", "min_z", "max_x", "max_z")
+    ],
+    ({"type": "unsubscribe", "subscription": 1}, ("subscription",), "unsubscribe.subscription"),
+    ({"type": "ping", "id": 1, "client_time": 5.0}, ("client_time",), "ping.client_time"),
+    ({"type": "pong", "id": 1, "server_time": 5.0}, ("server_time",), "pong.server_time"),
+    *[
+        ({"type": "emotion", "character": "a", "evaluation": 0.1, "activation": 0.2},
+         (n,), f"emotion.{n}")
+        for n in ("evaluation", "activation")
+    ],
+    ({"type": "emotion", "character": "a", "emotions": {"joy": 0.5}}, ("emotions", "joy"),
+     "emotion.emotions.joy"),
+]  # fmt: skip
+#: What a hostile client puts where a number goes.
+BAD_NUMBERS: list[Any] = [math.nan, math.inf, -math.inf, 1e39, -1e39, 2**63 - 1, "1", True,
+                          [1], {"a": 1}]  # fmt: skip
+
+
+@pytest.mark.parametrize(("msg", "path", "name"), CLIENT_NUMBERS)
+@pytest.mark.parametrize("bad", BAD_NUMBERS, ids=repr)
+def test_every_number_of_every_client_message_is_checked(
+    msg: dict[str, Any], path: tuple[str, ...], name: str, bad: Any
+) -> None:
+    """Issue 17: NaN, infinities, 1e39 and wrong types in any numeric field of any client
+    message are refused with ``invalid_field`` naming the field (msgpack carries NaN and
+    infinities, which JSON text cannot)."""
+    parse_client_message(msgpack.packb(msg))  # the message itself is valid
+    bad_msg = json.loads(json.dumps(msg))
+    node = bad_msg
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = bad
+    with pytest.raises(ProtocolError) as e:
+        parse_client_message(msgpack.packb(bad_msg))
+    assert e.value.code is ErrorCode.INVALID_FIELD
+    # named as type.field (or message.field by the envelope's check of non-finite values)
+    assert name.split(".", 1)[1] in e.value.message

@@ -8,6 +8,7 @@ without touching engine state that the tick thread may be changing.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -19,7 +20,7 @@ from .host import CharacterSpec
 from .models import CharacterPublic, EmotionPublic
 
 
-def profile_from(value: str | dict[str, Any] | None, base: Profile | None = None) -> Profile:
+def profile_from(value: str | Mapping[str, object] | None, base: Profile | None = None) -> Profile:
     """A ``Profile`` from a preset name or an object of fields (``preset`` names the base).
 
     Raises ``ApiError`` 422 naming the unknown preset or field.

@@ -80,7 +80,8 @@ def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
 
 
 def _loc(loc: Sequence[Any]) -> str:
-    parts = [str(p) for p in loc if p not in ("body",)]
+    # "body" and the tags of union members (models.TAG, "~...") are not fields
+    parts = [str(p) for p in loc if p != "body" and not str(p).startswith("~")]
     return ".".join(parts) or "body"
 
 
@@ -88,7 +89,13 @@ def describe_validation(errors: Sequence[Mapping[str, Any]]) -> str:
     """One line per pydantic error: ``field.path: message``."""
     lines = []
     for e in errors[:10]:
-        lines.append(f"{_loc(e.get('loc', ()))}: {e.get('msg', 'invalid')}")
+        got = ""
+        v = e.get("input")
+        secret = any("key" in str(p) for p in e.get("loc", ()))  # never echo API keys
+        if isinstance(v, str | int | float | bool) and e.get("type") != "missing" and not secret:
+            shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:37] + "..."
+            got = f", got {shown}"
+        lines.append(f"{_loc(e.get('loc', ()))}: {e.get('msg', 'invalid')}{got}")
     if len(errors) > 10:
         lines.append(f"... and {len(errors) - 10} more")
     return "; ".join(lines)

@@ -5,11 +5,17 @@ service everything is plain dataclasses and arrays."""
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal, get_args
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag
+from typing_extensions import TypedDict
+
+from posecast.engine.idle.profile import MAX_NAME_LENGTH, MAX_PERFORMERS, PRESETS, RANGES
+from posecast_protocol.limits import FLOOR_EXTENT, HEIGHT_EXTENT, MAX_HEADING
 
 CHARACTER_ID_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.:-]{0,127}$"
+#: Union members are tagged with names starting with this; error paths leave them out.
+TAG = "~"
 
 
 def _finite(v: float) -> float:
@@ -18,23 +24,115 @@ def _finite(v: float) -> float:
     return v
 
 
+def number(lo: float, hi: float, **kw: Any) -> Any:
+    """The field of a JSON number (not a boolean, not a string), finite, in ``[lo, hi]``:
+    ``Annotated[float, number(lo, hi)]``."""
+    return Field(strict=True, ge=lo, le=hi, allow_inf_nan=False, **kw)
+
+
+def integer(lo: int, hi: int, **kw: Any) -> Any:
+    """The field of a JSON integer (not a boolean, a float or a string) in ``lo..hi``:
+    ``Annotated[int, integer(lo, hi)]``."""
+    return Field(strict=True, ge=lo, le=hi, **kw)
+
+
 Finite = Annotated[float, AfterValidator(_finite)]
+#: Scene coordinates, metres (posecast_protocol.limits): the floor's extent, a height.
+FloorCoordinate = Annotated[float, number(-FLOOR_EXTENT, FLOOR_EXTENT)]
+Height = Annotated[float, number(-HEIGHT_EXTENT, HEIGHT_EXTENT)]
 #: A point in the scene, metres: x (left of the default view), y (up), z (forward).
-Vec3 = tuple[Finite, Finite, Finite]
+Vec3 = tuple[FloorCoordinate, Height, FloorCoordinate]
+Heading = Annotated[float, number(-MAX_HEADING, MAX_HEADING)]
 CharacterId = Annotated[str, Field(pattern=CHARACTER_ID_PATTERN)]
+Name = Annotated[str, Field(strict=True, min_length=1, max_length=128)]
+PresetName = Literal["default", "calm", "restless", "fidgety", "stoic"]
+assert set(get_args(PresetName)) == set(PRESETS), "PresetName must list engine.idle.profile.PRESETS"
+
+
+class ProfileFields(TypedDict, total=False):
+    """Profile fields (``engine.idle.profile.Profile``), each in its documented range;
+    ``preset`` names the base the others change."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid")  # type: ignore[misc]
+
+    preset: PresetName
+    name: Annotated[str, Field(strict=True, max_length=MAX_NAME_LENGTH)]
+    pause_min: Annotated[float, number(*RANGES["pause_min"], description="minimum rest, seconds")]
+    pause_offset: Annotated[
+        float, number(*RANGES["pause_offset"], description="maximum extra rest, seconds")
+    ]
+    alpha: Annotated[float, number(*RANGES["alpha"], description="pause adaptation (equation 2)")]
+    beta: Annotated[float, number(*RANGES["beta"], description="pause adaptation (equation 2)")]
+    adapt_pause: Annotated[bool, Field(strict=True)]
+    noise_amplitude: Annotated[
+        float, number(*RANGES["noise_amplitude"], description="posture noise scale")
+    ]
+    noise_speed: Annotated[
+        float, number(*RANGES["noise_speed"], description="posture noise frequency scale")
+    ]
+    speed: Annotated[float, number(*RANGES["speed"], description="clip playback speed")]
+    supplemental_rate: Annotated[
+        float, number(*RANGES["supplemental_rate"], description="probability")
+    ]
+    performers: Annotated[
+        list[Annotated[str, Field(strict=True, min_length=1, max_length=MAX_NAME_LENGTH)]],
+        Field(max_length=MAX_PERFORMERS),
+    ]
+    blend_time: Annotated[float, number(*RANGES["blend_time"], description="cross-fade, seconds")]
+    emotion_tau: Annotated[
+        float, number(*RANGES["emotion_tau"], description="emotion smoothing, seconds")
+    ]
+    emotional_posture: Annotated[float, number(*RANGES["emotional_posture"], description="weight")]
+
+
+def _profile_form(v: Any) -> str:
+    return TAG + ("preset" if isinstance(v, str) else "fields")
+
+
 ProfileIn = Annotated[
-    str | dict[str, Any],
+    Annotated[PresetName, Tag(TAG + "preset")] | Annotated[ProfileFields, Tag(TAG + "fields")],
+    Discriminator(_profile_form),
     Field(
         description="a preset name (default, calm, restless, fidgety, stoic) or an object of "
         "Profile fields, optionally with 'preset' naming the base",
         examples=["calm", {"preset": "calm", "pause_min": 1.5}],
     ),
 ]
+
+
+class EmotionDisc(TypedDict):
+    """A point of the activation-evaluation disc (outside it: projected onto it)."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid")  # type: ignore[misc]
+
+    evaluation: Annotated[float, number(-1.0, 1.0)]
+    activation: Annotated[float, number(-1.0, 1.0)]
+
+
+class EmotionCategories(TypedDict):
+    """Named emotions (big6 and others) with intensities."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid")  # type: ignore[misc]
+
+    emotions: Annotated[
+        dict[
+            Annotated[str, Field(min_length=1, max_length=128)], Annotated[float, number(0.0, 1.0)]
+        ],
+        Field(min_length=1, max_length=32),
+    ]
+
+
+def _emotion_form(v: Any) -> str:
+    return TAG + ("categories" if isinstance(v, dict) and "emotions" in v else "disc")
+
+
 EmotionIn = Annotated[
-    dict[str, Any],
+    Annotated[EmotionDisc, Tag(TAG + "disc")]
+    | Annotated[EmotionCategories, Tag(TAG + "categories")],
+    Discriminator(_emotion_form),
     Field(
-        description="{evaluation, activation} in the unit disc, or {emotions: {name: "
-        "intensity in [0, 1]}}",
+        description="{evaluation, activation} in [-1, 1] (the unit disc), or {emotions: "
+        "{name: intensity in [0, 1]}}",
         examples=[{"evaluation": 0.5, "activation": 0.3}, {"emotions": {"happiness": 0.8}}],
     ),
 ]
@@ -48,32 +146,33 @@ class CharacterCreate(_In):
     """A character to add. Everything is optional."""
 
     id: CharacterId | None = Field(default=None, description="unique id (default: generated)")
-    name: str | None = Field(default=None, min_length=1, max_length=128, description="display name")
+    name: Name | None = Field(default=None, description="display name")
     profile: ProfileIn | None = None
     emotion: EmotionIn | None = Field(default=None, description="initial emotion (default neutral)")
     position: Vec3 = Field(
-        default=(0.0, 0.0, 0.0), description="root position on the floor, metres"
+        default=(0.0, 0.0, 0.0),
+        description=f"root position on the floor, metres (|x|, |z| <= {FLOOR_EXTENT:g}, "
+        f"|y| <= {HEIGHT_EXTENT:g})",
     )
-    heading: Finite = Field(default=0.0, description="facing, radians about +Y (0 faces +Z)")
-    lod: int = Field(
-        default=0, ge=0, le=3, description="level of detail: 0 full, >= 1 no posture noise"
+    heading: Heading = Field(
+        default=0.0, description="facing, radians about +Y (0 faces +Z), within one turn"
     )
-    seed: int | None = Field(
-        default=None,
-        ge=0,
-        le=2**31 - 1,
-        description="random seed (default: from the server seed and id)",
+    lod: Annotated[int, integer(0, 3)] = Field(
+        default=0, description="level of detail: 0 full, >= 1 no posture noise"
+    )
+    seed: Annotated[int, integer(0, 2**31 - 1)] | None = Field(
+        default=None, description="random seed (default: from the server seed and id)"
     )
 
 
 class CharacterPatch(_In):
     """Fields to change; the others stay."""
 
-    name: str | None = Field(default=None, min_length=1, max_length=128)
+    name: Name | None = None
     profile: ProfileIn | None = None
     position: Vec3 | None = None
-    heading: Finite | None = None
-    lod: int | None = Field(default=None, ge=0, le=3)
+    heading: Heading | None = None
+    lod: Annotated[int, integer(0, 3)] | None = None
 
 
 class EmotionPublic(BaseModel):
