@@ -608,7 +608,8 @@ def test_a_character_replaced_between_ticks_gets_none_of_the_old_ones_motion(
 
 
 def test_an_event_that_raises_loses_none_of_the_others(starter_db: MotionDB) -> None:
-    """A failing event handler (here a posture restore) raises out of the tick; the events
+    """A failing event handler (here a posture restore) raises out of the realizer; the
+    simulation isolates it (a ``layer`` fault, the crowd idles that tick) and the events
     due after it in the same tick still fire, at the next tick."""
     sim, r = make(starter_db, "alice")
     seen: list[int] = []
@@ -618,8 +619,9 @@ def test_an_event_that_raises_loses_none_of_the_others(starter_db: MotionDB) -> 
 
     r._push(sim.tick + 1, -1, 0.0, 0, ("restore", boom))
     r._push(sim.tick + 1, -1, 0.0, 1, ("restore", seen.append))
-    with pytest.raises(RuntimeError, match="restore failed"):
-        sim.step()
+    res = sim.step()
+    assert [f.kind for f in res.faults] == ["layer"] and "restore failed" in res.faults[0].detail
+    assert not seen
     run(sim, 1)
     assert len(seen) == 1
 

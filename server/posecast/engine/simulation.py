@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -19,7 +19,9 @@ from numpy.typing import NDArray
 
 from posecast.engine.core.feedback import FeedbackEvent
 from posecast.engine.database.motiondb import MotionDB
+from posecast.engine.idle import faults as F
 from posecast.engine.idle.crowd import Crowd, Overlay, Poses
+from posecast.engine.idle.faults import Fault
 from posecast.engine.idle.library import IdleLibrary, build_library
 from posecast.engine.idle.profile import Profile
 
@@ -52,6 +54,10 @@ class TickResult:
     poses: Poses
     ids: NDArray[np.object_]  # (N,) character ids, in the order of poses.slots (read-only)
     events: list[FeedbackEvent]  # the layers' BML feedback, in the order they fired
+    #: ``(N,)`` bool, False for rows blanked by fault isolation (None: every row valid).
+    valid: NDArray[np.bool_] | None = None
+    #: The characters isolated this tick (``engine.idle.faults``).
+    faults: list[Fault] = field(default_factory=list)
 
 
 #: A layer provider: called each tick with (simulation, tick) and returning an Overlay
@@ -175,18 +181,58 @@ class Simulation:
 
     # ------------------------------------------------------------------ ticking
     def step(self) -> TickResult:
-        """Advance one tick and return every character's pose and the tick's events."""
+        """Advance one tick and return every character's pose and the tick's events.
+
+        Faults are isolated (``engine.idle.faults``): a character whose motion state or
+        pose is not finite is reset (``TickResult.faults``, its row invalid this tick), a
+        non-finite gesture overlay row is dropped, and a layer provider that raises
+        contributes nothing this tick; every other character steps as usual.
+        """
         self.tick += 1
         events: list[FeedbackEvent] = []
         overlays: list[Overlay] = []
+        faults: list[Fault] = []
         for provider in self.layers:
-            ov, ev = provider(self, self.tick)
+            try:
+                ov, ev = provider(self, self.tick)
+            except Exception as e:  # one layer's failure: the crowd idles this tick
+                name = getattr(provider, "__qualname__", type(provider).__name__)
+                faults.append(Fault(-1, "layer", f"{name} raised {type(e).__name__}: {e}"))
+                continue
             events.extend(ev)
             if ov is not None and ov.slots.size:
                 overlays.append(ov)
         overlay = _merge_overlays(overlays)
-        poses = self.crowd.step(self.tick, overlay)
-        return TickResult(self.tick, poses, self._ids_of(poses.slots), events)
+        crowd = self.crowd
+        if overlay is not None:
+            bad_ov = F.overlay_faults(overlay)
+            if bad_ov.any():
+                for s in overlay.slots[bad_ov].tolist():
+                    faults.append(Fault(s, "overlay", "gesture overlay not finite (dropped)"))
+                keep = ~bad_ov
+                overlay = Overlay(overlay.slots[keep], overlay.expmap[keep], overlay.weight[keep])
+        idx = crowd.slots()
+        bad = F.state_faults(crowd, idx)
+        if bad.any():  # reset before the kernels read outside the database
+            slots = idx[bad]
+            faults.extend(Fault(s, "state", "motion state not finite or out of range (reset)")
+                          for s in slots.tolist())  # fmt: skip
+            F.reset_slots(crowd, slots, self.tick - 1)
+        poses = crowd.step(self.tick, overlay)
+        valid = None
+        bad_rows = F.pose_faults(poses)
+        if bad_rows.any():
+            rows = np.flatnonzero(bad_rows)
+            slots = poses.slots[rows]
+            F.blank_rows(poses, rows, crowd.position[slots])
+            faults.extend(Fault(s, "pose", "pose not finite (invalid this tick, reset)")
+                          for s in slots.tolist())  # fmt: skip
+            F.reset_slots(crowd, slots, self.tick)
+            valid = ~bad_rows
+        if faults:
+            faults = [f if f.slot < 0 else replace(f, character=self._slot_ids.get(f.slot))
+                      for f in faults]  # fmt: skip
+        return TickResult(self.tick, poses, self._ids_of(poses.slots), events, valid, faults)
 
     def _ids_of(self, slots: NDArray[np.int64]) -> NDArray[np.object_]:
         """``(N,)`` read-only object array, the ids of the characters in ``slots (N,)``;
