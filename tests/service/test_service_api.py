@@ -380,8 +380,8 @@ def test_refused_settings(capsys: pytest.CaptureFixture[str]) -> None:
     cases = [
         (["--host", "0.0.0.0"], ["refusing to listen on 0.0.0.0", "--insecure-bind"]),
         (["--tick-rate", "500"], ["tick_rate", "120"]),
-        (["--api-key", "short=control"], ["8 characters"]),
-        (["--api-key", "longenoughkey=root"], ["scopes", "admin"]),
+        (["--api-key", "short=control"], ["16 characters"]),
+        (["--api-key", "longenoughkey-0001=root"], ["scopes", "admin"]),
         (["--max-body-bytes", "10"], ["max_body_bytes", "1024"]),
         (["--config", "/nonexistent/posecast.toml"], ["does not exist"]),
     ]

@@ -312,17 +312,17 @@ def test_table_mirror_catches_up_with_deltas_or_the_full_table() -> None:
 
 # --------------------------------------------------------------------------- auth
 def test_keys_scopes_and_loopback() -> None:
-    s = Settings(api_keys={"k-stream-0001": [Scope.STREAM], "k-admin-00001": [Scope.ADMIN]})
+    s = Settings(api_keys={"k-stream-00000001": [Scope.STREAM], "k-admin-000000001": [Scope.ADMIN]})
     a = Authenticator(s)
-    p = a.authenticate({"authorization": "Bearer k-stream-0001"}, None, "10.0.0.9")
+    p = a.authenticate({"authorization": "Bearer k-stream-00000001"}, None, "10.0.0.9")
     assert p.allows(Scope.STREAM) and not p.allows(Scope.CONTROL)
-    assert a.authenticate({"x-api-key": "k-admin-00001"}, None, None).allows(Scope.CONTROL)
-    assert a.authenticate({}, "k-stream-0001", None).id == p.id and "k-stream" not in p.id
+    assert a.authenticate({"x-api-key": "k-admin-000000001"}, None, None).allows(Scope.CONTROL)
+    assert a.authenticate({}, "k-stream-00000001", None).id == p.id and "k-stream" not in p.id
     with pytest.raises(AuthError, match="API key is required") as e:
         a.authenticate({}, None, "127.0.0.1")
     assert e.value.status == 401
     with pytest.raises(AuthError, match="not known"):
-        a.authenticate({"authorization": "Bearer k-stream-0002"}, None, None)
+        a.authenticate({"authorization": "Bearer k-stream-00000002"}, None, None)
     with pytest.raises(AuthError, match="scope 'admin'") as e2:
         Authenticator.require(p, Scope.ADMIN, "creating characters")
     assert e2.value.status == 403
@@ -353,7 +353,7 @@ def test_settings_sources_and_priority(tmp_path: Path, monkeypatch: pytest.Monke
     cfg = tmp_path / "posecast.toml"
     cfg.write_text(
         "tick_rate = 60\nseed = 3\n[limits]\nmax_body_bytes = 4096\n"
-        'max_characters = 50\n[api_keys]\n"file-key-0001" = ["stream"]\n'
+        'max_characters = 50\n[api_keys]\n"file-key-00000001" = ["stream"]\n'
     )
     monkeypatch.setenv("POSECAST_SEED", "7")
     monkeypatch.setenv("POSECAST_LIMITS__MAX_CHARACTERS", "60")
@@ -361,7 +361,7 @@ def test_settings_sources_and_priority(tmp_path: Path, monkeypatch: pytest.Monke
     assert s.tick_rate == 60 and s.seed == 7 and s.port == 9000
     assert s.limits.max_body_bytes == 4096 and s.limits.max_characters == 60
     assert s.limits.slow_subscriber_seconds == 2.0
-    assert s.api_keys == {"file-key-0001": [Scope.STREAM]}
+    assert s.api_keys == {"file-key-00000001": [Scope.STREAM]}
     cfg.write_text("tick_rte = 60\n")
     with pytest.raises(ValueError, match="tick_rte"):
         load_settings(cfg)
@@ -441,7 +441,7 @@ def test_wide_vectors_off_in_the_settings_is_respected(starter_db_file: Path) ->
 def test_bind_rule() -> None:
     check_bind(Settings(host="127.0.0.1"))
     check_bind(Settings(host="localhost"))
-    check_bind(Settings(host="0.0.0.0", api_keys={"some-key-0001": [Scope.ADMIN]}))
+    check_bind(Settings(host="0.0.0.0", api_keys={"some-key-00000001": [Scope.ADMIN]}))
     check_bind(Settings(host="0.0.0.0", insecure_bind=True))
     with pytest.raises(SettingsError, match=r"refusing to listen on 0\.0\.0\.0"):
         check_bind(Settings(host="0.0.0.0"))

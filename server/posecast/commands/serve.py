@@ -25,6 +25,11 @@ LIMIT_FLAGS = {
     "stream_send_buffer_bytes": int,
     "stream_write_limit_bytes": int,
     "control_queue_messages": int,
+    "header_timeout_seconds": float,
+    "keep_alive_seconds": int,
+    "max_connections": int,
+    "auth_failures_per_second": float,
+    "auth_failure_burst": int,
 }
 
 
@@ -54,6 +59,20 @@ def register(sub: Any) -> None:
         action="append",
         metavar="KEY=SCOPES",
         help="an API key and its comma-separated scopes (stream, control, admin); repeatable",
+    )
+    p.add_argument(
+        "--allowed-origin",
+        action="append",
+        metavar="ORIGIN",
+        help="a web origin (scheme://host[:port], or '*') whose pages may call the API and "
+        "open sockets; repeatable (default: same origin only)",
+    )
+    p.add_argument(
+        "--allowed-host",
+        action="append",
+        metavar="NAME",
+        help="a host name the server answers to (Host header); repeatable (default without "
+        "keys: localhost, 127.0.0.1, ::1 and the bind address)",
     )
     p.add_argument(
         "--insecure-bind",
@@ -171,6 +190,10 @@ def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
         out["vmc"] = [str(parse_vmc_target(t, allow_remote=remote)) for t in args.vmc]
     if args.api_key:
         out["api_keys"] = parse_api_keys(args.api_key)
+    if args.allowed_origin:
+        out["allowed_origins"] = args.allowed_origin
+    if args.allowed_host:
+        out["allowed_hosts"] = args.allowed_host
     limits = {n: getattr(args, n) for n in LIMIT_FLAGS if getattr(args, n, None) is not None}
     if limits:
         out["limits"] = limits

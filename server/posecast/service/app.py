@@ -16,6 +16,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, WebSocket
+from starlette.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from posecast.engine.database.motiondb import MotionDB
@@ -27,6 +28,7 @@ from .broadcast import PATH, BroadcastServer, bind_stream_socket, event_loop_nam
 from .demo import start_demo
 from .errors import ApiError, error_body, install_error_handlers
 from .metrics import Metrics
+from .origins import OriginPolicy
 from .recording import Recordings
 from .routes import ROUTERS
 from .settings import Settings
@@ -62,15 +64,34 @@ class BodyTooLarge(ApiError):
 
 
 class HttpGuard:
-    """Pure ASGI: refuses bodies over the limit (before reading them when Content-Length
-    says so, else as they stream in) and counts answers by method and status."""
+    """Pure ASGI: refuses requests and WebSocket handshakes whose Host or Origin header the
+    server does not answer (:mod:`.origins`, 403), bodies over the limit (before reading
+    them when Content-Length says so, else as they stream in), and counts answers by
+    method and status."""
 
-    def __init__(self, app: ASGIApp, limit: int, metrics: Metrics) -> None:
+    def __init__(
+        self, app: ASGIApp, limit: int, metrics: Metrics, origins: OriginPolicy | None = None
+    ) -> None:
         self.app = app
         self.limit = limit
         self.metrics = metrics
+        self.origins = origins
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        if self.origins is not None:
+            host = origin = None
+            for name, value in scope["headers"]:
+                if name == b"host":
+                    host = value.decode("latin-1")
+                elif name == b"origin":
+                    origin = value.decode("latin-1")
+            why = self.origins.check(host, origin, scope.get("scheme", "http"))
+            if why is not None:
+                await self._forbid(scope, send, why)
+                return
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
@@ -107,6 +128,23 @@ class HttpGuard:
             await self.app(scope, limited_receive, counting_send)
         finally:
             self.metrics.requests.inc(1.0, method, str(status["code"]))
+
+    async def _forbid(self, scope: Scope, send: Send, why: str) -> None:
+        self.metrics.errors.inc(1.0, "forbidden")
+        body = json.dumps(error_body("forbidden", why)).encode()
+        headers = [(b"content-type", b"application/json"),
+                   (b"content-length", str(len(body)).encode())]  # fmt: skip
+        if scope["type"] == "http":
+            self.metrics.requests.inc(1.0, scope["method"], "403")
+            await send({"type": "http.response.start", "status": 403, "headers": headers})
+            await send({"type": "http.response.body", "body": body})
+        elif "websocket.http.response" in scope.get("extensions", {}):
+            # refused before the handshake completes: a plain HTTP 403 with the reason
+            await send({"type": "websocket.http.response.start", "status": 403,
+                        "headers": headers})  # fmt: skip
+            await send({"type": "websocket.http.response.body", "body": body})
+        else:
+            await send({"type": "websocket.close", "code": 1008, "reason": "forbidden"})
 
     async def _refuse(self, send: Send) -> None:
         code = ErrorCode.BODY_TOO_LARGE
@@ -148,8 +186,9 @@ def create_app(
         log.info("engine warmed up in %.2f s", warm)
         state.start()
         sock = stream_socket if stream_socket is not None else bind_stream_socket(settings)
-        stream = BroadcastServer(state, sock) if sock is not None else None
+        stream = BroadcastServer(state, sock, origins) if sock is not None else None
         if stream is not None:
+            origins.add_ports([stream.port])
             await stream.start()
             log.info(
                 "broadcast stream on port %d%s (event loop %s)",
@@ -211,6 +250,19 @@ def create_app(
     async def control(ws: WebSocket) -> None:
         await serve_socket(app.state.posecast, ws, "control")
 
-    app.add_middleware(HttpGuard, limit=settings.limits.max_body_bytes, metrics=metrics)
+    origins = OriginPolicy(settings)
+    app.state.origins = origins
+    if settings.allowed_origins:  # CORS answers for the pages allowed (preflights too)
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=["*"] if "*" in settings.allowed_origins else settings.allowed_origins,
+            allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
+            allow_headers=["Authorization", "X-API-Key", "Content-Type"],
+            expose_headers=["Location", "Retry-After"],
+            max_age=600,
+        )
+    app.add_middleware(
+        HttpGuard, limit=settings.limits.max_body_bytes, metrics=metrics, origins=origins
+    )
     app.add_middleware(TransportCapture)
     return app

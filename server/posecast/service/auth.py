@@ -5,6 +5,13 @@ browser API cannot set headers) the query parameter ``?key=KEY``. Scopes nest:
 ``stream`` < ``control`` < ``admin`` (a control key may also stream; admin may do all).
 Without configured keys every request is allowed, but only from loopback addresses
 unless the server was started with ``insecure_bind``.
+
+Rate limits (:class:`RateLimiter`) count per key; without keys, per client address, and
+on loopback (where every local program has the same address) per connection (address
+and port), so one flooding client does not lock the others out. Failed authentications
+are limited per client address (``limits.auth_failures_per_second``, burst
+``limits.auth_failure_burst``): past them, every request from that address that needs a
+key gets 429 without its key being looked at, so guessing keys costs a second a guess.
 """
 
 from __future__ import annotations
@@ -39,14 +46,19 @@ class Principal:
 class AuthError(Exception):
     """Authentication failed: ``status`` 401 (no or unknown key) or 403 (scope, address)."""
 
-    def __init__(self, status: int, code: ErrorCode, message: str) -> None:
+    def __init__(
+        self, status: int, code: ErrorCode, message: str, retry_after: float = 0.0
+    ) -> None:
         super().__init__(message)
         self.status = status
         self.code = code
         self.message = message
+        self.retry_after = retry_after
 
     def to_api_error(self) -> ApiError:
         headers = {"WWW-Authenticate": 'Bearer realm="posecast"'} if self.status == 401 else {}
+        if self.status == 429:
+            headers["Retry-After"] = str(max(1, math.ceil(self.retry_after)))
         return ApiError(self.status, self.code, self.message, headers)
 
 
@@ -66,18 +78,26 @@ def _is_loopback(host: str | None) -> bool:
 class Authenticator:
     """Checks keys and scopes (constant-time comparison of key digests)."""
 
-    def __init__(self, settings: Settings) -> None:
+    def __init__(self, settings: Settings, clock: Callable[[], float] = time.monotonic) -> None:
         self.enabled = settings.auth_enabled
         self.loopback_only = not settings.auth_enabled and not settings.insecure_bind
         self._keys = [
             (_digest(k), frozenset(v), "key:" + hashlib.sha256(k.encode()).hexdigest()[:8])
             for k, v in settings.api_keys.items()
         ]
+        lim = settings.limits
+        self.failures = RateLimiter(lim.auth_failures_per_second, lim.auth_failure_burst, clock)
 
     def authenticate(
-        self, headers: Mapping[str, str], query_key: str | None, client_host: str | None
+        self,
+        headers: Mapping[str, str],
+        query_key: str | None,
+        client_host: str | None,
+        client_port: int | None = None,
     ) -> Principal:
-        """The principal of a request, or ``AuthError``."""
+        """The principal of a request, or ``AuthError`` (401, 403, or 429 for an address
+        past its failed authentications). ``client_port`` makes loopback clients without
+        keys rate-limited per connection."""
         if not self.enabled:
             if self.loopback_only and not _is_loopback(client_host):
                 raise AuthError(
@@ -85,9 +105,24 @@ class Authenticator:
                     ErrorCode.FORBIDDEN,
                     "this server has no API keys configured and serves loopback clients only",
                 )
-            return Principal(f"addr:{client_host}", frozenset(Scope))
+            who = f"addr:{client_host}"
+            if client_port is not None and _is_loopback(client_host):
+                who += f":{client_port}"
+            return Principal(who, frozenset(Scope))
+        address = f"addr:{client_host}"
+        wait = self.failures.wait(address)
+        if wait > 0:
+            raise AuthError(
+                429,
+                ErrorCode.RATE_LIMITED,
+                f"too many failed authentications from this address (more than "
+                f"{self.failures.rate:g} per second after {self.failures.burst:g}); retry in "
+                f"{wait:.1f} s",
+                wait,
+            )
         key = _key_from(headers, query_key)
         if key is None:
+            self.failures.check(address)
             raise AuthError(
                 401,
                 ErrorCode.UNAUTHORIZED,
@@ -100,6 +135,7 @@ class Authenticator:
             if hmac.compare_digest(digest, d):
                 match = (scopes, name)
         if match is None:
+            self.failures.check(address)
             raise AuthError(401, ErrorCode.UNAUTHORIZED, "the API key is not known to this server")
         return Principal(match[1], match[0])
 
@@ -156,6 +192,15 @@ class RateLimiter:
         if len(self._buckets) > 100_000:  # forget idle clients (addresses without keys)
             self._buckets = {k: v for k, v in self._buckets.items() if now - v[1] < 60.0}
         return (cost - tokens) / self.rate
+
+    def wait(self, who: str, cost: float = 1.0) -> float:
+        """Seconds until ``who`` could take ``cost`` tokens (0: now), taking none."""
+        if self.rate <= 0:
+            return 0.0
+        now = self.clock()
+        tokens, last = self._buckets.get(who, (self.burst, now))
+        tokens = min(self.burst, tokens + (now - last) * self.rate)
+        return 0.0 if tokens >= cost else (cost - tokens) / self.rate
 
     def api_error(self, wait: float) -> ApiError:
         return ApiError(

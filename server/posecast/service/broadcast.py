@@ -23,6 +23,8 @@ HTTP port is 0; 0: any free port; -1: off). It is announced as ``stream_port`` i
 from __future__ import annotations
 
 import asyncio
+import functools
+import json
 import logging
 import socket
 from urllib.parse import parse_qsl, urlsplit
@@ -37,7 +39,9 @@ from posecast_protocol.wire import Format
 
 from .. import __version__
 from .auth import Principal
+from .errors import error_body
 from .fanout import BroadcastConnection
+from .origins import OriginPolicy
 from .settings import Settings
 from .sockets import Refusal, SessionBase, admit
 from .state import ServiceState
@@ -150,19 +154,34 @@ class BroadcastSession(SessionBase):
             pass
 
 
-def _not_found(connection: ServerConnection, request: Request) -> Response | None:
+def _check_request(
+    origins: OriginPolicy | None, connection: ServerConnection, request: Request
+) -> Response | None:
+    """404 for another path; 403 for a Host or Origin the server does not answer
+    (:mod:`.origins`), before the handshake."""
     path = urlsplit(request.path).path
     if path != PATH:
         return connection.respond(404, f"the broadcast stream port serves {PATH} only\n")
+    if origins is not None:
+        why = origins.check(request.headers.get("Host"), request.headers.get("Origin"))
+        if why is not None:
+            body = json.dumps(error_body("forbidden", why))
+            response = connection.respond(403, body)
+            del response.headers["Content-Type"]  # a multi-dict: replace, not add
+            response.headers["Content-Type"] = "application/json"
+            return response
     return None
 
 
 class BroadcastServer:
     """The ``websockets`` server of the broadcast stream, on a socket bound beforehand."""
 
-    def __init__(self, state: ServiceState, sock: socket.socket) -> None:
+    def __init__(
+        self, state: ServiceState, sock: socket.socket, origins: OriginPolicy | None = None
+    ) -> None:
         self.state = state
         self.sock = sock
+        self.origins = origins
         self.port = int(sock.getsockname()[1])
         self.server: Server | None = None
 
@@ -171,7 +190,8 @@ class BroadcastServer:
         self.server = await serve(
             self._handle,
             sock=self.sock,
-            process_request=_not_found,
+            process_request=functools.partial(_check_request, self.origins),
+            open_timeout=lim.header_timeout_seconds,  # slow or half-open handshakes
             compression=None,  # pose frames are raw arrays: compression costs CPU
             # Larger than our own limit, so that an oversized message gets a precise error
             # from the protocol layer instead of a bare 1009 close (as on the HTTP port).

@@ -468,6 +468,7 @@ class Fanout:
                 pca=self.basis if spec.encoding is Encoding.PCA else None,
                 k=spec.k or None,
                 world_positions=wp,
+                valid=out.valid[rows] if out.valid is not None else None,
             )
             self.metrics.frames_encoded.inc()
             patched: dict[int, bytes] = {0: frame}

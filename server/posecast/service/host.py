@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posecast.engine.core.feedback import FeedbackEvent
+from posecast.engine.idle.faults import Fault
 from posecast.engine.idle.profile import Profile
 from posecast.engine.simulation import Simulation
 from posecast_protocol.schema import CharacterEntry
@@ -80,6 +81,9 @@ class TickOutput:
             made them.
         table_delta: the table change this tick made, or None.
         step_seconds: wall time of the engine step.
+        valid: ``(N,)`` bool, False for rows fault isolation blanked (sent as invalid),
+            or None when every row is valid.
+        faults: the characters isolated this tick (``engine.idle.faults.Fault``).
     """
 
     tick: int
@@ -93,6 +97,8 @@ class TickOutput:
     events: list[FeedbackEvent]
     table_delta: TableDelta | None
     step_seconds: float
+    valid: NDArray[np.bool_] | None = None
+    faults: list[Fault] = field(default_factory=list)
 
 
 #: Called on the loop, in submission order, when an operation has run: (result, error).
@@ -293,6 +299,8 @@ class EngineHost:
             events=res.events,
             table_delta=delta,
             step_seconds=time.perf_counter() - t0,
+            valid=res.valid,
+            faults=res.faults,
         )
         if delta is not None:
             self.table_entries = self._table.entries()

@@ -162,6 +162,16 @@ class Metrics:
         self.ticks_skipped = Counter(
             "posecast_ticks_skipped_total", "Ticks skipped because the ticker was late."
         )
+        self.ticks_failed = Counter(
+            "posecast_ticks_failed_total",
+            "Ticks whose engine step raised (no frame was sent for them).",
+        )
+        self.characters_isolated = Counter(
+            "posecast_characters_isolated_total",
+            "Characters isolated by the tick's fault checks, by kind: state and pose "
+            "(reset), overlay (gesture dropped for a tick), layer (a layer raised).",
+            ("kind",),
+        )
         self.characters = Gauge("posecast_characters", "Characters on the server.")
         self.subscribers = Gauge("posecast_subscribers", "Active stream subscriptions.")
         self.stream_connections = Gauge("posecast_stream_connections", "Open /v1/stream sockets.")

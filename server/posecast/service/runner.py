@@ -18,6 +18,8 @@ from fastapi import FastAPI
 
 from .app import create_app
 from .broadcast import PATH, bind_stream_socket, event_loop_name
+from .connections import ConnectionGuard, automatic_cap, guarded_protocol, raise_open_files
+from .logs import install_redaction
 from .settings import Settings, SettingsError, check_bind
 
 #: The line printed once the server accepts connections (tools parse it).
@@ -69,6 +71,10 @@ def build_server(
 ) -> tuple[PosecastServer, socket.socket]:
     """The server and its bound socket (raises ``SettingsError`` for a refused bind)."""
     check_bind(settings)
+    install_redaction()  # no API key reaches a log line of this process from now on
+    lim = settings.limits
+    cap = lim.max_connections or automatic_cap(raise_open_files())
+    guard = ConnectionGuard(cap, lim.header_timeout_seconds)
     try:
         stream_sock = bind_stream_socket(settings)
     except ValueError as e:
@@ -80,7 +86,9 @@ def build_server(
             stream_sock.close()
         raise
     app = create_app(settings, stream_socket=stream_sock)
+    app.state.connections = guard
     host, port = sock.getsockname()[:2]
+    app.state.origins.add_ports([port])
     shown = f"[{host}]" if ":" in host else host
     stream_url = None
     if stream_sock is not None:
@@ -96,6 +104,10 @@ def build_server(
         ws_max_size=4 * settings.limits.max_ws_message_bytes,
         ws_per_message_deflate=False,  # pose frames are raw arrays: compression costs CPU
         timeout_graceful_shutdown=5,
+        http=guarded_protocol(guard),  # header timeout and connection cap
+        timeout_keep_alive=lim.keep_alive_seconds,
+        # no uvicorn-level cap (it answers 503 to everyone, health included): the guard
+        # closes idle connections instead
         **uvicorn_options,
     )
     return PosecastServer(config, app, f"http://{shown}:{port}", stream_url), sock

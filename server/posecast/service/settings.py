@@ -10,6 +10,7 @@ names (``tick_rate = 60``, ``[limits]``, ``[api_keys]``). Unknown keys are error
 from __future__ import annotations
 
 import ipaddress
+import re
 import socket
 from enum import StrEnum
 from pathlib import Path
@@ -24,6 +25,12 @@ from pydantic_settings import (
 )
 
 from posecast.engine.idle.kernels import numba_available
+
+#: Shortest API key accepted (characters): 16 random characters of a 64-symbol alphabet
+#: are 96 bits, beyond guessing at any rate the server allows.
+MIN_KEY_LENGTH = 16
+#: The names a loopback server answers to besides its bind address (``allowed_hosts``).
+LOOPBACK_HOSTS = ("localhost", "127.0.0.1", "::1")
 
 
 class Scope(StrEnum):
@@ -92,6 +99,33 @@ class Limits(BaseModel):
         description="unsent messages queued for one control socket before "
         "it is disconnected as too slow",
     )
+    header_timeout_seconds: float = Field(
+        default=10.0,
+        gt=0.0,
+        le=600.0,
+        description="an HTTP connection must send a request's complete headers within "
+        "this long of opening (or of its last answer) or it is closed; also the broadcast "
+        "port's handshake timeout",
+    )
+    keep_alive_seconds: int = Field(
+        default=5, ge=1, le=600, description="idle HTTP keep-alive connections close after"
+    )
+    max_connections: int = Field(
+        default=0,
+        ge=0,
+        description="open TCP connections on the HTTP port (sockets included); at the cap "
+        "the oldest idle HTTP connection is closed for a new one; 0 = automatic (the "
+        "process's open-file limit less a reserve)",
+    )
+    auth_failures_per_second: float = Field(
+        default=1.0,
+        gt=0.0,
+        description="failed authentications allowed per second per client address (after "
+        "the burst); beyond, every request from that address gets 429 until it refills",
+    )
+    auth_failure_burst: int = Field(
+        default=20, ge=1, description="failed authentications allowed at once per address"
+    )
 
 
 class Settings(BaseSettings):
@@ -128,6 +162,18 @@ class Settings(BaseSettings):
         default=False, description="allow listening on a non-loopback address without API keys"
     )
     limits: Limits = Field(default_factory=lambda: Limits())
+    allowed_origins: list[str] = Field(
+        default_factory=list,
+        description="web origins (scheme://host[:port]) whose pages may use the API and "
+        "open sockets (CORS, WebSocket Origin check); '*' = any; empty = same origin only "
+        "(requests without an Origin header, e.g. from programs, are not affected)",
+    )
+    allowed_hosts: list[str] = Field(
+        default_factory=list,
+        description="host names the server answers to (the Host header; DNS rebinding); "
+        "empty: the loopback names and the bind address when the server has no API keys, "
+        "any name when it has",
+    )
     demo: int = Field(
         default=0, ge=0, le=1000, description="characters of the demo crowd (0 = none)"
     )
@@ -173,8 +219,8 @@ class Settings(BaseSettings):
     @classmethod
     def _check_keys(cls, v: dict[str, list[Scope]]) -> dict[str, list[Scope]]:
         for key, scopes in v.items():
-            if len(key) < 8:
-                raise ValueError("API keys must have at least 8 characters")
+            if len(key) < MIN_KEY_LENGTH:
+                raise ValueError(f"API keys must have at least {MIN_KEY_LENGTH} characters")
             if not key.isprintable() or any(c.isspace() for c in key):
                 raise ValueError("API keys must be printable and contain no whitespace")
             if not scopes:
@@ -193,9 +239,39 @@ class Settings(BaseSettings):
         del dotenv_settings, file_secret_settings
         return (init_settings, env_settings, TomlConfigSettingsSource(settings_cls))
 
+    @field_validator("allowed_origins")
+    @classmethod
+    def _check_origins(cls, v: list[str]) -> list[str]:
+        out = []
+        for o in v:
+            o = o.strip().rstrip("/").lower()
+            if o != "*" and not re.fullmatch(r"https?://[^/\s?#]+", o):
+                raise ValueError(f"allowed origin {o!r} must be scheme://host[:port] or '*'")
+            out.append(o)
+        return out
+
+    @field_validator("allowed_hosts")
+    @classmethod
+    def _check_hosts(cls, v: list[str]) -> list[str]:
+        out = []
+        for h in v:
+            h = h.strip().lower()
+            if not h or any(c.isspace() or c in "/?#@" for c in h):
+                raise ValueError(f"allowed host {h!r} must be a host name or address")
+            out.append(h)
+        return out
+
     @property
     def auth_enabled(self) -> bool:
         return bool(self.api_keys)
+
+    def host_names(self) -> frozenset[str] | None:
+        """The Host header names accepted (lower case, without port), or None for any."""
+        if self.allowed_hosts:
+            return frozenset(h.strip("[]") for h in self.allowed_hosts)
+        if self.auth_enabled or not is_loopback(self.host):
+            return None
+        return frozenset({*LOOPBACK_HOSTS, self.host.strip("[]").lower()})
 
 
 class SettingsError(ValueError):

@@ -23,6 +23,9 @@ log = logging.getLogger("posecast.ticker")
 
 #: Called once per tick with the tick's scheduled time (Unix seconds).
 TickFn = Callable[[float], Awaitable[None]]
+#: Seconds between two log lines about failing ticks (a failure every tick would
+#: otherwise write a traceback 30 times a second).
+LOG_INTERVAL = 10.0
 
 
 class Ticker:
@@ -30,7 +33,9 @@ class Ticker:
 
     Args:
         rate: ticks per second.
-        tick_fn: the tick's work; an exception it raises is logged and counted, and the
+        tick_fn: the tick's work; an exception it raises is counted
+            (``posecast_ticks_failed_total``) and logged (the first with its traceback,
+            then one summary line per ``LOG_INTERVAL`` while failures go on), and the
             ticker goes on with the next deadline.
         metrics: where lateness, durations and skipped ticks go.
         clock: the monotonic clock (seconds), injectable for tests.
@@ -55,6 +60,10 @@ class Ticker:
         self.deadline_index = 0
         self.skipped = 0
         self.failures = 0
+        #: Monotonic time and description of the last failed tick (None: none yet).
+        self.last_failure: tuple[float, str] | None = None
+        self._logged_at = -math.inf
+        self._unlogged = 0
         self._stop = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
 
@@ -65,6 +74,28 @@ class Ticker:
         self._stop.set()
         if self._task is not None:
             await self._task
+
+    def _failed(self, n: int, e: Exception) -> None:
+        self.failures += 1
+        self.metrics.ticks_failed.inc()
+        now = self.clock()
+        self.last_failure = (now, f"{type(e).__name__}: {e}"[:300])
+        if now - self._logged_at >= LOG_INTERVAL:
+            if self._unlogged:
+                log.error("tick %d failed (%d more failures since the last report): %s",
+                          n, self._unlogged, self.last_failure[1])  # fmt: skip
+            else:
+                log.exception("tick %d failed", n)
+            self._logged_at = now
+            self._unlogged = 0
+        else:
+            self._unlogged += 1
+
+    def failing_since(self, window: float) -> str | None:
+        """The last failure's description if a tick failed within ``window`` seconds."""
+        if self.last_failure is None or self.clock() - self.last_failure[0] > window:
+            return None
+        return self.last_failure[1]
 
     async def run(self) -> None:
         period = self.period
@@ -97,9 +128,8 @@ class Ticker:
             t0 = time.perf_counter()
             try:
                 await self.tick_fn(self.stamp(deadline))  # the tick's time: its deadline
-            except Exception:
-                self.failures += 1
-                log.exception("tick %d failed", n)
+            except Exception as e:
+                self._failed(n, e)
             self.metrics.tick_duration.observe(time.perf_counter() - t0)
             self.metrics.ticks.inc()
             n += 1
