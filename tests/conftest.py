@@ -79,7 +79,13 @@ def mocap_db(mocap_db_build: tuple[Path, float]) -> Path:
 class RunningServer:
     """A ``posecast serve`` subprocess: ``url``, its log file, ``stop()``."""
 
-    def __init__(self, args: list[str], log_path: Path, env: dict[str, str] | None = None):
+    def __init__(
+        self,
+        args: list[str],
+        log_path: Path,
+        env: dict[str, str] | None = None,
+        nofile: int | None = None,
+    ):
         import subprocess
         import sys
 
@@ -87,8 +93,19 @@ class RunningServer:
         self.log_path = log_path
         self._log = open(log_path, "wb")
         cmd = [sys.executable, "-m", "posecast.cli", "serve", "--port", "0", *args]
+
+        def limit_files() -> None:  # in the child: its open-file limit (soft and hard)
+            import resource
+
+            assert nofile is not None
+            resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile))
+
         self.proc = subprocess.Popen(
-            cmd, stdout=self._log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})}
+            cmd,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, **(env or {})},
+            preexec_fn=limit_files if nofile is not None else None,
         )
         self._url: str | None = None
 
@@ -145,14 +162,16 @@ def starter_db_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def serve(tmp_path_factory: pytest.TempPathFactory, starter_db_file: Path):  # type: ignore[no-untyped-def]
     """Factory of ``posecast serve`` subprocesses on the starter database, stopped at the
-    end of the session: ``serve(*flags, env=None) -> RunningServer`` (starts at once;
-    ``.url`` waits until it listens)."""
+    end of the session: ``serve(*flags, env=None, nofile=None) -> RunningServer`` (starts
+    at once; ``.url`` waits until it listens; ``nofile``: its open-file limit)."""
     servers: list[RunningServer] = []
     logs = tmp_path_factory.mktemp("serve")
 
-    def make(*flags: str, env: dict[str, str] | None = None) -> RunningServer:
+    def make(
+        *flags: str, env: dict[str, str] | None = None, nofile: int | None = None
+    ) -> RunningServer:
         args = ["--database", str(starter_db_file), "--log-level", "warning", *flags]
-        srv = RunningServer(args, logs / f"server{len(servers)}.log", env)
+        srv = RunningServer(args, logs / f"server{len(servers)}.log", env, nofile)
         servers.append(srv)
         return srv
 

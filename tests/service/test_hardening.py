@@ -207,3 +207,220 @@ def test_every_field_of_every_request_model_refuses_hostile_values(
     health = api.get("/v1/health").json()
     assert health["status"] == "ok" and health["tick"] > tick0
     api.delete(f"/v1/characters/{cid}")
+
+
+# --------------------------------------------------------------------------- security
+SECRET = "s3cret-log-test-key-000001"
+WRONG = "wrong-log-test-key-0000001"
+
+
+@pytest.fixture(scope="module")
+def keyed(serve: Any) -> RunningServer:
+    """A server with one admin key, logging at info (uvicorn's access log on)."""
+    srv: RunningServer = serve("--api-key", f"{SECRET}=admin", "--log-level", "info",
+                               "--auth-failure-burst", "10", "--auth-failures-per-second",
+                               "2")  # fmt: skip
+    return srv
+
+
+@pytest.fixture(scope="module")
+def open_server(serve: Any) -> RunningServer:
+    """A loopback server without keys: 10 open files per... (see the tests), 5 requests
+    per second per client, a 3 s header timeout, at most 600 open files."""
+    srv: RunningServer = serve("--requests-per-second", "5", "--request-burst", "5",
+                               "--header-timeout-seconds", "3", nofile=600)  # fmt: skip
+    return srv
+
+
+def _ws_url(url: str, path: str, port: int | None = None) -> str:
+    base = url.replace("http://", "ws://")
+    if port is not None:
+        base = base.rsplit(":", 1)[0] + f":{port}"
+    return base + path
+
+
+def test_api_keys_never_reach_the_log(keyed: RunningServer) -> None:
+    """Issue 17, finding 4: ``?key=`` (how browsers and the viewer send keys) was written in
+    plain text by the access log for every page and socket."""
+    import asyncio
+
+    from websockets.asyncio.client import connect
+
+    url = keyed.url
+    stream_port = httpx.get(f"{url}/v1/health").json()["stream_port"]
+    for k in (SECRET, WRONG):
+        httpx.get(f"{url}/v1/characters", params={"key": k})
+        httpx.get(f"{url}/v1/skeleton", headers={"Authorization": f"Bearer {k}"})
+        httpx.get(f"{url}/", params={"key": k, "x": "1"})
+
+    async def sockets() -> None:
+        for k in (SECRET, WRONG):
+            for u in (_ws_url(url, f"/v1/stream?key={k}"),
+                      _ws_url(url, f"/v1/control?format=json&key={k}"),
+                      _ws_url(url, f"/v1/stream?key={k}", stream_port)):  # fmt: skip
+                async with connect(u) as ws:
+                    await ws.recv()
+
+    asyncio.run(sockets())
+    import time
+
+    time.sleep(0.5)
+    log = keyed.log()
+    assert "GET /v1/characters?key=***" in log, log[-2000:]
+    assert "/v1/stream?key=***" in log and "WebSocket" in log
+    assert SECRET not in log and WRONG not in log
+
+
+def test_web_pages_of_other_origins_and_foreign_host_names_are_refused(
+    open_server: RunningServer,
+) -> None:
+    """Issue 17, finding 5: without keys any page the user visited could open /v1/control
+    (cross-site WebSocket hijacking), and DNS rebinding (Host: evil.example) created
+    characters."""
+    import asyncio
+
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import InvalidStatus
+
+    url = open_server.url
+    port = int(url.rsplit(":", 1)[1])
+    stream_port = httpx.get(f"{url}/v1/health").json()["stream_port"]
+    count = httpx.get(f"{url}/v1/characters").json()["count"]
+    r = httpx.post(f"{url}/v1/characters", json={"id": "rebound"},
+                   headers={"Host": f"evil.example:{port}"})  # fmt: skip
+    assert r.status_code == 403 and r.json()["error"]["code"] == "forbidden"
+    assert "evil.example" in r.json()["error"]["message"]
+    r = httpx.post(f"{url}/v1/characters", json={"id": "cross"},
+                   headers={"Origin": "http://evil.example"})  # fmt: skip
+    assert r.status_code == 403 and "evil.example" in r.json()["error"]["message"]
+    assert "access-control-allow-origin" not in r.headers
+    assert httpx.get(f"{url}/v1/characters").json()["count"] == count
+
+    async def handshakes() -> dict[str, int | str]:
+        out: dict[str, int | str] = {}
+        cases = {
+            "control, evil origin": (_ws_url(url, "/v1/control"), "http://evil.example"),
+            "stream, evil origin": (_ws_url(url, "/v1/stream"), "http://evil.example"),
+            "null origin": (_ws_url(url, "/v1/control"), "null"),
+            "broadcast, evil origin": (_ws_url(url, "/v1/stream", stream_port),
+                                       "http://evil.example"),
+            "same origin": (_ws_url(url, "/v1/control"), f"http://127.0.0.1:{port}"),
+            "localhost origin": (_ws_url(url, "/v1/control").replace("127.0.0.1", "localhost"),
+                                 f"http://localhost:{port}"),
+            "broadcast, the page's origin": (_ws_url(url, "/v1/stream", stream_port),
+                                             f"http://127.0.0.1:{port}"),
+            "no origin (a program)": (_ws_url(url, "/v1/control"), None),
+        }  # fmt: skip
+        for name, (u, origin) in cases.items():
+            try:
+                async with connect(u, origin=origin) as ws:  # type: ignore[arg-type]
+                    hello = json.loads(await ws.recv())
+                    out[name] = hello["type"]
+            except InvalidStatus as e:
+                out[name] = e.response.status_code
+        return out
+
+    got = asyncio.run(handshakes())
+    assert got == {
+        "control, evil origin": 403, "stream, evil origin": 403, "null origin": 403,
+        "broadcast, evil origin": 403, "same origin": "hello", "localhost origin": "hello",
+        "broadcast, the page's origin": "hello", "no origin (a program)": "hello",
+    }, got  # fmt: skip
+
+
+def test_allowed_origins_get_cors_answers(serve: Any) -> None:
+    srv: RunningServer = serve("--allowed-origin", "https://app.example")
+    r = httpx.options(f"{srv.url}/v1/characters", headers={
+        "Origin": "https://app.example", "Access-Control-Request-Method": "POST",
+        "Access-Control-Request-Headers": "content-type"})  # fmt: skip
+    assert r.status_code == 200
+    assert r.headers["access-control-allow-origin"] == "https://app.example"
+    r = httpx.get(f"{srv.url}/v1/characters", headers={"Origin": "https://app.example"})
+    assert r.status_code == 200
+    assert r.headers["access-control-allow-origin"] == "https://app.example"
+    r = httpx.get(f"{srv.url}/v1/characters", headers={"Origin": "https://other.example"})
+    assert r.status_code == 403
+    srv.stop()
+
+
+def test_slow_and_idle_connections_do_not_starve_health(open_server: RunningServer) -> None:
+    """Issue 17, finding 6: connections with partial headers stayed open for good, and at
+    the open-file limit /v1/health answered nothing. Here the server may open 600 files;
+    1,000 connections (half idle, half sending a partial request) are held open while
+    health is asked again and again; after the 3 s header timeout the server has closed
+    the slow ones."""
+    import socket
+    import time
+
+    url = open_server.url
+    host, port = url.rsplit("/", 1)[1].rsplit(":", 1)
+    assert httpx.get(f"{url}/v1/health").status_code == 200
+    socks: list[socket.socket] = []
+    try:
+        for i in range(1000):
+            s = socket.create_connection((host, int(port)), timeout=5)
+            if i % 2:
+                s.sendall(b"GET /v1/health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")
+            socks.append(s)
+        t0 = time.monotonic()
+        for _ in range(5):
+            t = time.monotonic()
+            r = httpx.get(f"{url}/v1/health", timeout=5.0)
+            assert r.status_code == 200 and r.json()["status"] in ("ok", "degraded")
+            assert time.monotonic() - t < 2.0
+        time.sleep(max(0.0, 4.5 - (time.monotonic() - t0)))
+        closed = 0
+        for s in socks:  # closed by the server: reading gives EOF (or a reset)
+            s.settimeout(0.01)
+            try:
+                closed += s.recv(1) == b""
+            except TimeoutError:
+                pass
+            except OSError:
+                closed += 1
+        assert closed >= 990, closed
+    finally:
+        for s in socks:
+            s.close()
+    assert httpx.get(f"{url}/v1/health").status_code == 200
+
+
+def test_failed_authentications_are_rate_limited(keyed: RunningServer) -> None:
+    """Issue 17, finding 7: 2,000 wrong keys in 6 s were all answered 401. Now an address
+    gets 10 failures at once and 2 a second: then 429 for every request needing a key,
+    the right one included (so a guess cannot be told apart), until it refills."""
+    import time
+
+    url = keyed.url
+    codes = []
+    with httpx.Client(base_url=url) as c:
+        for i in range(200):
+            codes.append(c.get("/v1/characters", headers=_h(f"guess-number-{i:012d}")).status_code)
+        assert codes[:10] == [401] * 10 and codes.count(429) >= 180, codes
+        r = c.get("/v1/characters", headers=_h(SECRET))
+        assert r.status_code == 429 and int(r.headers["retry-after"]) >= 1
+        assert "failed authentications" in r.json()["error"]["message"]
+        assert c.get("/v1/health").status_code == 200  # needs no key
+        time.sleep(1.2)
+        assert c.get("/v1/characters", headers=_h(SECRET)).status_code == 200
+
+
+def test_loopback_clients_without_keys_have_their_own_rate_buckets(
+    open_server: RunningServer,
+) -> None:
+    """Issue 17, finding 7: without keys every loopback client shared one bucket, so one
+    flooding client locked out the others. 5 requests per second per connection here."""
+    url = open_server.url
+    with httpx.Client(base_url=url) as flood, httpx.Client(base_url=url) as other:
+        codes = [flood.get("/v1/skeleton").status_code for _ in range(30)]
+        assert codes.count(429) >= 20, codes
+        assert other.get("/v1/skeleton").status_code == 200
+
+
+@pytest.mark.parametrize("key", ["short-key-15chr", "x" * 8])
+def test_short_api_keys_are_refused(key: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 17, finding 7: keys of 8 characters were accepted; 16 is the minimum."""
+    from posecast.cli import main
+
+    assert main(["serve", "--port", "0", "--api-key", f"{key}=admin"]) == 2
+    assert "at least 16 characters" in capsys.readouterr().err
