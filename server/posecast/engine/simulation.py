@@ -179,6 +179,67 @@ class Simulation:
         p = self.crowd.position[s]
         return (float(p[0]), float(p[1]), float(p[2])), float(self.crowd.heading[s])
 
+    # ------------------------------------------------------------------ snapshots
+    def snapshot(self) -> dict[str, NDArray[Any]]:
+        """The engine's whole state as new arrays: the crowd's (``Crowd.snapshot``:
+        motion programs, generators, caches, last poses), the tick, the characters (id,
+        slot, seed, name, creation tick, by slot) and the state of every layer provider
+        that has a ``snapshot()`` of its own (``layer.<i>.<name>``). Between two steps only
+        (the service takes it in the tick's thread)."""
+        out = {f"crowd.{k}": v for k, v in self.crowd.snapshot().items()}
+        infos = sorted(self.characters.values(), key=lambda c: c.slot)
+        out["sim.tick"] = np.array(self.tick, np.int64)
+        out["sim.seed"] = np.array(self.seed, np.int64)
+        out["sim.roster_version"] = np.array(self.roster_version, np.int64)
+        out["sim.ids"] = np.array([c.id for c in infos], dtype=str)
+        out["sim.names"] = np.array([c.name for c in infos], dtype=str)
+        out["sim.slots"] = np.array([c.slot for c in infos], np.int64)
+        out["sim.seeds"] = np.array([c.seed for c in infos], np.int64)
+        out["sim.created"] = np.array([c.created_tick for c in infos], np.int64)
+        for i, layer in enumerate(self.layers):
+            snap = getattr(layer, "snapshot", None)
+            if callable(snap):
+                out.update({f"layer.{i}.{k}": v for k, v in snap().items()})
+        return out
+
+    def restore(self, arrays: dict[str, NDArray[Any]]) -> None:
+        """Take the state of a :meth:`snapshot` taken on a simulation of the same database
+        and tick rate (its layers in the same order): from the next step on, it ticks as
+        the snapshotted one would have, bit for bit. Characters added before are replaced.
+
+        Raises:
+            engine.idle.persist.SnapshotError: the arrays do not fit this simulation.
+        """
+        from posecast.engine.idle.persist import SnapshotError
+
+        crowd = {k[6:]: v for k, v in arrays.items() if k.startswith("crowd.")}
+        self.crowd.restore(crowd)
+        ids = [str(v) for v in np.asarray(arrays["sim.ids"]).tolist()]
+        names = [str(v) for v in np.asarray(arrays["sim.names"]).tolist()]
+        slots = np.asarray(arrays["sim.slots"]).tolist()
+        seeds = np.asarray(arrays["sim.seeds"]).tolist()
+        created = np.asarray(arrays["sim.created"]).tolist()
+        if sorted(slots) != np.flatnonzero(self.crowd.active).tolist():
+            raise SnapshotError("the snapshot's characters do not match its active slots")
+        self.tick = int(arrays["sim.tick"])
+        self.roster_version = int(arrays["sim.roster_version"]) + 1  # layers look again
+        self.characters = {}
+        self._slot_ids = {}
+        self._ids_by_slot = np.empty(self.crowd.capacity, dtype=object)
+        for cid, name, slot, seed, tick in zip(ids, names, slots, seeds, created, strict=True):
+            prof = self.crowd.profiles[slot]
+            assert prof is not None
+            self.characters[cid] = CharacterInfo(cid, int(slot), int(seed), prof, name, int(tick))
+            self._slot_ids[int(slot)] = cid
+            self._ids_by_slot[int(slot)] = cid
+        self._ids = None
+        for i, layer in enumerate(self.layers):
+            fn = getattr(layer, "restore", None)
+            prefix = f"layer.{i}."
+            part = {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
+            if callable(fn) and part:
+                fn(part)
+
     # ------------------------------------------------------------------ ticking
     def step(self) -> TickResult:
         """Advance one tick and return every character's pose and the tick's events.

@@ -64,7 +64,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -271,6 +271,32 @@ class Realizer:
         if b is None:
             raise KeyError(f"no block {block_id!r}")
         return {k: dict(v) for k, v in b.times.items()}
+
+    def snapshot(self) -> dict[str, NDArray[Any]]:
+        """The state a restart needs to choose as this realizer would have: its generator
+        (the choice among takes). Running blocks are not part of it: the service ends
+        them (interrupted) before a snapshot that is meant to be resumed."""
+        st = self.rng.bit_generator.state
+        words = [int(st["state"]["state"]), int(st["state"]["inc"])]
+        halves = [w >> s & 0xFFFFFFFFFFFFFFFF for w in words for s in (64, 0)]
+        return {
+            "rng": np.array(halves, np.uint64),
+            "rng_extra": np.array([int(st["has_uint32"]), int(st["uinteger"])], np.uint64),
+        }
+
+    def restore(self, arrays: Mapping[str, NDArray[Any]]) -> None:
+        """Take a :meth:`snapshot`'s generator state."""
+        w = [int(v) for v in np.asarray(arrays["rng"]).tolist()]
+        extra = [int(v) for v in np.asarray(arrays["rng_extra"]).tolist()]
+        bg = np.random.PCG64()
+        bg.state = {
+            "bit_generator": "PCG64",
+            "state": {"state": w[0] << 64 | w[1], "inc": w[2] << 64 | w[3]},
+            "has_uint32": extra[0],
+            "uinteger": extra[1],
+        }
+        self.rng = np.random.Generator(bg)
+        self._builder = None  # it holds the old generator
 
     def interrupt(self, block_id: str, tick: int | None = None) -> bool:
         """Interrupt a pending or running block at ``tick`` (default the next tick).

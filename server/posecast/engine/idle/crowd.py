@@ -455,6 +455,21 @@ class Crowd:
             else:
                 self.next_event[slot] = min(int(self.next_event[slot]), tick)
 
+    def snapshot(self) -> dict[str, NDArray[Any]]:
+        """The whole state as new arrays (``persist.snapshot``: slots, tracks, generators,
+        caches, the last poses, profiles), for :meth:`restore`."""
+        from posecast.engine.idle import persist
+
+        return persist.snapshot(self)
+
+    def restore(self, arrays: dict[str, NDArray[Any]]) -> None:
+        """Take the state of a :meth:`snapshot` (of a crowd on the same database): the next
+        steps give, bit for bit, what the snapshotted crowd's would have given."""
+        from posecast.engine.idle import persist
+
+        poses = persist.restore(self, arrays)
+        self.last_poses = None if poses is None else Poses(**poses)
+
     # ------------------------------------------------------------------ decisions
     def generator(self, slot: int) -> np.random.Generator:
         """A copy of the character's generator in its current state (``streams``)."""

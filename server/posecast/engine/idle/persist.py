@@ -1,0 +1,154 @@
+"""A crowd's state as plain arrays, and back: what an engine snapshot holds.
+
+:func:`snapshot` copies every per-slot array of a ``Crowd`` (every slot of its capacity,
+active or not, so that slots keep their numbers), the tracks, feet, profile parameters
+and random generator states (``Streams``), the emotion smoothing and coefficient caches,
+the last tick's poses, and the profiles (as JSON text, one per slot). :func:`restore`
+puts such arrays into a crowd built on the same database: stepping it then gives, bit
+for bit, the poses and decisions the snapshotted crowd would have given.
+
+Pure: arrays in, arrays out, no I/O (the service writes them; ``service.durable``).
+``tests/engine/test_persist.py`` checks that every per-slot array of the crowd is here,
+so one added to ``Crowd`` later cannot be silently left out.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from posecast.engine.idle.profile import Profile
+
+#: A ``crowd.Crowd`` (not imported: ``Crowd.snapshot`` and ``Crowd.restore`` call this
+#: module, which must not import the crowd back).
+Crowd = Any
+
+#: Format of the arrays (bumped when their meaning changes; restore refuses others).
+VERSION = 1
+#: The crowd's plain per-slot arrays (first axis: the capacity).
+SLOT_ARRAYS = (
+    "active", "phase", "category", "blend_start", "blend_ticks", "next_event", "last_clip",
+    "forced_target", "emotion", "emotion_target", "settled", "lod", "position", "heading",
+    "noise_phase", "noise_amp", "coef", "style_emotion", "style_strength", "spawn_frame",
+)  # fmt: skip
+#: Its per-slot tables (``SlotArrays`` dataclasses): every field of each.
+SLOT_TABLES = ("cur", "prev", "params", "feet", "streams")
+#: Derived from the profiles (performers), recomputed on restore instead of copied.
+DERIVED = ("mask_row",)
+_POSES = ("slots", "root_pos", "rotations", "expmap", "feet", "q16")
+
+
+class SnapshotError(ValueError):
+    """The arrays cannot be restored into this crowd (another format or database)."""
+
+
+def snapshot(crowd: Crowd) -> dict[str, NDArray[Any]]:
+    """Every part of ``crowd``'s state as a new array (copies), keyed by name."""
+    out: dict[str, NDArray[Any]] = {
+        "version": np.array(VERSION),
+        "capacity": np.array(crowd.capacity),
+        "num_clips": np.array(crowd.frames.clip_start.shape[0]),
+        "num_frames": np.array(crowd.frames.expmap.shape[0]),
+        "tick_rate": np.array(crowd.tick_rate),
+        "last_tick": np.array(-1 if crowd.last_tick is None else crowd.last_tick),
+        "settled_dt": np.array(np.nan if crowd._settled_dt is None else crowd._settled_dt),
+        "all_settled": np.array(crowd._all_settled),
+        "fresh": np.array(sorted(crowd._fresh), np.int64),
+        "profiles": np.array(
+            [json.dumps(p.to_dict()) if p is not None else "" for p in crowd.profiles]
+        ),
+    }
+    for name in SLOT_ARRAYS:
+        out[name] = np.array(getattr(crowd, name), copy=True)
+    for table in SLOT_TABLES:
+        t = getattr(crowd, table)
+        for f in t.__dataclass_fields__:
+            out[f"{table}.{f}"] = np.array(getattr(t, f), copy=True)
+    p = crowd.last_poses
+    if p is not None:
+        out["poses.tick"] = np.array(p.tick)
+        for f in _POSES:
+            v = getattr(p, f)
+            if v is not None:
+                out[f"poses.{f}"] = np.array(v, copy=True)
+    return out
+
+
+def restore(crowd: Crowd, arrays: dict[str, NDArray[Any]]) -> dict[str, Any] | None:
+    """Replace ``crowd``'s state by ``arrays`` (from :func:`snapshot` of a crowd on the same
+    database and tick rate); returns the last tick's poses as the fields of a
+    ``crowd.Poses`` (``tick``, ``slots``, ...; None when it had stepped no tick), which
+    the caller puts back.
+
+    Raises:
+        SnapshotError: another format version, database, tick rate, or missing arrays.
+    """
+
+    def get(name: str) -> NDArray[Any]:
+        if name not in arrays:
+            raise SnapshotError(f"the snapshot has no array {name!r}")
+        return np.asarray(arrays[name])
+
+    if int(get("version")) != VERSION:
+        raise SnapshotError(f"snapshot format {int(get('version'))}, this engine reads {VERSION}")
+    if (
+        int(get("num_clips")) != crowd.frames.clip_start.shape[0]
+        or int(get("num_frames")) != crowd.frames.expmap.shape[0]
+    ):
+        raise SnapshotError("the snapshot was taken on another motion database")
+    if float(get("tick_rate")) != crowd.tick_rate:
+        raise SnapshotError(
+            f"the snapshot ran at {float(get('tick_rate')):g} Hz, this crowd at "
+            f"{crowd.tick_rate:g} Hz"
+        )
+    cap = int(get("capacity"))
+    while crowd.capacity < cap:
+        crowd._grow()
+    if crowd.capacity != cap:
+        raise SnapshotError(f"restore into a crowd of capacity {cap} or less, not {crowd.capacity}")
+    for name in SLOT_ARRAYS:
+        a = get(name)
+        cur = getattr(crowd, name)
+        if a.shape != cur.shape:
+            raise SnapshotError(f"{name}: shape {a.shape}, expected {cur.shape}")
+        setattr(crowd, name, a.astype(cur.dtype, copy=True))
+    for table in SLOT_TABLES:
+        t = getattr(crowd, table)
+        for f in t.__dataclass_fields__:
+            cur = getattr(t, f)
+            a = get(f"{table}.{f}")
+            if a.shape != cur.shape:
+                raise SnapshotError(f"{table}.{f}: shape {a.shape}, expected {cur.shape}")
+            setattr(t, f, a.astype(cur.dtype, copy=True))
+    profiles = [Profile.from_dict(json.loads(str(s))) if str(s) else None
+                for s in get("profiles").tolist()]  # fmt: skip
+    if len(profiles) != cap:
+        raise SnapshotError(f"profiles: {len(profiles)} entries for {cap} slots")
+    crowd.profiles = profiles
+    crowd.clip_masks = [None] * cap
+    crowd.mask_row = np.zeros(cap, np.int64)
+    for s in np.flatnonzero(crowd.active).tolist():
+        prof = profiles[s]
+        if prof is None:
+            raise SnapshotError(f"slot {s} is active without a profile")
+        if prof.performers:  # the candidate pool rows of this crowd, not the old one's
+            mask = np.isin(np.asarray(crowd.db.clip_performers), list(prof.performers))
+            crowd.clip_masks[s] = mask
+            crowd.mask_row[s] = crowd._pools.row_of(mask[crowd.lib.decisions.clips])
+    last = int(get("last_tick"))
+    crowd.last_tick = None if last < 0 else last
+    dt = float(get("settled_dt"))
+    crowd._settled_dt = None if np.isnan(dt) else dt
+    crowd._all_settled = bool(get("all_settled"))
+    crowd._fresh = set(get("fresh").tolist())
+    crowd._relayout()
+    if "poses.tick" not in arrays:
+        return None
+    parts: dict[str, Any] = {f: np.array(arrays[f"poses.{f}"]) for f in _POSES
+                             if f"poses.{f}" in arrays}  # fmt: skip
+    parts["slots"].setflags(write=False)
+    parts.setdefault("q16", None)
+    return {"tick": int(get("poses.tick")), **parts}
