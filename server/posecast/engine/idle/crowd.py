@@ -457,7 +457,7 @@ class Crowd:
 
     def snapshot(self) -> dict[str, NDArray[Any]]:
         """The whole state as new arrays (``persist.snapshot``: slots, tracks, generators,
-        caches, the last poses, profiles), for :meth:`restore`."""
+        caches, the last poses, profiles field by field), for :meth:`restore`."""
         from posecast.engine.idle import persist
 
         return persist.snapshot(self)

@@ -3,7 +3,7 @@
 :func:`snapshot` copies every per-slot array of a ``Crowd`` (every slot of its capacity,
 active or not, so that slots keep their numbers), the tracks, feet, profile parameters
 and random generator states (``Streams``), the emotion smoothing and coefficient caches,
-the last tick's poses, and the profiles (as JSON text, one per slot). :func:`restore`
+the last tick's poses, and the profiles (one array per field). :func:`restore`
 puts such arrays into a crowd built on the same database: stepping it then gives, bit
 for bit, the poses and decisions the snapshotted crowd would have given.
 
@@ -14,7 +14,7 @@ so one added to ``Crowd`` later cannot be silently left out.
 
 from __future__ import annotations
 
-import json
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
@@ -45,6 +45,47 @@ class SnapshotError(ValueError):
     """The arrays cannot be restored into this crowd (another format or database)."""
 
 
+#: Separates performer names in ``profile.performers`` (a control character no name has).
+_SEP = "\x1f"
+
+
+def _profile_arrays(profiles: list[Profile | None]) -> dict[str, NDArray[Any]]:
+    """The profiles of every slot as one array per field (``profile.<field>``), with
+    ``profile.present`` False where a slot has none."""
+    out: dict[str, NDArray[Any]] = {"profile.present": np.array([p is not None for p in profiles])}
+    blank = Profile()
+    for f in fields(Profile):
+        vals = [getattr(p if p is not None else blank, f.name) for p in profiles]
+        if f.name == "performers":
+            out["profile.performers"] = np.array([_SEP.join(v) for v in vals], dtype=str)
+        elif f.name == "name":
+            out["profile.name"] = np.array(vals, dtype=str)
+        elif f.name == "adapt_pause":
+            out["profile.adapt_pause"] = np.array(vals, dtype=bool)
+        else:
+            out[f"profile.{f.name}"] = np.array(vals, dtype=np.float64)
+    return out
+
+
+def _profiles_of(arrays: dict[str, NDArray[Any]], n: int) -> list[Profile | None]:
+    try:
+        present = np.asarray(arrays["profile.present"]).tolist()
+        cols = {f.name: np.asarray(arrays[f"profile.{f.name}"]).tolist() for f in fields(Profile)}
+    except KeyError as e:
+        raise SnapshotError(f"the snapshot has no profile array {e}") from None
+    out: list[Profile | None] = []
+    for i in range(min(n, len(present))):
+        if not present[i]:
+            out.append(None)
+            continue
+        d = {k: v[i] for k, v in cols.items()}
+        d["performers"] = tuple(x for x in str(d["performers"]).split(_SEP) if x)
+        d["name"] = str(d["name"])
+        d["adapt_pause"] = bool(d["adapt_pause"])
+        out.append(Profile(**d))
+    return out
+
+
 def snapshot(crowd: Crowd) -> dict[str, NDArray[Any]]:
     """Every part of ``crowd``'s state as a new array (copies), keyed by name."""
     out: dict[str, NDArray[Any]] = {
@@ -57,9 +98,7 @@ def snapshot(crowd: Crowd) -> dict[str, NDArray[Any]]:
         "settled_dt": np.array(np.nan if crowd._settled_dt is None else crowd._settled_dt),
         "all_settled": np.array(crowd._all_settled),
         "fresh": np.array(sorted(crowd._fresh), np.int64),
-        "profiles": np.array(
-            [json.dumps(p.to_dict()) if p is not None else "" for p in crowd.profiles]
-        ),
+        **_profile_arrays(crowd.profiles),
     }
     for name in SLOT_ARRAYS:
         out[name] = np.array(getattr(crowd, name), copy=True)
@@ -123,8 +162,7 @@ def restore(crowd: Crowd, arrays: dict[str, NDArray[Any]]) -> dict[str, Any] | N
             if a.shape != cur.shape:
                 raise SnapshotError(f"{table}.{f}: shape {a.shape}, expected {cur.shape}")
             setattr(t, f, a.astype(cur.dtype, copy=True))
-    profiles = [Profile.from_dict(json.loads(str(s))) if str(s) else None
-                for s in get("profiles").tolist()]  # fmt: skip
+    profiles = _profiles_of({k: v for k, v in arrays.items() if k.startswith("profile.")}, cap)
     if len(profiles) != cap:
         raise SnapshotError(f"profiles: {len(profiles)} entries for {cap} slots")
     crowd.profiles = profiles
