@@ -115,9 +115,7 @@ def test_a_restored_simulation_ticks_on_bit_for_bit(
         np.testing.assert_array_equal(v, b.crowd.snapshot()[k], err_msg=k)
 
 
-def test_a_snapshot_is_refused_by_another_engine(
-    starter_db: MotionDB, lib: IdleLibrary
-) -> None:
+def test_a_snapshot_is_refused_by_another_engine(starter_db: MotionDB, lib: IdleLibrary) -> None:
     a = Simulation(starter_db, library=lib)
     a.add_character("x")
     a.step()

@@ -129,6 +129,9 @@ def register(sub: Any) -> None:
     sd.add_argument("--rate", type=float, default=60.0, help="sends per second on each")
     sd.add_argument("--seconds", type=float, default=5.0, help="measured seconds")
     sd.set_defaults(func=_run_send)
+    from .soak import register as register_soak
+
+    register_soak(bs)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 

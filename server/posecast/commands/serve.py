@@ -61,6 +61,24 @@ def register(sub: Any) -> None:
         help="an API key and its comma-separated scopes (stream, control, admin); repeatable",
     )
     p.add_argument(
+        "--state-dir",
+        metavar="DIR",
+        help="directory of the state kept across restarts (default: "
+        "$XDG_DATA_HOME/posecast/state, i.e. ~/.local/share/posecast/state)",
+    )
+    p.add_argument(
+        "--no-state",
+        dest="state",
+        action="store_false",
+        default=None,
+        help="keep nothing across restarts (everything lives in memory)",
+    )
+    p.add_argument(
+        "--snapshot-seconds",
+        type=float,
+        help="seconds between engine snapshots (default 5; 0 = only at shutdown)",
+    )
+    p.add_argument(
         "--allowed-origin",
         action="append",
         metavar="ORIGIN",
@@ -179,6 +197,9 @@ def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
         "numba_wide",
         "log_level",
         "vmc_allow_remote",
+        "state_dir",
+        "state",
+        "snapshot_seconds",
     ):
         v = getattr(args, name, None)
         if v is not None:

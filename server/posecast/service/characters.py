@@ -8,8 +8,8 @@ without touching engine state that the tick thread may be changing.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from posecast.engine.idle.profile import PRESETS, Profile
@@ -49,11 +49,24 @@ def profile_from(value: str | Mapping[str, object] | None, base: Profile | None 
 
 @dataclass
 class CharacterRecord:
-    """One character as requested; ``index`` is set once the engine has added it."""
+    """One character as requested; ``index`` is set once the engine has added it.
+
+    ``on_change`` (set by the roster) is called whenever ``spec`` or ``created_tick``
+    changes: the server's store writes the character then (``durable``)."""
 
     spec: CharacterSpec
     created_tick: int = 0
     index: int | None = None
+    on_change: Callable[[CharacterRecord], None] | None = field(
+        default=None, repr=False, compare=False
+    )
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        object.__setattr__(self, name, value)
+        if name in ("spec", "created_tick"):
+            hook = getattr(self, "on_change", None)
+            if hook is not None:
+                hook(self)
 
     @property
     def id(self) -> str:
@@ -79,12 +92,22 @@ class CharacterRecord:
 
 
 class Roster:
-    """Characters by id, with the server's character limit."""
+    """Characters by id, with the server's character limit.
 
-    def __init__(self, max_characters: int) -> None:
+    ``on_save(rec)`` and ``on_delete(id)`` (the store's, ``durable``) are called when a
+    character is reserved or changes, and when it is discarded."""
+
+    def __init__(
+        self,
+        max_characters: int,
+        on_save: Callable[[CharacterRecord], None] | None = None,
+        on_delete: Callable[[str], None] | None = None,
+    ) -> None:
         self.max_characters = max_characters
         self.records: dict[str, CharacterRecord] = {}
         self._ids = itertools.count(1)
+        self.on_save = on_save
+        self.on_delete = on_delete
 
     def __len__(self) -> int:
         return len(self.records)
@@ -108,7 +131,15 @@ class Roster:
             )
         rec = CharacterRecord(spec)
         self.records[spec.id] = rec
+        if self.on_save is not None:
+            self.on_save(rec)
+            rec.on_change = self.on_save
         return rec
+
+    def adopt(self, rec: CharacterRecord) -> None:
+        """Hold a character restored from the store (not written back)."""
+        self.records[rec.id] = rec
+        rec.on_change = self.on_save
 
     def get(self, char_id: str) -> CharacterRecord:
         rec = self.records.get(char_id)
@@ -117,7 +148,11 @@ class Roster:
         return rec
 
     def discard(self, char_id: str) -> None:
-        self.records.pop(char_id, None)
+        rec = self.records.pop(char_id, None)
+        if rec is not None:
+            rec.on_change = None
+            if self.on_delete is not None:
+                self.on_delete(char_id)
 
     def list(self) -> list[CharacterRecord]:
         return list(self.records.values())

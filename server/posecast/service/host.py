@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import heapq
 import time
+import uuid
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,7 +42,9 @@ class CharacterSpec:
     """A character as the API asks for it (validated at the edge).
 
     ``position`` metres in the scene, ``heading`` radians about +Y, ``emotion``
-    ``(evaluation, activation)`` in the unit disc.
+    ``(evaluation, activation)`` in the unit disc; ``serial`` tells this creation of the
+    id from another one (``durable``: a character deleted and made anew since the last
+    engine snapshot is not resumed from it).
     """
 
     id: str
@@ -52,6 +55,7 @@ class CharacterSpec:
     heading: float = 0.0
     lod: int = 0
     seed: int | None = None
+    serial: str = field(default_factory=lambda: uuid.uuid4().hex[:16])
 
 
 @dataclass(frozen=True)
@@ -254,13 +258,30 @@ class EngineHost:
             lod=spec.lod,
             name=spec.name,
         )
-        idx = self._table.add(spec.id, spec.name)
-        if info.slot >= self._index_of_slot.size:
-            grown = np.full(max(info.slot + 1, 2 * self._index_of_slot.size), -1, np.int64)
+        info.meta["serial"] = spec.serial
+        return self._enter(spec.id, spec.name, info.slot)
+
+    def _enter(self, char_id: str, name: str, slot: int) -> int:
+        idx = self._table.add(char_id, name)
+        if slot >= self._index_of_slot.size:
+            grown = np.full(max(slot + 1, 2 * self._index_of_slot.size), -1, np.int64)
             grown[: self._index_of_slot.size] = self._index_of_slot
             self._index_of_slot = grown
-        self._index_of_slot[info.slot] = idx
+        self._index_of_slot[slot] = idx
         return idx
+
+    def adopt(self) -> None:
+        """Enter every character the simulation holds into a new table (after a restore,
+        before the ticker starts): indices in slot order, from 0."""
+        self._table = _Table()
+        self._index_of_slot = np.full(max(16, self.sim.crowd.capacity), -1, np.int64)
+        for info in sorted(self.sim.characters.values(), key=lambda c: c.slot):
+            self._enter(info.id, info.name, info.slot)
+        self.tick = self.sim.tick
+
+    def index_of(self, char_id: str) -> int | None:
+        """The table index of a character entered (None: not in the table)."""
+        return self._table.index_of.get(char_id)
 
     def _remove(self, sim: Simulation, char_id: str) -> int:
         slot = sim.get(char_id).slot

@@ -162,6 +162,24 @@ class Settings(BaseSettings):
         default=False, description="allow listening on a non-loopback address without API keys"
     )
     limits: Limits = Field(default_factory=lambda: Limits())
+    state_dir: Path | None = Field(
+        default=None,
+        description="directory of the server's state store (characters, scene points, VMC "
+        "targets, recordings, engine snapshots; service.durable); default: "
+        "$XDG_DATA_HOME/posecast/state (~/.local/share/posecast/state)",
+    )
+    state: bool = Field(
+        default=True,
+        description="keep state across restarts (false: --no-state, everything lives in "
+        "memory and is gone when the process ends)",
+    )
+    snapshot_seconds: float = Field(
+        default=5.0,
+        ge=0.0,
+        le=3600.0,
+        description="seconds between engine snapshots (motion state lost at a crash is at "
+        "most this long); 0 = only at shutdown",
+    )
     allowed_origins: list[str] = Field(
         default_factory=list,
         description="web origins (scheme://host[:port]) whose pages may use the API and "

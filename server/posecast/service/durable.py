@@ -1,0 +1,327 @@
+"""What the server keeps across restarts, on a :class:`~.store.StateStore`.
+
+**Records, on every accepted change** (before the change is acknowledged): each
+character's spec (name, profile, emotion, position, heading, level of detail, seed, and
+the serial of its creation), scene points, VMC targets, recordings (their metadata, and
+a finished take as a blob) and the BML blocks accepted but not yet ended.
+
+**An engine snapshot every** ``snapshot_seconds`` (``Simulation.snapshot``: every motion
+program, generator state and cache, the tick), taken in the tick's thread between two
+steps and written by a worker thread as one blob (numpy ``.npz``).
+
+**On start** (:meth:`Durability.restore`): the snapshot's engine state is restored (the
+crowd resumes where it was), then reconciled with the records, which are newer: a
+character created since the snapshot is added afresh, one deleted since is removed, one
+changed since gets its recorded profile, emotion (its target: it eases there),
+placement and level of detail. Blocks that were running end with feedback saying they
+were interrupted by the restart.
+
+**On SIGTERM** (:meth:`Durability.shutdown`, before the sockets are closed): running
+gestures are interrupted and faded out (their listeners get the interrupted ends), the
+ticker stops, and a last snapshot is taken of the state after the last tick streamed:
+the restarted server's first frame is the tick after it, computed from exactly that
+state. After ``kill -9`` the motion state of at most the last snapshot interval is
+lost (frame numbers resume from the snapshot's tick), never a record.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import logging
+import time
+import uuid
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from posecast.engine.idle.persist import SnapshotError
+from posecast.engine.idle.profile import Profile
+from posecast.engine.simulation import Simulation
+
+from ..formats.bml import BlockProgress, WarningFeedback, feedback_to_json
+from .host import CharacterSpec
+from .store import StateStore
+
+if TYPE_CHECKING:
+    from .characters import CharacterRecord
+    from .state import ServiceState
+
+log = logging.getLogger("posecast.durable")
+
+#: Blob of the engine snapshot.
+SNAPSHOT_BLOB = "engine/snapshot.npz"
+#: Longest a shutdown waits for interrupted gestures to fade out, seconds.
+DRAIN_SECONDS = 2.0
+
+
+def new_serial() -> str:
+    """A fresh creation serial: tells two characters of one id apart across a restart."""
+    return uuid.uuid4().hex[:16]
+
+
+def spec_record(rec: CharacterRecord) -> dict[str, Any]:
+    """The JSON record of a character (``character`` kind)."""
+    s = rec.spec
+    return {
+        "id": s.id,
+        "name": s.name,
+        "profile": s.profile.to_dict(),
+        "emotion": list(s.emotion),
+        "position": list(s.position),
+        "heading": s.heading,
+        "lod": s.lod,
+        "seed": s.seed,
+        "serial": s.serial,
+        "created_tick": rec.created_tick,
+    }
+
+
+def spec_of(d: dict[str, Any]) -> CharacterSpec:
+    """The spec of a ``character`` record (ValueError if it cannot be one)."""
+    e, p = d["emotion"], d["position"]
+    return CharacterSpec(
+        id=str(d["id"]),
+        name=str(d["name"]),
+        profile=Profile.from_dict(d["profile"]),
+        emotion=(float(e[0]), float(e[1])),
+        position=(float(p[0]), float(p[1]), float(p[2])),
+        heading=float(d["heading"]),
+        lod=int(d["lod"]),
+        seed=None if d.get("seed") is None else int(d["seed"]),
+        serial=str(d.get("serial") or new_serial()),
+    )
+
+
+def encode_snapshot(arrays: dict[str, Any]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def decode_snapshot(data: bytes) -> dict[str, Any]:
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+class Durability:
+    """The store of one server and what goes in and out of it.
+
+    Args:
+        store: where (``SqliteStore`` in the state directory, or ``MemoryStore``).
+        snapshot_seconds: seconds between engine snapshots (0: none but the last one).
+        clock: monotonic seconds (tests).
+    """
+
+    def __init__(
+        self,
+        store: StateStore,
+        snapshot_seconds: float = 5.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.store = store
+        self.snapshot_seconds = snapshot_seconds
+        self.clock = clock
+        #: What the start found: the state existed before (the demo crowd is not added
+        #: again), characters restored, from a snapshot of which tick, blocks ended.
+        self.resumed = False
+        self.restored_characters = 0
+        self.snapshot_tick: int | None = None
+        self.interrupted_blocks = 0
+        self.snapshots_written = 0
+        self.last_snapshot_at: float | None = None
+        self.last_snapshot_bytes = 0
+        self.draining = False
+        self._task: asyncio.Task[None] | None = None
+
+    @property
+    def durable(self) -> bool:
+        return bool(self.store.durable)
+
+    # ------------------------------------------------------------------ records
+    def character_saved(self, rec: CharacterRecord) -> None:
+        self.store.put("character", rec.spec.id, spec_record(rec))
+
+    def character_deleted(self, char_id: str) -> None:
+        self.store.delete("character", char_id)
+
+    def block_started(self, char: str, block_id: str, tick: int) -> None:
+        self.store.put("block", f"{char}\x1f{block_id}",
+                       {"character": char, "block": block_id, "tick": tick})  # fmt: skip
+
+    def block_ended(self, char: str, block_id: str) -> None:
+        self.store.delete("block", f"{char}\x1f{block_id}")
+
+    def put(self, kind: str, key: str, value: dict[str, Any]) -> None:
+        self.store.put(kind, key, value)
+
+    def delete(self, kind: str, key: str) -> None:
+        self.store.delete(kind, key)
+
+    # ------------------------------------------------------------------ start
+    def restore(self, st: ServiceState) -> None:
+        """Bring back what the store holds (before the ticker starts; see the module
+        docstring). Marks the state as existing from now on."""
+        store = self.store
+        self.resumed = bool(store.records("meta").get("server"))
+        records = store.records("character")
+        specs: dict[str, CharacterSpec] = {}
+        created: dict[str, int] = {}
+        for key, d in records.items():
+            try:
+                specs[key] = spec_of(d)
+                created[key] = int(d.get("created_tick", 0))
+            except (KeyError, TypeError, ValueError, IndexError) as e:
+                log.error("state: character %r cannot be restored (%s); dropped", key, e)
+                store.delete("character", key)
+        sim = st.sim
+        blob = store.get_blob(SNAPSHOT_BLOB)
+        if blob is not None:
+            try:
+                arrays = decode_snapshot(blob)
+                sim.restore(arrays)
+                for cid, serial in zip(arrays["sim.ids"].tolist(),
+                                       arrays["sim.serials"].tolist(), strict=True):  # fmt: skip
+                    sim.characters[str(cid)].meta["serial"] = str(serial)
+                self.snapshot_tick = sim.tick
+            except (SnapshotError, KeyError, ValueError, OSError) as e:
+                log.warning("state: the engine snapshot cannot be used (%s); characters "
+                            "start afresh", e)  # fmt: skip
+                for cid in list(sim.characters):
+                    sim.remove_character(cid)
+        self._reconcile(sim, specs)
+        st.host.adopt()
+        for cid, spec in specs.items():
+            from .characters import CharacterRecord
+
+            rec = CharacterRecord(spec, created.get(cid, 0), st.host.index_of(cid))
+            st.roster.adopt(rec)
+        self.restored_characters = len(specs)
+        self._end_blocks(st)
+        store.put("meta", "server", {"first_start": store.records("meta").get(
+            "server", {}).get("first_start", time.time()), "last_start": time.time()})  # fmt: skip
+        if specs or self.snapshot_tick is not None:
+            log.info("state: %d characters restored%s", len(specs),
+                     f" (engine snapshot of tick {self.snapshot_tick})"
+                     if self.snapshot_tick is not None else "")  # fmt: skip
+
+    def _reconcile(self, sim: Simulation, specs: dict[str, CharacterSpec]) -> None:
+        """Make the simulation hold exactly the characters of ``specs``, as they say."""
+        for cid, info in list(sim.characters.items()):
+            spec = specs.get(cid)
+            if spec is None or info.meta.get("serial") != spec.serial:
+                sim.remove_character(cid)  # deleted (or made anew) after the snapshot
+        for cid, spec in specs.items():
+            found = sim.characters.get(cid)
+            if found is None:
+                info = sim.add_character(cid, spec.profile, seed=spec.seed, emotion=spec.emotion,
+                                         position=spec.position, heading=spec.heading,
+                                         lod=spec.lod, name=spec.name)  # fmt: skip
+                info.meta["serial"] = spec.serial
+                continue
+            info = found
+            # changed after the snapshot: the records are newer
+            if info.profile != spec.profile:
+                sim.set_profile(cid, spec.profile)
+            slot = info.slot
+            target = sim.crowd.emotion_target[slot]
+            if (float(target[0]), float(target[1])) != spec.emotion:
+                sim.set_emotion(cid, *spec.emotion)
+            if sim.placement(cid) != (spec.position, spec.heading):
+                sim.set_placement(cid, spec.position, spec.heading)
+            if int(sim.crowd.lod[slot]) != spec.lod:
+                sim.set_lod(cid, spec.lod)
+            info.name = spec.name
+
+    def _end_blocks(self, st: ServiceState) -> None:
+        """Blocks that ran when the server stopped: each ends, interrupted, with a
+        warning saying why (``GET .../bml/{block}`` shows it)."""
+        from .control import BlockRecord
+
+        now = st.clock.now()
+        tick = st.sim.tick
+        rate = st.settings.tick_rate
+        for key, d in self.store.records("block").items():
+            self.store.delete("block", key)
+            char, bid, t0 = str(d["character"]), str(d["block"]), int(d.get("tick", tick))
+            rec = BlockRecord(char, bid, t0)
+            warn = WarningFeedback(bid, "CANNOT_CREATE_BEHAVIOR", "the server restarted while "
+                                   "this block ran; it was interrupted", char)  # fmt: skip
+            end = BlockProgress(bid, "end", char, max(0.0, (tick - t0) / rate), tick / rate,
+                                tick, now, interrupted=True)  # fmt: skip
+            rec.feedback = [feedback_to_json(warn), feedback_to_json(end)]
+            rec.done = True
+            st.control.blocks[(char, bid)] = rec
+            self.interrupted_blocks += 1
+        if self.interrupted_blocks:
+            log.info("state: %d BML blocks were running at the stop: ended as interrupted",
+                     self.interrupted_blocks)  # fmt: skip
+
+    # ------------------------------------------------------------------ snapshots
+    def start(self, st: ServiceState) -> None:
+        """Start the periodic snapshots (after the ticker)."""
+        if self.durable and self.snapshot_seconds > 0:
+            self._task = st.spawn(self._loop(st))
+
+    async def _loop(self, st: ServiceState) -> None:
+        while True:
+            await asyncio.sleep(self.snapshot_seconds)
+            try:
+                await self.snapshot(st)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # a full disk must not stop the server: try again later
+                log.exception("state: the engine snapshot could not be written")
+
+    async def snapshot(self, st: ServiceState) -> None:
+        """Take a snapshot between two ticks and write it (in a worker thread)."""
+        arrays = await st.host.call(self._take)
+        await asyncio.to_thread(self._write, arrays)
+
+    def _take(self, sim: Simulation) -> dict[str, Any]:
+        arrays = sim.snapshot()
+        infos = sorted(sim.characters.values(), key=lambda c: c.slot)
+        arrays["sim.serials"] = np.array([str(c.meta.get("serial", "")) for c in infos], str)
+        return arrays
+
+    def _write(self, arrays: dict[str, Any]) -> None:
+        data = encode_snapshot(arrays)
+        self.store.put_blob(SNAPSHOT_BLOB, data)
+        self.snapshots_written += 1
+        self.last_snapshot_at = self.clock()
+        self.last_snapshot_bytes = len(data)
+
+    # ------------------------------------------------------------------ stop
+    async def shutdown(self, st: ServiceState) -> None:
+        """SIGTERM: fade out running gestures, stop the ticker, write the last snapshot
+        (see the module docstring). Call before the sockets are closed."""
+        self.draining = True
+        if self._task is not None:
+            self._task.cancel()
+        realizer = st.realizer
+        t_end = self.clock() + DRAIN_SECONDS
+        try:
+            while self.clock() < t_end:
+                left = await st.host.call(lambda sim: _interrupt_all(sim, realizer))
+                if left == 0:
+                    break
+        except Exception as e:  # the engine stopped already
+            log.warning("state: gestures could not be drained (%s)", e)
+        await st.ticker.stop()
+        if self.durable:
+            arrays = self._take(st.sim)  # the ticker has stopped: no step runs meanwhile
+            await asyncio.to_thread(self._write, arrays)
+            log.info("state: engine snapshot of tick %d written (%d bytes)", st.sim.tick,
+                     self.last_snapshot_bytes)  # fmt: skip
+
+    def close(self) -> None:
+        self.store.close()
+
+
+def _interrupt_all(sim: Simulation, realizer: Any) -> int:
+    """Interrupt every unfinished block; returns the gesture rows still playing."""
+    for cid in list(sim.characters):
+        for bid in realizer.active_blocks(cid):
+            realizer.interrupt(bid)
+    return int(realizer.layers.num_rows)
