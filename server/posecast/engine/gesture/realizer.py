@@ -134,6 +134,8 @@ SPEECH_RATE = 14.0
 HISTORY = 256
 #: Stroke alignment (``Realizer._align_strokes``): moves of the stroke phase tried, and
 #: the predicted peak's distance from the stroke's tick that needs none (ticks).
+#: The longest a block may last by default, seconds (``posecast_protocol.limits``).
+MAX_BLOCK_SECONDS = 600.0
 STROKE_TRIES = 3
 STROKE_TOLERANCE = 0.25
 
@@ -179,6 +181,9 @@ class Realizer:
         filter: default PCA filter shape (PC 20 of 48, ramp over 4).
         filter_mocap: filter motion-capture gestures too (default: only procedural ones).
         speech_rate: characters per second for speech timing.
+        max_block_seconds: the longest a block may last, start to end; a longer one is
+            refused (``IMPOSSIBLE_TO_SCHEDULE``), so that one request cannot hold a
+            character (and the realizer's memory) for days.
     """
 
     def __init__(
@@ -192,6 +197,7 @@ class Realizer:
         filter: FilterSpec | None = None,
         filter_mocap: bool = False,
         speech_rate: float = SPEECH_RATE,
+        max_block_seconds: float = MAX_BLOCK_SECONDS,
     ) -> None:
         if isinstance(sim_or_db, Simulation):
             self.sim: Simulation | None = sim_or_db
@@ -205,6 +211,9 @@ class Realizer:
             raise ValueError(f"fade must be >= 0 seconds, got {fade}")
         if not speech_rate > 0:
             raise ValueError(f"speech_rate must be > 0, got {speech_rate}")
+        if not (max_block_seconds > 0 and math.isfinite(max_block_seconds)):
+            raise ValueError(f"max_block_seconds must be > 0, got {max_block_seconds}")
+        self.max_block_seconds = float(max_block_seconds)
         self.db = db
         self.lexicon = lexicon if lexicon is not None else Lexicon(db)
         self.rng = np.random.default_rng(seed)
@@ -430,6 +439,12 @@ class Realizer:
         if failed:
             msg = ("required " + "; ".join(dict.fromkeys(failed)) +
                    ": the block is refused (BML 1.0 <required>)")  # fmt: skip
+            warns += [WarningEvent(bid, "IMPOSSIBLE_TO_SCHEDULE", msg, c) for c in chars]
+            self._outbox.extend(warns)
+            return SubmitResult(bid, False, -1, warns, [])
+        if not sol.end <= self.max_block_seconds:  # (NaN too)
+            msg = (f"the block would last {sol.end:.6g} s, more than the "
+                   f"{self.max_block_seconds:g} s a block may: the block is refused")  # fmt: skip
             warns += [WarningEvent(bid, "IMPOSSIBLE_TO_SCHEDULE", msg, c) for c in chars]
             self._outbox.extend(warns)
             return SubmitResult(bid, False, -1, warns, [])
