@@ -132,6 +132,14 @@ class RunningServer:
             time.sleep(0.05)
         return self._url
 
+    def kill(self) -> int:
+        """SIGKILL (``kill -9``: no shutdown at all); returns the exit code (-9)."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self._log.close()
+        return int(self.proc.returncode)
+
     def stop(self, timeout: float = 15.0) -> int:
         """SIGTERM, then wait (SIGKILL after ``timeout``); returns the exit code."""
         import signal
@@ -171,6 +179,8 @@ def serve(tmp_path_factory: pytest.TempPathFactory, starter_db_file: Path):  # t
         *flags: str, env: dict[str, str] | None = None, nofile: int | None = None
     ) -> RunningServer:
         args = ["--database", str(starter_db_file), "--log-level", "warning", *flags]
+        if "--state-dir" not in flags:  # never the user's own state directory
+            args.append("--no-state")
         srv = RunningServer(args, logs / f"server{len(servers)}.log", env, nofile)
         servers.append(srv)
         return srv

@@ -1,0 +1,260 @@
+"""Issue 17, finding 9: state survives a restart of a real ``posecast serve``, by SIGTERM
+(the crowd resumes where it was, bit for bit) and by ``kill -9`` (no acknowledged change
+lost, at most the last snapshot interval of motion state)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from conftest import RunningServer
+
+from posecast.engine.gesture.realizer import Realizer
+from posecast.engine.simulation import Simulation
+from posecast.formats.database import open_database
+from posecast.service.durable import SNAPSHOT_BLOB, decode_snapshot
+from posecast_client import connect
+
+PRESETS = ["default", "calm", "restless", "fidgety", "stoic"]
+
+
+def _body(i: int) -> dict[str, Any]:
+    return {
+        "id": f"p{i:02d}",
+        "name": f"Person {i}",
+        "profile": {"preset": PRESETS[i % 5], "pause_min": 0.5 + 0.1 * i, "speed": 1.1},
+        "emotion": {"evaluation": round(0.8 * np.cos(i), 3), "activation": round(0.8 * np.sin(i), 3)},
+        "position": [float(i % 7) * 1.3 - 4.0, 0.0, float(i // 7) * 1.3 - 4.0],
+        "heading": round(0.1 * i - 2.0, 3),
+        "lod": i % 2,
+    }  # fmt: skip
+
+
+def _public(c: dict[str, Any]) -> dict[str, Any]:
+    """What must survive of a character (the table index and creation tick may differ)."""
+    return {k: v for k, v in c.items() if k not in ("index", "created_tick")}
+
+
+def _characters(url: str) -> dict[str, dict[str, Any]]:
+    return {c["id"]: _public(c) for c in httpx.get(f"{url}/v1/characters").json()["characters"]}
+
+
+async def _frames_until_bye(url: str, started: asyncio.Event) -> dict[int, Any]:
+    """f32 frames by number (exact float32 poses) until the server closes the socket."""
+    out: dict[int, Any] = {}
+    client = await connect(url)
+    try:
+        await client.subscribe("all", encoding="f32")
+        started.set()
+        async for fr in client.frames(timeout=20.0):
+            d = fr.decoded
+            out[d.frame_number] = (list(fr.ids), d.root_positions.copy(), d.rotations_wxyz().copy())
+    except Exception:
+        pass
+    finally:
+        await client.close()
+    return out
+
+
+async def _some_frames(url: str, n: int) -> dict[int, Any]:
+    out: dict[int, Any] = {}
+    client = await connect(url)
+    try:
+        await client.subscribe("all", encoding="f32")
+        async for fr in client.frames(timeout=20.0):
+            d = fr.decoded
+            out[d.frame_number] = (list(fr.ids), d.root_positions.copy(), d.rotations_wxyz().copy())
+            if len(out) >= n:
+                break
+    finally:
+        await client.close()
+    return out
+
+
+def _reference(db_file: Path, blob: bytes) -> Simulation:
+    """The server's engine rebuilt in this process from its snapshot blob."""
+    sim = Simulation(open_database(db_file), tick_rate=30.0, seed=0)
+    sim.layers.append(Realizer(sim))
+    sim.restore(decode_snapshot(blob))
+    return sim
+
+
+def test_sigterm_resumes_the_crowd_where_it_was(
+    serve: Any, tmp_path: Path, starter_db_file: Path
+) -> None:
+    state = tmp_path / "state"
+    a: RunningServer = serve("--state-dir", str(state), "--snapshot-seconds", "1")
+    url = a.url
+    with httpx.Client(base_url=url, timeout=20.0) as c:
+        for i in range(50):
+            assert c.post("/v1/characters", json=_body(i)).status_code == 201
+        for i in range(0, 50, 5):
+            assert c.put(f"/v1/characters/p{i:02d}/emotion",
+                         json={"emotions": {"happiness": 0.7}}).status_code == 200  # fmt: skip
+            assert c.patch(f"/v1/characters/p{i + 1:02d}",
+                           json={"profile": "stoic", "lod": 0}).status_code == 200  # fmt: skip
+        assert c.delete("/v1/characters/p49").status_code == 204
+        before = _characters(url)
+    assert len(before) == 49
+
+    async def stop_while_streaming() -> tuple[dict[int, Any], list[dict[str, Any]]]:
+        started = asyncio.Event()
+        task = asyncio.create_task(_frames_until_bye(url, started))
+        await started.wait()
+        # a gesture running at the stop is faded out, interrupted, before the snapshot:
+        # its sender hears so before the socket closes
+        ctl = await connect(url, endpoint="control")
+        await ctl.post_bml("p03", {"id": "long", "behaviors": [
+            {"type": "gesture", "id": "g", "lexeme": "beat"},
+            {"type": "wait", "id": "w", "max-wait": 30.0}]}, via="socket")  # fmt: skip
+        await asyncio.sleep(1.5)
+        stopping = asyncio.create_task(asyncio.to_thread(a.stop))
+        feedback = await ctl.wait_block("long", "p03", timeout=20.0)
+        await ctl.close()
+        assert await stopping == 0
+        return await task, feedback
+
+    frames_a, feedback = asyncio.run(stop_while_streaming())
+    end = [f for f in feedback if f.get("kind") == "blockProgress" and f.get("id") == "long:end"]
+    assert end and end[0].get("interrupted") is True, feedback
+    assert frames_a
+    last = max(frames_a)
+    blob = (state / "blobs" / SNAPSHOT_BLOB).read_bytes()
+    ref = _reference(starter_db_file, blob)
+    # the snapshot is the state after the last frame streamed: its poses are that frame's
+    assert ref.tick == last
+    ids, root, rot = frames_a[last]
+    p = ref.crowd.last_poses
+    assert p is not None and p.tick == last
+    order = [ref.characters[c].slot for c in ids]
+    rows = np.searchsorted(p.slots, order)
+    np.testing.assert_array_equal(p.root_pos[rows], root)
+    np.testing.assert_array_equal(p.rotations[rows], rot)
+
+    b: RunningServer = serve("--state-dir", str(state), "--snapshot-seconds", "1")
+    assert _characters(b.url) == before  # every character, as it was asked to be
+    frames_b = asyncio.run(_some_frames(b.url, 20))
+    # the same future: the restored engine, stepped in this process, gives the frames the
+    # restarted server streams, bit for bit
+    first = min(frames_b)
+    assert first > last
+    by_tick = {}
+    while ref.tick < max(frames_b):
+        res = ref.step()
+        by_tick[res.tick] = res
+    for n, (ids, root, rot) in frames_b.items():
+        res = by_tick[n]
+        rows = np.searchsorted(res.poses.slots, [ref.characters[c].slot for c in ids])
+        np.testing.assert_array_equal(res.poses.root_pos[rows], root, err_msg=str(n))
+        np.testing.assert_array_equal(res.poses.rotations[rows], rot, err_msg=str(n))
+    b.stop()
+
+
+def test_kill9_loses_no_acknowledged_change(serve: Any, tmp_path: Path) -> None:
+    state = tmp_path / "state"
+    a: RunningServer = serve("--state-dir", str(state), "--snapshot-seconds", "1")
+    url = a.url
+    with httpx.Client(base_url=url, timeout=20.0) as c:
+        for i in range(30):
+            assert c.post("/v1/characters", json=_body(i)).status_code == 201
+        time.sleep(2.5)  # a snapshot with the 30 of them
+        tick_snap = c.get("/v1/health").json()["tick"]
+        # changes after the last snapshot, each acknowledged
+        for i in range(30, 35):
+            assert c.post("/v1/characters", json=_body(i)).status_code == 201
+        for i in (2, 7, 11):
+            assert c.delete(f"/v1/characters/p{i:02d}").status_code == 204
+        assert c.post("/v1/characters", json={**_body(40), "id": "p07"}).status_code == 201
+        for i in (1, 3, 5, 8):
+            r = c.patch(f"/v1/characters/p{i:02d}", json={
+                "profile": {"preset": "fidgety", "noise_amplitude": 0.3}, "position": [9.0, 0.5, -9.0],
+                "heading": -1.25, "lod": 3, "name": f"Changed {i}"})  # fmt: skip
+            assert r.status_code == 200, r.text
+        for i in (4, 6, 9, 12):
+            assert c.put(f"/v1/characters/p{i:02d}/emotion",
+                         json={"evaluation": -0.6, "activation": 0.45}).status_code == 200  # fmt: skip
+
+        async def socket_emotions() -> None:
+            client = await connect(url, endpoint="control")
+            try:
+                for i in (13, 14):
+                    await client.set_emotion(f"p{i:02d}", 0.25, -0.75, via="socket")
+            finally:
+                await client.close()
+
+        asyncio.run(socket_emotions())
+        r = c.post("/v1/characters/p15/bml", json={"id": "crash", "behaviors": [
+            {"type": "gesture", "id": "g", "lexeme": "beat"},
+            {"type": "wait", "id": "w", "max-wait": 60.0}]})  # fmt: skip
+        assert r.status_code == 202, r.text
+        before = _characters(url)
+        tick_kill = c.get("/v1/health").json()["tick"]
+    assert a.kill() == -9
+
+    b: RunningServer = serve("--state-dir", str(state), "--snapshot-seconds", "1")
+    after = _characters(b.url)
+    assert after == before, json.dumps(
+        {k: (before.get(k), after.get(k)) for k in set(before) | set(after)
+         if before.get(k) != after.get(k)}, indent=1)  # fmt: skip
+    # the motion state came back from the last snapshot (at most ~1 s before the kill)
+    h = httpx.get(f"{b.url}/v1/health").json()
+    assert h["tick"] >= tick_snap and h["status"] in ("ok", "degraded")
+    assert tick_kill - tick_snap < 30 * 10
+    blk = httpx.get(f"{b.url}/v1/characters/p15/bml/crash").json()
+    assert blk["done"] is True
+    kinds = [(f["feedback"], f.get("interrupted")) for f in blk["feedback"]]
+    assert ("blockProgress", True) in kinds and any(
+        "restarted" in f.get("description", "") for f in blk["feedback"]), blk  # fmt: skip
+    b.stop()
+
+
+def test_demo_ids_do_not_come_back_in_their_initial_state(serve: Any, tmp_path: Path) -> None:
+    state = tmp_path / "state"
+    a: RunningServer = serve("--state-dir", str(state), "--demo", "4", "--no-demo-gestures")
+    with httpx.Client(base_url=a.url, timeout=20.0) as c:
+        assert c.delete("/v1/characters/demo02").status_code == 204
+        assert c.put("/v1/characters/demo01/emotion",
+                     json={"evaluation": -0.9, "activation": 0.1}).status_code == 200  # fmt: skip
+        before = _characters(a.url)
+    a.stop()
+    b: RunningServer = serve("--state-dir", str(state), "--demo", "4", "--no-demo-gestures")
+    after = _characters(b.url)
+    assert "demo02" not in after and after == before
+    assert after["demo01"]["emotion"] == {"evaluation": -0.9, "activation": 0.1}
+    b.stop()
+
+
+def test_no_state_keeps_nothing(serve: Any, tmp_path: Path) -> None:
+    a: RunningServer = serve("--no-state")
+    httpx.post(f"{a.url}/v1/characters", json={"id": "gone"})
+    a.stop()
+    b: RunningServer = serve("--no-state")
+    assert httpx.get(f"{b.url}/v1/characters").json()["count"] == 0
+    b.stop()
+
+
+def test_one_state_directory_one_server(serve: Any, tmp_path: Path) -> None:
+    state = tmp_path / "state"
+    a: RunningServer = serve("--state-dir", str(state))
+    a.url  # noqa: B018 - listening, and holding the state directory
+    b: RunningServer = serve("--state-dir", str(state))
+    assert b.proc.wait(60) == 2
+    assert "in use by another posecast server" in b.log()
+    a.stop()
+
+
+@pytest.mark.parametrize("flag", ["--state-dir"])
+def test_an_unusable_state_directory_is_a_clear_error(
+    flag: str, serve: Any, tmp_path: Path
+) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    b: RunningServer = serve(flag, str(blocker / "state"))
+    assert b.proc.wait(60) == 2
+    assert "state directory" in b.log()
