@@ -129,3 +129,12 @@ def test_a_snapshot_is_refused_by_another_engine(starter_db: MotionDB, lib: Idle
     bad = {**snap, "crowd.num_clips": np.array(1)}
     with pytest.raises(SnapshotError, match="another motion database"):
         Simulation(starter_db, library=lib).restore(bad)
+
+
+def test_every_profile_field_is_in_the_snapshot() -> None:
+    """A Profile field added later must be kept by ``persist`` too (as a per-slot
+    parameter or a text field)."""
+    from dataclasses import fields
+
+    assert {f.name for f in fields(Profile)} == set(persist.PARAM_OF_FIELD) | set(
+        persist.TEXT_FIELDS)  # fmt: skip

@@ -183,24 +183,44 @@ class Simulation:
     def snapshot(self) -> dict[str, NDArray[Any]]:
         """The engine's whole state as new arrays: the crowd's (``Crowd.snapshot``:
         motion programs, generators, caches, last poses), the tick, the characters (id,
-        slot, seed, name, creation tick, by slot) and the state of every layer provider
-        that has a ``snapshot()`` of its own (``layer.<i>.<name>``). Between two steps only
-        (the service takes it in the tick's thread)."""
-        out = {f"crowd.{k}": v for k, v in self.crowd.snapshot().items()}
-        infos = sorted(self.characters.values(), key=lambda c: c.slot)
-        out["sim.tick"] = np.array(self.tick, np.int64)
-        out["sim.seed"] = np.array(self.seed, np.int64)
-        out["sim.roster_version"] = np.array(self.roster_version, np.int64)
-        out["sim.ids"] = np.array([c.id for c in infos], dtype=str)
-        out["sim.names"] = np.array([c.name for c in infos], dtype=str)
-        out["sim.slots"] = np.array([c.slot for c in infos], np.int64)
-        out["sim.seeds"] = np.array([c.seed for c in infos], np.int64)
-        out["sim.created"] = np.array([c.created_tick for c in infos], np.int64)
+        slot, seed, name, creation tick, ``meta["serial"]``, by slot) and the state of
+        every layer provider that has a ``snapshot()`` of its own (``layer.<i>.<name>``).
+        Between two steps only (the service takes it in the tick's thread)."""
+        return self.capture()()
+
+    def capture(self) -> Callable[[], dict[str, NDArray[Any]]]:
+        """:meth:`snapshot` in two halves: the state is copied now (between two steps),
+        and the returned function builds the arrays from the copies (in another thread:
+        the per-character text arrays of 10,000 characters take tens of milliseconds)."""
+        crowd = self.crowd.capture()
+        infos = list(self.characters.values())  # (a character's id, slot, seed never change)
+        head = {
+            "sim.tick": np.array(self.tick, np.int64),
+            "sim.seed": np.array(self.seed, np.int64),
+            "sim.roster_version": np.array(self.roster_version, np.int64),
+        }
         for i, layer in enumerate(self.layers):
             snap = getattr(layer, "snapshot", None)
             if callable(snap):
-                out.update({f"layer.{i}.{k}": v for k, v in snap().items()})
-        return out
+                head.update({f"layer.{i}.{k}": v for k, v in snap().items()})
+
+        def finish() -> dict[str, NDArray[Any]]:
+            infos.sort(key=lambda c: c.slot)
+            rows = [(c.id, c.name, c.seed, c.created_tick, str(c.meta.get("serial", "")))
+                    for c in infos]  # fmt: skip
+            cols = list(zip(*rows, strict=True)) if rows else [(), (), (), (), ()]
+            return {
+                **{f"crowd.{k}": v for k, v in crowd().items()},
+                **head,
+                "sim.slots": np.array([c.slot for c in infos], np.int64),
+                "sim.ids": np.array(cols[0], dtype=str),
+                "sim.names": np.array(cols[1], dtype=str),
+                "sim.seeds": np.array(cols[2], np.int64),
+                "sim.created": np.array(cols[3], np.int64),
+                "sim.serials": np.array(cols[4], dtype=str),
+            }
+
+        return finish
 
     def restore(self, arrays: dict[str, NDArray[Any]]) -> None:
         """Take the state of a :meth:`snapshot` taken on a simulation of the same database
@@ -219,6 +239,7 @@ class Simulation:
         slots = np.asarray(arrays["sim.slots"]).tolist()
         seeds = np.asarray(arrays["sim.seeds"]).tolist()
         created = np.asarray(arrays["sim.created"]).tolist()
+        serials = [str(v) for v in np.asarray(arrays.get("sim.serials", [""] * len(ids))).tolist()]
         if sorted(slots) != np.flatnonzero(self.crowd.active).tolist():
             raise SnapshotError("the snapshot's characters do not match its active slots")
         self.tick = int(arrays["sim.tick"])
@@ -226,10 +247,14 @@ class Simulation:
         self.characters = {}
         self._slot_ids = {}
         self._ids_by_slot = np.empty(self.crowd.capacity, dtype=object)
-        for cid, name, slot, seed, tick in zip(ids, names, slots, seeds, created, strict=True):
+        for cid, name, slot, seed, tick, serial in zip(ids, names, slots, seeds, created, serials,
+                                                       strict=True):  # fmt: skip
             prof = self.crowd.profiles[slot]
             assert prof is not None
-            self.characters[cid] = CharacterInfo(cid, int(slot), int(seed), prof, name, int(tick))
+            info = CharacterInfo(cid, int(slot), int(seed), prof, name, int(tick))
+            if serial:
+                info.meta["serial"] = serial
+            self.characters[cid] = info
             self._slot_ids[int(slot)] = cid
             self._ids_by_slot[int(slot)] = cid
         self._ids = None

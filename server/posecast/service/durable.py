@@ -179,11 +179,7 @@ class Durability:
         blob = store.get_blob(SNAPSHOT_BLOB)
         if blob is not None:
             try:
-                arrays = decode_snapshot(blob)
-                sim.restore(arrays)
-                for cid, serial in zip(arrays["sim.ids"].tolist(),
-                                       arrays["sim.serials"].tolist(), strict=True):  # fmt: skip
-                    sim.characters[str(cid)].meta["serial"] = str(serial)
+                sim.restore(decode_snapshot(blob))
                 self.snapshot_tick = sim.tick
             except (SnapshotError, KeyError, ValueError, OSError) as e:
                 log.warning("state: the engine snapshot cannot be used (%s); characters "
@@ -275,18 +271,13 @@ class Durability:
                 log.exception("state: the engine snapshot could not be written")
 
     async def snapshot(self, st: ServiceState) -> None:
-        """Take a snapshot between two ticks and write it (in a worker thread)."""
-        arrays = await st.host.call(self._take)
-        await asyncio.to_thread(self._write, arrays)
+        """Copy the engine state between two ticks (``Simulation.capture``), then build
+        the arrays and write them in a worker thread."""
+        finish = await st.host.call(lambda sim: sim.capture())
+        await asyncio.to_thread(self._write, finish)
 
-    def _take(self, sim: Simulation) -> dict[str, Any]:
-        arrays = sim.snapshot()
-        infos = sorted(sim.characters.values(), key=lambda c: c.slot)
-        arrays["sim.serials"] = np.array([str(c.meta.get("serial", "")) for c in infos], str)
-        return arrays
-
-    def _write(self, arrays: dict[str, Any]) -> None:
-        data = encode_snapshot(arrays)
+    def _write(self, finish: Callable[[], dict[str, Any]]) -> None:
+        data = encode_snapshot(finish())
         self.store.put_blob(SNAPSHOT_BLOB, data)
         self.snapshots_written += 1
         self.last_snapshot_at = self.clock()
@@ -310,8 +301,8 @@ class Durability:
             log.warning("state: gestures could not be drained (%s)", e)
         await st.ticker.stop()
         if self.durable:
-            arrays = self._take(st.sim)  # the ticker has stopped: no step runs meanwhile
-            await asyncio.to_thread(self._write, arrays)
+            finish = st.sim.capture()  # the ticker has stopped: no step runs meanwhile
+            await asyncio.to_thread(self._write, finish)
             log.info("state: engine snapshot of tick %d written (%d bytes)", st.sim.tick,
                      self.last_snapshot_bytes)  # fmt: skip
 

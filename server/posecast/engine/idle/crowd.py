@@ -25,6 +25,7 @@ state ``streams`` keeps so that a tick draws for all its characters at once.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any
@@ -461,6 +462,13 @@ class Crowd:
         from posecast.engine.idle import persist
 
         return persist.snapshot(self)
+
+    def capture(self) -> Callable[[], dict[str, NDArray[Any]]]:
+        """:meth:`snapshot` in two halves (``persist.capture``): the copies now, the
+        arrays from them when the returned function is called (in another thread)."""
+        from posecast.engine.idle import persist
+
+        return persist.capture(self)
 
     def restore(self, arrays: dict[str, NDArray[Any]]) -> None:
         """Take the state of a :meth:`snapshot` (of a crowd on the same database): the next

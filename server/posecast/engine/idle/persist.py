@@ -14,7 +14,7 @@ so one added to ``Crowd`` later cannot be silently left out.
 
 from __future__ import annotations
 
-from dataclasses import fields
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -49,28 +49,38 @@ class SnapshotError(ValueError):
 _SEP = "\x1f"
 
 
+#: Profile fields kept as the crowd's per-slot parameters (``crowd._Params``): restored
+#: from those arrays (``params.<name>``), the others from ``profile.<field>``.
+PARAM_OF_FIELD = {
+    "pause_min": "pause_min", "pause_offset": "pause_offset", "alpha": "alpha",
+    "beta": "beta", "adapt_pause": "adapt", "noise_amplitude": "noise_amp",
+    "noise_speed": "noise_speed", "speed": "speed", "supplemental_rate": "supp_rate",
+    "blend_time": "blend_time", "emotion_tau": "tau", "emotional_posture": "emo_posture",
+}  # fmt: skip
+#: The other profile fields, one string per slot.
+TEXT_FIELDS = ("name", "performers")
+
+
 def _profile_arrays(profiles: list[Profile | None]) -> dict[str, NDArray[Any]]:
-    """The profiles of every slot as one array per field (``profile.<field>``), with
-    ``profile.present`` False where a slot has none."""
-    out: dict[str, NDArray[Any]] = {"profile.present": np.array([p is not None for p in profiles])}
-    blank = Profile()
-    for f in fields(Profile):
-        vals = [getattr(p if p is not None else blank, f.name) for p in profiles]
-        if f.name == "performers":
-            out["profile.performers"] = np.array([_SEP.join(v) for v in vals], dtype=str)
-        elif f.name == "name":
-            out["profile.name"] = np.array(vals, dtype=str)
-        elif f.name == "adapt_pause":
-            out["profile.adapt_pause"] = np.array(vals, dtype=bool)
-        else:
-            out[f"profile.{f.name}"] = np.array(vals, dtype=np.float64)
-    return out
+    """What the per-slot parameters do not hold of the profiles: ``profile.present (C,)``
+    bool, ``profile.name`` and ``profile.performers`` (names joined by a unit separator),
+    one string per slot (a few list passes; the numbers are in ``params.*``)."""
+    return {
+        "profile.present": np.array([p is not None for p in profiles], bool),
+        "profile.name": np.array([p.name if p is not None else "" for p in profiles], str),
+        "profile.performers": np.array(
+            [_SEP.join(p.performers) if p is not None else "" for p in profiles], str
+        ),
+    }
 
 
 def _profiles_of(arrays: dict[str, NDArray[Any]], n: int) -> list[Profile | None]:
     try:
         present = np.asarray(arrays["profile.present"]).tolist()
-        cols = {f.name: np.asarray(arrays[f"profile.{f.name}"]).tolist() for f in fields(Profile)}
+        cols: dict[str, list[Any]] = {f: np.asarray(arrays[f"profile.{f}"]).tolist()
+                                      for f in TEXT_FIELDS}  # fmt: skip
+        for f, param in PARAM_OF_FIELD.items():
+            cols[f] = np.asarray(arrays[f"params.{param}"]).tolist()
     except KeyError as e:
         raise SnapshotError(f"the snapshot has no profile array {e}") from None
     out: list[Profile | None] = []
@@ -80,7 +90,6 @@ def _profiles_of(arrays: dict[str, NDArray[Any]], n: int) -> list[Profile | None
             continue
         d = {k: v[i] for k, v in cols.items()}
         d["performers"] = tuple(x for x in str(d["performers"]).split(_SEP) if x)
-        d["name"] = str(d["name"])
         d["adapt_pause"] = bool(d["adapt_pause"])
         out.append(Profile(**d))
     return out
@@ -88,6 +97,14 @@ def _profiles_of(arrays: dict[str, NDArray[Any]], n: int) -> list[Profile | None
 
 def snapshot(crowd: Crowd) -> dict[str, NDArray[Any]]:
     """Every part of ``crowd``'s state as a new array (copies), keyed by name."""
+    return capture(crowd)()
+
+
+def capture(crowd: Crowd) -> Callable[[], dict[str, NDArray[Any]]]:
+    """:func:`snapshot` in two halves: this call copies the state (array copies, a copy
+    of the profile list: a few milliseconds for 10,000 characters, between two steps);
+    the function it returns builds the snapshot's arrays from those copies, in any
+    thread, at any time later (the per-character text arrays are the slow part)."""
     out: dict[str, NDArray[Any]] = {
         "version": np.array(VERSION),
         "capacity": np.array(crowd.capacity),
@@ -98,7 +115,6 @@ def snapshot(crowd: Crowd) -> dict[str, NDArray[Any]]:
         "settled_dt": np.array(np.nan if crowd._settled_dt is None else crowd._settled_dt),
         "all_settled": np.array(crowd._all_settled),
         "fresh": np.array(sorted(crowd._fresh), np.int64),
-        **_profile_arrays(crowd.profiles),
     }
     for name in SLOT_ARRAYS:
         out[name] = np.array(getattr(crowd, name), copy=True)
@@ -107,13 +123,18 @@ def snapshot(crowd: Crowd) -> dict[str, NDArray[Any]]:
         for f in t.__dataclass_fields__:
             out[f"{table}.{f}"] = np.array(getattr(t, f), copy=True)
     p = crowd.last_poses
-    if p is not None:
+    if p is not None:  # a tick's poses are new arrays, never written after it: kept as they are
         out["poses.tick"] = np.array(p.tick)
         for f in _POSES:
             v = getattr(p, f)
             if v is not None:
-                out[f"poses.{f}"] = np.array(v, copy=True)
-    return out
+                out[f"poses.{f}"] = v
+    profiles = list(crowd.profiles)  # (profiles are immutable)
+
+    def finish() -> dict[str, NDArray[Any]]:
+        return {**out, **_profile_arrays(profiles)}
+
+    return finish
 
 
 def restore(crowd: Crowd, arrays: dict[str, NDArray[Any]]) -> dict[str, Any] | None:
@@ -162,7 +183,7 @@ def restore(crowd: Crowd, arrays: dict[str, NDArray[Any]]) -> dict[str, Any] | N
             if a.shape != cur.shape:
                 raise SnapshotError(f"{table}.{f}: shape {a.shape}, expected {cur.shape}")
             setattr(t, f, a.astype(cur.dtype, copy=True))
-    profiles = _profiles_of({k: v for k, v in arrays.items() if k.startswith("profile.")}, cap)
+    profiles = _profiles_of(arrays, cap)
     if len(profiles) != cap:
         raise SnapshotError(f"profiles: {len(profiles)} entries for {cap} slots")
     crowd.profiles = profiles
