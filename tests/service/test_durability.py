@@ -29,7 +29,8 @@ def _body(i: int) -> dict[str, Any]:
         "id": f"p{i:02d}",
         "name": f"Person {i}",
         "profile": {"preset": PRESETS[i % 5], "pause_min": 0.5 + 0.1 * i, "speed": 1.1},
-        "emotion": {"evaluation": round(0.8 * np.cos(i), 3), "activation": round(0.8 * np.sin(i), 3)},
+        "emotion": {"evaluation": round(0.8 * np.cos(i), 3),
+                    "activation": round(0.8 * np.sin(i), 3)},
         "position": [float(i % 7) * 1.3 - 4.0, 0.0, float(i // 7) * 1.3 - 4.0],
         "heading": round(0.1 * i - 2.0, 3),
         "lod": i % 2,
@@ -173,12 +174,13 @@ def test_kill9_loses_no_acknowledged_change(serve: Any, tmp_path: Path) -> None:
         assert c.post("/v1/characters", json={**_body(40), "id": "p07"}).status_code == 201
         for i in (1, 3, 5, 8):
             r = c.patch(f"/v1/characters/p{i:02d}", json={
-                "profile": {"preset": "fidgety", "noise_amplitude": 0.3}, "position": [9.0, 0.5, -9.0],
-                "heading": -1.25, "lod": 3, "name": f"Changed {i}"})  # fmt: skip
+                "profile": {"preset": "fidgety", "noise_amplitude": 0.3},
+                "position": [9.0, 0.5, -9.0], "heading": -1.25, "lod": 3,
+                "name": f"Changed {i}"})  # fmt: skip
             assert r.status_code == 200, r.text
         for i in (4, 6, 9, 12):
-            assert c.put(f"/v1/characters/p{i:02d}/emotion",
-                         json={"evaluation": -0.6, "activation": 0.45}).status_code == 200  # fmt: skip
+            emo = {"evaluation": -0.6, "activation": 0.45}
+            assert c.put(f"/v1/characters/p{i:02d}/emotion", json=emo).status_code == 200
 
         async def socket_emotions() -> None:
             client = await connect(url, endpoint="control")

@@ -130,8 +130,8 @@ class HttpGuard:
             self.metrics.requests.inc(1.0, method, str(status["code"]))
 
     async def _forbid(self, scope: Scope, send: Send, why: str) -> None:
-        self.metrics.errors.inc(1.0, "forbidden")
-        body = json.dumps(error_body("forbidden", why)).encode()
+        self.metrics.errors.inc(1.0, ErrorCode.FORBIDDEN.value)
+        body = json.dumps(error_body(ErrorCode.FORBIDDEN, why)).encode()
         headers = [(b"content-type", b"application/json"),
                    (b"content-length", str(len(body)).encode())]  # fmt: skip
         if scope["type"] == "http":

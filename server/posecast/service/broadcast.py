@@ -165,7 +165,7 @@ def _check_request(
     if origins is not None:
         why = origins.check(request.headers.get("Host"), request.headers.get("Origin"))
         if why is not None:
-            body = json.dumps(error_body("forbidden", why))
+            body = json.dumps(error_body(ErrorCode.FORBIDDEN, why))
             response = connection.respond(403, body)
             del response.headers["Content-Type"]  # a multi-dict: replace, not add
             response.headers["Content-Type"] = "application/json"
