@@ -160,6 +160,7 @@ def _base_bodies(cid: str) -> dict[str, Any]:
         "CharacterPatch": {},
         "RecordingCreate": {"characters": [cid], "seconds": 0.5},
         "VmcTargetIn": {"host": "127.0.0.1", "port": 39999, "character": cid},
+        "PointIn": {"position": [1.0, 1.5, 2.0]},
     }
 
 
@@ -188,7 +189,7 @@ def test_every_field_of_every_request_model_refuses_hostile_values(
             model = ref.rsplit("/", 1)[1]
             assert model in bases, f"{method} {route}: add a valid {model} body to the walker"
             walked.add(model)
-            url = route.replace("{char_id}", cid)
+            url = route.replace("{char_id}", cid).replace("{name}", "walk-point")
             assert "{" not in url, url
             for path, bad in attacks(defs[model], defs):
                 body = _put(bases[model], path, bad, defs[model], defs)

@@ -34,6 +34,7 @@ from .routes import ROUTERS
 from .settings import Settings
 from .sockets import TransportCapture, serve_socket
 from .state import ServiceState
+from .store import StateStore, open_store
 from .viewer import install_docs, install_viewer
 from .vmc_sender import VmcSenders
 
@@ -170,21 +171,27 @@ def create_app(
     settings: Settings | None = None,
     database: MotionDB | None = None,
     stream_socket: socket.socket | None = None,
+    store: StateStore | None = None,
 ) -> FastAPI:
     """A new app; ``database`` (already loaded) saves loading ``settings.database``;
     ``stream_socket`` (listening) is where the broadcast stream serves (default: bound by
-    the lifespan as ``settings.stream_port`` says, see :mod:`.broadcast`)."""
+    the lifespan as ``settings.stream_port`` says, see :mod:`.broadcast`); ``store`` is
+    where its state survives restarts (default: opened by the lifespan as
+    ``settings.state_dir`` and ``settings.state`` say, see :mod:`.durable`)."""
     settings = settings or Settings()
     metrics = Metrics()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         db = database if database is not None else open_database(settings.database)
-        state = ServiceState(settings, db, metrics)
+        st_store = store if store is not None else open_store(settings.state_dir, settings.state)
+        state = ServiceState(settings, db, metrics, st_store)
         app.state.posecast = state
         warm = await asyncio.to_thread(state.warm_up)
         log.info("engine warmed up in %.2f s", warm)
+        state.durable.restore(state)  # what the last run left (before the first tick)
         state.start()
+        state.durable.start(state)
         sock = stream_socket if stream_socket is not None else bind_stream_socket(settings)
         stream = BroadcastServer(state, sock, origins) if sock is not None else None
         if stream is not None:
@@ -196,9 +203,14 @@ def create_app(
                 PATH,
                 event_loop_name(),
             )
-        if settings.demo:
-            await start_demo(state, settings.demo, gestures=settings.demo_gestures)
+        if settings.demo:  # into a new state only: after that, the demo crowd is its own
+            await start_demo(
+                state, settings.demo, gestures=settings.demo_gestures,
+                add=not state.durable.resumed,
+            )  # fmt: skip
         await app.state.vmc.start_configured(state)
+        await app.state.vmc.restore(state)
+        app.state.recordings.restore(state)
         # What exists now (database tables, idle library, lexicon, the demo crowd) lives as
         # long as the server: out of the collector's scans, a full pass no longer stalls the
         # tick (~50 ms for 10,000 characters' objects, BENCHMARKS.md).

@@ -216,7 +216,8 @@ class BroadcastServer:
         query = dict(parse_qsl(urlsplit(ws.request.path if ws.request else "").query))
         client = ws.remote_address[0] if ws.remote_address else None
         headers = ws.request.headers if ws.request else {}
-        principal, fmt = admit(st, "stream", headers, query, client)
+        port = int(ws.remote_address[1]) if ws.remote_address else None
+        principal, fmt = admit(st, "stream", headers, query, client, port)
         if isinstance(principal, Refusal):
             st.metrics.errors.inc(1.0, principal.code.value)
             for data in principal.messages(fmt):

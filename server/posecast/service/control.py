@@ -113,6 +113,10 @@ class Control:
         self.max_bytes = max_bytes
         self.tick_rate = tick_rate
         self.blocks: OrderedDict[tuple[str, str], BlockRecord] = OrderedDict()
+        #: Called when a block is accepted on a character, and when it ends there
+        #: (``durable``: the blocks running at a crash end as interrupted at the restart).
+        self.on_block_open: Callable[[str, str, int], None] | None = None
+        self.on_block_end: Callable[[str, str], None] | None = None
         #: Server-clock time of the last tick and its number (feedback times of events
         #: that carry another tick are extrapolated from it).
         self.last_tick = (0, time.time())
@@ -234,6 +238,8 @@ class Control:
         self.blocks[key] = rec
         while len(self.blocks) > MAX_BLOCK_RECORDS:
             self.blocks.popitem(last=False)
+        if self.on_block_open is not None:
+            self.on_block_open(char, block_id, tick)
 
     def block(self, char: str, block_id: str) -> BlockRecord:
         rec = self.blocks.get((char, block_id))
@@ -262,6 +268,8 @@ class Control:
             rec.feedback.append(js)
             if isinstance(ev, BlockEvent) and ev.kind == "end":
                 rec.done = True
+                if self.on_block_end is not None:
+                    self.on_block_end(rec.character, rec.block_id)
             rec.changed.set()
             rec.changed = asyncio.Event()
             for ls in rec.listeners:
@@ -290,6 +298,8 @@ class Control:
                 xml=feedback_to_xml(ev) if ls.fmt == "xml" else None,
             )
             msg["tick"] = ev.tick
+            if isinstance(ev, BlockEvent) and ev.interrupted:
+                msg["interrupted"] = True  # (BML 1.0 has no form of its own for it)
         elif isinstance(ev, WarningEvent):
             msg = feedback_message(
                 character=rec.character,

@@ -85,11 +85,15 @@ def demo_crowd(n: int, seed: int = 0) -> list[DemoCharacter]:
     return out
 
 
-async def start_demo(state: ServiceState, n: int, gestures: bool = True) -> None:
-    """Add the demo crowd (before the first client connects) and start its gestures."""
+async def start_demo(state: ServiceState, n: int, gestures: bool = True, add: bool = True) -> None:
+    """Add the demo crowd (before the first client connects) and start its gestures.
+
+    ``add`` False (a server whose state was restored): the demo characters are not added
+    again (those deleted stay deleted, those changed keep their changes); the gestures go
+    to the ones that are still there."""
     crowd = demo_crowd(n, state.settings.seed)
     futures = []
-    for d in crowd:
+    for d in crowd if add else ():
         rec = state.roster.reserve(d.spec)
         futures.append((rec, state.host.add_character(d.spec)))
     for rec, fut in futures:
@@ -111,7 +115,7 @@ async def _gesture_loop(state: ServiceState, ids: list[str], lexemes: list[str])
         char = ids[n % len(ids)]
         lexeme = lexemes[(n // len(ids) + n) % len(lexemes)]
         n += 1
-        if char not in state.roster.records:
+        if char not in state.roster.records or state.durable.draining:
             continue
         kind = "head" if lexeme in ("nod", "shake", "tilt") else "gesture"
         block = parse_bml_json(

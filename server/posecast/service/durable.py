@@ -36,11 +36,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from posecast.engine.core.feedback import BlockEvent, WarningEvent
 from posecast.engine.idle.persist import SnapshotError
 from posecast.engine.idle.profile import Profile
 from posecast.engine.simulation import Simulation
 
-from ..formats.bml import BlockProgress, WarningFeedback, feedback_to_json
+from ..formats.bml import feedback_to_json
 from .host import CharacterSpec
 from .store import StateStore
 
@@ -134,6 +135,7 @@ class Durability:
         self.last_snapshot_bytes = 0
         self.draining = False
         self._task: asyncio.Task[None] | None = None
+        self._blocks: dict[str, set[str]] = {}  # character -> keys of its running blocks
 
     @property
     def durable(self) -> bool:
@@ -145,13 +147,22 @@ class Durability:
 
     def character_deleted(self, char_id: str) -> None:
         self.store.delete("character", char_id)
+        for key in self._blocks.pop(char_id, ()):  # its blocks end with it
+            self.store.delete("block", key)
 
     def block_started(self, char: str, block_id: str, tick: int) -> None:
-        self.store.put("block", f"{char}\x1f{block_id}",
-                       {"character": char, "block": block_id, "tick": tick})  # fmt: skip
+        key = f"{char}\x1f{block_id}"
+        self.store.put("block", key, {"character": char, "block": block_id, "tick": tick})
+        self._blocks.setdefault(char, set()).add(key)
 
     def block_ended(self, char: str, block_id: str) -> None:
-        self.store.delete("block", f"{char}\x1f{block_id}")
+        key = f"{char}\x1f{block_id}"
+        keys = self._blocks.get(char)
+        if keys is not None and key in keys:
+            keys.discard(key)
+            if not keys:
+                del self._blocks[char]
+            self.store.delete("block", key)
 
     def put(self, kind: str, key: str, value: dict[str, Any]) -> None:
         self.store.put(kind, key, value)
@@ -195,6 +206,13 @@ class Durability:
             st.roster.adopt(rec)
         self.restored_characters = len(specs)
         self._end_blocks(st)
+        if st.realizer is not None:
+            for name, d in store.records("point").items():
+                try:
+                    st.realizer.set_point(name, d["position"])
+                except (KeyError, ValueError, TypeError) as e:
+                    log.error("state: scene point %r cannot be restored (%s); dropped", name, e)
+                    store.delete("point", name)
         store.put("meta", "server", {"first_start": store.records("meta").get(
             "server", {}).get("first_start", time.time()), "last_start": time.time()})  # fmt: skip
         if specs or self.snapshot_tick is not None:
@@ -242,10 +260,10 @@ class Durability:
             self.store.delete("block", key)
             char, bid, t0 = str(d["character"]), str(d["block"]), int(d.get("tick", tick))
             rec = BlockRecord(char, bid, t0)
-            warn = WarningFeedback(bid, "CANNOT_CREATE_BEHAVIOR", "the server restarted while "
-                                   "this block ran; it was interrupted", char)  # fmt: skip
-            end = BlockProgress(bid, "end", char, max(0.0, (tick - t0) / rate), tick / rate,
-                                tick, now, interrupted=True)  # fmt: skip
+            warn = WarningEvent(bid, "CANNOT_CREATE_BEHAVIOR", "the server restarted while "
+                                "this block ran; it was interrupted", char)  # fmt: skip
+            end = BlockEvent(bid, "end", char, max(0.0, (tick - t0) / rate), tick / rate,
+                             tick, now, interrupted=True)  # fmt: skip
             rec.feedback = [feedback_to_json(warn), feedback_to_json(end)]
             rec.done = True
             st.control.blocks[(char, bid)] = rec
@@ -293,7 +311,7 @@ class Durability:
         realizer = st.realizer
         t_end = self.clock() + DRAIN_SECONDS
         try:
-            while self.clock() < t_end:
+            while realizer is not None and self.clock() < t_end:
                 left = await st.host.call(lambda sim: _interrupt_all(sim, realizer))
                 if left == 0:
                     break

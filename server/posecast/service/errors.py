@@ -141,5 +141,7 @@ def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        if isinstance(exc, RecursionError):  # a JSON body nested too deeply to parse
+            return answer(400, ErrorCode.MALFORMED_JSON, "invalid JSON: nested too deeply")
         log.exception("unexpected error on %s %s", request.method, request.url.path)
         return answer(500, ErrorCode.INTERNAL_ERROR, f"the server failed: {type(exc).__name__}")

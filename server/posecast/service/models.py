@@ -231,7 +231,11 @@ class BlockStatus(BaseModel):
 
 
 class Health(BaseModel):
-    status: str
+    status: str = Field(
+        description="ok; degraded (ticks failing or characters isolated within the last "
+        "10 s: see reasons); shutting_down"
+    )
+    reasons: list[str] = Field(default_factory=list, description="why it is degraded")
     version: str
     protocol: str
     tick_rate: float
@@ -248,4 +252,9 @@ class Health(BaseModel):
         default=None,
         description="TCP port of the broadcast pose stream (ws://HOST:PORT/v1/stream, same "
         "protocol as WS /v1/stream, cheaper per subscriber); null when it is off",
+    )
+    state: dict[str, Any] | None = Field(
+        default=None,
+        description="the state store: durable (false: --no-state), engine snapshots written, "
+        "characters restored at the start and the tick of the snapshot they resumed from",
     )

@@ -5,29 +5,39 @@ a :class:`~.taps.FrameTap` subscribed with exact ``f32`` rotations, kept by a
 ``formats.take.TakeBuilder`` for S seconds of ticks. ``GET /v1/recordings/{id}`` tells how
 far it got (``?wait=`` long-polls until it is done); ``GET /v1/recordings/{id}/export
 ?format=bvh|usda|usdc|usd[&character=ID]`` returns the file (BVH holds one character).
-Recordings live in memory, bounded: a few at once, the oldest finished one forgotten
-first, and a cap on character-frames per take (a take that reaches it ends early and
-says ``truncated``).
+Recordings are bounded: a few at once, the oldest finished one forgotten first, and a
+cap on character-frames per take (a take that reaches it ends early and says
+``truncated``). They survive restarts (``durable``): each one's metadata is a record of
+the state store from its start, and a finished take is written there as a blob (numpy
+``.npz``); one still recording when the server stops comes back ``failed``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
+import io
 import itertools
+import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag
 
 from posecast_protocol.errors import ErrorCode, ProtocolError
 from posecast_protocol.frames import PoseFrame
 from posecast_protocol.schema import CharacterTable
 
 from ..formats.take import MEDIA_TYPES, Take, TakeBuilder
+from .durable import Durability
 from .errors import ApiError
 from .state import ServiceState
 from .taps import FrameTap
+
+log = logging.getLogger("posecast.recording")
 
 #: Longest recording, seconds.
 MAX_SECONDS = 600.0
@@ -44,11 +54,20 @@ class RecordingCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    characters: Literal["all"] | list[Annotated[str, Field(min_length=1, max_length=128)]] = Field(
-        default="all", description='"all", or a list of 1..1000 character ids'
+    characters: Annotated[
+        Annotated[Literal["all"], Tag("~all")]
+        | Annotated[
+            list[Annotated[str, Field(min_length=1, max_length=128, strict=True)]], Tag("~ids")
+        ],
+        Discriminator(lambda v: "~all" if isinstance(v, str) else "~ids"),
+    ] = Field(default="all", description='"all", or a list of 1..1000 character ids')
+    seconds: float = Field(
+        gt=0.0, le=MAX_SECONDS, strict=True, allow_inf_nan=False,
+        description="length of the take, seconds",
+    )  # fmt: skip
+    rate_divisor: int = Field(
+        default=1, ge=1, le=120, strict=True, description="record every n-th tick"
     )
-    seconds: float = Field(gt=0.0, le=MAX_SECONDS, description="length of the take, seconds")
-    rate_divisor: int = Field(default=1, ge=1, le=120, description="record every n-th tick")
 
 
 class RecordingPublic(BaseModel):
@@ -80,6 +99,9 @@ class Recording:
     done: asyncio.Event = field(default_factory=asyncio.Event)
     task: asyncio.Task[None] | None = None
     _take: Take | None = None
+    #: A recording restored from the state store: its public form, and where its take is.
+    saved: dict[str, Any] | None = None
+    load_take: Callable[[], Take | None] | None = None
 
     def on_frame(self, frame: PoseFrame, table: CharacterTable) -> None:
         if self.done.is_set():
@@ -97,12 +119,24 @@ class Recording:
             self.truncated = True
             self.done.set()
 
+    @property
+    def num_frames(self) -> int:
+        return int(self.saved["frames"]) if self.saved is not None else self.builder.num_frames
+
+    @property
+    def ids(self) -> list[str]:
+        return list(self.saved["characters"]) if self.saved is not None else list(self.builder.ids)
+
     def take(self) -> Take:
+        if self._take is None and self.load_take is not None:
+            self._take = self.load_take()
         if self._take is None:
             self._take = self.builder.build()
         return self._take
 
     def public(self) -> RecordingPublic:
+        if self.saved is not None:
+            return RecordingPublic(**{**self.saved, "status": self.status, "error": self.error})
         b = self.builder
         return RecordingPublic(
             id=self.id,
@@ -126,6 +160,46 @@ class Recordings:
     def __init__(self) -> None:
         self.items: dict[str, Recording] = {}
         self._ids = itertools.count(1)
+        self._durable: Durability | None = None
+
+    def restore(self, st: ServiceState) -> None:
+        """Bring back the recordings of the state store (finished ones with their takes;
+        one that was recording when the server stopped as ``failed``)."""
+        durable = self._durable = st.durable
+        records = durable.store.records("recording")
+        numbers = [int(k[3:]) for k in records if k.startswith("rec") and k[3:].isdigit()]
+        self._ids = itertools.count(max(numbers, default=0) + 1)
+        for key, d in records.items():
+            try:
+                pub = RecordingPublic(**d["public"])
+                req = RecordingCreate(**d["request"])
+            except (KeyError, TypeError, ValueError) as e:
+                log.error("recording %s cannot be restored (%s); dropped", key, e)
+                self._drop(key)
+                continue
+            rec = Recording(key, req, TakeBuilder(pub.fps), 0, saved=pub.model_dump())
+            rec.status, rec.error, rec.truncated = pub.status, pub.error, pub.truncated
+            if rec.status == "recording":
+                rec.status = "failed"
+                rec.error = "the server stopped during the recording"
+                self._save(rec)
+            if d.get("take"):
+                rec.load_take = functools.partial(_load_take, durable, f"recording/{key}.npz")
+            rec.done.set()
+            self.items[key] = rec
+
+    def _save(self, rec: Recording, take: bool = False) -> None:
+        if self._durable is None:
+            return
+        pub = rec.public().model_dump()
+        self._durable.put("recording", rec.id, {
+            "public": pub, "request": rec.request.model_dump(), "take": bool(
+                take or (rec.saved is not None and rec.load_take is not None))})  # fmt: skip
+
+    def _drop(self, rec_id: str) -> None:
+        if self._durable is not None:
+            self._durable.delete("recording", rec_id)
+            self._durable.store.delete_blob(f"recording/{rec_id}.npz")
 
     def get(self, rec_id: str) -> Recording:
         rec = self.items.get(rec_id)
@@ -175,6 +249,7 @@ class Recordings:
         rec.tap = tap
         self._forget_old()
         self.items[rec_id] = rec
+        self._save(rec)
         timeout = req.seconds + 10.0 + 5.0 / fps
         rec.task = st.spawn(self._run(rec, timeout))
         return rec
@@ -196,20 +271,53 @@ class Recordings:
             if rec.status == "recording":
                 rec.status = "failed"
                 rec.error = "the server stopped the recording"
+            await self._keep(rec)
+
+    async def _keep(self, rec: Recording) -> None:
+        """Write a finished recording to the store: its take first, then its record."""
+        if self._durable is None or not self._durable.durable or rec.id not in self.items:
+            self._save(rec)
+            return
+        take = rec.take() if rec.builder.num_frames else None
+        if take is not None:
+            data = await asyncio.to_thread(_encode_take, take)
+            await asyncio.to_thread(self._durable.store.put_blob, f"recording/{rec.id}.npz", data)
+        self._save(rec, take=take is not None)
 
     def _forget_old(self) -> None:
         finished = sorted(
             (r for r in self.items.values() if r.status != "recording"), key=lambda r: r.created
         )
         while len(self.items) >= MAX_KEPT and finished:
-            self.items.pop(finished.pop(0).id, None)
+            old = finished.pop(0).id
+            self.items.pop(old, None)
+            self._drop(old)
 
     async def delete(self, rec_id: str) -> None:
         rec = self.get(rec_id)
         self.items.pop(rec_id, None)
+        self._drop(rec_id)
         if rec.task is not None and not rec.task.done():
             rec.task.cancel()
             try:
                 await rec.task
             except asyncio.CancelledError:
                 pass
+
+
+def _encode_take(take: Take) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, ids=np.array(take.ids, str), names=np.array(take.names, str),
+             fps=np.array(take.fps), first_frame=np.array(take.first_frame),
+             root_pos=take.root_pos, rotations=take.rotations, valid=take.valid)  # fmt: skip
+    return buf.getvalue()
+
+
+def _load_take(durable: Durability, name: str) -> Take | None:
+    data = durable.store.get_blob(name)
+    if data is None:
+        return None
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        return Take(tuple(str(v) for v in z["ids"].tolist()),
+                    tuple(str(v) for v in z["names"].tolist()), float(z["fps"]),
+                    int(z["first_frame"]), z["root_pos"], z["rotations"], z["valid"])  # fmt: skip

@@ -8,6 +8,7 @@ The listening socket is bound here, so ``--port 0`` works and the chosen port is
 
 from __future__ import annotations
 
+import logging
 import signal
 import socket
 import sys
@@ -21,6 +22,9 @@ from .broadcast import PATH, bind_stream_socket, event_loop_name
 from .connections import ConnectionGuard, automatic_cap, guarded_protocol, raise_open_files
 from .logs import install_redaction
 from .settings import Settings, SettingsError, check_bind
+from .store import StoreError, open_store
+
+log = logging.getLogger("posecast.service")
 
 #: The line printed once the server accepts connections (tools parse it).
 READY_LINE = "posecast: listening on {url}"
@@ -50,6 +54,12 @@ class PosecastServer(uvicorn.Server):
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
         state = getattr(self.posecast_app.state, "posecast", None)
         if state is not None:
+            # gestures faded out, the ticker stopped, the last engine snapshot written:
+            # the state after the last frame the sockets get (service.durable)
+            try:
+                await state.durable.shutdown(state)
+            except Exception:
+                log.exception("the state could not be saved at shutdown")
             await state.close_sessions("server shutting down")
         await super().shutdown(sockets)
 
@@ -76,16 +86,22 @@ def build_server(
     cap = lim.max_connections or automatic_cap(raise_open_files())
     guard = ConnectionGuard(cap, lim.header_timeout_seconds)
     try:
+        store = open_store(settings.state_dir, settings.state)
+    except StoreError as e:
+        raise SettingsError(str(e)) from None
+    try:
         stream_sock = bind_stream_socket(settings)
     except ValueError as e:
+        store.close()
         raise SettingsError(str(e)) from None
     try:
         sock = bind(settings.host, settings.port)
     except OSError:
+        store.close()
         if stream_sock is not None:
             stream_sock.close()
         raise
-    app = create_app(settings, stream_socket=stream_sock)
+    app = create_app(settings, stream_socket=stream_sock, store=store)
     app.state.connections = guard
     host, port = sock.getsockname()[:2]
     app.state.origins.add_ports([port])

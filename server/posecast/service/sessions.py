@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Iterator
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 from posecast_protocol.errors import ErrorCode
 
@@ -37,6 +37,10 @@ class Session(Protocol):
 
     def close(self, code: ErrorCode, reason: str, ws_code: int) -> asyncio.Task[None]:
         """Send ``bye`` and a close frame (idempotent); the task that does it."""
+        ...
+
+    def send_message(self, msg: dict[str, Any]) -> None:
+        """Queue one server message (encoded as the session's format)."""
         ...
 
 
@@ -73,6 +77,11 @@ class SessionRegistry:
             if s.conn is conn:
                 return s
         return None
+
+    def notify(self, msg: dict[str, Any]) -> None:
+        """Send ``msg`` (a server message, e.g. a ``warning``) to every open session."""
+        for s in list(self._items):
+            s.send_message(msg)
 
     async def close_all(self, code: ErrorCode, reason: str, ws_code: int) -> None:
         """Close every session (``bye`` ``code``, close frame ``ws_code``) and wait."""

@@ -116,6 +116,10 @@ class SessionBase:
     def close(self, code: ErrorCode, reason: str, ws_code: int) -> asyncio.Task[None]:
         raise NotImplementedError
 
+    def send_message(self, msg: dict[str, Any]) -> None:
+        """Encode ``msg`` in this connection's format and send it."""
+        self.send(self.encode(msg))
+
     def encode(self, msg: dict[str, Any]) -> str | bytes:
         return encode_server_message(msg, self.fmt)
 
@@ -394,6 +398,7 @@ def admit(
     headers: Mapping[str, str],
     query: Mapping[str, str],
     client: str | None,
+    client_port: int | None = None,
 ) -> tuple[Principal, Format] | tuple[Refusal, Format]:
     """Check a new socket of either endpoint (``kind`` "stream" or "control"): the
     ``format`` query parameter, the key and its scope, shutdown, the connection limit.
@@ -405,10 +410,12 @@ def admit(
         return Refusal(ErrorCode.INVALID_FIELD, msg, ErrorCode.POLICY), fmt
     scope = KeyScope.STREAM if kind == "stream" else KeyScope.CONTROL
     try:
-        principal = state.auth.authenticate(headers, query.get("key"), client)
+        principal = state.auth.authenticate(headers, query.get("key"), client, client_port)
         state.auth.require(principal, scope, f"/v1/{kind}")
     except AuthError as e:
-        code = ErrorCode.UNAUTHORIZED if e.status == 401 else ErrorCode.FORBIDDEN
+        code = {401: ErrorCode.UNAUTHORIZED, 429: ErrorCode.RATE_LIMITED}.get(
+            e.status, ErrorCode.FORBIDDEN
+        )
         return Refusal(e.code, e.message, code), fmt
     if state.closing:
         return Refusal(
@@ -424,7 +431,8 @@ def admit(
 async def serve_socket(state: ServiceState, ws: WebSocket, kind: SessionKind) -> None:
     """Authenticate, accept, and run a session until the socket closes."""
     client = ws.client.host if ws.client else None
-    principal, fmt = admit(state, kind, ws.headers, ws.query_params, client)
+    port = ws.client.port if ws.client else None
+    principal, fmt = admit(state, kind, ws.headers, ws.query_params, client, port)
     await ws.accept()
     if isinstance(principal, Refusal):
         state.metrics.errors.inc(1.0, principal.code.value)

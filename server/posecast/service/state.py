@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from collections import Counter as Tally
 from concurrent.futures import ThreadPoolExecutor
@@ -18,12 +19,16 @@ from posecast.engine.core.skeleton import CANONICAL, REST_ROOT_HEIGHT
 from posecast.engine.database.motiondb import ClipKind, MotionDB
 from posecast.engine.gesture.lexicon import Lexicon
 from posecast.engine.gesture.realizer import Realizer
+from posecast.engine.idle.faults import Fault
+from posecast.engine.idle.profile import RANGES as PROFILE_RANGES
 from posecast.engine.simulation import Simulation
 from posecast_protocol.errors import ErrorCode
+from posecast_protocol.limits import MAX_BML_BYTES, scene_limits
 from posecast_protocol.pca import PcaBasis
 from posecast_protocol.schema import Schema
 from posecast_protocol.server_messages import PROTOCOL_VERSION
 from posecast_protocol.server_messages import hello as hello_message
+from posecast_protocol.server_messages import warning as warning_message
 
 from .. import __version__
 from ..formats.bml import parse_bml_json
@@ -31,12 +36,18 @@ from .auth import Authenticator, RateLimiter
 from .characters import Roster
 from .clock import ServerClock
 from .control import Control
+from .durable import Durability
 from .fanout import BroadcastConnection, Fanout, StreamConnection
 from .host import EngineHost
 from .metrics import Metrics
 from .sessions import CLOSE_NORMAL, CLOSE_POLICY, SessionRegistry
 from .settings import Settings
+from .store import MemoryStore, StateStore
 from .ticker import Ticker
+
+#: Seconds a failed tick or an isolated character keeps the server ``degraded`` (health),
+#: and the shortest interval between two warnings about one character.
+FAULT_WINDOW = 10.0
 
 log = logging.getLogger("posecast.service")
 
@@ -108,7 +119,13 @@ class ServiceState:
         metrics: where to count (the app's, shared with its middleware).
     """
 
-    def __init__(self, settings: Settings, db: MotionDB, metrics: Metrics | None = None) -> None:
+    def __init__(
+        self,
+        settings: Settings,
+        db: MotionDB,
+        metrics: Metrics | None = None,
+        store: StateStore | None = None,
+    ) -> None:
         self.settings = settings
         self.db = db
         self.metrics = metrics or Metrics()
@@ -125,7 +142,13 @@ class ServiceState:
         self.realizer: Realizer | None = make_realizer(self.sim)
         self.lexicon: Lexicon = self.realizer.lexicon if self.realizer else Lexicon(db)
         self.host = EngineHost(self.sim)
-        self.roster = Roster(settings.limits.max_characters)
+        #: What survives a restart (``durable``; a MemoryStore when none is given).
+        self.durable = Durability(store or MemoryStore(), settings.snapshot_seconds)
+        self.roster = Roster(
+            settings.limits.max_characters,
+            on_save=self.durable.character_saved,
+            on_delete=self.durable.character_deleted,
+        )
         self.auth = Authenticator(settings)
         self.limiter = RateLimiter(
             settings.limits.requests_per_second, settings.limits.request_burst
@@ -155,9 +178,11 @@ class ServiceState:
             self.lexicon,
             self.realizer,
             settings.limits.max_behaviours_per_block,
-            settings.limits.max_body_bytes,
+            min(settings.limits.max_body_bytes, MAX_BML_BYTES),  # as the sockets' documents
             settings.tick_rate,
         )
+        self.control.on_block_open = self.durable.block_started
+        self.control.on_block_end = self.durable.block_ended
         self.ticker = Ticker(settings.tick_rate, self._tick, self.metrics, stamp=self.clock.at)
         self.sessions = SessionRegistry()
         #: Port of the broadcast stream endpoint once it listens (None: off).
@@ -168,18 +193,50 @@ class ServiceState:
         self.metrics.characters.fn = lambda: float(len(self.roster))
         self.metrics.control_connections.fn = lambda: float(self.sessions.count("control"))
         self.last_tick_seconds = 0.0
+        #: Monotonic time and description of the last character isolated (health).
+        self.last_fault: tuple[float, str] | None = None
+        self._warned: dict[str, float] = {}
 
     # ------------------------------------------------------------------ the tick
     async def _tick(self, stamp: float) -> None:
-        if self.settings.step_in_thread:
-            loop = asyncio.get_running_loop()
-            out = await loop.run_in_executor(self._executor, self.host.step, stamp)
-        else:
-            out = self.host.step(stamp)
+        try:
+            if self.settings.step_in_thread:
+                loop = asyncio.get_running_loop()
+                out = await loop.run_in_executor(self._executor, self.host.step, stamp)
+            else:
+                out = self.host.step(stamp)
+        except Exception:
+            self.host.resolve()  # the requests that ran before the step failed get answers
+            raise
         self.metrics.step_duration.observe(out.step_seconds)
         self.host.resolve()
+        if out.faults:
+            self._isolated(out.faults)
         self.control.route(out.events, out.tick, stamp)
         self.fanout.publish(out)
+
+    def _isolated(self, faults: list[Fault]) -> None:
+        """Count, log and announce the characters the tick isolated (``engine.idle.faults``):
+        a ``warning`` ``character_reset`` to every socket, once per character per
+        ``FAULT_WINDOW`` seconds."""
+        now = time.monotonic()
+        for f in faults:
+            self.metrics.characters_isolated.inc(1.0, f.kind)
+            who = f.character or "(every character)"
+            self.last_fault = (now, f"{f.kind} fault of {who}: {f.detail}")
+            key = f"{f.kind}:{who}"
+            if now - self._warned.get(key, -math.inf) < FAULT_WINDOW:
+                continue
+            self._warned[key] = now
+            log.warning("tick %d: %s", self.host.tick, self.last_fault[1])
+            msg = warning_message(
+                ErrorCode.CHARACTER_RESET,
+                f"{who}: {f.detail}",
+                character=f.character,
+            )
+            self.sessions.notify(msg)
+        if len(self._warned) > 10_000:
+            self._warned = {k: t for k, t in self._warned.items() if now - t < FAULT_WINDOW}
 
     # ------------------------------------------------------------------ lifecycle
     def warm_up(self, ticks: int = 8) -> float:
@@ -209,13 +266,18 @@ class ServiceState:
         self.ticker.start()
 
     async def stop(self, reason: str = "server shutting down") -> None:
-        """Say bye to every connection, stop the ticker, fail pending requests."""
+        """Say bye to every connection, stop the ticker, fail pending requests, end the
+        tasks (recordings say they were stopped), close the store."""
         await self.close_sessions(reason)
         await self.ticker.stop()
         self.host.stop()
-        for t in list(self.tasks):
+        tasks = list(self.tasks)
+        for t in tasks:
             t.cancel()
+        if tasks:
+            await asyncio.wait(tasks, timeout=5.0)
         self._executor.shutdown(wait=True)
+        self.durable.close()
 
     async def close_sessions(self, reason: str) -> None:
         """Send ``bye`` (shutting_down) and a close frame (1000) to every socket."""
@@ -256,15 +318,33 @@ class ServiceState:
                 "max_behaviours_per_block": lim.max_behaviours_per_block,
                 "requests_per_second": lim.requests_per_second,
                 "slow_subscriber_seconds": lim.slow_subscriber_seconds,
+                "max_characters": lim.max_characters,
+                "max_body_bytes": lim.max_body_bytes,
+                **scene_limits(),
+                "profile": {k: [lo, hi] for k, (lo, hi) in PROFILE_RANGES.items()},
             },
         )
         if self.stream_port is not None:
             msg["stream_port"] = self.stream_port  # the broadcast endpoint (SPEC.md, 1)
         return msg
 
+    def problems(self) -> list[str]:
+        """Why the server is degraded now: ticks failing, or characters isolated, within
+        the last ``FAULT_WINDOW`` seconds (empty: it is not)."""
+        out = []
+        failing = self.ticker.failing_since(FAULT_WINDOW)
+        if failing is not None:
+            out.append(f"ticks are failing: {failing}")
+        if self.last_fault is not None and time.monotonic() - self.last_fault[0] < FAULT_WINDOW:
+            out.append(f"a character was isolated: {self.last_fault[1]}")
+        return out
+
     def health(self) -> dict[str, Any]:
+        reasons = self.problems()
+        status = "shutting_down" if self.closing else "degraded" if reasons else "ok"
         return {
-            "status": "ok" if not self.closing else "shutting_down",
+            "status": status,
+            "reasons": reasons,
             "version": __version__,
             "protocol": PROTOCOL_VERSION,
             "tick_rate": self.settings.tick_rate,
@@ -282,4 +362,11 @@ class ServiceState:
             },
             "bml": self.realizer is not None,
             "stream_port": self.stream_port,
+            "state": {
+                "durable": self.durable.durable,
+                "snapshots_written": self.durable.snapshots_written,
+                "last_snapshot_bytes": self.durable.last_snapshot_bytes,
+                "restored_characters": self.durable.restored_characters,
+                "restored_from_tick": self.durable.snapshot_tick,
+            },
         }

@@ -148,7 +148,7 @@ class SqliteStore:
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.execute(
                 "CREATE TABLE IF NOT EXISTS records (kind TEXT NOT NULL, key TEXT NOT NULL, "
-                "value TEXT NOT NULL, PRIMARY KEY (kind, key)) WITHOUT ROWID"
+                "value TEXT NOT NULL, PRIMARY KEY (kind, key))"
             )
         except sqlite3.Error as e:
             self._lock_file.close()
@@ -171,8 +171,10 @@ class SqliteStore:
     def put(self, kind: str, key: str, value: Mapping[str, Any]) -> None:
         text = _dump(value)
         with self._mutex:
+            # an upsert keeps the row (and its rowid: records come back in creation order)
             self._db.execute(
-                "INSERT OR REPLACE INTO records (kind, key, value) VALUES (?, ?, ?)",
+                "INSERT INTO records (kind, key, value) VALUES (?, ?, ?) "
+                "ON CONFLICT (kind, key) DO UPDATE SET value = excluded.value",
                 (kind, key, text),
             )
 

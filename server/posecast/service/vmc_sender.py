@@ -185,9 +185,9 @@ class VmcSender:
 class VmcTargetIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    host: str = Field(default="127.0.0.1", min_length=1, max_length=253)
-    port: int = Field(default=DEFAULT_PORT, ge=1, le=65535)
-    character: str = Field(min_length=1, max_length=128)
+    host: str = Field(default="127.0.0.1", min_length=1, max_length=253, strict=True)
+    port: int = Field(default=DEFAULT_PORT, ge=1, le=65535, strict=True)
+    character: str = Field(min_length=1, max_length=128, strict=True)
 
 
 class VmcSenders:
@@ -196,19 +196,46 @@ class VmcSenders:
     def __init__(self) -> None:
         self.items: dict[str, VmcSender] = {}
         self._ids = itertools.count(1)
+        self._saved: set[str] = set()
 
-    async def add(self, state: ServiceState, target: VmcTarget) -> VmcSender:
+    async def add(
+        self,
+        state: ServiceState,
+        target: VmcTarget,
+        save: bool = False,
+        sender_id: str | None = None,
+    ) -> VmcSender:
+        """Start a sender; ``save``: keep its target in the state store (one added over
+        REST; configured ones come from the settings at every start)."""
         if len(self.items) >= MAX_SENDERS:
             raise ApiError(429, ErrorCode.LIMIT_EXCEEDED, f"at most {MAX_SENDERS} VMC senders")
         try:
             check_target(target, state.settings.vmc_allow_remote)
         except VmcError as e:
             raise ApiError(422, ErrorCode.INVALID_FIELD, str(e)) from None
-        sender = VmcSender(f"vmc{next(self._ids)}", state, target)
+        sender = VmcSender(sender_id or f"vmc{next(self._ids)}", state, target)
         await sender.start()
         self.items[sender.id] = sender
+        if save:
+            state.durable.put("vmc", sender.id, {"host": target.host, "port": target.port,
+                                                 "character": target.character})  # fmt: skip
+            self._saved.add(sender.id)
         log.info("VMC: sending %s to %s:%d", target.character, target.host, target.port)
         return sender
+
+    async def restore(self, state: ServiceState) -> None:
+        """Start the senders added over REST before the last stop (the state store's)."""
+        records = state.durable.store.records("vmc")
+        numbers = [int(k[3:]) for k in records if k.startswith("vmc") and k[3:].isdigit()]
+        self._ids = itertools.count(max([*numbers, len(self.items)]) + 1)
+        for key, d in records.items():
+            try:
+                target = VmcTarget(str(d["host"]), int(d["port"]), str(d["character"]))
+                await self.add(state, target, sender_id=key)
+                self._saved.add(key)
+            except (ApiError, KeyError, ValueError, OSError) as e:
+                log.error("VMC sender %s cannot be restored (%s); dropped", key, e)
+                state.durable.delete("vmc", key)
 
     async def start_configured(self, state: ServiceState) -> None:
         """Start the senders of ``settings.vmc`` (called once the app's state exists);
@@ -223,6 +250,9 @@ class VmcSenders:
         sender = self.items.pop(sender_id, None)
         if sender is None:
             raise ApiError(404, ErrorCode.UNKNOWN_VMC_SENDER, f"no VMC sender {sender_id!r}")
+        if sender_id in self._saved:
+            self._saved.discard(sender_id)
+            sender.state.durable.delete("vmc", sender_id)
         await sender.stop()
 
     async def stop_all(self) -> None:

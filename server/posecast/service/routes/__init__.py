@@ -10,6 +10,7 @@ module per resource, each with a module-level ``router``.
 ``metrics``               ``GET /metrics``
 ``recordings``            ``/v1/recordings`` (``service.recording`` keeps them)
 ``vmc``                   ``/v1/vmc`` (``service.vmc_sender`` keeps the senders)
+``scene``                 ``/v1/scene/points`` (named BML targets)
 ========================  =============================================================
 
 ``deps`` holds what they share: the app's state as a dependency (``State``), the key and
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from . import bml, characters, emotion, health, metrics, recordings, reference, vmc
+from . import bml, characters, emotion, health, metrics, recordings, reference, scene, vmc
 
 #: Every router, in the order of the OpenAPI page.
 ROUTERS: tuple[APIRouter, ...] = (
@@ -32,4 +33,5 @@ ROUTERS: tuple[APIRouter, ...] = (
     metrics.router,
     recordings.router,
     vmc.router,
+    scene.router,
 )

@@ -9,7 +9,15 @@ from fastapi import APIRouter, Query, Request
 
 from ..errors import error_responses
 from ..models import BlockStatus, BmlAccepted
-from .deps import ControlDep, State, engine, json_body, media_type, unsupported
+from .deps import (
+    ControlDep,
+    State,
+    document_body,
+    engine,
+    json_body,
+    media_type,
+    unsupported,
+)
 
 router = APIRouter()
 errs = error_responses
@@ -56,9 +64,9 @@ async def post_bml(char_id: str, request: Request, st: State) -> Any:
     st.roster.get(char_id)
     mt = media_type(request)
     if mt in XML_TYPES:
-        block = st.control.parse_bml(await request.body(), "xml")
+        block = st.control.parse_bml(await document_body(request, "BML"), "xml")
     elif mt == "application/json":
-        block = st.control.parse_bml(await json_body(request), "json")
+        block = st.control.parse_bml(await json_body(request, "BML"), "json")
     else:
         raise unsupported(request, (*XML_TYPES, "application/json"))
     chars = st.control.check_bml(block, char_id)

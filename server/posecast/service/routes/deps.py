@@ -10,7 +10,9 @@ from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, Request
 
-from posecast_protocol.errors import ErrorCode
+from posecast_protocol.errors import ErrorCode, ProtocolError
+from posecast_protocol.limits import MAX_BML_BYTES
+from posecast_protocol.wire import check_json_value
 
 from ..auth import AuthError, Principal
 from ..control import engine_error
@@ -41,8 +43,9 @@ def need(scope: Scope | None) -> Callable[[Request], Principal]:
     def dep(request: Request) -> Principal:
         st = state_of(request)
         client = request.client.host if request.client else None
+        port = request.client.port if request.client else None
         try:
-            principal = st.auth.authenticate(request.headers, None, client)
+            principal = st.auth.authenticate(request.headers, None, client, port)
             if scope is not None:
                 st.auth.require(principal, scope, f"{request.method} {request.url.path}")
         except AuthError as e:
@@ -81,12 +84,35 @@ def media_type(request: Request) -> str:
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
 
-async def json_body(request: Request) -> Any:
+async def document_body(request: Request, what: str) -> bytes:
+    """The body of a BML or EmotionML request, at most ``MAX_BML_BYTES`` (the limit the
+    sockets put on the same documents; 413 beyond)."""
     raw = await request.body()
+    if len(raw) > MAX_BML_BYTES:
+        raise ApiError(
+            413,
+            ErrorCode.BODY_TOO_LARGE,
+            f"{what} documents are limited to {MAX_BML_BYTES} bytes (as on the sockets), "
+            f"got {len(raw)}",
+        )
+    return raw
+
+
+async def json_body(request: Request, what: str = "BML") -> Any:
+    """A JSON body (BML or emotion): at most ``MAX_BML_BYTES``, no NaN or Infinity, nested
+    at most 32 deep (as control messages, ``posecast_protocol.wire``)."""
+    raw = await document_body(request, what)
     try:
-        return json.loads(raw, parse_constant=_no_constant)
+        value = json.loads(raw, parse_constant=_no_constant)
+    except RecursionError:
+        raise ApiError(400, ErrorCode.MALFORMED_JSON, "invalid JSON: nested too deeply") from None
     except (ValueError, UnicodeDecodeError) as e:
         raise ApiError(400, ErrorCode.MALFORMED_JSON, f"invalid JSON: {e}") from None
+    try:
+        check_json_value(value, "body", 1)
+    except ProtocolError as e:
+        raise ApiError(422, ErrorCode.INVALID_FIELD, e.message) from None
+    return value
 
 
 def _no_constant(name: str) -> Any:

@@ -9,7 +9,15 @@ from fastapi import APIRouter, Request
 from ...formats.emotionml import EmotionRequest
 from ..errors import error_responses
 from ..models import EmotionSet
-from .deps import ControlDep, State, engine, json_body, media_type, unsupported
+from .deps import (
+    ControlDep,
+    State,
+    document_body,
+    engine,
+    json_body,
+    media_type,
+    unsupported,
+)
 
 router = APIRouter()
 
@@ -46,9 +54,9 @@ async def put_emotion(char_id: str, request: Request, st: State) -> Any:
     mt = media_type(request)
     req: EmotionRequest
     if mt == "application/json":
-        req = st.control.parse_emotion(await json_body(request), "json")
+        req = st.control.parse_emotion(await json_body(request, "emotion"), "json")
     elif mt in EMOTIONML_TYPES:
-        req = st.control.parse_emotion(await request.body(), "emotionml")
+        req = st.control.parse_emotion(await document_body(request, "EmotionML"), "emotionml")
     else:
         raise unsupported(request, ("application/json", "application/emotionml+xml"))
     tick = await engine(st.control.set_emotion(char_id, req))

@@ -106,17 +106,16 @@ async def export(
     rec = recs.get(rec_id)
     if rec.status == "recording":
         raise ApiError(409, ErrorCode.RECORDING_IN_PROGRESS, f"recording {rec_id} is not done yet")
-    if rec.status == "failed" and not rec.builder.num_frames:
+    if rec.status == "failed" and not rec.num_frames:
         raise ApiError(409, ErrorCode.RECORDING_FAILED, rec.error or "the recording failed")
     if format == "bvh" and (character is None or len(character) != 1):
-        if character is None and len(rec.builder.ids) == 1:
-            character = [rec.builder.ids[0]]
+        if character is None and len(rec.ids) == 1:
+            character = [rec.ids[0]]
         else:
             raise ApiError(
                 400,
                 ErrorCode.INVALID_FIELD,
-                "character: BVH holds one skeleton; name exactly one of "
-                f"{', '.join(rec.builder.ids[:10])}",
+                f"character: BVH holds one skeleton; name exactly one of {', '.join(rec.ids[:10])}",
             )
     try:
         take = rec.take()

@@ -39,7 +39,7 @@ def list_senders(vmc: Senders) -> list[dict[str, Any]]:
 async def add_sender(body: VmcTargetIn, st: State, vmc: Senders) -> dict[str, Any]:
     """Send a character's pose as VMC (OSC over UDP) to ``host:port``."""
     st.roster.get(body.character)  # 404 unknown_character
-    sender = await vmc.add(st, VmcTarget(body.host, body.port, body.character))
+    sender = await vmc.add(st, VmcTarget(body.host, body.port, body.character), save=True)
     return sender.public()
 
 
