@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -20,7 +20,9 @@ from numpy.typing import NDArray
 from posecast.engine.core.feedback import FeedbackEvent
 from posecast.engine.database.motiondb import MotionDB
 from posecast.engine.face.model import Face, FaceParams, Faces
+from posecast.engine.idle import faults as F
 from posecast.engine.idle.crowd import Crowd, Overlay, Poses
+from posecast.engine.idle.faults import Fault
 from posecast.engine.idle.library import IdleLibrary, build_library
 from posecast.engine.idle.profile import Profile
 
@@ -54,6 +56,10 @@ class TickResult:
     ids: NDArray[np.object_]  # (N,) character ids, in the order of poses.slots (read-only)
     events: list[FeedbackEvent]  # the layers' BML feedback, in the order they fired
     face: Faces | None = None  # the faces of the same characters (None: faces are off)
+    #: ``(N,)`` bool, False for rows blanked by fault isolation (None: every row valid).
+    valid: NDArray[np.bool_] | None = None
+    #: The characters isolated this tick (``engine.idle.faults``).
+    faults: list[Fault] = field(default_factory=list)
 
 
 #: A layer provider: called each tick with (simulation, tick) and returning an Overlay
@@ -197,23 +203,150 @@ class Simulation:
         p = self.crowd.position[s]
         return (float(p[0]), float(p[1]), float(p[2])), float(self.crowd.heading[s])
 
+    # ------------------------------------------------------------------ snapshots
+    def snapshot(self) -> dict[str, NDArray[Any]]:
+        """The engine's whole state as new arrays: the crowd's (``Crowd.snapshot``:
+        motion programs, generators, caches, last poses), the tick, the characters (id,
+        slot, seed, name, creation tick, ``meta["serial"]``, by slot) and the state of
+        every layer provider that has a ``snapshot()`` of its own (``layer.<i>.<name>``).
+        Between two steps only (the service takes it in the tick's thread)."""
+        return self.capture()()
+
+    def capture(self) -> Callable[[], dict[str, NDArray[Any]]]:
+        """:meth:`snapshot` in two halves: the state is copied now (between two steps),
+        and the returned function builds the arrays from the copies (in another thread:
+        the per-character text arrays of 10,000 characters take tens of milliseconds)."""
+        crowd = self.crowd.capture()
+        infos = list(self.characters.values())  # (a character's id, slot, seed never change)
+        head = {
+            "sim.tick": np.array(self.tick, np.int64),
+            "sim.seed": np.array(self.seed, np.int64),
+            "sim.roster_version": np.array(self.roster_version, np.int64),
+        }
+        for i, layer in enumerate(self.layers):
+            snap = getattr(layer, "snapshot", None)
+            if callable(snap):
+                head.update({f"layer.{i}.{k}": v for k, v in snap().items()})
+
+        def finish() -> dict[str, NDArray[Any]]:
+            infos.sort(key=lambda c: c.slot)
+            rows = [(c.id, c.name, c.seed, c.created_tick, str(c.meta.get("serial", "")))
+                    for c in infos]  # fmt: skip
+            cols = list(zip(*rows, strict=True)) if rows else [(), (), (), (), ()]
+            return {
+                **{f"crowd.{k}": v for k, v in crowd().items()},
+                **head,
+                "sim.slots": np.array([c.slot for c in infos], np.int64),
+                "sim.ids": np.array(cols[0], dtype=str),
+                "sim.names": np.array(cols[1], dtype=str),
+                "sim.seeds": np.array(cols[2], np.int64),
+                "sim.created": np.array(cols[3], np.int64),
+                "sim.serials": np.array(cols[4], dtype=str),
+            }
+
+        return finish
+
+    def restore(self, arrays: dict[str, NDArray[Any]]) -> None:
+        """Take the state of a :meth:`snapshot` taken on a simulation of the same database
+        and tick rate (its layers in the same order): from the next step on, it ticks as
+        the snapshotted one would have, bit for bit. Characters added before are replaced.
+
+        Raises:
+            engine.idle.persist.SnapshotError: the arrays do not fit this simulation.
+        """
+        from posecast.engine.idle.persist import SnapshotError
+
+        crowd = {k[6:]: v for k, v in arrays.items() if k.startswith("crowd.")}
+        self.crowd.restore(crowd)
+        ids = [str(v) for v in np.asarray(arrays["sim.ids"]).tolist()]
+        names = [str(v) for v in np.asarray(arrays["sim.names"]).tolist()]
+        slots = np.asarray(arrays["sim.slots"]).tolist()
+        seeds = np.asarray(arrays["sim.seeds"]).tolist()
+        created = np.asarray(arrays["sim.created"]).tolist()
+        serials = [str(v) for v in np.asarray(arrays.get("sim.serials", [""] * len(ids))).tolist()]
+        if sorted(slots) != np.flatnonzero(self.crowd.active).tolist():
+            raise SnapshotError("the snapshot's characters do not match its active slots")
+        self.tick = int(arrays["sim.tick"])
+        self.roster_version = int(arrays["sim.roster_version"]) + 1  # layers look again
+        self.characters = {}
+        self._slot_ids = {}
+        self._ids_by_slot = np.empty(self.crowd.capacity, dtype=object)
+        for cid, name, slot, seed, tick, serial in zip(ids, names, slots, seeds, created, serials,
+                                                       strict=True):  # fmt: skip
+            prof = self.crowd.profiles[slot]
+            assert prof is not None
+            info = CharacterInfo(cid, int(slot), int(seed), prof, name, int(tick))
+            if serial:
+                info.meta["serial"] = serial
+            self.characters[cid] = info
+            self._slot_ids[int(slot)] = cid
+            self._ids_by_slot[int(slot)] = cid
+        self._ids = None
+        for i, layer in enumerate(self.layers):
+            fn = getattr(layer, "restore", None)
+            prefix = f"layer.{i}."
+            part = {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
+            if callable(fn) and part:
+                fn(part)
+
     # ------------------------------------------------------------------ ticking
     def step(self) -> TickResult:
-        """Advance one tick and return every character's pose and the tick's events."""
+        """Advance one tick and return every character's pose and the tick's events.
+
+        Faults are isolated (``engine.idle.faults``): a character whose motion state or
+        pose is not finite is reset (``TickResult.faults``, its row invalid this tick), a
+        non-finite gesture overlay row is dropped, and a layer provider that raises
+        contributes nothing this tick; every other character steps as usual.
+        """
         self.tick += 1
         events: list[FeedbackEvent] = []
         overlays: list[Overlay] = []
+        faults: list[Fault] = []
         for provider in self.layers:
-            ov, ev = provider(self, self.tick)
+            try:
+                ov, ev = provider(self, self.tick)
+            except Exception as e:  # one layer's failure: the crowd idles this tick
+                name = getattr(provider, "__qualname__", type(provider).__name__)
+                faults.append(Fault(-1, "layer", f"{name} raised {type(e).__name__}: {e}"))
+                continue
             events.extend(ev)
             if ov is not None and ov.slots.size:
                 overlays.append(ov)
         overlay = _merge_overlays(overlays)
-        poses = self.crowd.step(self.tick, overlay)
+        crowd = self.crowd
+        if overlay is not None:
+            bad_ov = F.overlay_faults(overlay)
+            if bad_ov.any():
+                for s in overlay.slots[bad_ov].tolist():
+                    faults.append(Fault(s, "overlay", "gesture overlay not finite (dropped)"))
+                keep = ~bad_ov
+                overlay = Overlay(overlay.slots[keep], overlay.expmap[keep], overlay.weight[keep])
+        idx = crowd.slots()
+        bad = F.state_faults(crowd, idx)
+        if bad.any():  # reset before the kernels read outside the database
+            slots = idx[bad]
+            faults.extend(Fault(s, "state", "motion state not finite or out of range (reset)")
+                          for s in slots.tolist())  # fmt: skip
+            F.reset_slots(crowd, slots, self.tick - 1)
+        poses = crowd.step(self.tick, overlay)
+        valid = None
+        bad_rows = F.pose_faults(poses)
+        if bad_rows.any():
+            rows = np.flatnonzero(bad_rows)
+            slots = poses.slots[rows]
+            F.blank_rows(poses, rows, crowd.position[slots])
+            faults.extend(Fault(s, "pose", "pose not finite (invalid this tick, reset)")
+                          for s in slots.tolist())  # fmt: skip
+            F.reset_slots(crowd, slots, self.tick)
+            valid = ~bad_rows
+        if faults:
+            faults = [f if f.slot < 0 else replace(f, character=self._slot_ids.get(f.slot))
+                      for f in faults]  # fmt: skip
         faces = None
         if self.face is not None:
-            faces = self.face.step(self.tick, poses.slots, self.crowd.emotion)
-        return TickResult(self.tick, poses, self._ids_of(poses.slots), events, faces)
+            faces = self.face.step(self.tick, poses.slots, crowd.emotion)
+        return TickResult(self.tick, poses, self._ids_of(poses.slots), events, faces, valid,
+                          faults)  # fmt: skip
 
     def _ids_of(self, slots: NDArray[np.int64]) -> NDArray[np.object_]:
         """``(N,)`` read-only object array, the ids of the characters in ``slots (N,)``;

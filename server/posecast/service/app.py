@@ -16,6 +16,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, WebSocket
+from starlette.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from posecast.engine.database.motiondb import MotionDB
@@ -27,11 +28,13 @@ from .broadcast import PATH, BroadcastServer, bind_stream_socket, event_loop_nam
 from .demo import start_demo
 from .errors import ApiError, error_body, install_error_handlers
 from .metrics import Metrics
+from .origins import OriginPolicy
 from .recording import Recordings
 from .routes import ROUTERS
 from .settings import Settings
 from .sockets import TransportCapture, serve_socket
 from .state import ServiceState
+from .store import StateStore, open_store
 from .viewer import install_docs, install_viewer
 from .vmc_sender import VmcSenders
 
@@ -62,15 +65,34 @@ class BodyTooLarge(ApiError):
 
 
 class HttpGuard:
-    """Pure ASGI: refuses bodies over the limit (before reading them when Content-Length
-    says so, else as they stream in) and counts answers by method and status."""
+    """Pure ASGI: refuses requests and WebSocket handshakes whose Host or Origin header the
+    server does not answer (:mod:`.origins`, 403), bodies over the limit (before reading
+    them when Content-Length says so, else as they stream in), and counts answers by
+    method and status."""
 
-    def __init__(self, app: ASGIApp, limit: int, metrics: Metrics) -> None:
+    def __init__(
+        self, app: ASGIApp, limit: int, metrics: Metrics, origins: OriginPolicy | None = None
+    ) -> None:
         self.app = app
         self.limit = limit
         self.metrics = metrics
+        self.origins = origins
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        if self.origins is not None:
+            host = origin = None
+            for name, value in scope["headers"]:
+                if name == b"host":
+                    host = value.decode("latin-1")
+                elif name == b"origin":
+                    origin = value.decode("latin-1")
+            why = self.origins.check(host, origin, scope.get("scheme", "http"))
+            if why is not None:
+                await self._forbid(scope, send, why)
+                return
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
@@ -108,6 +130,23 @@ class HttpGuard:
         finally:
             self.metrics.requests.inc(1.0, method, str(status["code"]))
 
+    async def _forbid(self, scope: Scope, send: Send, why: str) -> None:
+        self.metrics.errors.inc(1.0, ErrorCode.FORBIDDEN.value)
+        body = json.dumps(error_body(ErrorCode.FORBIDDEN, why)).encode()
+        headers = [(b"content-type", b"application/json"),
+                   (b"content-length", str(len(body)).encode())]  # fmt: skip
+        if scope["type"] == "http":
+            self.metrics.requests.inc(1.0, scope["method"], "403")
+            await send({"type": "http.response.start", "status": 403, "headers": headers})
+            await send({"type": "http.response.body", "body": body})
+        elif "websocket.http.response" in scope.get("extensions", {}):
+            # refused before the handshake completes: a plain HTTP 403 with the reason
+            await send({"type": "websocket.http.response.start", "status": 403,
+                        "headers": headers})  # fmt: skip
+            await send({"type": "websocket.http.response.body", "body": body})
+        else:
+            await send({"type": "websocket.close", "code": 1008, "reason": "forbidden"})
+
     async def _refuse(self, send: Send) -> None:
         code = ErrorCode.BODY_TOO_LARGE
         self.metrics.errors.inc(1.0, code.value)
@@ -132,24 +171,31 @@ def create_app(
     settings: Settings | None = None,
     database: MotionDB | None = None,
     stream_socket: socket.socket | None = None,
+    store: StateStore | None = None,
 ) -> FastAPI:
     """A new app; ``database`` (already loaded) saves loading ``settings.database``;
     ``stream_socket`` (listening) is where the broadcast stream serves (default: bound by
-    the lifespan as ``settings.stream_port`` says, see :mod:`.broadcast`)."""
+    the lifespan as ``settings.stream_port`` says, see :mod:`.broadcast`); ``store`` is
+    where its state survives restarts (default: opened by the lifespan as
+    ``settings.state_dir`` and ``settings.state`` say, see :mod:`.durable`)."""
     settings = settings or Settings()
     metrics = Metrics()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         db = database if database is not None else open_database(settings.database)
-        state = ServiceState(settings, db, metrics)
+        st_store = store if store is not None else open_store(settings.state_dir, settings.state)
+        state = ServiceState(settings, db, metrics, st_store)
         app.state.posecast = state
         warm = await asyncio.to_thread(state.warm_up)
         log.info("engine warmed up in %.2f s", warm)
+        state.durable.restore(state)  # what the last run left (before the first tick)
         state.start()
+        state.durable.start(state)
         sock = stream_socket if stream_socket is not None else bind_stream_socket(settings)
-        stream = BroadcastServer(state, sock) if sock is not None else None
+        stream = BroadcastServer(state, sock, origins) if sock is not None else None
         if stream is not None:
+            origins.add_ports([stream.port])
             await stream.start()
             log.info(
                 "broadcast stream on port %d%s (event loop %s)",
@@ -157,9 +203,14 @@ def create_app(
                 PATH,
                 event_loop_name(),
             )
-        if settings.demo:
-            await start_demo(state, settings.demo, gestures=settings.demo_gestures)
+        if settings.demo:  # into a new state only: after that, the demo crowd is its own
+            await start_demo(
+                state, settings.demo, gestures=settings.demo_gestures,
+                add=not state.durable.resumed,
+            )  # fmt: skip
         await app.state.vmc.start_configured(state)
+        await app.state.vmc.restore(state)
+        app.state.recordings.restore(state)
         # What exists now (database tables, idle library, lexicon, the demo crowd) lives as
         # long as the server: out of the collector's scans, a full pass no longer stalls the
         # tick (~50 ms for 10,000 characters' objects, BENCHMARKS.md).
@@ -211,6 +262,19 @@ def create_app(
     async def control(ws: WebSocket) -> None:
         await serve_socket(app.state.posecast, ws, "control")
 
-    app.add_middleware(HttpGuard, limit=settings.limits.max_body_bytes, metrics=metrics)
+    origins = OriginPolicy(settings)
+    app.state.origins = origins
+    if settings.allowed_origins:  # CORS answers for the pages allowed (preflights too)
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=["*"] if "*" in settings.allowed_origins else settings.allowed_origins,
+            allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
+            allow_headers=["Authorization", "X-API-Key", "Content-Type"],
+            expose_headers=["Location", "Retry-After"],
+            max_age=600,
+        )
+    app.add_middleware(
+        HttpGuard, limit=settings.limits.max_body_bytes, metrics=metrics, origins=origins
+    )
     app.add_middleware(TransportCapture)
     return app

@@ -474,6 +474,7 @@ class Fanout:
                 face_weights=out.face_weights[rows] if face else None,  # type: ignore[index]
                 eyes=out.eyes[rows] if face and out.eyes is not None else None,
                 body="body" in spec.channels or not face,
+                valid=out.valid[rows] if out.valid is not None else None,
             )
             self.metrics.frames_encoded.inc()
             patched: dict[int, bytes] = {0: frame}

@@ -8,6 +8,7 @@ The listening socket is bound here, so ``--port 0`` works and the chosen port is
 
 from __future__ import annotations
 
+import logging
 import signal
 import socket
 import sys
@@ -18,7 +19,12 @@ from fastapi import FastAPI
 
 from .app import create_app
 from .broadcast import PATH, bind_stream_socket, event_loop_name
+from .connections import ConnectionGuard, automatic_cap, guarded_protocol, raise_open_files
+from .logs import install_redaction
 from .settings import Settings, SettingsError, check_bind
+from .store import StoreError, open_store
+
+log = logging.getLogger("posecast.service")
 
 #: The line printed once the server accepts connections (tools parse it).
 READY_LINE = "posecast: listening on {url}"
@@ -48,6 +54,12 @@ class PosecastServer(uvicorn.Server):
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
         state = getattr(self.posecast_app.state, "posecast", None)
         if state is not None:
+            # gestures faded out, the ticker stopped, the last engine snapshot written:
+            # the state after the last frame the sockets get (service.durable)
+            try:
+                await state.durable.shutdown(state)
+            except Exception:
+                log.exception("the state could not be saved at shutdown")
             await state.close_sessions("server shutting down")
         await super().shutdown(sockets)
 
@@ -69,18 +81,30 @@ def build_server(
 ) -> tuple[PosecastServer, socket.socket]:
     """The server and its bound socket (raises ``SettingsError`` for a refused bind)."""
     check_bind(settings)
+    install_redaction()  # no API key reaches a log line of this process from now on
+    lim = settings.limits
+    cap = lim.max_connections or automatic_cap(raise_open_files())
+    guard = ConnectionGuard(cap, lim.header_timeout_seconds)
+    try:
+        store = open_store(settings.state_dir, settings.state)
+    except StoreError as e:
+        raise SettingsError(str(e)) from None
     try:
         stream_sock = bind_stream_socket(settings)
     except ValueError as e:
+        store.close()
         raise SettingsError(str(e)) from None
     try:
         sock = bind(settings.host, settings.port)
     except OSError:
+        store.close()
         if stream_sock is not None:
             stream_sock.close()
         raise
-    app = create_app(settings, stream_socket=stream_sock)
+    app = create_app(settings, stream_socket=stream_sock, store=store)
+    app.state.connections = guard
     host, port = sock.getsockname()[:2]
+    app.state.origins.add_ports([port])
     shown = f"[{host}]" if ":" in host else host
     stream_url = None
     if stream_sock is not None:
@@ -96,6 +120,10 @@ def build_server(
         ws_max_size=4 * settings.limits.max_ws_message_bytes,
         ws_per_message_deflate=False,  # pose frames are raw arrays: compression costs CPU
         timeout_graceful_shutdown=5,
+        http=guarded_protocol(guard),  # header timeout and connection cap
+        timeout_keep_alive=lim.keep_alive_seconds,
+        # no uvicorn-level cap (it answers 503 to everyone, health included): the guard
+        # closes idle connections instead
         **uvicorn_options,
     )
     return PosecastServer(config, app, f"http://{shown}:{port}", stream_url), sock

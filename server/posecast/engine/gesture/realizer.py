@@ -139,6 +139,8 @@ SPEECH_RATE = 14.0
 HISTORY = 256
 #: Stroke alignment (``Realizer._align_strokes``): moves of the stroke phase tried, and
 #: the predicted peak's distance from the stroke's tick that needs none (ticks).
+#: The longest a block may last by default, seconds (``posecast_protocol.limits``).
+MAX_BLOCK_SECONDS = 600.0
 STROKE_TRIES = 3
 STROKE_TOLERANCE = 0.25
 
@@ -191,6 +193,9 @@ class Realizer:
         pronunciations: word (lower case) -> ARPAbet phonemes for lip sync (e.g.
             ``posecast.formats.pronunciation.load_cmudict()``); words it lacks, or all
             without it, are spelled by rule (``face.speech.letter_to_sound``).
+        max_block_seconds: the longest a block may last, start to end; a longer one is
+            refused (``IMPOSSIBLE_TO_SCHEDULE``), so that one request cannot hold a
+            character (and the realizer's memory) for days.
     """
 
     def __init__(
@@ -205,6 +210,7 @@ class Realizer:
         filter_mocap: bool = False,
         speech_rate: float = SPEECH_RATE,
         pronunciations: Mapping[str, Sequence[str]] | None = None,
+        max_block_seconds: float = MAX_BLOCK_SECONDS,
     ) -> None:
         if isinstance(sim_or_db, Simulation):
             self.sim: Simulation | None = sim_or_db
@@ -218,6 +224,9 @@ class Realizer:
             raise ValueError(f"fade must be >= 0 seconds, got {fade}")
         if not speech_rate > 0:
             raise ValueError(f"speech_rate must be > 0, got {speech_rate}")
+        if not (max_block_seconds > 0 and math.isfinite(max_block_seconds)):
+            raise ValueError(f"max_block_seconds must be > 0, got {max_block_seconds}")
+        self.max_block_seconds = float(max_block_seconds)
         self.db = db
         self.lexicon = lexicon if lexicon is not None else Lexicon(db)
         self.rng = np.random.default_rng(seed)
@@ -286,6 +295,32 @@ class Realizer:
         if b is None:
             raise KeyError(f"no block {block_id!r}")
         return {k: dict(v) for k, v in b.times.items()}
+
+    def snapshot(self) -> dict[str, NDArray[Any]]:
+        """The state a restart needs to choose as this realizer would have: its generator
+        (the choice among takes). Running blocks are not part of it: the service ends
+        them (interrupted) before a snapshot that is meant to be resumed."""
+        st = self.rng.bit_generator.state
+        words = [int(st["state"]["state"]), int(st["state"]["inc"])]
+        halves = [w >> s & 0xFFFFFFFFFFFFFFFF for w in words for s in (64, 0)]
+        return {
+            "rng": np.array(halves, np.uint64),
+            "rng_extra": np.array([int(st["has_uint32"]), int(st["uinteger"])], np.uint64),
+        }
+
+    def restore(self, arrays: Mapping[str, NDArray[Any]]) -> None:
+        """Take a :meth:`snapshot`'s generator state."""
+        w = [int(v) for v in np.asarray(arrays["rng"]).tolist()]
+        extra = [int(v) for v in np.asarray(arrays["rng_extra"]).tolist()]
+        bg = np.random.PCG64()
+        bg.state = {
+            "bit_generator": "PCG64",
+            "state": {"state": w[0] << 64 | w[1], "inc": w[2] << 64 | w[3]},
+            "has_uint32": extra[0],
+            "uinteger": extra[1],
+        }
+        self.rng = np.random.Generator(bg)
+        self._builder = None  # it holds the old generator
 
     def interrupt(self, block_id: str, tick: int | None = None) -> bool:
         """Interrupt a pending or running block at ``tick`` (default the next tick).
@@ -419,6 +454,12 @@ class Realizer:
         if failed:
             msg = ("required " + "; ".join(dict.fromkeys(failed)) +
                    ": the block is refused (BML 1.0 <required>)")  # fmt: skip
+            warns += [WarningEvent(bid, "IMPOSSIBLE_TO_SCHEDULE", msg, c) for c in chars]
+            self._outbox.extend(warns)
+            return SubmitResult(bid, False, -1, warns, [])
+        if not sol.end <= self.max_block_seconds:  # (NaN too)
+            msg = (f"the block would last {sol.end:.6g} s, more than the "
+                   f"{self.max_block_seconds:g} s a block may: the block is refused")  # fmt: skip
             warns += [WarningEvent(bid, "IMPOSSIBLE_TO_SCHEDULE", msg, c) for c in chars]
             self._outbox.extend(warns)
             return SubmitResult(bid, False, -1, warns, [])

@@ -25,6 +25,7 @@ state ``streams`` keeps so that a tick draws for all its characters at once.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any
@@ -454,6 +455,28 @@ class Crowd:
                 self.forced_target[slot] = -1
             else:
                 self.next_event[slot] = min(int(self.next_event[slot]), tick)
+
+    def snapshot(self) -> dict[str, NDArray[Any]]:
+        """The whole state as new arrays (``persist.snapshot``: slots, tracks, generators,
+        caches, the last poses, profiles field by field), for :meth:`restore`."""
+        from posecast.engine.idle import persist
+
+        return persist.snapshot(self)
+
+    def capture(self) -> Callable[[], dict[str, NDArray[Any]]]:
+        """:meth:`snapshot` in two halves (``persist.capture``): the copies now, the
+        arrays from them when the returned function is called (in another thread)."""
+        from posecast.engine.idle import persist
+
+        return persist.capture(self)
+
+    def restore(self, arrays: dict[str, NDArray[Any]]) -> None:
+        """Take the state of a :meth:`snapshot` (of a crowd on the same database): the next
+        steps give, bit for bit, what the snapshotted crowd's would have given."""
+        from posecast.engine.idle import persist
+
+        poses = persist.restore(self, arrays)
+        self.last_poses = None if poses is None else Poses(**poses)
 
     # ------------------------------------------------------------------ decisions
     def generator(self, slot: int) -> np.random.Generator:

@@ -108,11 +108,11 @@ async def export(
     rec = recs.get(rec_id)
     if rec.status == "recording":
         raise ApiError(409, ErrorCode.RECORDING_IN_PROGRESS, f"recording {rec_id} is not done yet")
-    if rec.status == "failed" and not rec.builder.num_frames:
+    if rec.status == "failed" and not rec.num_frames:
         raise ApiError(409, ErrorCode.RECORDING_FAILED, rec.error or "the recording failed")
     if format in ("bvh", "csv") and (character is None or len(character) != 1):
-        if character is None and len(rec.builder.ids) == 1:
-            character = [rec.builder.ids[0]]
+        if character is None and len(rec.ids) == 1:
+            character = [rec.ids[0]]
         else:
             holds = (
                 "BVH holds one skeleton" if format == "bvh" else "a face CSV holds one character"
@@ -120,7 +120,7 @@ async def export(
             raise ApiError(
                 400,
                 ErrorCode.INVALID_FIELD,
-                f"character: {holds}; name exactly one of {', '.join(rec.builder.ids[:10])}",
+                f"character: {holds}; name exactly one of {', '.join(rec.ids[:10])}",
             )
     try:
         take = rec.take()
