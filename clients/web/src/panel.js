@@ -1,6 +1,8 @@
-// The side panel: live figures, the character list, and for the selected character an
-// activation-evaluation disc to click an emotion on, the gesture lexicon as buttons, a BML
-// text box, and the feedback log of the control socket.
+// The side panel: the connection and key, live figures, three tabs (the selected
+// character: an activation-evaluation disc to click an emotion on, the gesture lexicon as
+// buttons, a BML text box; the crowd; recordings, filled by crowdpanel.js and
+// recordpanel.js), and the feedback log of the control socket. Controls the key may not
+// use are disabled, with a tooltip saying which scope they need (keys.js, Access).
 
 import { emotionColor } from "./scene.js";
 
@@ -25,9 +27,11 @@ const el = (tag, attrs = {}, text = "") => {
 };
 
 export class Panel {
-  /** @param {HTMLElement} root */
-  constructor(root) {
+  /** @param {HTMLElement} root @param {import("./keys.js").Access} access */
+  constructor(root, access) {
     this.root = root;
+    this.access = access;
+    this.onKey = null;
     this.selected = null;
     this.emotion = [0, 0];
     this.onSelect = null;
@@ -36,7 +40,12 @@ export class Panel {
     this.onBml = null;
     this.log = [];
     root.innerHTML = `
-      <header><h1>posecast</h1><span id="status" class="status">connecting</span></header>
+      <header>
+        <h1>posecast</h1>
+        <a id="docs-link" href="/docs" target="_blank" rel="noopener" title="the REST API, documented (OpenAPI)">API docs</a>
+        <button id="key-button" class="small" title="the API key of this tab">key</button>
+        <span id="status" class="status">connecting</span>
+      </header>
       <dl class="stats">
         <div><dt>stream fps</dt><dd id="fps">–</dd></div>
         <div><dt>latency ms</dt><dd id="latency">–</dd></div>
@@ -45,7 +54,14 @@ export class Panel {
         <div><dt>crowd</dt><dd id="count">–</dd></div>
       </dl>
       <section><h2>Characters</h2><select id="characters" size="4"></select></section>
-      <section id="selected-section">
+      <nav class="tabs" role="tablist">
+        <button role="tab" data-tab="character" class="active">Character</button>
+        <button role="tab" data-tab="crowd">Crowd</button>
+        <button role="tab" data-tab="record">Record</button>
+      </nav>
+      <section id="tab-crowd" class="tab" hidden></section>
+      <section id="tab-record" class="tab" hidden></section>
+      <section id="selected-section" class="tab tab-character">
         <h2>Selected: <span id="selected-name">none</span></h2>
         <canvas id="face" width="160" height="180" title="the character's face (ARKit blendshapes from the stream)"></canvas>
         <canvas id="disc" width="220" height="220" title="click an emotion"></canvas>
@@ -59,6 +75,11 @@ export class Panel {
       <section class="log-section"><h2>Feedback</h2><ol id="log"></ol></section>`;
     this.$ = (id) => root.querySelector(`#${id}`);
     this.$("bml").value = EXAMPLE_BML;
+    for (const b of root.querySelectorAll(".tabs button")) b.addEventListener("click", () => this.showTab(b.dataset.tab));
+    this.$("key-button").addEventListener("click", () => this.onKey && this.onKey());
+    access.gate(this.$("send-bml"), "control", "sending BML");
+    access.gate(this.$("bml"), "control", "sending BML");
+    access.addEventListener("change", () => this._gateDisc());
     this.$("characters").addEventListener("change", (e) => this.onSelect && this.onSelect(e.target.value));
     this.$("send-bml").addEventListener("click", () => {
       if (this.selected && this.onBml) this.onBml(this.selected, this.$("bml").value.trim());
@@ -71,15 +92,40 @@ export class Panel {
       const s = Math.max(1, Math.hypot(x / 0.9, y / 0.9));
       const ev = Math.round((x / 0.9 / s) * 1000) / 1000;
       const ac = Math.round((y / 0.9 / s) * 1000) / 1000;
+      if (!this.access.allows("control")) return;
       if (this.selected && this.onEmotion) this.onEmotion(this.selected, ev, ac);
     });
+    this._gateDisc();
     this.drawDisc();
+  }
+
+  showTab(name) {
+    for (const b of this.root.querySelectorAll(".tabs button")) b.classList.toggle("active", b.dataset.tab === name);
+    this.$("tab-crowd").hidden = name !== "crowd";
+    this.$("tab-record").hidden = name !== "record";
+    this.$("selected-section").hidden = name !== "character";
+  }
+
+  _gateDisc() {
+    const why = this.access.reason("control", "setting emotions");
+    const disc = this.$("disc");
+    disc.classList.toggle("denied", !!why);
+    disc.title = why || "click an emotion";
+  }
+
+  /** Show the key's name and scopes on the key button. */
+  setKey(principal, scopes, keysRequired) {
+    const b = this.$("key-button");
+    b.textContent = keysRequired ? `key ${scopes.join("+") || "none"}` : "no keys";
+    b.title = keysRequired
+      ? `${principal}: scopes ${scopes.join(", ")}; click to use another key`
+      : "this server checks no API keys (loopback clients may do everything)";
   }
 
   setStatus(s) {
     const e = this.$("status");
     e.textContent = s;
-    e.className = `status ${s === "streaming" ? "ok" : "warn"}`;
+    e.className = `status ${s === "streaming" ? "ok" : /unreachable|refused/.test(s) ? "err" : "warn"}`;
   }
 
   setStats({ fps, latencyMs, renderFps, frame, count }) {
@@ -123,14 +169,15 @@ export class Panel {
     for (const lexeme of lexicon.lexemes || []) {
       const head = kinds.get(lexeme) === "HEAD";
       const b = el("button", { "data-lexeme": lexeme, class: head ? "head" : "" }, lexeme);
+      this.access.gate(b, "control", "gesturing");
       b.addEventListener("click", () => this.selected && this.onGesture && this.onGesture(this.selected, lexeme, head));
       box.appendChild(b);
     }
   }
 
-  addLog(kind, text) {
+  addLog(kind, text, data = null) {
     const t = new Date();
-    const entry = { time: t.toISOString(), kind, text };
+    const entry = { time: t.toISOString(), kind, text, data };
     this.log.push(entry);
     const li = el("li", { class: kind }, `${t.toTimeString().slice(0, 8)}  ${text}`);
     const ol = this.$("log");

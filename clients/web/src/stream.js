@@ -74,18 +74,37 @@ export class PoseStream extends EventTarget {
     const ws = new WebSocket(socketUrl("/v1/stream", this.key));
     ws.binaryType = "arraybuffer";
     this.ws = ws;
+    this.refusal = null;
+    this._opened = false;
     this._setStatus("connecting");
     ws.onmessage = (ev) => this._onMessage(ev.data);
     ws.onclose = (ev) => {
       clearInterval(this._timer);
-      this._setStatus(`closed (${ev.code}${ev.reason ? " " + ev.reason : ""})`);
-      setTimeout(() => this.connect(), this._retry);
+      if (this._stopped) return;
+      if (this.refusal) {
+        // a key the server does not take: retrying would only be refused again
+        this._setStatus(`refused: ${this.refusal.code}`);
+        this.dispatchEvent(new CustomEvent("refused", { detail: this.refusal }));
+        return;
+      }
+      const wait = this._retry;
+      this._setStatus(this._opened ? `closed (${ev.code}${ev.reason ? " " + ev.reason : ""})` : `unreachable (retry in ${(wait / 1000).toFixed(1)} s)`);
+      this._reconnect = setTimeout(() => this.connect(), wait);
       this._retry = Math.min(8000, this._retry * 2);
     };
     ws.onopen = () => {
+      this._opened = true;
       this._retry = 500;
       this._timer = setInterval(() => this.ping(), 2000);
     };
+  }
+
+  /** Close for good (no reconnection). */
+  stop() {
+    this._stopped = true;
+    clearTimeout(this._reconnect);
+    clearInterval(this._timer);
+    if (this.ws) this.ws.close();
   }
 
   ping() {
@@ -152,7 +171,8 @@ export class PoseStream extends EventTarget {
         this._setStatus(`bye: ${m.code}`);
         break;
       case "error":
-        console.warn("posecast stream error", m);
+        if (m.code === "unauthorized" || m.code === "forbidden") this.refusal = m;
+        else console.warn("posecast stream error", m);
         break;
       default:
         break; // unknown types are ignored (SPEC.md, Versioning)
@@ -191,12 +211,16 @@ export class ControlSocket extends EventTarget {
     this.key = options.key || "";
     this._n = 0;
     this._queue = [];
+    this.status = "idle";
   }
 
   connect() {
     const ws = new WebSocket(socketUrl("/v1/control", this.key));
     this.ws = ws;
+    this.refusal = null;
+    this._setStatus("connecting");
     ws.onopen = () => {
+      this._setStatus("open");
       for (const m of this._queue.splice(0)) ws.send(m);
     };
     ws.onmessage = (ev) => {
@@ -208,11 +232,35 @@ export class ControlSocket extends EventTarget {
       }
       if (msg.kind !== "control") return;
       const m = msg.message;
+      if (m.type === "error" && !m.request_id && (m.code === "unauthorized" || m.code === "forbidden")) {
+        this.refusal = m; // the socket was refused: said once, not retried
+        return;
+      }
       if (["ack", "feedback", "warning", "error"].includes(m.type)) {
         this.dispatchEvent(new CustomEvent("message", { detail: m }));
       }
     };
-    ws.onclose = () => setTimeout(() => this.connect(), 1000);
+    ws.onclose = () => {
+      if (this._stopped) return;
+      if (this.refusal) {
+        this._setStatus("refused");
+        this.dispatchEvent(new CustomEvent("refused", { detail: this.refusal }));
+        return;
+      }
+      this._setStatus("closed");
+      this._reconnect = setTimeout(() => this.connect(), 1000);
+    };
+  }
+
+  _setStatus(s) {
+    this.status = s;
+    this.dispatchEvent(new CustomEvent("status", { detail: s }));
+  }
+
+  stop() {
+    this._stopped = true;
+    clearTimeout(this._reconnect);
+    if (this.ws) this.ws.close();
   }
 
   send(message) {

@@ -18,9 +18,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from posecast.engine.core.feedback import FeedbackEvent
-from posecast.engine.database.motiondb import MotionDB
+from posecast.engine.database.motiondb import MotionDB, Posture
 from posecast.engine.face.model import Face, FaceParams, Faces
-from posecast.engine.idle.crowd import Crowd, Overlay, Poses
+from posecast.engine.idle.crowd import Crowd, Event, Overlay, Phase, Poses
 from posecast.engine.idle.library import IdleLibrary, build_library
 from posecast.engine.idle.profile import Profile
 
@@ -54,6 +54,32 @@ class TickResult:
     ids: NDArray[np.object_]  # (N,) character ids, in the order of poses.slots (read-only)
     events: list[FeedbackEvent]  # the layers' BML feedback, in the order they fired
     face: Faces | None = None  # the faces of the same characters (None: faces are off)
+    #: The motion programs' decisions of this tick, ``(character id, Event)`` in slot
+    #: order, when ``Simulation.record_decisions`` is on (else empty).
+    decisions: list[tuple[str, Event]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class MotionState:
+    """What a character's motion program is doing now (``Simulation.motion_state``).
+
+    Attributes:
+        phase: ``"rest"``, ``"shift"`` (a balance shift) or ``"supplemental"``.
+        clip: the database clip playing (held at its last frame while resting).
+        posture: the resting posture the character stands in (``"left"``, ``"right"``,
+            ``"both"``: where its weight is; during a shift, the one it leaves).
+        next_decision_tick: the tick at which the rest or the clip ends and the program
+            decides again.
+        emotion: ``(evaluation, activation)`` now (smoothed towards ``emotion_target``).
+        emotion_target: the emotion last asked for.
+    """
+
+    phase: str
+    clip: int
+    posture: str
+    next_decision_tick: int
+    emotion: tuple[float, float]
+    emotion_target: tuple[float, float]
 
 
 #: A layer provider: called each tick with (simulation, tick) and returning an Overlay
@@ -99,6 +125,17 @@ class Simulation:
         # the last tick's ids and slots: reused while no character came or went
         self._ids: tuple[NDArray[np.int64], NDArray[np.object_]] | None = None
         self.layers: list[LayerProvider] = []
+
+    @property
+    def record_decisions(self) -> bool:
+        """Return each tick's decisions in ``TickResult.decisions`` (off by default; costs
+        one small object per decision, a few per second per character, nothing per tick)."""
+        return self.crowd.record_events
+
+    @record_decisions.setter
+    def record_decisions(self, on: bool) -> None:
+        self.crowd.record_events = bool(on)
+        self.crowd.events = []
 
     # ------------------------------------------------------------------ characters
     def character_seed(self, char_id: str) -> int:
@@ -179,6 +216,23 @@ class Simulation:
             raise RuntimeError("faces are off in this simulation (Simulation(faces=False))")
         self.face.set_params(self.get(char_id).slot, params)
 
+    def motion_state(self, char_id: str) -> MotionState:
+        """The character's motion program now: phase, clip, posture, next decision."""
+        c, s = self.crowd, self.get(char_id).slot
+        e, t = c.emotion[s], c.emotion_target[s]
+        return MotionState(
+            Phase(int(c.phase[s])).name.lower(),
+            int(c.cur.clip[s]),
+            Posture(int(c.category[s])).name.lower(),
+            int(c.next_event[s]),
+            (float(e[0]), float(e[1])),
+            (float(t[0]), float(t[1])),
+        )
+
+    def emotions_of(self, slots: NDArray[np.int64]) -> NDArray[np.float32]:
+        """``(N, 2)`` float32 copy of the current (evaluation, activation) of ``slots (N,)``."""
+        return self.crowd.emotion[slots].astype(np.float32)
+
     def set_profile(self, char_id: str, profile: Profile) -> None:
         info = self.get(char_id)
         self.crowd.set_profile(info.slot, profile)
@@ -212,7 +266,12 @@ class Simulation:
         faces = None
         if self.face is not None:
             faces = self.face.step(self.tick, poses.slots, self.crowd.emotion)
-        return TickResult(self.tick, poses, self._ids_of(poses.slots), events, faces)
+        decisions: list[tuple[str, Event]] = []
+        if self.crowd.record_events and self.crowd.events:
+            drained, self.crowd.events = self.crowd.events, []
+            ids = self._slot_ids
+            decisions = [(ids[ev.slot], ev) for ev in drained]
+        return TickResult(self.tick, poses, self._ids_of(poses.slots), events, faces, decisions)
 
     def _ids_of(self, slots: NDArray[np.int64]) -> NDArray[np.object_]:
         """``(N,)`` read-only object array, the ids of the characters in ``slots (N,)``;

@@ -55,11 +55,12 @@ class DemoCharacter:
 
 
 def demo_crowd(n: int, seed: int = 0) -> list[DemoCharacter]:
-    """``n`` characters in rows of up to 6 facing +Z (towards the default camera),
-    centred on the origin; profiles cycle through the presets; emotions spread around
-    the activation-evaluation disc; every other character gestures."""
+    """``n`` characters in rows of up to 6 (a square of rows of ceil(sqrt(n)) beyond 36
+    characters, so that a big crowd is not a long column) facing +Z (towards the default
+    camera), centred on the origin; profiles cycle through the presets; emotions spread
+    around the activation-evaluation disc; every other character gestures."""
     presets = list(PRESETS)
-    per_row = min(6, max(1, n))
+    per_row = min(6, max(1, n)) if n <= 36 else math.ceil(math.sqrt(n))
     rows = math.ceil(n / per_row)
     rng = np.random.default_rng(seed)
     out = []

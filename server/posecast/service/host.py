@@ -83,6 +83,10 @@ class TickOutput:
         face_weights: ``(N, 52)`` float32 ARKit weights (a view of the engine's planes),
             or None when faces are off.
         eyes: ``(N, 2, 2)`` float32 eye yaw and pitch, radians, or None.
+        decisions: the motion programs' decisions of the tick, ``(character id, Event)``
+            (``Simulation.record_decisions``; empty when it is off).
+        emotions: ``(N, 2)`` float32 (evaluation, activation) of ``ids`` on the ticks that
+            sample them (every ``EngineHost.emotion_every`` ticks), else None.
     """
 
     tick: int
@@ -98,6 +102,8 @@ class TickOutput:
     step_seconds: float
     face_weights: NDArray[np.float32] | None = None
     eyes: NDArray[np.float32] | None = None
+    decisions: list[Any] = field(default_factory=list)
+    emotions: NDArray[np.float32] | None = None
 
 
 #: Called on the loop, in submission order, when an operation has run: (result, error).
@@ -182,6 +188,9 @@ class EngineHost:
         self.table_entries: list[CharacterEntry] = []
         self.table_version = 0
         self.tick = sim.tick
+        #: Sample every character's emotion into ``TickOutput.emotions`` every this many
+        #: ticks (0: never).
+        self.emotion_every = 0
 
     # ------------------------------------------------------------------ loop side
     def call(
@@ -286,6 +295,10 @@ class EngineHost:
         finally:
             self._done.extend(ops)
         delta = self._table.take_delta()
+        every = self.emotion_every
+        emotions = None
+        if every > 0 and res.tick % every == 0:
+            emotions = self.sim.emotions_of(res.poses.slots)
         out = TickOutput(
             tick=res.tick,
             timestamp=timestamp,
@@ -300,6 +313,8 @@ class EngineHost:
             step_seconds=time.perf_counter() - t0,
             face_weights=None if res.face is None else res.face.weights,
             eyes=None if res.face is None else res.face.eyes,
+            decisions=res.decisions,
+            emotions=emotions,
         )
         if delta is not None:
             self.table_entries = self._table.entries()

@@ -37,6 +37,7 @@ from .metrics import Metrics
 from .sessions import CLOSE_NORMAL, CLOSE_POLICY, SessionRegistry
 from .settings import Settings
 from .ticker import Ticker
+from .timeline import Timeline
 
 log = logging.getLogger("posecast.service")
 
@@ -134,6 +135,10 @@ class ServiceState:
         self.realizer: Realizer | None = make_realizer(self.sim)
         self.lexicon: Lexicon = self.realizer.lexicon if self.realizer else Lexicon(db)
         self.host = EngineHost(self.sim)
+        # the motion programs' recent decisions, BML blocks and emotions, per character
+        self.timeline = Timeline(db, settings.tick_rate)
+        self.sim.record_decisions = True
+        self.host.emotion_every = self.timeline.emotion_every
         self.roster = Roster(settings.limits.max_characters)
         self.auth = Authenticator(settings)
         self.limiter = RateLimiter(
@@ -188,6 +193,7 @@ class ServiceState:
         self.metrics.step_duration.observe(out.step_seconds)
         self.host.resolve()
         self.control.route(out.events, out.tick, stamp)
+        self.timeline.record(out, self.host.table_entries if out.table_delta else None)
         self.fanout.publish(out)
 
     # ------------------------------------------------------------------ lifecycle

@@ -6,7 +6,9 @@ module per resource, each with a module-level ``router``.
 ``characters``            ``/v1/characters``, ``/v1/characters/{id}``
 ``bml``                   ``POST /v1/characters/{id}/bml``, ``GET .../bml/{block}``
 ``emotion``               ``PUT /v1/characters/{id}/emotion``
-``reference``             ``/v1/database``, ``/v1/lexicon``, ``/v1/skeleton``
+``reference``             ``/v1/database``, ``/v1/lexicon``, ``/v1/skeleton``, ``/v1/profiles``
+``timeline``              ``GET /v1/characters/{id}/timeline`` (``service.timeline`` keeps it)
+``whoami``                ``GET /v1/whoami``
 ``metrics``               ``GET /metrics``
 ``recordings``            ``/v1/recordings`` (``service.recording`` keeps them)
 ``vmc``                   ``/v1/vmc`` (``service.vmc_sender`` keeps the senders)
@@ -20,12 +22,25 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from . import bml, characters, emotion, health, metrics, recordings, reference, vmc
+from . import (
+    bml,
+    characters,
+    emotion,
+    health,
+    metrics,
+    recordings,
+    reference,
+    timeline,
+    vmc,
+    whoami,
+)
 
 #: Every router, in the order of the OpenAPI page.
 ROUTERS: tuple[APIRouter, ...] = (
     health.router,
+    whoami.router,
     characters.router,
+    timeline.router,
     bml.router,
     emotion.router,
     reference.router,
