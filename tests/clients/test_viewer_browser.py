@@ -8,14 +8,25 @@ ack and feedback in the log, the emotion disc sets the emotion on the server; th
 BVHLoader loads a BVH exported by ``/v1/recordings`` to the positions our BVH reader
 gives; the BML box's speech and faceLexeme move the drawn face's mouth and brows. The
 screenshots are left in ``test-artifacts/viewer.png`` and ``viewer-face.png``.
+
+The control room (``e2e/controlroom.mjs``): on a server with API keys the page asks for a
+key, refuses a wrong one, disables with their reasons what a stream-only key may not do,
+takes an admin key once from the URL and removes it; a character added by clicking the
+floor stands where the click was; an edit and a delete reach the server; a recording made
+and stopped from the page downloads as a BVH our reader parses and as USD; a gesture's
+sync points are drawn on the timeline at the ticks its feedback reports; labels never
+overlap and every ring is inside the view; an unreachable server gets a banner; 1,000
+characters keep the page drawing with level of detail (figures in ``test-artifacts``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import math
 import os
 import shutil
+import socket
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -98,12 +109,14 @@ async def _server_frames(url: str, stop: asyncio.Event) -> dict[int, dict[str, A
     return out
 
 
-def _run_page(options: dict[str, Any], script: str = "viewer.mjs") -> dict[str, Any]:
+def _run_page(
+    options: dict[str, Any], script: str = "viewer.mjs", timeout: float = 120.0
+) -> dict[str, Any]:
     proc = subprocess.run(
         ["node", str(WEB / "e2e" / script), json.dumps(options)],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=timeout,
         check=False,
         cwd=WEB,
     )
@@ -261,3 +274,211 @@ def test_root_explains_a_missing_build(tmp_path: Path) -> None:
     assert r.status_code == 503
     assert "make web" in r.text and str(tmp_path) in r.text
     assert NOT_BUILT.split("\n")[0] in r.text
+
+
+# ------------------------------------------------------------------------ the control room
+ADMIN_KEY = "admin-key-of-the-browser-test"
+VIEW_KEY = "stream-key-of-the-browser-test"
+
+
+@pytest.fixture(scope="module")
+def keyed_server(serve, built_viewer: Path) -> RunningServer:  # type: ignore[no-untyped-def]
+    return serve(  # type: ignore[no-any-return]
+        "--demo", "6", "--api-key", f"{ADMIN_KEY}=admin", "--api-key", f"{VIEW_KEY}=stream"
+    )
+
+
+def _inside(box: dict[str, float], stage: dict[str, float]) -> bool:
+    return (
+        box["left"] >= stage["left"]
+        and box["right"] <= stage["right"]
+        and box["top"] >= stage["top"]
+        and box["bottom"] <= stage["bottom"]
+    )
+
+
+def _no_page_errors(report: dict[str, Any], allowed: tuple[str, ...] = ()) -> None:
+    errors = [
+        m
+        for m in report["console"]
+        if "GL Driver Message" not in m and not any(a in m for a in allowed)
+    ]
+    assert not errors, errors
+
+
+@pytest.mark.browser
+def test_control_room_with_keys(keyed_server: RunningServer, record_property: Any) -> None:
+    _need(Path(CHROMIUM).is_file(), f"{CHROMIUM} is missing: apt-get install chromium")
+    ARTIFACTS.mkdir(exist_ok=True)
+    url = keyed_server.url
+    floor = {"x": 3.2, "z": 2.4}
+    r = _run_page(
+        {
+            "scenario": "keys",
+            "url": url + "/",
+            "streamKey": VIEW_KEY,
+            "adminKey": ADMIN_KEY,
+            "wrongKey": "not-a-key",
+            "floor": floor,
+            "gestureCharacter": "demo03",
+            "deleteCharacter": "demo06",
+            "artifacts": str(ARTIFACTS),
+            "timeoutMs": 60000,
+        },
+        "controlroom.mjs",
+        timeout=500.0,
+    )
+    # the page's first look-up without a key is answered 401 (that is how it knows)
+    _no_page_errors(r, ("status of 401",))
+    steps = r["steps"]
+    assert "needs an API key" in steps["prompted"]["text"]
+    assert "not known to this server" in steps["wrong key"]["error"]
+
+    # 1. a stream-only key: stored for the session only, never in the URL; what it may not
+    # do is disabled with the scope it needs; no control socket retried in a loop
+    sk = r["streamKey"]
+    assert "key" not in sk["url"].split("?", 1)[-1] and VIEW_KEY not in sk["url"]
+    assert sk["stored"] == VIEW_KEY
+    assert sk["access"]["scopes"] == ["stream"] and sk["access"]["keysRequired"]
+    for name, scope in (("gesture", "control"), ("bml", "control"), ("record", "control"),
+                        ("add", "admin"), ("edit", "admin")):  # fmt: skip
+        gate = sk["gates"][name]
+        assert gate["disabled"], name
+        assert f"scope '{scope}'" in gate["title"] and "this key has: stream" in gate["title"]
+    assert sk["gates"]["disc"]["denied"] and "scope 'control'" in sk["gates"]["disc"]["title"]
+    assert sk["controlStatus"] == "off"
+    assert not [e for e in sk["log"] if "forbidden" in e["text"]]
+
+    # 2. an admin key given once in the URL: kept, and the URL rewritten without it
+    ak = r["adminKey"]
+    assert ADMIN_KEY not in ak["url"] and "key=" not in ak["url"]
+    assert ak["stored"] == ADMIN_KEY
+    assert ak["access"]["scopes"] == ["stream", "control", "admin"]
+    assert ak["controlStatus"] == "open"
+
+    # 3. the layout: no two labels overlap, every ring is inside the view (also after a
+    # zoom and Reset view)
+    for lay in (r["layout"], r["reset"]):
+        assert lay["overlaps"] == []
+        assert lay["labels"] >= 4
+        outside = [b["id"] for b in lay["rings"] if not _inside(b, lay["stage"])]
+        assert outside == [], outside
+
+    # 4. a character added by clicking the floor stands where the click was
+    c = r["created"]
+    assert abs(c["form"]["x"] - floor["x"]) < 0.05 and abs(c["form"]["z"] - floor["z"]) < 0.05
+    headers = {"Authorization": f"Bearer {ADMIN_KEY}"}
+    with httpx.Client(base_url=url, headers=headers, timeout=30.0) as http:
+        zoe = http.get(f"/v1/characters/{c['id']}").json()
+        assert zoe["name"] == "Zoe B"  # then renamed
+        assert zoe["position"] == [c["form"]["x"], 0.0, c["form"]["z"]]
+        assert abs(zoe["heading"] - (-np.pi / 4)) < 1e-6  # edited from 90 to -45 degrees
+        assert zoe["lod"] == 1
+        assert zoe["profile"]["name"] == "calm" and zoe["profile"]["supplemental_rate"] == 0.5
+        assert c["editForm"] == {
+            "name": "Zoe", "heading": "90", "preset": "calm", "lod": "1", "supplemental": "0.5"
+        }  # fmt: skip
+        root = c["root"]
+        offset = math.hypot(root["x"] - floor["x"], root["z"] - floor["z"])
+        record_property("placed_root_offset_m", round(offset, 3))
+        assert offset < 0.3  # the hips sway over the placement
+        # 5. deleted from the page
+        assert http.get("/v1/characters/demo06").status_code == 404
+        # 6. the recordings: one to its end, one stopped early
+        recs = {x["id"]: x for x in http.get("/v1/recordings").json()}
+        block = http.get("/v1/characters/demo03/bml/web1").json()
+    take = recs[r["recording"]["take"]]
+    assert take["status"] == "done" and take["frames"] == 45 and not take["stopped"]
+    stopped = [x for x in recs.values() if x["stopped"]]
+    assert len(stopped) == 1 and stopped[0]["status"] == "done"
+    assert 0 < stopped[0]["frames"] < 60 * 30
+    assert any("stopped after" in t for t in r["recording"]["stopped"])
+    bvh = read_bvh(r["recording"]["bvh"]["path"])
+    assert bvh.num_frames == 45 and len(bvh.names) == 25
+    assert r["recording"]["bvh"]["name"] == f"{take['id']}-{c['id']}.bvh"
+    usd = Path(r["recording"]["usd"]["path"]).read_text()
+    assert usd.startswith("#usda") and "SkelAnimation" in usd
+
+    # 7. the gesture's sync points on the timeline at the ticks the feedback reports
+    tl = r["timeline"]
+    fb = {f["id"]: f["tick"] for f in tl["feedback"] if f["kind"] == "syncPointProgress"}
+    assert fb, tl["feedback"]
+    rest = {f["id"]: f["tick"] for f in block["feedback"] if f["feedback"] == "syncPointProgress"}
+    assert rest == fb  # the control socket's feedback = the REST record of the block
+    marks = tl["marks"]
+    reached = {f"web1:{m['behavior']}:{m['sync']}": m for m in marks if m["kind"] == "reached"}
+    assert set(reached) == set(fb)
+    box = tl["canvas"]
+    for sync_id, tick in fb.items():
+        m = reached[sync_id]
+        assert m["tick"] == tick, (sync_id, m, tick)
+        assert abs(m["x"] - m["xOf"]) < 0.5 and 0 <= m["x"] <= box["right"] - box["left"]
+    predicted = [m for m in tl["marks"] if m["kind"] == "predicted"]
+    assert {f"web1:{m['behavior']}:{m['sync']}" for m in predicted} >= set(fb)
+    starts = [f["tick"] for f in tl["feedback"] if f["kind"] == "blockProgress"]
+    assert tl["block"]["started_tick"] == min(starts) and tl["block"]["ended_tick"] == max(starts)
+    # predicted and reached agree within the realizer's tick rounding of its plan
+    for b in tl["block"]["behaviors"]:
+        for sp in b["sync_points"]:
+            assert sp["reached_tick"] is not None and sp["predicted_tick"] is not None
+            assert abs(sp["reached_tick"] - sp["predicted_tick"]) <= 1, sp
+    assert tl["motion"] and tl["now"]["phase"] in ("rest", "shift", "supplemental")
+    assert tl["emotion"] > 10
+
+    # 8. follow selected: the camera's target went to the character
+    f = r["follow"]
+    assert math.hypot(f["target"][0] - f["root"]["x"], f["target"][2] - f["root"]["z"]) < 0.3
+    for name in ("prompt", "streamKey", "crowd", "placing", "recording", "timeline"):
+        assert Path(r["shots"][name]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+
+
+@pytest.mark.browser
+def test_unreachable_server_says_so(built_viewer: Path) -> None:
+    _need(Path(CHROMIUM).is_file(), f"{CHROMIUM} is missing: apt-get install chromium")
+    ARTIFACTS.mkdir(exist_ok=True)
+    with socket.socket() as s:  # a port where nothing listens
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    r = _run_page(
+        {
+            "scenario": "unreachable",
+            "url": f"http://127.0.0.1:{port}/",
+            "static": str(built_viewer),
+            "artifacts": str(ARTIFACTS),
+        },
+        "controlroom.mjs",
+    )
+    assert "cannot be reached" in r["banner"] and f"127.0.0.1:{port}" in r["banner"]
+    assert r["status"] == "unreachable"
+    assert Path(r["shots"]["unreachable"]).is_file()
+
+
+@pytest.mark.browser
+def test_a_thousand_characters(serve, built_viewer: Path, record_property: Any) -> None:  # type: ignore[no-untyped-def]
+    _need(Path(CHROMIUM).is_file(), f"{CHROMIUM} is missing: apt-get install chromium")
+    ARTIFACTS.mkdir(exist_ok=True)
+    srv = serve("--demo", "1000")
+    r = _run_page(
+        {"scenario": "crowd", "url": srv.url + "/", "artifacts": str(ARTIFACTS), "seconds": 8,
+         "timeoutMs": 120000},
+        "controlroom.mjs",
+        timeout=400.0,
+    )  # fmt: skip
+    srv.stop()
+    _no_page_errors(r)
+    perf = r["perf"]
+    record_property("thousand_render_fps", round(perf["renderFps"], 2))
+    record_property("thousand_stream_fps", round(perf["streamFps"], 2))
+    record_property("thousand_js_ms_median", perf["jsMedianMs"])
+    record_property("thousand_js_ms_p90", perf["jsP90Ms"])
+    record_property("thousand_lod", perf["lod"])
+    assert perf["count"] == 1000
+    lod = perf["lod"]
+    assert lod["near"] <= 40 and lod["near"] + lod["far"] + lod["hidden"] == 1000
+    assert lod["far"] >= 500  # the framed crowd is mostly drawn as lines
+    assert perf["drawCalls"] <= 20  # one per kind of part, whatever the crowd's size
+    assert perf["frames"] >= 4 and perf["renderFps"] > 0.4
+    # what the page itself spends per frame (the rest is SwiftShader's rasterizing on a CPU)
+    assert perf["jsMedianMs"] < 60, perf
+    assert r["layout"]["overlaps"] == [] and r["layout"]["labels"] > 10
+    assert r["farPick"]["selected"] == r["farPick"]["id"]

@@ -523,6 +523,22 @@ class PosecastClient:
     async def health(self) -> dict[str, Any]:
         return _json_or_raise(await self.rest.get("/v1/health"))
 
+    async def whoami(self) -> dict[str, Any]:
+        """``GET /v1/whoami``: ``{"keys_required", "principal", "scopes"}`` of this client's
+        key (every scope it allows: they nest, stream < control < admin)."""
+        return _json_or_raise(await self.rest.get("/v1/whoami"))
+
+    async def timeline(self, character: str, seconds: float | None = None) -> dict[str, Any]:
+        """``GET /v1/characters/{id}/timeline``: what the character's motion program did
+        over the last ``seconds`` (default and most: 60): ``motion`` (rests, balance
+        shifts, supplemental idles: tick, kind, clip, resting posture from and to),
+        ``blocks`` (BML: behaviours, sync points predicted and reached, in ticks),
+        ``emotion`` (evaluation and activation sampled at 5 Hz) and ``now`` (phase, clip,
+        posture, the tick of the next decision)."""
+        params = {} if seconds is None else {"seconds": seconds}
+        r = await self.rest.get(f"/v1/characters/{character}/timeline", params=params)
+        return _json_or_raise(r)
+
     async def close(self) -> None:
         """Close the socket (frames not read yet are discarded) and the HTTP client."""
         if self._reader is not None and not self._reader.done():

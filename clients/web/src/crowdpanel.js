@@ -266,7 +266,11 @@ export class CrowdPanel {
         if (id) body.id = id;
         const c = await api("POST", "/v1/characters", body);
         log("admin", `created ${c.name} (${c.id}) at x ${c.position[0].toFixed(2)}, z ${c.position[2].toFixed(2)}`);
+        // the stream may announce it before or after this answer: select it now, and again
+        // (with its name) when the stream's table has it
         this.pendingSelect = c.id;
+        this.lastCreated = c;
+        this.ctx.select(c.id);
       } else if (this.mode === "edit" && this.editing) {
         const id = this.editing.id;
         const c = await api("PATCH", `/v1/characters/${encodeURIComponent(id)}`, body);

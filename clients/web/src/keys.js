@@ -75,7 +75,9 @@ export function makeApi(keys) {
     try {
       r = await fetch(path, init);
     } catch (e) {
-      throw new ApiError(0, "unreachable", `the server cannot be reached (${e.message})`);
+      const err = new ApiError(0, "unreachable", `the server cannot be reached (${e.message})`);
+      err.cause = e.message;
+      throw err;
     }
     if (options.raw && r.ok) return r;
     const json = r.headers.get("content-type")?.includes("json");

@@ -52,7 +52,7 @@ function showUnreachable(why) {
   banner.hidden = false;
   banner.dataset.state = "unreachable";
   banner.textContent = `The posecast server at ${window.location.host} cannot be reached ` +
-    `(since ${unreachableSince.toTimeString().slice(0, 8)}: ${why}). The page keeps trying and ` +
+    `since ${unreachableSince.toTimeString().slice(0, 8)} (${why}). The page keeps trying and ` +
     "picks up where it was when the server is back.";
   panel.setStatus("unreachable");
 }
@@ -75,7 +75,7 @@ async function authenticate() {
       return who;
     } catch (e) {
       if (e.status === 0) {
-        showUnreachable(e.message);
+        showUnreachable(e.cause || e.message);
         await sleep(wait);
         wait = Math.min(5000, wait * 2);
         continue;
@@ -297,6 +297,7 @@ window.__posecast = {
   get lod() { return view.lod; },
   get unreachable() { return unreachableSince !== null; },
   get downloads() { return recorder.downloads; },
+  get lastCreated() { return crowd.lastCreated || null; },
   emotion(id) { return view.emotions.get(id) || null; },
   /** The selected character's face as last drawn: {weights: {name: w}, eyes: [4]} or null. */
   get face() { return face.weights ? { weights: face.weights, eyes: face.eyes } : null; },

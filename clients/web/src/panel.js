@@ -116,7 +116,7 @@ export class Panel {
   /** Show the key's name and scopes on the key button. */
   setKey(principal, scopes, keysRequired) {
     const b = this.$("key-button");
-    b.textContent = keysRequired ? `key ${scopes.join("+") || "none"}` : "no keys";
+    b.textContent = keysRequired ? `key: ${scopes[scopes.length - 1] || "none"}` : "no keys";
     b.title = keysRequired
       ? `${principal}: scopes ${scopes.join(", ")}; click to use another key`
       : "this server checks no API keys (loopback clients may do everything)";

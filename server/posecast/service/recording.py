@@ -3,7 +3,8 @@
 ``POST /v1/recordings`` ``{"characters": "all" | [ids], "seconds": S}`` starts a recorder:
 a :class:`~.taps.FrameTap` subscribed with exact ``f32`` rotations and the face, kept by a
 ``formats.take.TakeBuilder`` for S seconds of ticks. ``GET /v1/recordings/{id}`` tells how
-far it got (``?wait=`` long-polls until it is done); ``GET /v1/recordings/{id}/export
+far it got (``?wait=`` long-polls until it is done); ``POST /v1/recordings/{id}/stop`` ends it
+early, keeping what it recorded; ``GET /v1/recordings/{id}/export
 ?format=bvh|usda|usdc|usd|csv[&character=ID]`` returns the file (BVH holds one character;
 csv is that character's face, ARKit blendshape weights per tick, to go beside the BVH; USD
 carries the faces as the animations' blendShapes).
@@ -63,6 +64,7 @@ class RecordingPublic(BaseModel):
     dropped_frames: int = Field(description="ticks missed (their poses are held on export)")
     first_frame: int | None = Field(description="server frame number of the first tick")
     truncated: bool = Field(description="ended early at the character-frame cap")
+    stopped: bool = Field(default=False, description="ended early by POST .../stop")
     error: str | None = None
     formats: list[str]
     export: str = Field(description="URL of the export, add ?format=...&character=...")
@@ -78,6 +80,7 @@ class Recording:
     status: Literal["recording", "done", "failed"] = "recording"
     error: str | None = None
     truncated: bool = False
+    stopped: bool = False
     created: float = field(default_factory=time.monotonic)
     done: asyncio.Event = field(default_factory=asyncio.Event)
     task: asyncio.Task[None] | None = None
@@ -117,6 +120,7 @@ class Recording:
             dropped_frames=b.dropped,
             first_frame=b.first_frame,
             truncated=self.truncated,
+            stopped=self.stopped,
             error=self.error,
             formats=list(MEDIA_TYPES),
             export=f"/v1/recordings/{self.id}/export",
@@ -207,6 +211,16 @@ class Recordings:
         )
         while len(self.items) >= MAX_KEPT and finished:
             self.items.pop(finished.pop(0).id, None)
+
+    async def stop(self, rec_id: str) -> Recording:
+        """End a recording now, keeping its frames (a finished one is left as it is)."""
+        rec = self.get(rec_id)
+        if not rec.done.is_set():
+            rec.stopped = True
+            rec.done.set()
+        if rec.task is not None and not rec.task.done():
+            await asyncio.wait({rec.task}, timeout=5.0)  # its tap unsubscribed, status set
+        return rec
 
     async def delete(self, rec_id: str) -> None:
         rec = self.get(rec_id)

@@ -137,6 +137,17 @@ async def export(
     )
 
 
+@router.post(
+    "/v1/recordings/{rec_id}/stop",
+    response_model=RecordingPublic,
+    dependencies=[ControlDep],
+    responses=errs(401, 403, 404, 429),
+)
+async def stop(rec_id: str, recs: Recs) -> Any:
+    """End a recording now; what it recorded stays for export (``stopped`` true)."""
+    return (await recs.stop(rec_id)).public()
+
+
 @router.delete(
     "/v1/recordings/{rec_id}",
     status_code=204,
