@@ -311,7 +311,7 @@ def test_control_room_with_keys(keyed_server: RunningServer, record_property: An
     _need(Path(CHROMIUM).is_file(), f"{CHROMIUM} is missing: apt-get install chromium")
     ARTIFACTS.mkdir(exist_ok=True)
     url = keyed_server.url
-    floor = {"x": 3.2, "z": 2.4}
+    floor = {"x": 2.0, "z": 1.8}
     r = _run_page(
         {
             "scenario": "keys",
@@ -328,8 +328,15 @@ def test_control_room_with_keys(keyed_server: RunningServer, record_property: An
         "controlroom.mjs",
         timeout=500.0,
     )
-    # the page's first look-up without a key is answered 401 (that is how it knows)
-    _no_page_errors(r, ("status of 401",))
+    # The page's first look-ups without a key, and with the wrong one, are answered 401
+    # (that is how it knows); a timeline poll of the deleted character in flight while it
+    # was deleted may be answered 404. Nothing else fails.
+    _no_page_errors(r, ("status of 401", "status of 404"))
+    for h in r["http"]:
+        assert (h["status"], h["url"]) in {
+            (401, f"{url}/v1/whoami"), (404, f"{url}/v1/characters/demo06/timeline")
+        }, h  # fmt: skip
+    assert sum(h["status"] == 401 for h in r["http"]) == 2
     steps = r["steps"]
     assert "needs an API key" in steps["prompted"]["text"]
     assert "not known to this server" in steps["wrong key"]["error"]

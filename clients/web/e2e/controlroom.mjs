@@ -301,6 +301,10 @@ try {
     if (m.type() === "error" || m.type() === "warning") report.console.push(`${m.type()}: ${m.text()}`);
   });
   page.on("pageerror", (e) => report.console.push(`pageerror: ${e.message}`));
+  report.http = [];
+  page.on("response", (r) => {
+    if (r.status() >= 400) report.http.push({ status: r.status(), method: r.request().method(), url: r.url(), ms: Date.now() - t0 });
+  });
   step("launched", { version: context.browser()?.version() ?? null });
   if (opts.scenario === "keys") await keysScenario(page);
   else if (opts.scenario === "unreachable") await unreachableScenario(page, context);

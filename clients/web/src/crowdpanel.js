@@ -299,6 +299,7 @@ export class CrowdPanel {
     try {
       await this.ctx.api("DELETE", `/v1/characters/${encodeURIComponent(target)}`);
       this.ctx.log("admin", `deleted ${target}`);
+      if (this.ctx.deleted) this.ctx.deleted(target);
     } catch (e) {
       this.ctx.log("error", `delete ${target}: ${e.message}`);
     }

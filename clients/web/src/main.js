@@ -38,7 +38,15 @@ let blockCount = 0;
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 const streamTick = () => (stream && stream.last ? Number(stream.last.frame.frameNumber) : null);
 
-const crowd = new CrowdPanel(panel.$("tab-crowd"), { api, access, view, log, select: (id) => select(id) });
+const crowd = new CrowdPanel(panel.$("tab-crowd"), {
+  api, access, view, log,
+  select: (id) => select(id),
+  // the deleted character's selection moves to the first of the others
+  deleted: (id) => {
+    const next = characters.find((c) => c.id !== id);
+    if (panel.selected === id && next) select(next.id);
+  },
+});
 const recorder = new RecordPanel(panel.$("tab-record"), { api, access, log, selected: () => panel.selected });
 const timeline = new Timeline($("timeline"), { api, access, tick: streamTick });
 $("legend-near").textContent = String(NEAR_MAX);

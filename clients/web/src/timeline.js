@@ -76,6 +76,7 @@ export class Timeline {
       }
     } catch (e) {
       if (id === this.character) this.root.querySelector("#tl-now").textContent = ` · ${e.message}`;
+      if (e.status === 404 && id === this.character) this.character = null; // it is gone
     } finally {
       this._busy = false;
     }
