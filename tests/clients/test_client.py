@@ -164,3 +164,26 @@ def test_examples_run(service: RunningServer) -> None:
     import httpx
 
     httpx.delete(f"{service.url}/v1/characters/{cid}", headers={"X-API-Key": ADMIN_KEY})
+
+
+def test_whoami_and_timeline(service: RunningServer) -> None:
+    async def run() -> tuple[dict, dict]:
+        c = await connect(service.url, STREAM_KEY)
+        try:
+            admin = await connect(service.url, ADMIN_KEY)
+            cid = (await admin.create_character(profile="restless"))["id"]
+            me = await c.whoami()
+            tl = await c.timeline(cid, seconds=5)
+            with pytest.raises(ServerError) as e:
+                await c.timeline("nobody-here")
+            assert e.value.status == 404 and e.value.code == "unknown_character"
+            await admin.delete_character(cid)
+            await admin.close()
+            return me, tl
+        finally:
+            await c.close()
+
+    me, tl = asyncio.run(run())
+    assert me["scopes"] == ["stream"] and me["keys_required"]
+    assert tl["now"]["phase"] == "rest" and tl["since_tick"] == max(0, tl["tick"] - 150)
+    assert tl["now"]["next_decision_tick"] > tl["tick"] - 1

@@ -5,7 +5,8 @@ render offline).
 The files are built from ``clients/web`` by ``make web`` (``npm ci`` and ``node
 clients/web/build.mjs``) into ``posecast/static`` and are not committed. Without them ``/``
 answers 503 with a page saying how to build them; the API works either way. The assets
-are public (no API key): the page asks for a key (``/?key=KEY``) when the server has keys.
+are public (no API key): the page asks for a key when the server has keys (and keeps it in
+the tab's ``sessionStorage``; ``/?key=KEY`` works once and is removed from the URL).
 """
 
 from __future__ import annotations
