@@ -489,3 +489,55 @@ def test_a_thousand_characters(serve, built_viewer: Path, record_property: Any) 
     assert perf["jsMedianMs"] < 60, perf
     assert r["layout"]["overlaps"] == [] and r["layout"]["labels"] > 10
     assert r["farPick"]["selected"] == r["farPick"]["id"]
+
+
+@pytest.mark.browser
+def test_the_page_carries_on_when_the_server_is_back(serve, built_viewer: Path) -> None:  # type: ignore[no-untyped-def]
+    _need(Path(CHROMIUM).is_file(), f"{CHROMIUM} is missing: apt-get install chromium")
+    ARTIFACTS.mkdir(exist_ok=True)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    flags = ("--demo", "3", "--port", str(port), "--stream-port", "-1")
+    first = serve(*flags)
+    url = first.url
+    opts = {"scenario": "recovery", "url": url + "/", "artifacts": str(ARTIFACTS)}
+    proc = subprocess.Popen(
+        ["node", str(WEB / "e2e" / "controlroom.mjs"), json.dumps(opts)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=WEB,
+    )
+    assert proc.stdin is not None and proc.stdout is not None
+    try:
+        events = []
+        for answer in ("stop", "start"):
+            line = proc.stdout.readline()
+            assert line, proc.stderr.read() if proc.stderr else ""
+            events.append(json.loads(line))
+            if "event" not in events[-1]:
+                break  # the report: it failed
+            if answer == "stop":
+                first.stop()
+            else:
+                second = serve(*flags)
+                assert second.url == url
+            proc.stdin.write(answer + "\n")
+            proc.stdin.flush()
+        out, err = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    report = json.loads((out.strip().splitlines() or [events[-1]])[-1] if out else "{}")
+    assert [e.get("event") for e in events] == ["streaming", "banner"], (events, err[-2000:])
+    assert report["ok"], report.get("error")
+    assert (
+        "cannot be reached" in report["down"]["banner"]
+        and report["down"]["status"] == "unreachable"
+    )
+    up = report["up"]
+    assert up["banner"] is True and up["status"] == "streaming"
+    assert up["selected"] == up["before"]["selected"]
+    assert up["controlStatus"] == "open"

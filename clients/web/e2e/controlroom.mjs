@@ -17,6 +17,11 @@
 //                listens: the banner saying so.
 //   crowd        a big crowd: frame rate and the time the page spends per frame, level of
 //                detail, labels, for `seconds`.
+//   recovery     the server goes away and comes back: the driver prints {"event": "streaming"}
+//                and waits for a line on stdin (the caller stops the server), prints
+//                {"event": "banner"} once the page says the server is gone and waits for
+//                another line (the caller starts it again on the same port), then reports
+//                whether the page streams again on its own.
 import { mkdtempSync, readFileSync, rmSync, existsSync } from "node:fs";
 import { tmpdir } from "node:os";
 import { extname, join } from "node:path";
@@ -239,6 +244,48 @@ async function unreachableScenario(page, context) {
   report.shots = { unreachable: await shot(page, "viewer-unreachable.png") };
 }
 
+/** One line from stdin (the caller's go-ahead). */
+function nextLine() {
+  return new Promise((resolve) => {
+    let buf = "";
+    const on = (chunk) => {
+      buf += chunk;
+      if (buf.includes("\n")) {
+        process.stdin.off("data", on);
+        process.stdin.pause();
+        resolve(buf.trim());
+      }
+    };
+    process.stdin.setEncoding("utf-8");
+    process.stdin.on("data", on);
+    process.stdin.resume();
+  });
+}
+const tell = (event) => process.stdout.write(JSON.stringify({ event }) + "\n");
+
+async function recoveryScenario(page) {
+  await page.goto(opts.url);
+  await until(page, () => window.__posecast && window.__posecast.frames >= 10 && window.__posecast.status === "streaming");
+  const before = await P(page, () => ({ frames: window.__posecast.frames, selected: window.__posecast.selected }));
+  tell("streaming");
+  await nextLine();
+  await until(page, () => window.__posecast.unreachable && !document.querySelector("#banner").hidden, null, 20000);
+  report.down = { banner: await page.textContent("#banner"), status: await page.textContent("#status") };
+  report.shots = { down: await shot(page, "viewer-server-down.png") };
+  tell("banner");
+  await nextLine();
+  const frames = await P(page, () => window.__posecast.frames);
+  await until(page, (f) => !window.__posecast.unreachable && window.__posecast.status === "streaming" && window.__posecast.frames > f + 10, frames, 60000);
+  report.up = {
+    banner: await P(page, () => document.querySelector("#banner").hidden),
+    status: await page.textContent("#status"),
+    selected: await P(page, () => window.__posecast.selected),
+    before,
+    controlStatus: await P(page, () => window.__posecast.controlStatus),
+  };
+  report.shots.up = await shot(page, "viewer-server-back.png");
+}
+
 async function crowdScenario(page) {
   await page.goto(opts.url);
   await until(page, () => window.__posecast && window.__posecast.frames >= 5 && window.__posecast.rendered >= 3, null, 60000);
@@ -309,6 +356,7 @@ try {
   if (opts.scenario === "keys") await keysScenario(page);
   else if (opts.scenario === "unreachable") await unreachableScenario(page, context);
   else if (opts.scenario === "crowd") await crowdScenario(page);
+  else if (opts.scenario === "recovery") await recoveryScenario(page);
   else throw new Error(`unknown scenario ${opts.scenario}`);
   report.ok = true;
 } catch (e) {
