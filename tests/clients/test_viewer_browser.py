@@ -422,6 +422,7 @@ def test_control_room_with_keys(keyed_server: RunningServer, record_property: An
         assert abs(m["x"] - m["xOf"]) < 0.5 and 0 <= m["x"] <= box["right"] - box["left"]
     predicted = [m for m in tl["marks"] if m["kind"] == "predicted"]
     assert {f"web1:{m['behavior']}:{m['sync']}" for m in predicted} >= set(fb)
+    assert [(b["id"], b["what"]) for b in tl["block"]["behaviors"]] == [("b1", "wave")]
     starts = [f["tick"] for f in tl["feedback"] if f["kind"] == "blockProgress"]
     assert tl["block"]["started_tick"] == min(starts) and tl["block"]["ended_tick"] == max(starts)
     # predicted and reached agree within the realizer's tick rounding of its plan

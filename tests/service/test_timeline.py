@@ -219,6 +219,8 @@ def test_timeline_endpoint(service: RunningServer) -> None:
         }
         assert reached == fed
         assert b["start_tick"] == ack.json()["start_tick"]
+        behaviours = [(x["id"], x["type"], x["what"]) for x in b["behaviors"]]
+        assert behaviours == [("g", "gesture", "beat")]
         assert len(tl["emotion"]["ticks"]) > 5
         # errors
         missing = c.get("/v1/characters/nobody/timeline")

@@ -212,7 +212,8 @@ export class Timeline {
         g.fillRect(a, top + 2, Math.max(2, b - a), LANE.row - 4);
         g.fillStyle = COLORS.text;
         g.save(); g.beginPath(); g.rect(a, top, Math.max(0, b - a), LANE.row); g.clip();
-        g.fillText(`${blk.block_id}${blk.interrupted ? " (interrupted)" : ""}`, a + 3, top + LANE.row / 2); g.restore();
+        const whats = blk.behaviors.map((x) => x.what).filter(Boolean).join(", ");
+        g.fillText(`${blk.block_id}${whats ? " " + whats : ""}${blk.interrupted ? " (interrupted)" : ""}`, a + 3, top + LANE.row / 2); g.restore();
         this.items.push({ l: a, r: b, t: top, b: top + LANE.row, text: describeBlock(blk) });
       }
       blk.behaviors.forEach((beh, k) => {
@@ -239,7 +240,7 @@ export class Timeline {
         }
         if (b - a > 40) {
           g.fillStyle = COLORS.dim;
-          g.fillText(`${beh.id} ${beh.type || ""}`, Math.max(x0, a) + 2, rowTop + 4);
+          g.fillText(`${beh.id} ${beh.type || ""} ${beh.what || ""}`, Math.max(x0, a) + 2, rowTop + 4);
         }
       });
     }
@@ -312,7 +313,7 @@ function describeDecision(m, end, rate) {
 }
 
 function describeBlock(b) {
-  const beh = b.behaviors.map((x) => `${x.id} ${x.type || ""}`).join(", ");
+  const beh = b.behaviors.map((x) => `${x.id} ${x.type || ""}${x.what ? " " + x.what : ""}`).join(", ");
   const end = b.ended_tick !== null ? `ended at ${b.ended_tick}${b.interrupted ? " (interrupted)" : ""}` : `predicted end ${b.predicted_end_tick}`;
   const warn = b.warnings.length ? `; warnings: ${b.warnings.map((w) => w.type).join(", ")}` : "";
   return `block ${b.block_id}: starts ${b.started_tick ?? b.start_tick}, ${end}; ${beh}${warn}`;

@@ -113,6 +113,9 @@ class Control:
         self.max_bytes = max_bytes
         self.tick_rate = tick_rate
         self.blocks: OrderedDict[tuple[str, str], BlockRecord] = OrderedDict()
+        #: Called on the loop with ``(block id, characters, block)`` for every block the
+        #: realizer accepted (the timeline shows what its behaviours do).
+        self.on_accepted: list[Callable[[str, list[str], BMLBlock], None]] = []
         #: Server-clock time of the last tick and its number (feedback times of events
         #: that carry another tick are extrapolated from it).
         self.last_tick = (0, time.time())
@@ -220,6 +223,8 @@ class Control:
                 self.metrics.bml_accepted.inc()
                 for c in chars:
                     self._open(c, result["block_id"], result["start_tick"], listener)
+                for fn in self.on_accepted:
+                    fn(result["block_id"], chars, block)
             if on_done is not None:
                 on_done(result, error)
 

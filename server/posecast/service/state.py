@@ -172,6 +172,7 @@ class ServiceState:
             settings.limits.max_body_bytes,
             settings.tick_rate,
         )
+        self.control.on_accepted.append(self.timeline.note_block)
         self.ticker = Ticker(settings.tick_rate, self._tick, self.metrics, stamp=self.clock.at)
         self.sessions = SessionRegistry()
         #: Port of the broadcast stream endpoint once it listens (None: off).

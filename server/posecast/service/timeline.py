@@ -67,6 +67,7 @@ class _Block:
     ended_tick: int | None = None
     interrupted: bool = False
     types: dict[str, str] = field(default_factory=dict)
+    what: dict[str, str] = field(default_factory=dict)
     syncs: dict[str, dict[str, _Sync]] = field(default_factory=dict)
     warnings: list[dict[str, str]] = field(default_factory=list)
 
@@ -91,7 +92,14 @@ class _Block:
                 }
                 for name, s in ordered
             ]
-            behaviours.append({"id": beh, "type": self.types.get(beh), "sync_points": points})
+            behaviours.append(
+                {
+                    "id": beh,
+                    "type": self.types.get(beh),
+                    "what": self.what.get(beh),
+                    "sync_points": points,
+                }
+            )
         return {
             "block_id": self.block_id,
             "start_tick": self.start_tick,
@@ -137,6 +145,8 @@ class Timeline:
         self._chars: dict[str, _Character] = {}
         n = math.ceil(self.seconds * self.tick_rate / self.emotion_every) + 1
         self._samples: deque[tuple[int, NDArray[np.object_], NDArray[np.float32]]] = deque(maxlen=n)
+        # what the behaviours of blocks accepted but not yet predicted do, by (id, block)
+        self._what: dict[tuple[str, str], dict[str, str]] = {}
         # row of each id in an ids array of the samples (built when a view asks)
         self._rows: list[tuple[NDArray[np.object_], dict[str, int]]] = []
         self.tick = 0
@@ -195,6 +205,7 @@ class Timeline:
             if ev.global_end is not None:
                 pb.predicted_end_tick = math.ceil(ev.global_end * rate - 1e-9)
             pb.types.update(ev.behavior_types)
+            pb.what.update(self._what.pop((cid, ev.block_id), {}))
             for beh, syncs in ev.behaviors.items():
                 for name, t in syncs.items():
                     s = pb.sync(beh, name)
@@ -225,6 +236,24 @@ class Timeline:
             if b is not None and len(b.warnings) < MAX_WARNINGS:
                 w = {"id": ev.id, "type": str(ev.type), "description": ev.description}
                 b.warnings.append(w)
+
+    def note_block(self, block_id: str, chars: list[str], block: Any) -> None:
+        """What a block the realizer accepted does, per behaviour: its lexeme (gesture,
+        head, ...) or its words (speech); shown with the behaviours once the block's
+        prediction comes (``Control.on_accepted``, on the loop before that tick's output)."""
+        what: dict[str, str] = {}
+        for b in getattr(block, "behaviors", ()):
+            lexeme = getattr(b, "lexeme", None)
+            text = getattr(b, "text", None)
+            if lexeme:
+                what[str(b.id)] = str(lexeme)
+            elif text:
+                words = "".join(t for t in text if isinstance(t, str)).strip()
+                what[str(b.id)] = words[:60]
+        for c in chars:
+            self._what[(c, block_id)] = what
+        while len(self._what) > 256:  # never predicted (refused at the tick): forgotten
+            self._what.pop(next(iter(self._what)))
 
     # ------------------------------------------------------------------ reading
     def view(

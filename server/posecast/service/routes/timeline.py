@@ -53,6 +53,7 @@ class SyncPoint(BaseModel):
 class Behaviour(BaseModel):
     id: str
     type: str | None
+    what: str | None = Field(description="its lexeme (gesture, head, ...) or words (speech)")
     sync_points: list[SyncPoint]
 
 
