@@ -11,6 +11,7 @@
 
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { LABEL_MAX, declutter } from "./labels.js";
 
 const PALETTE = [0x4f86c6, 0x6fb07f, 0xc98b5a, 0x9a7fc4, 0x5fb3b3, 0xc46f8c, 0x8c9a5b, 0x7b8fa8];
 const SELECTED = 0xffb347;
@@ -18,8 +19,7 @@ const UP = new THREE.Vector3(0, 1, 0);
 /** Characters drawn in full detail at most, and the distance (metres) up to which they are. */
 export const NEAR_MAX = 40;
 export const NEAR_DISTANCE = 16;
-/** Labels shown at most, and the distance (metres) beyond which none is. */
-export const LABEL_MAX = 60;
+/** The distance (metres) beyond which no label is shown (but the selected character's). */
 export const LABEL_DISTANCE = 150;
 /** The emotion ring's outer radius, metres. */
 export const RING_RADIUS = 0.4;
@@ -74,31 +74,6 @@ function worldRotation(parents, rotations, J, i, jt, out) {
     out.premultiply(q);
   }
   return out;
-}
-
-/**
- * Greedy label placement: `items` [{id, x, y, w, h}] (x the centre, y the bottom, CSS
- * pixels) in priority order; each is placed unless it overlaps one placed before (with
- * `gap` pixels between), at most `max`. Returns the placed items.
- */
-export function declutter(items, max = LABEL_MAX, gap = 2, lifts = 2) {
-  const placed = [];
-  const free = (l, t, r, b) => {
-    for (const p of placed) if (l < p.r + gap && r + gap > p.l && t < p.b + gap && b + gap > p.t) return false;
-    return true;
-  };
-  for (const it of items) {
-    if (placed.length >= max) break;
-    // at its place, else lifted by one or two label heights (still above its character)
-    for (let k = 0; k <= lifts; k++) {
-      const l = it.x - it.w / 2, b = it.y - k * (it.h + gap), t = b - it.h, r = l + it.w;
-      if (free(l, t, r, b)) {
-        placed.push({ ...it, l, t, r, b, lift: k });
-        break;
-      }
-    }
-  }
-  return placed;
 }
 
 export class CrowdView {
