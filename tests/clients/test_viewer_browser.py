@@ -283,8 +283,9 @@ VIEW_KEY = "stream-key-of-the-browser-test"
 
 @pytest.fixture(scope="module")
 def keyed_server(serve, built_viewer: Path) -> RunningServer:  # type: ignore[no-untyped-def]
+    # the default demo crowd (12 in two rows: its back row's labels used to collide)
     return serve(  # type: ignore[no-any-return]
-        "--demo", "6", "--api-key", f"{ADMIN_KEY}=admin", "--api-key", f"{VIEW_KEY}=stream"
+        "--demo", "--api-key", f"{ADMIN_KEY}=admin", "--api-key", f"{VIEW_KEY}=stream"
     )
 
 
@@ -367,7 +368,7 @@ def test_control_room_with_keys(keyed_server: RunningServer, record_property: An
     # zoom and Reset view)
     for lay in (r["layout"], r["reset"]):
         assert lay["overlaps"] == []
-        assert lay["labels"] >= 4
+        assert lay["labels"] >= 10
         outside = [b["id"] for b in lay["rings"] if not _inside(b, lay["stage"])]
         assert outside == [], outside
 

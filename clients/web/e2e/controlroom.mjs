@@ -152,6 +152,10 @@ async function keysScenario(page) {
   await page.fill("#f-heading", "-45");
   await page.click("#f-save");
   await until(page, (id) => window.__posecast.log.some((e) => e.kind === "admin" && e.text === `updated Zoe B (${id})`), created.id);
+  // the new name reaches the list and the label (from the REST API: the stream's table
+  // keeps the name a character was added with)
+  await until(page, (id) => window.__posecast.characters.some((c) => c.id === id && c.name === "Zoe B") &&
+    [...document.querySelectorAll("#labels .label")].some((l) => l.dataset.id === id && l.textContent.includes("Zoe B")), created.id, 15000);
   step("edited");
 
   // 7. delete another (two clicks: the second confirms)

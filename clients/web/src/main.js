@@ -148,6 +148,13 @@ async function refreshCharacters() {
   try {
     const list = await api("GET", "/v1/characters");
     for (const c of list.characters) view.setEmotion(c.id, c.emotion.evaluation, c.emotion.activation);
+    // names as the REST API has them: a rename (PATCH) does not reach the stream's table
+    const names = new Map(list.characters.map((c) => [c.id, c.name]));
+    if (characters.some((c) => names.has(c.id) && names.get(c.id) !== c.name)) {
+      characters = characters.map((c) => (names.has(c.id) ? { ...c, name: names.get(c.id) } : c));
+      view.setNames(characters);
+      panel.setCharacters(characters);
+    }
     if (panel.selected) {
       const e = view.emotions.get(panel.selected);
       if (e) panel.setEmotion(e[0], e[1]);
@@ -165,7 +172,9 @@ function startStream() {
   });
   stream.addEventListener("schema", (e) => view.setSchema(e.detail));
   stream.addEventListener("characters", (e) => {
-    characters = e.detail;
+    const known = new Map(characters.map((c) => [c.id, c.name]));
+    // keep names learnt from the REST API (renames) for characters still there
+    characters = e.detail.map((c) => (known.has(c.id) ? { ...c, name: known.get(c.id) } : c));
     view.setNames(characters);
     panel.setCharacters(characters);
     crowd.setCount(characters.length);

@@ -138,7 +138,7 @@ export class Panel {
 
   setCharacters(entries) {
     const sel = this.$("characters");
-    const ids = entries.map((c) => c.id).join("\n");
+    const ids = entries.map((c) => `${c.id}\t${c.name}`).join("\n");
     if (sel.dataset.ids === ids) return;
     sel.dataset.ids = ids;
     sel.innerHTML = "";
