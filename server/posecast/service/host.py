@@ -91,6 +91,10 @@ class TickOutput:
         valid: ``(N,)`` bool, False for rows fault isolation blanked (sent as invalid),
             or None when every row is valid.
         faults: the characters isolated this tick (``engine.idle.faults.Fault``).
+        decisions: the motion programs' decisions of the tick, ``(character id, Event)``
+            (``Simulation.record_decisions``; empty when it is off).
+        emotions: ``(N, 2)`` float32 (evaluation, activation) of ``ids`` on the ticks that
+            sample them (every ``EngineHost.emotion_every`` ticks), else None.
     """
 
     tick: int
@@ -108,6 +112,8 @@ class TickOutput:
     eyes: NDArray[np.float32] | None = None
     valid: NDArray[np.bool_] | None = None
     faults: list[Fault] = field(default_factory=list)
+    decisions: list[Any] = field(default_factory=list)
+    emotions: NDArray[np.float32] | None = None
 
 
 #: Called on the loop, in submission order, when an operation has run: (result, error).
@@ -192,6 +198,9 @@ class EngineHost:
         self.table_entries: list[CharacterEntry] = []
         self.table_version = 0
         self.tick = sim.tick
+        #: Sample every character's emotion into ``TickOutput.emotions`` every this many
+        #: ticks (0: never).
+        self.emotion_every = 0
 
     # ------------------------------------------------------------------ loop side
     def call(
@@ -313,6 +322,10 @@ class EngineHost:
         finally:
             self._done.extend(ops)
         delta = self._table.take_delta()
+        every = self.emotion_every
+        emotions = None
+        if every > 0 and res.tick % every == 0:
+            emotions = self.sim.emotions_of(res.poses.slots)
         out = TickOutput(
             tick=res.tick,
             timestamp=timestamp,
@@ -329,6 +342,8 @@ class EngineHost:
             eyes=None if res.face is None else res.face.eyes,
             valid=res.valid,
             faults=res.faults,
+            decisions=res.decisions,
+            emotions=emotions,
         )
         if delta is not None:
             self.table_entries = self._table.entries()

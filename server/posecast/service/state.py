@@ -44,6 +44,7 @@ from .sessions import CLOSE_NORMAL, CLOSE_POLICY, SessionRegistry
 from .settings import Settings
 from .store import MemoryStore, StateStore
 from .ticker import Ticker
+from .timeline import Timeline
 
 #: Seconds a failed tick or an isolated character keeps the server ``degraded`` (health),
 #: and the shortest interval between two warnings about one character.
@@ -158,6 +159,10 @@ class ServiceState:
             on_save=self.durable.character_saved,
             on_delete=self.durable.character_deleted,
         )
+        # the motion programs' recent decisions, BML blocks and emotions, per character
+        self.timeline = Timeline(db, settings.tick_rate)
+        self.sim.record_decisions = True
+        self.host.emotion_every = self.timeline.emotion_every
         self.auth = Authenticator(settings)
         self.limiter = RateLimiter(
             settings.limits.requests_per_second, settings.limits.request_burst
@@ -192,6 +197,7 @@ class ServiceState:
         )
         self.control.on_block_open = self.durable.block_started
         self.control.on_block_end = self.durable.block_ended
+        self.control.on_accepted.append(self.timeline.note_block)
         self.ticker = Ticker(settings.tick_rate, self._tick, self.metrics, stamp=self.clock.at)
         self.sessions = SessionRegistry()
         #: Port of the broadcast stream endpoint once it listens (None: off).
@@ -222,6 +228,7 @@ class ServiceState:
         if out.faults:
             self._isolated(out.faults)
         self.control.route(out.events, out.tick, stamp)
+        self.timeline.record(out, self.host.table_entries if out.table_delta else None)
         self.fanout.publish(out)
 
     def _isolated(self, faults: list[Fault]) -> None:
