@@ -64,6 +64,7 @@ class ErrorCode(StrEnum):
     POLICY = "policy"
     # Codes of a ``warning`` message.
     FRAMES_DROPPED = "frames_dropped"
+    CHARACTER_RESET = "character_reset"
 
 
 class ProtocolError(Exception):

@@ -37,12 +37,13 @@ def hello(
     server_time: float,
     frame: int,
     session: str | None = None,
-    limits: Mapping[str, int | float] | None = None,
+    limits: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The first message of every connection.
 
     ``server_time`` is Unix seconds on the clock of the frame timestamps; ``frame`` the
-    current tick number; ``limits`` the server's limits (e.g. ``max_message_bytes``).
+    current tick number; ``limits`` the server's limits (numbers, e.g. ``max_message_bytes``,
+    and ``profile``: field -> [lo, hi]).
     """
     d: dict[str, Any] = {
         "type": "hello",

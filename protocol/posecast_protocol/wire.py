@@ -94,7 +94,18 @@ def load_object(data: Data, max_bytes: int = MAX_MESSAGE_BYTES) -> dict[str, Any
         raise ProtocolError(
             ErrorCode.NOT_AN_OBJECT, f"a control message must be a {fmt} object (a map)"
         )
-    check_json_value(obj, "message", 0)
+    mtype = obj.get("type")
+    named = isinstance(mtype, str) and 0 < len(mtype) <= 32 and mtype.isidentifier()
+    try:
+        check_json_value(obj, mtype if named else "message", 0)
+    except ProtocolError as e:
+        # the answer still names the message's request id when it has a usable one
+        rid = obj.get("request_id", obj.get("id") if mtype in ("ping", "pong") else None)
+        if isinstance(rid, str) and 0 < len(rid) <= 128:
+            e.request_id = rid
+        elif isinstance(rid, int) and not isinstance(rid, bool) and -(2**63) <= rid < 2**63:
+            e.request_id = rid
+        raise
     return obj
 
 

@@ -752,14 +752,9 @@ CLIENT_NUMBERS: list[tuple[dict[str, Any], tuple[str, ...], str]] = [
     ({"type": "unsubscribe", "subscription": 1}, ("subscription",), "unsubscribe.subscription"),
     ({"type": "ping", "id": 1, "client_time": 5.0}, ("client_time",), "ping.client_time"),
     ({"type": "pong", "id": 1, "server_time": 5.0}, ("server_time",), "pong.server_time"),
-    *[
-        ({"type": "emotion", "character": "a", "evaluation": 0.1, "activation": 0.2},
-         (n,), f"emotion.{n}")
-        for n in ("evaluation", "activation")
-    ],
-    ({"type": "emotion", "character": "a", "emotions": {"joy": 0.5}}, ("emotions", "joy"),
-     "emotion.emotions.joy"),
 ]  # fmt: skip
+# (an emotion's values are checked by the server, formats.emotionml.parse_emotion_values,
+# as for REST bodies: tests/service/test_hardening.py walks them on a real socket)
 #: What a hostile client puts where a number goes.
 BAD_NUMBERS: list[Any] = [math.nan, math.inf, -math.inf, 1e39, -1e39, 2**63 - 1, "1", True,
                           [1], {"a": 1}]  # fmt: skip

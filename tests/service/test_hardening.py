@@ -425,3 +425,69 @@ def test_short_api_keys_are_refused(key: str, capsys: pytest.CaptureFixture[str]
 
     assert main(["serve", "--port", "0", "--api-key", f"{key}=admin"]) == 2
     assert "at least 16 characters" in capsys.readouterr().err
+
+
+def test_every_number_of_the_socket_messages_refuses_hostile_values(
+    service: RunningServer,
+) -> None:
+    """Issue 17: the same on the control socket (msgpack carries NaN and infinities): each
+    numeric field of ``subscribe``, ``ping`` and ``emotion`` messages, set to NaN,
+    infinities, 1e39, a string, a boolean or an object, is answered ``error`` naming the
+    field, and the character does not change."""
+    import asyncio
+
+    import msgpack
+    from conftest import CONTROL_KEY
+    from websockets.asyncio.client import connect as ws_connect
+
+    cid = f"sock-{uuid.uuid4().hex[:6]}"
+    httpx.post(f"{service.url}/v1/characters", json={"id": cid}, headers=_h(ADMIN_KEY))
+    cases: list[tuple[dict[str, Any], tuple[str, ...], str]] = [
+        ({"type": "subscribe", "characters": {"region": {"x": 0, "z": 0, "radius": 1}}},
+         ("characters", "region", "x"), "region.x"),
+        ({"type": "subscribe", "characters": {"region": {"x": 0, "z": 0, "radius": 1}}},
+         ("characters", "region", "radius"), "region.radius"),
+        ({"type": "subscribe", "characters": {"box": {"min_x": -1, "min_z": -1, "max_x": 1,
+          "max_z": 1}}}, ("characters", "box", "max_z"), "box.max_z"),
+        ({"type": "subscribe", "rate_divisor": 2}, ("rate_divisor",), "rate_divisor"),
+        ({"type": "ping", "id": 1, "client_time": 1.0}, ("client_time",), "client_time"),
+        ({"type": "emotion", "character": cid, "evaluation": 0.1, "activation": 0.2},
+         ("evaluation",), "evaluation"),
+        ({"type": "emotion", "character": cid, "evaluation": 0.1, "activation": 0.2},
+         ("activation",), "activation"),
+        ({"type": "emotion", "character": cid, "emotions": {"happiness": 0.5}},
+         ("emotions", "happiness"), "happiness"),
+    ]  # fmt: skip
+    bad_values: list[Any] = [math.nan, math.inf, -math.inf, 1e39, "1", True, {"a": 1}]
+
+    async def run() -> list[tuple[str, Any, dict[str, Any]]]:
+        out = []
+        url = _ws_url(service.url, f"/v1/control?key={CONTROL_KEY}")
+        async with ws_connect(url) as ws:
+            for _ in range(3):  # hello, schema, characters
+                await ws.recv()
+            n = 0
+            for msg, path, name in cases:
+                for bad in bad_values:
+                    n += 1
+                    m = json.loads(json.dumps(msg))
+                    node = m
+                    for k in path[:-1]:
+                        node = node[k]
+                    node[path[-1]] = bad
+                    m["request_id"] = n
+                    await ws.send(msgpack.packb(m))
+                    while True:  # (an answer without the request id fails after 10 s)
+                        ans = json.loads(await asyncio.wait_for(ws.recv(), 10.0))
+                        if ans.get("request_id") == n or ans.get("id") == n:
+                            break
+                    out.append((name, bad, ans))
+        return out
+
+    before = httpx.get(f"{service.url}/v1/characters/{cid}", headers=_h(ADMIN_KEY)).json()
+    for name, bad, ans in asyncio.run(run()):
+        assert ans["type"] == "error", (name, bad, ans)
+        assert ans["code"] in ("invalid_field", "invalid_emotion"), (name, bad, ans)
+        assert name in ans["message"], (name, bad, ans["message"])
+    after = httpx.get(f"{service.url}/v1/characters/{cid}", headers=_h(ADMIN_KEY)).json()
+    assert after == before

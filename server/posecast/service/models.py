@@ -118,7 +118,7 @@ class EmotionCategories(TypedDict):
         dict[
             Annotated[str, Field(min_length=1, max_length=128)], Annotated[float, number(0.0, 1.0)]
         ],
-        Field(min_length=1, max_length=32),
+        Field(max_length=32),
     ]
 
 
