@@ -38,6 +38,7 @@ from posecast.engine.database.motiondb import MotionDB, Posture
 from posecast.engine.idle import kernels
 from posecast.engine.idle.decisions import (
     CandidatePools,
+    any_rows,
     count_rows,
     gap_rows,
     kth_true,
@@ -375,7 +376,7 @@ class Crowd:
                     f"{', '.join(sorted(set(self.db.clip_performers)))}"
                 )
             row = self._pools.row_of(mask[self.lib.decisions.clips])
-            if not self._pools.has_shift[row]:
+            if not self._pools.has_shift[row] and self._pools.has_shift[0]:
                 raise ValueError(f"no balance shifts recorded by {who}")
         self.profiles[slot] = profile
         self.params.set(slot, profile)
@@ -461,13 +462,12 @@ class Crowd:
     def _start_initial_rest(self, s: int, tick: int, rng: np.random.Generator) -> None:
         """Start ``s`` resting at the end of a balance shift drawn with ``rng`` (its new
         generator, which ``streams`` takes over for the rest's length and later draws)."""
-        pool = np.concatenate(self.lib.transitions_from)
-        if self.clip_masks[s] is not None:
-            mask = self.clip_masks[s]
-            assert mask is not None
+        # Where the character stands: the end of a balance shift (of its performers), or
+        # of any clip a database without shifts has (``IdleLibrary.hold_clips``).
+        pool = self.lib.hold_clips
+        mask = self.clip_masks[s]
+        if mask is not None and mask[pool].any():
             pool = pool[mask[pool]]
-        if pool.size == 0:
-            raise ValueError("the database has no balance-shift transitions")
         clip = int(pool[rng.integers(pool.size)])
         last = self.db.clip_length(clip) - 1
         f = int(self.db.clip_start[clip]) + last
@@ -543,6 +543,9 @@ class Crowd:
         built before the draws; each character's generator draws what the one-character
         rules would draw, in the same order."""
         t = self.lib.decisions
+        if t.num_columns == 0:  # no balance shift, no supplemental idle: rest on
+            self._begin_rests(slots, tick, self.cur.clip[slots])
+            return
         pools = self._pools
         n = slots.size
         m = self.mask_row[slots]
@@ -571,9 +574,6 @@ class Crowd:
         supp = prefer_rows(supp, supp & compatible)
         last = self.last_clip[slots]
         avoid = np.where(last >= 0, t.column[np.maximum(last, 0)], -1)
-        shift, matched = eligible_words(prefer_rows(cands, cands & compatible),
-                                        self.emotion[slots], t.words, t.clip_performer[held],
-                                        avoid)  # fmt: skip
         # Each character draws a supplemental idle with the profile's probability (where
         # one is allowed and no shift was requested: random(), the same number as
         # uniform()), then one clip uniformly from the pool that won (integers()).
@@ -581,6 +581,29 @@ class Crowd:
         d = np.flatnonzero(draw)
         if d.size:
             is_supp[d] = self.streams.random(slots[d]) < self.params.supp_rate[slots[d]]
+        # A character with no shift to make (a database without balance shifts, or none
+        # of its performers') and no supplemental idle rests on.
+        go = is_supp | any_rows(cands)
+        if not go.all():
+            again = slots[~go]
+            self._begin_rests(again, tick, self.cur.clip[again])
+            if not go.any():
+                return
+            keep = np.flatnonzero(go)
+            slots, n = slots[keep], keep.size
+            cands, supp, is_supp, held = cands[keep], supp[keep], is_supp[keep], held[keep]
+            pos, col, compatible = pos[keep], col[keep], compatible[keep]
+            gaps = None if gaps is None else gaps[keep]
+            avoid = avoid[keep]
+        shift = np.zeros_like(cands)
+        matched = np.zeros(n, bool)
+        sh = np.flatnonzero(any_rows(cands))  # (a supplemental-only row has none)
+        if sh.size:
+            cs = cands[sh]
+            shift[sh], matched[sh] = eligible_words(
+                prefer_rows(cs, cs & compatible[sh]), self.emotion[slots[sh]], t.words,
+                t.clip_performer[held[sh]], avoid[sh],
+            )  # fmt: skip
         pool_words = np.where(is_supp[:, None], supp, shift)
         k = self.streams.integers(slots, count_rows(pool_words))
         rows = np.arange(n)

@@ -32,8 +32,16 @@ class IdleLibrary:
             clip's own space, metres.
         root_yaw: ``(F,)`` float32, heading of the root about +Y, radians.
         transitions_from: for each posture category (0 left, 1 right, 2 both), the
-            transition clip indices that start in it, ``(n_c,)`` int64.
+            balance-shift clip indices that start in it, ``(n_c,)`` int64: the
+            TRANSITION clips; for a category that no transition leaves, its REST clips,
+            played in place (a database of one resting posture, or of rests only, still
+            moves: see ``in_place``).
+        in_place: ``(3,)`` bool, the category's "shifts" are its REST clips.
         supplemental: ``(S,)`` int64 supplemental idle clip indices.
+        hold_clips: ``(H,)`` int64 clips whose last frame a character may stand in when
+            it is added: every shift of ``transitions_from``; without any, the
+            supplemental idles; without those, every standing clip (GESTURE), then every
+            clip (a database of gestures only still stands and breathes).
         noise_components: ``(K, 78)`` float32 full-body PCA rows carrying noise.
         noise_std: ``(K,)`` float32 spread of those PCs within resting motion.
         noise_freq: ``(K,)`` float32 base frequency of each PC's noise, Hz (slower for
@@ -49,7 +57,9 @@ class IdleLibrary:
     foot_pos: NDArray[np.float32]
     root_yaw: NDArray[np.float32]
     transitions_from: tuple[NDArray[np.int64], ...]
+    in_place: NDArray[np.bool_]
     supplemental: NDArray[np.int64]
+    hold_clips: NDArray[np.int64]
     noise_components: NDArray[np.float32]
     noise_std: NDArray[np.float32]
     noise_freq: NDArray[np.float32]
@@ -88,12 +98,19 @@ def build_library(db: MotionDB) -> IdleLibrary:
 
     kind = np.asarray(db.clip_kind)
     trans = np.flatnonzero(kind == int(ClipKind.TRANSITION))
+    rests = np.flatnonzero(kind == int(ClipKind.REST))
     frm = np.asarray(db.clip_from)
-    transitions_from = tuple(trans[frm[trans] == c] for c in range(3))
+    transitions_from, in_place = _shifts(trans, rests, frm)
     supplemental = np.flatnonzero(kind == int(ClipKind.SUPPLEMENTAL))
+    hold = np.concatenate(transitions_from)
+    if hold.size == 0:
+        hold = supplemental
+    if hold.size == 0:
+        hold = np.flatnonzero(kind == int(ClipKind.GESTURE))
+    if hold.size == 0:
+        hold = np.arange(db.num_clips, dtype=np.int64)
 
     k = min(NOISE_COMPONENTS, db.pca_full.num_components)
-    rests = np.flatnonzero(kind == int(ClipKind.REST))
     idle_clips = rests if rests.size else trans
     noise_std = _within_clip_std(db, idle_clips, k).astype(np.float32)
     noise_freq = (0.25 * np.sqrt(np.arange(1, k + 1))).astype(np.float32)
@@ -104,7 +121,9 @@ def build_library(db: MotionDB) -> IdleLibrary:
         foot_pos=_ro(foot_pos),
         root_yaw=_ro(root_yaw),
         transitions_from=tuple(_ro(t) for t in transitions_from),
+        in_place=_ro(in_place),
         supplemental=_ro(supplemental),
+        hold_clips=_ro(hold.astype(np.int64)),
         noise_components=_ro(np.asarray(db.pca_full.components[:k], dtype=np.float32)),
         noise_std=_ro(noise_std),
         noise_freq=_ro(noise_freq),
@@ -113,6 +132,22 @@ def build_library(db: MotionDB) -> IdleLibrary:
         style_names=names,
         decisions=build_tables(db, transitions_from, supplemental),
     )
+
+
+def _shifts(
+    trans: NDArray[np.int64], rests: NDArray[np.int64], frm: NDArray[np.int8]
+) -> tuple[tuple[NDArray[np.int64], ...], NDArray[np.bool_]]:
+    """The balance shifts out of each category (``IdleLibrary.transitions_from``) and
+    whether they are REST clips played in place (``in_place``)."""
+    out = []
+    in_place = np.zeros(3, bool)
+    for c in range(3):
+        t = trans[frm[trans] == c]
+        if t.size == 0:
+            t = rests[frm[rests] == c]
+            in_place[c] = t.size > 0
+        out.append(t.astype(np.int64))
+    return tuple(out), in_place
 
 
 def _ro(a: NDArray[Any]) -> NDArray[Any]:

@@ -61,7 +61,7 @@ def basis(style_offsets: NDArray[Any], noise_components: NDArray[Any]) -> NDArra
     """
     s = style_offsets.shape[0]
     b = np.zeros((s + noise_components.shape[0], 3 + 3 * NUM_JOINTS), np.float32)
-    b[:s, 3:] = np.asarray(style_offsets, np.float32).reshape(s, -1)
+    b[:s, 3:] = np.asarray(style_offsets, np.float32).reshape(s, 3 * NUM_JOINTS)
     b[s:] = noise_components
     return b
 
