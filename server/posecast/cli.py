@@ -18,6 +18,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "convert",
     "serve",
     "db",
+    "evaluate",
     "realize",
     "naturalize",
     "record",

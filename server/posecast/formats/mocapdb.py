@@ -49,6 +49,7 @@ from .retarget import RetargetError, retarget
 __all__ = [
     "KINDS",
     "BuildError",
+    "CanonicalTake",
     "Family",
     "Manifest",
     "ManifestError",
@@ -57,6 +58,8 @@ __all__ = [
     "committed_manifest_path",
     "discover_bvh",
     "load_manifest",
+    "read_canonical",
+    "read_motion",
     "select_manifest",
 ]
 
@@ -255,6 +258,70 @@ def _read_motion(path: str | os.PathLike[str]) -> BVHMotion:
         return read_usd_motion(path)
     except UsdError as e:
         raise BuildError(f"{path.name}: {e}") from e
+
+
+def read_motion(path: str | os.PathLike[str]) -> BVHMotion:
+    """A motion file (BVH or USD) as ``read_bvh`` returns it (``BuildError`` for a USD
+    file that cannot be read, ``BVHError`` for a malformed BVH file)."""
+    return _read_motion(path)
+
+
+@dataclass(frozen=True)
+class CanonicalTake:
+    """A motion file on the canonical skeleton: ``root_pos (F, 3)`` float64 metres,
+    ``rotations (F, 25, 4)`` float64 local (w, x, y, z), ``fps``, and ``reference``:
+    the standing pose it was retargeted against (``"canonical"`` when the file already
+    is on the canonical skeleton, e.g. ``posecast simulate --bvh-out``)."""
+
+    name: str
+    root_pos: NDArray[np.float64]
+    rotations: NDArray[np.float64]
+    fps: float
+    reference: str
+
+
+def read_canonical(path: str | os.PathLike[str]) -> CanonicalTake:
+    """Read a BVH or USD file onto the canonical skeleton.
+
+    A file on the canonical skeleton is taken as it is; any other is retargeted
+    (``formats.retarget``) against its family's reference pose where the committed
+    manifest's rules place it (``reactidle/...``, ``accad-female1/...``: the pose every
+    database clip of the family uses), else against its own first frame.
+
+    Raises:
+        BuildError: unreadable or not retargetable; ``BVHError`` for a malformed BVH.
+    """
+    from posecast.engine.core.skeleton import CANONICAL
+
+    p = Path(path)
+    try:
+        motion = _read_motion(p)
+    except OSError as e:
+        raise BuildError(f"{p}: {e.strerror or e}") from e
+    if tuple(motion.names) == CANONICAL.names:
+        return CanonicalTake(p.name, np.asarray(motion.positions[:, 0], np.float64),
+                             np.asarray(motion.rotations, np.float64), float(motion.fps),
+                             "canonical")  # fmt: skip
+    ref: tuple[BVHMotion, int] | None = None
+    label = "own first frame"
+    man = load_manifest(committed_manifest_path())
+    rule, _ = man.rule_for(p.absolute())
+    fam = man.families.get(rule.family or "")
+    if fam is not None and fam.reference:
+        rp = _find_reference(fam.reference, [], [p.parent])
+        if rp is not None:
+            try:
+                cand = read_bvh(rp)
+            except (OSError, ValueError):
+                cand = None
+            if cand is not None and cand.names == motion.names:
+                ref, label = (_one_frame(cand, fam.frame), 0), fam.reference
+    try:
+        res = retarget(motion, reference=ref)
+    except RetargetError as e:
+        raise BuildError(f"{p.name}: {e}") from e
+    return CanonicalTake(p.name, np.asarray(res.root_pos, np.float64),
+                         np.asarray(res.rotations, np.float64), float(res.fps), label)  # fmt: skip
 
 
 def generic_manifest() -> Manifest:
