@@ -10,7 +10,9 @@ no FILE is given). ``--json`` prints one object, the machine-readable contract: 
 ``synthetic``, ``clips``, ``frames``, ``fps``, ``skeleton`` (``joints``, ``parents``,
 ``upper_body``), ``transitions`` (all six ``"a->b"`` pairs), ``gestures`` (lexeme ->
 style labels) and ``pca`` (``full``, ``upper``: ``explained_variance_ratio``), plus rest
-counts per category, supplemental clips, performers, sources and duration.
+counts per category, supplemental clips, performers, sources, duration and ``repairs``
+(what cleaning repaired at build, ``formats.mocapdb.repairs_summary``; null for a
+database built with ``--no-clean`` or by an older version).
 """
 
 from __future__ import annotations
@@ -51,6 +53,11 @@ def register(sub: Any) -> None:
     b.add_argument("--starter", action="store_true", help="write the built-in starter database")
     b.add_argument("--workers", type=int, default=None, help="worker processes (default: CPUs)")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
+    b.add_argument(
+        "--no-clean",
+        action="store_true",
+        help="keep isolated capture spikes (default: repair them, see db info)",
+    )
     b.set_defaults(func=run_build)
 
     i = dsub.add_parser(
@@ -91,9 +98,8 @@ def run_build(args: argparse.Namespace) -> int:
                 return _fail("build", "give at least one SOURCE (or --starter)")
             if args.workers is not None and args.workers < 1:
                 return _fail("build", "--workers must be at least 1")
-            db = build_database(
-                args.sources, args.manifest, progress=not args.no_progress, workers=args.workers
-            )
+            db = build_database(args.sources, args.manifest, progress=not args.no_progress,
+                                workers=args.workers, clean=not args.no_clean)  # fmt: skip
         save_database(db, args.output)
     except (BuildError, BVHError, DatabaseError) as e:
         return _fail("build", str(e).splitlines()[0] if str(e) else type(e).__name__)
@@ -181,6 +187,7 @@ def describe(db: MotionDB, path: str | None = None) -> dict[str, Any]:
         "rest_pc_std": [round(float(v), 6) for v in np.asarray(db.rest_pc_std)[:10]],
         "performers": sorted({p for p in db.clip_performers if p}),
         "sources": sorted(set(db.clip_sources)),
+        "repairs": meta.get("repairs"),
         "build": {
             k: meta[k]
             for k in ("manifest", "files_parsed", "files_used", "build_seconds", "generator")
@@ -239,6 +246,16 @@ def _table(info: dict[str, Any]) -> str:
     if info["performers"]:
         lines.append(f"performers {len(info['performers'])}: " + ", ".join(info["performers"]))
     lines.append(f"sources    {len(info['sources'])} files")
+    rep = info.get("repairs")
+    if rep:
+        top = ", ".join(f"{k} {v}" for k, v in list(rep["joints"].items())[:5])
+        lines.append(
+            f"repairs    {rep['joint_frames']} joint-frames re-interpolated ({rep['spikes']} "
+            f"spikes in {len(rep['files_repaired'])} files, {rep['left']} left)"
+            + (f": {top}" if top else "")
+        )
+    elif "repairs" in info and not info["synthetic"]:
+        lines.append("repairs    none (built with --no-clean)")
     return "\n".join(lines)
 
 

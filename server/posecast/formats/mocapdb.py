@@ -39,6 +39,7 @@ from posecast.engine.core.emotion import STYLES
 from posecast.engine.core.kinematics import fk_canonical
 from posecast.engine.database import annotate
 from posecast.engine.database.build import DB_FPS, ClipData, assemble
+from posecast.engine.database.clean import clean_motion
 from posecast.engine.database.motiondb import FULL_DISC, SYNC_POINTS, ClipKind, MotionDB, Posture
 from posecast.engine.database.segment import SegmentParams, rest_category, segment_idle
 from posecast.engine.database.shift_emotion import annotate_shift_emotions
@@ -388,6 +389,7 @@ class _Job:
     groups: dict[str, str]
     reference: BVHMotion | None
     segment: SegmentParams
+    clean: bool = True
 
 
 @dataclass
@@ -454,6 +456,9 @@ def _process(job: _Job) -> _FileResult:
             raise BuildError(f"{job.name}: {e2}") from e2
     root = np.asarray(res.root_pos, dtype=np.float64)
     rot = np.asarray(res.rotations, dtype=np.float64)
+    if job.clean:  # capture spikes and jitter out (engine.database.clean)
+        root, rot, repairs = clean_motion(root, rot, float(res.fps))
+        info["repairs"] = repairs.to_dict()
     g_raw, pos_raw = fk_canonical(root, rot)
     g = np.asarray(g_raw, dtype=np.float64)
     pos = np.asarray(pos_raw, dtype=np.float64)
@@ -642,6 +647,7 @@ def build_database(
     progress: bool = True,
     workers: int | None = None,
     fps: float = DB_FPS,
+    clean: bool = True,
 ) -> MotionDB:
     """Build a database from BVH files (see the module docstring).
 
@@ -652,6 +658,9 @@ def build_database(
         workers: worker processes (default: the CPU count, at most the number of files;
             1 runs everything in this process).
         fps: database frame rate.
+        clean: repair isolated capture spikes and take out jitter of every file before
+            it is cut (``engine.database.clean.clean_motion``; ``meta["repairs"]`` says
+            what changed).
 
     Raises:
         BuildError: a missing path, no BVH files, a bad manifest, a file that cannot be
@@ -683,7 +692,7 @@ def build_database(
                 else:
                     refs[fam.name] = _one_frame(read_bvh(rp), fam.frame)
             ref = refs[fam.name]
-        jobs.append(_Job(i, str(path), name, rule, groups, ref, man.segment))
+        jobs.append(_Job(i, str(path), name, rule, groups, ref, man.segment, clean))
 
     n_workers = workers or min(len(jobs), os.cpu_count() or 1)
     results: list[_FileResult] = []
@@ -732,12 +741,33 @@ def build_database(
         "files": per_file,
         "notes": notes,
         "sync_points": list(SYNC_POINTS),
+        "repairs": repairs_summary(per_file) if clean else None,
     }
     db = assemble(clips, fps=fps, synthetic=False, meta=meta)
     # Unlabelled balance shifts get emotion intervals from how they were performed.
     annotate_shift_emotions(db)
     db.meta["build_seconds"] = round(time.perf_counter() - t0, 2)
     return db
+
+
+def repairs_summary(files: list[dict[str, Any]]) -> dict[str, Any]:
+    """What cleaning did over a build, from the per-file ``info["repairs"]``: joint-frames
+    re-interpolated, spikes found and left, files touched, and joint-frames per joint."""
+    reps = [(f["file"], f["repairs"]) for f in files if f.get("repairs")]
+    joints: dict[str, int] = {}
+    for _, r in reps:
+        for k, v in r["joints"].items():
+            joints[k] = joints.get(k, 0) + int(v)
+    return {
+        "method": "despike + jitter low-pass",
+        "smoothing_frames": max((float(r.get("smoothing", 0.0)) for _, r in reps), default=0.0),
+        "joint_frames": sum(int(r["joint_frames"]) for _, r in reps),
+        "spikes": sum(int(r["spikes"]) for _, r in reps),
+        "left": sum(int(r["left"]) for _, r in reps),
+        "frames": sum(int(r["frames"]) for _, r in reps),
+        "files_repaired": sorted(n for n, r in reps if r["joint_frames"]),
+        "joints": dict(sorted(joints.items(), key=lambda kv: -kv[1])),
+    }
 
 
 def posture_counts(db: MotionDB) -> dict[str, int]:

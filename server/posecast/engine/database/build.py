@@ -6,6 +6,14 @@ same way:
 
 1. **Resample** each clip to the database rate (30 Hz by default): linear interpolation
    of the root, slerp of the joint rotations; sync-point frames are rescaled.
+   **Ease-out**: a clip whose last frame the idle engine holds (REST, TRANSITION,
+   SUPPLEMENTAL) and which still moves at its end (a joint faster than ``EASE_SPEED``
+   or the root faster than ``EASE_ROOT_SPEED`` over its last step: a shift cut while an
+   arm still swings) decelerates into its last frame instead of stopping dead: its last
+   ``EASE_S`` seconds of frames are played over twice that time at a speed falling
+   linearly from 1 to 0 (same last pose; the clip grows by ``EASE_S``), so that the rest
+   that holds the pose does not start with a jolt (a pop by ``posecast evaluate``'s
+   measure).
 2. **Placement.** Each *source recording* (clips sharing ``ClipData.source``) gets one
    floor height: the median over its frames of the lower foot's sole height (ankle height
    minus its rest height 0.07 m, or toe height minus 0.02 m, whichever is lower), so
@@ -87,6 +95,15 @@ FOOT_JOINTS.setflags(write=False)
 
 #: Every clip's own origin after placement (the feet midpoint); see ``_place_clip``.
 _ORIGIN = np.zeros(3)
+
+#: Ease-out of clips held at their end (module docstring, step 1): seconds of source ...
+EASE_S = 0.25
+#: ... applied where the last step turns a joint faster than this (deg/s) ...
+EASE_SPEED = 20.0
+#: ... or moves the root faster than this (m/s).
+EASE_ROOT_SPEED = 0.05
+#: Kinds of clip the idle engine holds at their last frame.
+HELD_KINDS = (ClipKind.REST, ClipKind.TRANSITION, ClipKind.SUPPLEMENTAL)
 
 #: Kinds of clip whose frames the posture PCA is fitted on.
 STANDING_KINDS = (ClipKind.REST, ClipKind.TRANSITION, ClipKind.GESTURE, ClipKind.SUPPLEMENTAL)
@@ -223,6 +240,33 @@ def resample(
     return root_out, rot_out
 
 
+def ease_out(
+    root_pos: NDArray[np.float64], rotations: NDArray[np.float64], fps: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A clip that still moves at its end, decelerating into its last frame (module
+    docstring, step 1): ``root_pos (F, 3)``, ``rotations (F, J, 4)`` at ``fps``; the last
+    ``K = EASE_S * fps`` steps become ``2K`` steps at source positions ``s + i - i^2 /
+    (4K)``. Clips that end still (or are shorter than ``2K + 1`` frames) are returned
+    as they are."""
+    f = root_pos.shape[0]
+    k = max(1, round(EASE_S * fps))
+    if f < 2 * k + 1:
+        return root_pos, rotations
+    turn = float(np.degrees(R.quat_angle(rotations[-2], rotations[-1]).max())) * fps
+    move = float(np.linalg.norm(root_pos[-1] - root_pos[-2])) * fps
+    if turn <= EASE_SPEED and move <= EASE_ROOT_SPEED:
+        return root_pos, rotations
+    s = f - 1 - k
+    i = np.arange(2 * k + 1, dtype=np.float64)
+    p = s + i - i * i / (4.0 * k)
+    i0 = np.minimum(np.floor(p).astype(np.int64), f - 1)
+    i1 = np.minimum(i0 + 1, f - 1)
+    a = p - i0
+    root = root_pos[i0] + (root_pos[i1] - root_pos[i0]) * a[:, None]
+    rot = _f64(R.quat_slerp(rotations[i0], rotations[i1], a[:, None]))
+    return np.concatenate([root_pos[:s], root]), np.concatenate([rotations[:s], rot])
+
+
 #: A joint track whose exp maps stay within this angle (radians) and move less than
 #: ``_SAFE_STEP`` per frame cannot meet a 2*pi ambiguity: unwrapping leaves it unchanged.
 _SAFE_ANGLE = 2.0
@@ -336,6 +380,8 @@ def assemble(
         if not (np.all(np.isfinite(c.root_pos)) and np.all(np.isfinite(c.rotations))):
             raise ValueError(f"clip {c.name!r}: non-finite motion")
         root, rot = resample(c.root_pos, R.quat_normalize(np.asarray(c.rotations)), c.fps, fps)
+        if c.kind in HELD_KINDS:
+            root, rot = ease_out(root, rot, fps)
         roots.append(root)
         rots.append(rot)
 

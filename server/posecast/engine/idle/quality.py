@@ -483,3 +483,33 @@ def sway_ratio(takes: list[dict[str, float]]) -> float:
     if s.size == 0:
         return float("nan")
     return float(s.max() / max(float(s.min()), 1e-9))
+
+
+def simulate_takes(
+    db: MotionDB,
+    characters: int,
+    seconds: float,
+    *,
+    tick_rate: float = 30.0,
+    emotion: tuple[float, float] = (0.0, 0.0),
+    profile: Any = None,
+    seed: int = 0,
+    library: Any = None,
+    backend: str = "auto",
+) -> list[tuple[NDArray[np.float32], NDArray[np.float32]]]:
+    """Simulate ``characters`` characters (seeds ``seed + i``, spaced 2 m apart, one
+    ``profile`` or one per character) for ``seconds`` at ``tick_rate`` and return each
+    one's take ``(root_pos (T, 3), rotations (T, 25, 4))`` in the scene, float32, as
+    ``posecast simulate --bvh-out`` writes it; ``take_statistics`` measures it."""
+    crowd = Crowd(db, tick_rate=tick_rate, library=library, backend=backend)
+    profiles = profile if isinstance(profile, list | tuple) else [profile] * characters
+    for i in range(characters):
+        crowd.add(seed + i, profiles[i], emotion=emotion, position=(2.0 * i, 0.0, 0.0))
+    ticks = round(seconds * tick_rate)
+    root = np.zeros((ticks, characters, 3), np.float32)
+    rot = np.zeros((ticks, characters, 25, 4), np.float32)
+    for t in range(ticks):
+        p = crowd.step(t + 1)
+        root[t] = p.root_pos
+        rot[t] = p.rotations
+    return [(root[:, i], rot[:, i]) for i in range(characters)]
