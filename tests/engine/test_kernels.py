@@ -28,11 +28,12 @@ def lib(starter_db: MotionDB) -> IdleLibrary:
 def _crowd(db: MotionDB, lib: IdleLibrary, backend: str) -> Crowd:
     c = Crowd(db, library=lib, backend=backend)
     profiles = [Profile(), Profile(pause_min=0.3, pause_offset=0.5, supplemental_rate=0.5),
-                Profile(speed=1.3, blend_time=0.8), Profile(noise_amplitude=2.0)]  # fmt: skip
+                Profile(speed=1.3, blend_time=0.8), Profile(noise_amplitude=2.0),
+                Profile(sway=0.4, foot_motion=0.005, individuality=1.0)]  # fmt: skip
     rng = np.random.default_rng(4)
     for i in range(12):
         e = rng.uniform(-0.8, 0.8, size=2)
-        c.add(50 + i, profiles[i % 4], emotion=(e[0], e[1]), position=(1.5 * i, 0.0, -i),
+        c.add(50 + i, profiles[i % 5], emotion=(e[0], e[1]), position=(1.5 * i, 0.0, -i),
               heading=0.5 * i - 2.0, lod=int(i % 5 == 4))  # fmt: skip
     return c
 

@@ -32,10 +32,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from posecast.engine.core.noise import FRACTAL_STD
 from posecast.engine.core.rng import Streams
 from posecast.engine.core.slots import SlotArrays
 from posecast.engine.database.motiondb import MotionDB, Posture
 from posecast.engine.idle import kernels
+from posecast.engine.idle.calibration import TRAITS, character_draws, trait_factors
 from posecast.engine.idle.decisions import (
     CandidatePools,
     any_rows,
@@ -84,6 +86,8 @@ _REST = int(Phase.REST)  # numpy compares plain ints several times faster than I
 MAX_JUNCTION_GAP = 2.0
 #: Fastest joint rotation a cross-fade may cause, radians per second (see _start_clip).
 MAX_FADE_SPEED = 6.0
+#: Base frequencies of the planted feet's wander (left x, left z, right x, right z), Hz.
+FOOT_FREQ = np.array([0.11, 0.13, 0.12, 0.14], np.float32)
 
 
 @dataclass
@@ -160,25 +164,31 @@ class _Params(SlotArrays):
     blend_time: NDArray[np.float64]
     tau: NDArray[np.float64]
     emo_posture: NDArray[np.float64]
+    sway: NDArray[np.float64]
+    foot_amp: NDArray[np.float64]
 
     @classmethod
     def empty(cls, n: int) -> _Params:
         return cls(*(np.zeros(n, dtype=bool if f == "adapt" else np.float64)
                      for f in cls.__dataclass_fields__))  # fmt: skip
 
-    def set(self, slot: int, p: Profile) -> None:
-        self.pause_min[slot] = p.pause_min
-        self.pause_offset[slot] = p.pause_offset
+    def set(self, slot: int, p: Profile, f: dict[str, float]) -> None:
+        """Slot ``slot`` gets profile ``p`` scaled by its trait factors ``f``
+        (``calibration.trait_factors``)."""
+        self.pause_min[slot] = p.pause_min * f["pause"]
+        self.pause_offset[slot] = p.pause_offset * f["pause"]
         self.alpha[slot] = p.alpha
         self.beta[slot] = p.beta
         self.adapt[slot] = p.adapt_pause
-        self.noise_amp[slot] = p.noise_amplitude
-        self.noise_speed[slot] = p.noise_speed
+        self.noise_amp[slot] = p.noise_amplitude * f["noise_amplitude"]
+        self.noise_speed[slot] = p.noise_speed * f["noise_speed"]
         self.speed[slot] = p.speed
         self.supp_rate[slot] = p.supplemental_rate
         self.blend_time[slot] = p.blend_time
         self.tau[slot] = p.emotion_tau
         self.emo_posture[slot] = p.emotional_posture
+        self.sway[slot] = min(p.sway * f["sway"], 3.0)
+        self.foot_amp[slot] = min(p.foot_motion * f["foot_motion"], 0.05)
 
 
 def _rot_y(yaw: Any, v: NDArray[Any]) -> NDArray[Any]:
@@ -255,6 +265,11 @@ class Crowd:
         self.heading = np.zeros(n)
         k = self.lib.noise_components.shape[0]
         self.noise_phase = np.zeros((n, k))
+        # each character's trait draws (calibration.TRAITS) and its feet's wander: noise
+        # phases, and the offset (metres, x and z of each foot) applied to planted feet
+        self.traits = np.zeros((n, len(TRAITS)))
+        self.foot_phase = np.zeros((n, 4))
+        self.foot_off = np.zeros((n, 4))
         # Per-slot caches of the coefficients: noise amplitudes follow the profile; in
         # ``coef`` (S style weights, then K noise coefficients, over ``self.basis``) style
         # weights are recomputed only where the emotion or the posture weight changed
@@ -279,6 +294,7 @@ class Crowd:
         self._compatible = pack_rows(self.lib.decisions.gap <= MAX_JUNCTION_GAP)
         self._layout_cache: tuple[NDArray[np.int64], NDArray[np.bool_], bool, bool] | None
         self._layout_cache = None
+        self._foot_cache: NDArray[np.int64] | None = None
         self.last_tick: int | None = None
 
     # ------------------------------------------------------------------ management
@@ -299,7 +315,8 @@ class Crowd:
             b[: a.shape[0]] = a
             setattr(self, name, b)
         for name in ("emotion", "emotion_target", "position", "noise_phase",
-                     "noise_amp", "coef", "style_emotion", "style_strength"):  # fmt: skip
+                     "noise_amp", "coef", "style_emotion", "style_strength", "traits",
+                     "foot_phase", "foot_off"):  # fmt: skip
             a = getattr(self, name)
             b = np.zeros((n, *a.shape[1:]), dtype=a.dtype)
             b[: a.shape[0]] = a
@@ -332,6 +349,8 @@ class Crowd:
             free = np.flatnonzero(~self.active)
         s = int(free[0])
         rng = np.random.default_rng(seed)
+        self.traits[s], self.foot_phase[s] = character_draws(seed)
+        self.foot_off[s] = 0.0
         self.set_profile(s, profile or Profile())
         self.active[s] = True
         self._relayout()
@@ -379,7 +398,7 @@ class Crowd:
             if not self._pools.has_shift[row] and self._pools.has_shift[0]:
                 raise ValueError(f"no balance shifts recorded by {who}")
         self.profiles[slot] = profile
-        self.params.set(slot, profile)
+        self.params.set(slot, profile, trait_factors(self.traits[slot], profile.individuality))
         self._unsettle(slot)
         self.noise_amp[slot] = K.noise_amplitudes(
             self.lib.noise_std, self.params.noise_amp[slot : slot + 1], np.ones(1, bool)
@@ -402,6 +421,7 @@ class Crowd:
         """Forget what ``_layout`` keeps (a character came or went, or its profile or level
         of detail changed)."""
         self._layout_cache = None
+        self._foot_cache = None
 
     def _layout(self) -> tuple[NDArray[np.int64], NDArray[np.bool_], bool, bool]:
         """``(idx, near, any, all)``: the active slots ``(n,)`` ascending (read-only) and
@@ -482,6 +502,7 @@ class Crowd:
             tr.rate[s] = 0.0
             tr.yaw[s] = yaw
             tr.off[s] = off
+            tr.sway[s] = self.params.sway[s]
         self.category[s] = int(self.db.clip_to[clip])
         self.feet.locked[s] = False
         self.feet.weight[s] = 0.0
@@ -633,7 +654,7 @@ class Crowd:
         track's position now (``_track_pos``)."""
         cur, prev, fs = self.cur, self.prev, self.feet
         # The outgoing track keeps playing (clamped at its end) during the fade.
-        for name in ("clip", "rate", "yaw", "off"):
+        for name in ("clip", "rate", "yaw", "off", "sway"):
             getattr(prev, name)[slots] = getattr(cur, name)[slots]
         prev.pos0[slots] = pos
         prev.t0[slots] = tick
@@ -663,6 +684,7 @@ class Crowd:
         cur.t0[slots] = tick
         cur.rate[slots] = rate
         cur.yaw[slots] = yaw
+        cur.sway[slots] = self.params.sway[slots]
         off = np.zeros((slots.size, 3))
         off[:, 0] = mx - (c * tx + sn * tz)
         off[:, 2] = mz - (-sn * tx + c * tz)
@@ -710,6 +732,7 @@ class Crowd:
         # noise on the principal components (only for characters with level of detail 0).
         coef = self._coefficients(idx, rows, tick, moving)
         ov = self._overlay_rows(idx, overlay)
+        self._wander_feet(tick)
 
         # 4. Poses, chunk by chunk: one matrix product, then the element-wise pipeline.
         out = T.Output.empty(n, q16=self.kernels.packs_q16)
@@ -726,6 +749,34 @@ class Crowd:
                                 out.q16)  # fmt: skip
         self._fresh.clear()
         return self.last_poses
+
+    def _foot_rows(self) -> NDArray[np.int64]:
+        """The slots whose planted feet wander (level of detail 0, ``foot_amp > 0``),
+        ascending, kept until ``_relayout``."""
+        if self._foot_cache is None:
+            idx = self._layout()[0]
+            self._foot_cache = idx[(self.lod[idx] == 0) & (self.params.foot_amp[idx] > 0)]
+        return self._foot_cache
+
+    def _wander_feet(self, tick: int) -> None:
+        """Move the planted feet of ``_foot_rows`` by the change of their wander (fractal
+        noise of ``foot_amp`` metres per axis, ``FOOT_FREQ``) since the last tick: the IK
+        keeps them on their target, so they creep by millimetres as people's do."""
+        sel = self._foot_rows()
+        if not sel.size:
+            return
+        amp = np.repeat(self.params.foot_amp[sel, None] / FRACTAL_STD, 4, axis=1)
+        off = np.empty((sel.size, 4), np.float32)
+        self.kernels.noise_coefficients(tick / self.tick_rate, FOOT_FREQ, np.ones(sel.size),
+                                        self.foot_phase[sel], amp, off)  # fmt: skip
+        new = off.astype(np.float64)
+        d = (new - self.foot_off[sel]).reshape(-1, 2, 2)  # (m, foot, x/z)
+        self.foot_off[sel] = new
+        locked = self.feet.locked[sel]
+        lock = self.feet.lock[sel]
+        lock[..., 0] += np.where(locked, d[..., 0], 0.0)
+        lock[..., 2] += np.where(locked, d[..., 1], 0.0)
+        self.feet.lock[sel] = lock
 
     def last_expmap(self, slots: NDArray[np.int64]) -> NDArray[np.float32]:
         """``(n, J, 3)`` float32 exp maps of the characters in ``slots (n,)`` at their last

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
@@ -28,6 +29,15 @@ class Profile:
         blend_time: cross-fade between clips, seconds.
         emotion_tau: time constant of emotion smoothing, seconds (0 = jump).
         emotional_posture: weight of the emotional resting-posture offsets (0..1).
+        sway: scale of the pelvis's sideways travel in balance shifts (1 = as the clips
+            were recorded; the legs follow by IK, the feet stay planted).
+        foot_motion: standard deviation of the slow wander of each planted foot, metres
+            (people's planted feet are never quite still: 0 locks them).
+        individuality: how much characters sharing this profile differ from each other:
+            each character's sway, pauses, noise amplitude and tempo and foot motion are
+            this profile's values times ``exp(individuality * spread * z)``, ``z`` a
+            standard normal drawn once per character from its seed, ``spread`` the
+            spread of real people (``calibration.TRAIT_SPREAD``); 0 makes them alike.
     """
 
     name: str = "default"
@@ -44,8 +54,15 @@ class Profile:
     blend_time: float = 0.5
     emotion_tau: float = 1.0
     emotional_posture: float = 1.0
+    sway: float = 1.0
+    foot_motion: float = 0.0
+    individuality: float = 0.0
 
     def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, float | int) and not isinstance(v, bool) and not math.isfinite(v):
+                raise ValueError(f"{f.name} must be a finite number, got {v!r}")
         if self.pause_min < 0 or self.pause_offset < 0:
             raise ValueError("pause_min and pause_offset must be >= 0 seconds")
         if self.alpha < 1:
@@ -62,6 +79,12 @@ class Profile:
             raise ValueError("blend_time and emotion_tau must be >= 0 seconds")
         if not 0 <= self.emotional_posture <= 1:
             raise ValueError("emotional_posture must lie in [0, 1]")
+        if not 0 <= self.sway <= 3:
+            raise ValueError(f"sway must lie in [0, 3], got {self.sway}")
+        if not 0 <= self.foot_motion <= 0.05:
+            raise ValueError(f"foot_motion must lie in [0, 0.05] metres, got {self.foot_motion}")
+        if not 0 <= self.individuality <= 3:
+            raise ValueError(f"individuality must lie in [0, 3], got {self.individuality}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -289,12 +289,13 @@ def _arc(
 def _sample_track(
     expmap: NDArray[np.float32], root_pos: NDArray[np.float32], contacts: NDArray[np.bool_],
     clip_start: NDArray[np.int64], clip_stop: NDArray[np.int64],
-    clip: int, pos0: float, t0: int, rate: float, tick: int,
+    clip: int, pos0: float, t0: int, rate: float, sway: float, tick: int,
     e: NDArray[Any], eo: int, T: NDArray[np.float64], t: int,
 ) -> tuple[bool, bool]:  # fmt: skip
     """One track: exp maps into ``e[eo : eo + 3 J]`` (float32 or float64: the lerp is
-    float32, as the reference's), the clip-space root and the root
-    joint's exp map into track row ``t`` of ``T``; returns the foot contacts."""
+    float32, as the reference's), the clip-space root (its horizontal position times
+    ``sway``) and the root joint's exp map into track row ``t`` of ``T``; returns the
+    foot contacts."""
     ne = expmap.shape[1]
     start = clip_start[clip]
     length = clip_stop[clip] - start - 1
@@ -310,7 +311,8 @@ def _sample_track(
     fc = f0 if a < 0.5 else f1
     for c in range(3):
         r0 = np.float64(root_pos[f0, c])
-        T[(_T_R + c) * _LT + t] = r0 + a * (root_pos[f1, c] - r0)
+        r = r0 + a * (root_pos[f1, c] - r0)
+        T[(_T_R + c) * _LT + t] = r if c == 1 else sway * r
         T[(_T_E + c) * _LT + t] = e[eo + c]
     return contacts[fc, 0], contacts[fc, 1]
 
@@ -770,8 +772,10 @@ def _pose_chunk(
     # tracks
     c_clip: NDArray[np.int64], c_pos0: NDArray[np.float64], c_t0: NDArray[np.int64],
     c_rate: NDArray[np.float64], c_yaw: NDArray[np.float64], c_off: NDArray[np.float64],
+    c_sway: NDArray[np.float64],
     p_clip: NDArray[np.int64], p_pos0: NDArray[np.float64], p_t0: NDArray[np.int64],
     p_rate: NDArray[np.float64], p_yaw: NDArray[np.float64], p_off: NDArray[np.float64],
+    p_sway: NDArray[np.float64],
     blend_start: NDArray[np.int64], blend_ticks: NDArray[np.int64],
     heading: NDArray[np.float64], position: NDArray[np.float64],
     # feet
@@ -799,7 +803,8 @@ def _pose_chunk(
     for i in range(m):
         s = slots[i]
         c0, c1 = _sample_track(expmap, root_pos, contacts, clip_start, clip_stop, c_clip[s],
-                               c_pos0[s], c_t0[s], c_rate[s], tick, o_exp[i], 0, T, i)  # fmt: skip
+                               c_pos0[s], c_t0[s], c_rate[s], c_sway[s], tick, o_exp[i], 0,
+                               T, i)  # fmt: skip
         T[_T_YAW * _LT + i] = c_yaw[s]
         for c in range(3):
             T[(_T_OFF + c) * _LT + i] = c_off[s, c]
@@ -807,8 +812,8 @@ def _pose_chunk(
         if prog < 1.0:
             t = m + nf
             p0, p1 = _sample_track(expmap, root_pos, contacts, clip_start, clip_stop,
-                                   p_clip[s], p_pos0[s], p_t0[s], p_rate[s], tick, PE,
-                                   nf * ne, T, t)  # fmt: skip
+                                   p_clip[s], p_pos0[s], p_t0[s], p_rate[s], p_sway[s], tick,
+                                   PE, nf * ne, T, t)  # fmt: skip
             T[_T_YAW * _LT + t] = p_yaw[s]
             for c in range(3):
                 T[(_T_OFF + c) * _LT + t] = p_off[s, c]
@@ -1033,8 +1038,8 @@ def pose_chunk(
         b = min(a + ROWS, n)
         _pose_chunk(
             expmap, fr.root_pos, fr.contacts, fr.clip_start, fr.clip_stop,
-            c.clip, c.pos0, c.t0, c.rate, c.yaw, c.off,
-            p.clip, p.pos0, p.t0, p.rate, p.yaw, p.off,
+            c.clip, c.pos0, c.t0, c.rate, c.yaw, c.off, c.sway,
+            p.clip, p.pos0, p.t0, p.rate, p.yaw, p.off, p.sway,
             st.blend_start, st.blend_ticks, st.heading, st.position,
             f.lock, f.locked, f.weight, f.last, f.last_root_yaw,
             slots[a:b], int(tick), delta[a:b], _NO_ROW[: b - a] if ov is None else row[a:b],

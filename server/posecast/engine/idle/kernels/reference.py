@@ -135,8 +135,9 @@ def nearest_equivalent(r: NDArray[Any], ref: NDArray[Any]) -> NDArray[Any]:
 def sample(
     fr: Frames, tr: Tracks, slots: NDArray[np.int64], tick: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float32], NDArray[np.bool_]]:
-    """Character-space root position ``(n, 3)`` float64, exp maps ``(n, J, 3)`` float32
-    (the root's including the track's yaw) and foot contacts ``(n, 2)`` of one track."""
+    """Character-space root position ``(n, 3)`` float64 (its clip-space horizontal
+    position scaled by the track's ``sway``), exp maps ``(n, J, 3)`` float32 (the root's
+    including the track's yaw) and foot contacts ``(n, 2)`` of one track."""
     clip = tr.clip[slots]
     start = fr.clip_start[clip]
     length = fr.clip_stop[clip] - start - 1
@@ -149,6 +150,8 @@ def sample(
     exp = e0 + a.astype(np.float32)[:, None, None] * (fr.expmap[f1] - e0)
     r0 = fr.root_pos[f0].astype(np.float64)
     root = r0 + a[:, None] * (fr.root_pos[f1] - r0)
+    root[:, 0] *= tr.sway[slots]  # the character's sway (about the clip's feet midpoint)
+    root[:, 2] *= tr.sway[slots]
     contact = fr.contacts[np.where(a < 0.5, f0, f1)]
     # Clip space -> character space: rotate about +Y by yaw, then translate.
     yaw = tr.yaw[slots]

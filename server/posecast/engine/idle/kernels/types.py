@@ -38,6 +38,8 @@ class Tracks(SlotArrays):
         rate: ``(C,)`` float64 frames per tick.
         yaw: ``(C,)`` float64 clip -> character space rotation about +Y, radians.
         off: ``(C, 3)`` float64 clip -> character space translation, metres.
+        sway: ``(C,)`` float64 scale of the root's horizontal position in clip space
+            (about the clip's mean feet midpoint): the character's sway, 1 = as recorded.
     """
 
     clip: NDArray[np.int64]
@@ -46,12 +48,13 @@ class Tracks(SlotArrays):
     rate: NDArray[np.float64]
     yaw: NDArray[np.float64]
     off: NDArray[np.float64]
+    sway: NDArray[np.float64]
 
     @classmethod
     def empty(cls, n: int) -> Tracks:
         return cls(
             np.zeros(n, np.int64), np.zeros(n), np.zeros(n, np.int64), np.zeros(n),
-            np.zeros(n), np.zeros((n, 3)),
+            np.zeros(n), np.zeros((n, 3)), np.ones(n),
         )  # fmt: skip
 
 

@@ -1,0 +1,53 @@
+"""How much real people differ while they wait: the spread of the per-character traits.
+
+A character's *traits* scale five parameters of its profile: ``sway`` (the pelvis's
+sideways travel in balance shifts), ``pause`` (``pause_min`` and ``pause_offset``
+together: how often it shifts), ``noise_amplitude`` and ``noise_speed`` (its small posture
+variations) and ``foot_motion`` (its planted feet's wander). Each character draws one
+standard normal ``z`` per trait from its seed (``character_draws``), once; its parameter is
+the profile's value times ``exp(profile.individuality * TRAIT_SPREAD[trait] * z)``.
+
+``TRAIT_SPREAD`` is the log-standard deviation of each trait among real people, fitted to
+the ReActIdle "genuine" recordings (people waiting, unaware of being recorded) by ``posecast
+evaluate calibrate`` (``commands/evaluate.py``): see BENCHMARKS.md for the fit and its
+leave-one-out check.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+#: The traits, in the order of the draws of ``character_draws``.
+TRAITS = ("sway", "pause", "noise_amplitude", "noise_speed", "foot_motion")
+#: Log-standard deviation of each trait among real people (see the module docstring).
+TRAIT_SPREAD: dict[str, float] = {
+    "sway": 0.5,
+    "pause": 0.5,
+    "noise_amplitude": 0.4,
+    "noise_speed": 0.3,
+    "foot_motion": 0.4,
+}
+#: Second seed word of the traits' generator (``np.random.default_rng([seed, TRAIT_STREAM])``),
+#: so that drawing them leaves the character's own generator (its decisions) as it was.
+TRAIT_STREAM = 0x7EA175
+#: Draws are clipped to this many standard deviations.
+MAX_Z = 2.5
+
+
+def character_draws(seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """What the character seeded ``seed`` draws once, from its traits' generator: ``z
+    (len(TRAITS),)`` standard normals clipped to ``MAX_Z``, and its feet's wander phases
+    ``(4,)``."""
+    g = np.random.default_rng([int(seed) & 0xFFFFFFFFFFFFFFFF, TRAIT_STREAM])
+    z = np.clip(g.standard_normal(len(TRAITS)), -MAX_Z, MAX_Z)
+    return z, g.uniform(0.0, 1.0e4, size=4)
+
+
+def trait_factors(z: NDArray[Any], individuality: float,
+                  spread: dict[str, float] | None = None) -> dict[str, float]:  # fmt: skip
+    """``{trait: factor}``: ``exp(individuality * spread[trait] * z[k])`` per trait."""
+    sp = TRAIT_SPREAD if spread is None else spread
+    return {t: float(np.exp(individuality * sp[t] * float(z[k]))) for k, t in enumerate(TRAITS)}
