@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: serve test test-fast lint bench db clean web
+.PHONY: serve test test-fast lint bench db default-db clean web
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -48,6 +48,11 @@ bench: $(STAMP)
 
 db: $(STAMP)
 	$(BIN)/posecast db build ../shared/mocap -o build/mocap.db
+
+# The built-in database (server/posecast/data/default.db.gz, committed), from ReActIdle and
+# ACCAD only, with their licences beside it: reproducible byte for byte.
+default-db: $(STAMP)
+	$(BIN)/posecast db build-default --mocap ../shared/mocap
 
 clean:
 	rm -rf $(VENV) build .mypy_cache .ruff_cache .pytest_cache server/posecast/static $(WEB)/node_modules

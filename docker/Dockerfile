@@ -1,4 +1,5 @@
-# posecast daemon image: the server with the built-in starter database and the viewer.
+# posecast daemon image: the server with the built-in database (real motion capture from
+# ReActIdle and ACCAD, in the package) and the viewer.
 # Build from the repository root:  docker build -f docker/Dockerfile -t posecast .
 
 # 1. The browser viewer: three.js from npm, copied into server/posecast/static.

@@ -17,7 +17,8 @@ def test_simulate_writes_one_bvh_per_character_and_a_summary(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "bvh"
-    rc = main(["simulate", "--characters", "3", "--seconds", "20", "--seed", "5",
+    rc = main(["simulate", "--database", "starter", "--characters", "3", "--seconds", "20",
+               "--seed", "5",
                "--emotion", "0.2,0.6", "--profile", "restless", "--bvh-out", str(out),
                "--json"])  # fmt: skip
     assert rc == 0
@@ -34,7 +35,8 @@ def test_simulate_writes_one_bvh_per_character_and_a_summary(
 
 
 def test_simulate_is_deterministic(capsys: pytest.CaptureFixture[str]) -> None:
-    args = ["simulate", "--characters", "2", "--seconds", "15", "--seed", "9", "--json"]
+    args = ["simulate", "--database", "starter", "--characters", "2", "--seconds", "15",
+            "--seed", "9", "--json"]  # fmt: skip
     assert main(args) == 0
     first = capsys.readouterr().out
     assert main(args) == 0
@@ -54,6 +56,6 @@ def test_simulate_is_deterministic(capsys: pytest.CaptureFixture[str]) -> None:
 def test_simulate_rejects_bad_input(
     args: list[str], message: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert main(["simulate", "--seconds", "1", *args]) == 2
+    assert main(["simulate", "--database", "starter", "--seconds", "1", *args]) == 2
     err = capsys.readouterr().err
     assert err.startswith("posecast simulate: error:") and message in err

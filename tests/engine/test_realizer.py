@@ -727,6 +727,8 @@ def test_posecast_realize_writes_bvh_and_feedback(tmp_path: Path) -> None:
     rc = main(
         [
             "realize",
+            "--database",
+            "starter",
             "--bml",
             str(tmp_path / "a.xml"),
             "--bml",

@@ -277,15 +277,21 @@ def test_build_starter_and_info_without_file(
     assert main(["db", "build", "--starter", "-o", str(out)]) == 0
     capsys.readouterr()
     from_file = _info(out, capsys)
-    assert main(["db", "info", "--json"]) == 0
-    builtin = json.loads(capsys.readouterr().out)
-    assert builtin["synthetic"] is True and from_file["synthetic"] is True
-    assert builtin["path"] is None
-    assert {k: v for k, v in builtin.items() if k != "path"} == {
+    assert main(["db", "info", "--starter", "--json"]) == 0
+    starter = json.loads(capsys.readouterr().out)
+    assert starter["synthetic"] is True and from_file["synthetic"] is True
+    assert starter["path"] is None
+    assert {k: v for k, v in starter.items() if k != "path"} == {
         k: v for k, v in from_file.items() if k != "path"
     }
-    assert main(["db", "info"]) == 0
+    assert main(["db", "info", "--starter"]) == 0
     assert "synthetic" in capsys.readouterr().out
+    # without FILE: the built-in database, real motion capture
+    assert main(["db", "info", "--json"]) == 0
+    builtin = json.loads(capsys.readouterr().out)
+    assert builtin["synthetic"] is False and builtin["path"] is None
+    assert main(["db", "info"]) == 0
+    assert "<built-in>  [motion capture]" in capsys.readouterr().out
     assert main(["db", "info", str(tmp_path / "none.db")]) == 1
     assert "posecast db info: error:" in capsys.readouterr().err
     with pytest.raises(BuildError, match="no SOURCE"):

@@ -5,8 +5,10 @@ sources, applies the manifest (the committed one for ``../shared/mocap`` is pick
 automatically), segments and annotates, and writes one memory-mappable file. Bad input
 exits with status 1 and one line: ``posecast db build: error: <reason>``.
 
-``posecast db info [FILE] [--json]`` describes a database (the built-in starter one when
-no FILE is given). ``--json`` prints one object, the machine-readable contract: at least
+``posecast db info [FILE] [--json]`` describes a database (the built-in one when no FILE
+is given; ``--starter``: the procedural starter database). ``posecast db build-default``
+rebuilds the built-in database from ``../shared/mocap`` (ReActIdle and ACCAD only).
+``--json`` prints one object, the machine-readable contract: at least
 ``synthetic``, ``clips``, ``frames``, ``fps``, ``skeleton`` (``joints``, ``parents``,
 ``upper_body``), ``transitions`` (all six ``"a->b"`` pairs), ``gestures`` (lexeme ->
 style labels) and ``pca`` (``full``, ``upper``: ``explained_variance_ratio``), plus rest
@@ -60,13 +62,28 @@ def register(sub: Any) -> None:
     )
     b.set_defaults(func=run_build)
 
+    d = dsub.add_parser(
+        "build-default",
+        help="rebuild the built-in database (ReActIdle and ACCAD only)",
+        description="Rebuild the built-in database, posecast/data/default.db.gz, from the "
+        "ReActIdle (MIT) and ACCAD (CC BY 3.0) recordings in MOCAP (never Bandai Namco's, "
+        "which may not be redistributed), compact, with their licences beside it.",
+    )
+    d.add_argument("--mocap", default="../shared/mocap", metavar="DIR",
+                   help="the motion-capture collection (default ../shared/mocap)")  # fmt: skip
+    d.add_argument("-o", "--output", default=None, metavar="FILE",
+                   help="where to write it (default: the package's built-in database)")  # fmt: skip
+    d.add_argument("--workers", type=int, default=None, help="worker processes (default: CPUs)")
+    d.set_defaults(func=run_build_default)
+
     i = dsub.add_parser(
         "info",
         help="describe a database",
-        description="Describe a motion database (the built-in starter one without FILE).",
+        description="Describe a motion database (the built-in one without FILE).",
     )
     i.add_argument("file", nargs="?", metavar="FILE", help="database file")
-    i.add_argument("--starter", action="store_true", help="describe the built-in database")
+    i.add_argument("--starter", action="store_true",
+                   help="describe the procedural starter database")  # fmt: skip
     i.add_argument("--json", action="store_true", help="one JSON object (the contract)")
     i.set_defaults(func=run_info)
 
@@ -109,6 +126,69 @@ def run_build(args: argparse.Namespace) -> int:
     print(
         f"wrote {args.output}: {db.num_clips} clips, {db.num_frames} frames "
         f"({db.num_frames / db.fps / 60:.1f} min at {db.fps:g} Hz) in {dt:.1f} s"
+    )
+    return 0
+
+
+#: The sets the built-in database is built from (redistributable: ReActIdle MIT, ACCAD
+#: CC BY 3.0), folders of the collection, and their licence files.
+DEFAULT_SETS = {"reactidle": "ReActIdle-LICENSE.txt", "accad-female1": "ACCAD-LICENSE.txt"}
+CREDITS = """The built-in motion database (default.db.gz) of posecast is built by
+`posecast db build-default` from two motion-capture sets:
+
+- ReActIdle (standing idle recordings, acted and genuine), MIT licence:
+  ReActIdle-LICENSE.txt.
+- ACCAD Motion Capture Lab, "Female1" recordings.
+  Credit: ACCAD, The Ohio State University.
+  Licence: Creative Commons Attribution 3.0 Unported (CC BY 3.0),
+  https://creativecommons.org/licenses/by/3.0/ (ACCAD-LICENSE.txt).
+
+Changes made: retargeted onto posecast's 25-joint canonical skeleton, resampled to
+30 Hz, isolated capture spikes re-interpolated and frame-to-frame jitter low-passed,
+segmented into rests and balance shifts (and gesture and supplemental clips), rests
+shortened, and built into a motion database with principal-component models.
+"""
+
+
+def run_build_default(args: argparse.Namespace) -> int:
+    import shutil
+    from pathlib import Path
+
+    from ..formats.bvh import BVHError
+    from ..formats.database import builtin_database_path
+    from ..formats.mocapdb import BuildError, build_database
+
+    mocap = Path(args.mocap)
+    out = Path(args.output) if args.output else builtin_database_path()
+    sets = [mocap / name for name in DEFAULT_SETS]
+    missing = [str(p) for p in sets if not p.is_dir()]
+    if missing:
+        return _fail("build-default", f"{missing[0]}: no such directory (give --mocap DIR)")
+    if args.workers is not None and args.workers < 1:
+        return _fail("build-default", "--workers must be at least 1")
+    t0 = time.perf_counter()
+    try:
+        db = build_database(sets, None, progress=False, workers=args.workers, compact=True,
+                            root=mocap)  # fmt: skip
+        # the same recordings give the same bytes: nothing of this machine or this run
+        for key in ("build_seconds", "manifest_path"):
+            db.meta.pop(key, None)
+        db.meta["built_by"] = "posecast db build-default"
+        save_database(db, out, compact=True)
+        lic = out.parent / "licenses"
+        lic.mkdir(parents=True, exist_ok=True)
+        for name, target in DEFAULT_SETS.items():
+            shutil.copyfile(mocap / name / "LICENSE.txt", lic / target)
+        (lic / "CREDITS.txt").write_text(CREDITS)
+    except (BuildError, BVHError, DatabaseError) as e:
+        return _fail("build-default", str(e).splitlines()[0] if str(e) else type(e).__name__)
+    except OSError as e:
+        return _fail("build-default", f"{e.filename or out}: {e.strerror or e}")
+    size = out.stat().st_size
+    print(
+        f"wrote {out}: {db.num_clips} clips, {db.num_frames} frames "
+        f"({db.num_frames / db.fps / 60:.1f} min), {size / 1e6:.1f} MB, licences in {lic}, "
+        f"in {time.perf_counter() - t0:.1f} s"
     )
     return 0
 
@@ -198,8 +278,9 @@ def describe(db: MotionDB, path: str | None = None) -> dict[str, Any]:
 
 def _table(info: dict[str, Any]) -> str:
     lines = []
-    kind = "synthetic (built-in starter)" if info["synthetic"] else "motion capture"
-    lines.append(f"database   {info['path'] or '<built-in starter>'}  [{kind}]")
+    kind = "synthetic (procedural starter)" if info["synthetic"] else "motion capture"
+    where = info["path"] or ("<starter>" if info["synthetic"] else "<built-in>")
+    lines.append(f"database   {where}  [{kind}]")
     lines.append(
         f"frames     {info['frames']} at {info['fps']:g} Hz ({info['duration_s'] / 60:.1f} min), "
         f"{info['clips']} clips"
@@ -260,13 +341,15 @@ def _table(info: dict[str, Any]) -> str:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    try:
-        if args.file is None or args.starter:
-            if args.file is not None:
-                return _fail("info", "give FILE or --starter, not both")
-            from posecast.engine.database.synthetic import build_starter_database
+    from ..formats.database import open_database
 
-            db, path = build_starter_database(), None
+    try:
+        if args.file is not None and args.starter:
+            return _fail("info", "give FILE or --starter, not both")
+        if args.starter:
+            db, path = open_database("starter"), None
+        elif args.file is None:
+            db, path = open_database(None), None
         else:
             db, path = load_database(args.file), str(args.file)
     except DatabaseError as e:

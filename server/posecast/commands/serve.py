@@ -47,7 +47,17 @@ def register(sub: Any) -> None:
         "--port is 0; 0 = any free port; -1 = off)",
     )
     p.add_argument("--tick-rate", type=float, help="ticks per second, 1-120 (default 30)")
-    p.add_argument("--database", help="motion database file (default: the built-in one)")
+    p.add_argument(
+        "--database",
+        help="motion database file (default: the built-in one, "
+        "real motion capture; 'starter': the procedural starter database)",
+    )
+    p.add_argument(
+        "--starter",
+        action="store_true",
+        default=None,
+        help="run on the procedural starter database (same as --database starter)",
+    )
     p.add_argument("--seed", type=int, help="simulation seed (default 0)")
     p.add_argument(
         "--api-key",
@@ -154,6 +164,10 @@ def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
 
         remote = bool(args.vmc_allow_remote)
         out["vmc"] = [str(parse_vmc_target(t, allow_remote=remote)) for t in args.vmc]
+    if getattr(args, "starter", None):
+        if "database" in out:
+            raise ValueError("give --database or --starter, not both")
+        out["database"] = "starter"
     if args.api_key:
         out["api_keys"] = parse_api_keys(args.api_key)
     limits = {n: getattr(args, n) for n in LIMIT_FLAGS if getattr(args, n, None) is not None}

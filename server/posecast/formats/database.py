@@ -17,12 +17,27 @@ temporary file and renames it, so a reader never sees half a database.
 
 ``load_database`` maps the file read-only; every array it returns has ``writeable=False``, and a
 bad file raises ``DatabaseError`` (missing, not a database, truncated, incomplete).
+
+A *compact* file (``save_database(..., compact=True)``: the built-in database) is the same
+layout without the ``rotations`` array (the header's ``meta.derived`` names it: it is the
+quaternion form of ``expmap``), gzip-compressed as a whole with a zero timestamp (the
+same database gives the same bytes); ``load_database`` reads it into memory and derives
+the rotations.
+
+The built-in database (``open_database()``, ``builtin_database_path``) is such a file in
+the package, ``posecast/data/default.db.gz``, built by ``posecast db build-default`` from
+the ReActIdle (MIT) and ACCAD (CC BY 3.0, "ACCAD, The Ohio State University") recordings
+only; their licences are shipped beside it in ``posecast/data/licenses/``. The procedural
+starter database (``engine.database.synthetic``) stays available as ``"starter"``.
 """
 
 from __future__ import annotations
 
+import gzip
+import io
 import json
 import os
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -39,16 +54,25 @@ class DatabaseError(ValueError):
     """A database file is missing, truncated or not a posecast database."""
 
 
-def save_database(db: MotionDB, path: str | os.PathLike[str]) -> None:
-    """Write ``db`` to one file (layout in the module docstring), atomically."""
-    arrays = {k: np.ascontiguousarray(v) for k, v in db.arrays().items()}
-    meta = {
+#: Arrays a compact file leaves out, derived again on load.
+DERIVED = ("rotations",)
+_GZIP_MAGIC = b"\x1f\x8b"
+
+
+def save_database(db: MotionDB, path: str | os.PathLike[str], compact: bool = False) -> None:
+    """Write ``db`` to one file (layout in the module docstring), atomically; ``compact``:
+    without the derived arrays, gzip-compressed (the built-in database)."""
+    arrays = {k: np.ascontiguousarray(v) for k, v in db.arrays().items()
+              if not (compact and k in DERIVED)}  # fmt: skip
+    meta: dict[str, Any] = {
         "fps": db.fps,
         "synthetic": db.synthetic,
         "skeleton": db.skeleton.to_dict(),
         "strings": {n: list(getattr(db, n)) for n in db.STRING_FIELDS},
         "meta": db.meta,
     }
+    if compact:
+        meta["derived"] = list(DERIVED)
     table: dict[str, dict[str, Any]] = {}
     offset = 0
     for name, arr in arrays.items():
@@ -61,21 +85,48 @@ def save_database(db: MotionDB, path: str | os.PathLike[str]) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "wb") as f:
+    buf = io.BytesIO() if compact else None
+    with open(tmp, "wb") if buf is None else _nullcontext(buf) as f:
         f.write(MAGIC)
         f.write(np.uint64(len(header)).tobytes())
         f.write(header)
         for name, arr in arrays.items():
             f.seek(base + table[name]["offset"])
             f.write(arr.astype(arr.dtype.newbyteorder("<"), copy=False).tobytes())
+    if buf is not None:
+        with open(tmp, "wb") as raw:
+            with gzip.GzipFile(fileobj=raw, mode="wb", mtime=0, compresslevel=9,
+                               filename="") as gz:  # fmt: skip
+                gz.write(buf.getvalue())
     os.replace(tmp, path)
 
 
+class _nullcontext:
+    def __init__(self, f: Any) -> None:
+        self.f = f
+
+    def __enter__(self) -> Any:
+        return self.f
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
 def load_database(path: str | os.PathLike[str]) -> MotionDB:
-    """Memory-map a database file read-only. Raises DatabaseError on a bad file."""
+    """Memory-map a database file read-only (a compact one: read into memory). Raises
+    DatabaseError on a bad file."""
     path = Path(path)
+    data: bytes | None = None
     try:
-        with open(path, "rb") as f:
+        with open(path, "rb") as fh:
+            if fh.read(2) == _GZIP_MAGIC:
+                fh.seek(0)
+                try:
+                    data = gzip.decompress(fh.read())
+                except (OSError, EOFError, zlib.error) as e:
+                    raise DatabaseError(f"{path}: corrupt compressed database ({e})") from e
+            fh.seek(0)
+            f: Any = io.BytesIO(data) if data is not None else fh
             magic = f.read(16)
             if magic != MAGIC:
                 raise DatabaseError(f"{path}: not a posecast database (bad magic)")
@@ -93,8 +144,13 @@ def load_database(path: str | os.PathLike[str]) -> MotionDB:
             raise
         raise DatabaseError(f"{path}: corrupt header ({e})") from e
     base = -(-(24 + int(hlen)) // _ALIGN) * _ALIGN
-    size = path.stat().st_size
-    raw = np.memmap(path, dtype=np.uint8, mode="r")
+    raw: NDArray[np.uint8]
+    if data is None:
+        size = path.stat().st_size
+        raw = np.memmap(path, dtype=np.uint8, mode="r")
+    else:
+        size = len(data)
+        raw = np.frombuffer(data, dtype=np.uint8)
     arrays: dict[str, NDArray[Any]] = {}
     for name, spec in header["arrays"].items():
         try:
@@ -110,6 +166,12 @@ def load_database(path: str | os.PathLike[str]) -> MotionDB:
         a.setflags(write=False)
         arrays[name] = a
     meta = header.get("meta", {})
+    if "rotations" in meta.get("derived", []) and "expmap" in arrays and "rotations" not in arrays:
+        from posecast.engine.core.rotations import quat_from_expmap
+
+        rot = np.asarray(quat_from_expmap(np.asarray(arrays["expmap"], np.float64)), np.float32)
+        rot.setflags(write=False)
+        arrays["rotations"] = rot
     required = [*MotionDB.REQUIRED_ARRAYS] + [
         f"{p}.{k}" for p in ("pca_full", "pca_upper")
         for k in ("mean", "components", "explained_variance", "explained_variance_ratio")
@@ -138,14 +200,26 @@ def load_database(path: str | os.PathLike[str]) -> MotionDB:
     )
 
 
-def open_database(path: str | os.PathLike[str] | None = None) -> MotionDB:
-    """Load the database at ``path`` (memory-mapped, read-only), or the built-in one.
+def builtin_database_path() -> Path:
+    """Where the built-in database lives in the package (module docstring)."""
+    return Path(__file__).resolve().parents[1] / "data" / "default.db.gz"
 
-    The built-in starter database is synthetic (see ``posecast.engine.database.synthetic``): it is
-    what a fresh machine without motion capture runs on. Raises ``DatabaseError``.
-    """
-    if path is None or str(path) in ("", "builtin", "starter"):
+
+def open_database(path: str | os.PathLike[str] | None = None) -> MotionDB:
+    """Load the database at ``path`` (memory-mapped, read-only); None, ``""`` or
+    ``"builtin"``: the built-in one (real motion capture, module docstring);
+    ``"starter"``: the procedural starter database (``engine.database.synthetic``).
+    Raises ``DatabaseError``."""
+    if path is not None and str(path) == "starter":
         from posecast.engine.database.synthetic import build_starter_database
 
         return build_starter_database()
+    if path is None or str(path) in ("", "builtin"):
+        builtin = builtin_database_path()
+        if not builtin.is_file():
+            raise DatabaseError(
+                f"{builtin}: the built-in database is missing from this installation "
+                "(posecast db build-default writes it; --database starter runs without it)"
+            )
+        return load_database(builtin)
     return load_database(path)

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from posecast.engine.core.emotion import STYLES
 from posecast.engine.core.kinematics import fk_canonical
 from posecast.engine.database import annotate
-from posecast.engine.database.build import DB_FPS, ClipData, assemble
+from posecast.engine.database.build import DB_FPS, ClipData, assemble, compact_rests
 from posecast.engine.database.clean import clean_motion
 from posecast.engine.database.motiondb import FULL_DISC, SYNC_POINTS, ClipKind, MotionDB, Posture
 from posecast.engine.database.segment import SegmentParams, rest_category, segment_idle
@@ -334,7 +334,9 @@ def generic_manifest() -> Manifest:
 # ---------------------------------------------------------------------------- discovery
 
 
-def discover_bvh(sources: Sequence[str | os.PathLike[str]]) -> list[tuple[Path, str]]:
+def discover_bvh(
+    sources: Sequence[str | os.PathLike[str]], root: str | os.PathLike[str] | None = None
+) -> list[tuple[Path, str]]:
     """Every ``.bvh`` file under ``sources`` (files or folders), sorted, with a display name.
 
     The name is the path relative to the source folder given (a file given directly is
@@ -354,7 +356,8 @@ def discover_bvh(sources: Sequence[str | os.PathLike[str]]) -> list[tuple[Path, 
             continue
         for f in sorted(s.rglob("*")):
             if f.is_file() and f.suffix.lower() in MOTION_SUFFIXES:
-                out.setdefault(f.resolve(), (f.absolute(), f.relative_to(s).as_posix()))
+                base = Path(root) if root is not None else s
+                out.setdefault(f.resolve(), (f.absolute(), f.relative_to(base).as_posix()))
     if not out:
         raise BuildError(
             f"no motion files ({', '.join(MOTION_SUFFIXES)}) found in "
@@ -648,6 +651,8 @@ def build_database(
     workers: int | None = None,
     fps: float = DB_FPS,
     clean: bool = True,
+    compact: bool = False,
+    root: str | os.PathLike[str] | None = None,
 ) -> MotionDB:
     """Build a database from BVH files (see the module docstring).
 
@@ -661,6 +666,9 @@ def build_database(
         clean: repair isolated capture spikes and take out jitter of every file before
             it is cut (``engine.database.clean.clean_motion``; ``meta["repairs"]`` says
             what changed).
+        compact: keep only the representative rests (``engine.database.build.
+            compact_rests``): the built-in database.
+        root: name files relative to this folder (default: to the SOURCE they are in).
 
     Raises:
         BuildError: a missing path, no BVH files, a bad manifest, a file that cannot be
@@ -668,7 +676,7 @@ def build_database(
         BVHError: a malformed BVH file (``"<file>:<line>: ..."``).
     """
     t0 = time.perf_counter()
-    found = discover_bvh(sources)
+    found = discover_bvh(sources, root)
     files = [p for p, _ in found]
     man = select_manifest(files, manifest)
     src_paths = [Path(s) for s in sources]
@@ -720,6 +728,8 @@ def build_database(
             bar.close()
     results.sort(key=lambda r: r.index)
     clips = [c for r in results for c in r.clips]
+    if compact:
+        clips = compact_rests(clips)
     if not clips:
         raise BuildError(
             "no clips: the manifest excludes every file, or nothing could be segmented"

@@ -44,8 +44,10 @@ NAMES = (
 SPACING = 1.3
 #: Seconds between two scheduled gestures of the demo.
 GESTURE_PERIOD = 2.5
-#: Lexemes the demo uses, when the lexicon has them.
-DEMO_LEXEMES = ("wave", "beat", "nod", "shrug", "offer", "point", "bow", "beckon", "shake")
+#: Lexemes the demo uses, when the lexicon has them ("conversation": ACCAD's recorded
+#: conversation gestures in the built-in database).
+DEMO_LEXEMES = ("wave", "beat", "conversation", "nod", "shrug", "offer", "point", "bow",
+                "beckon", "shake")  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -53,6 +53,7 @@ Everything is deterministic: the same clips in the same order give the same byte
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -475,6 +476,64 @@ def assemble(
         clip_source_time=np.array([c.source_time for c in clips], dtype=np.float32),
     )
     return db.freeze()
+
+
+#: Resting clips that stand for a recording's micro-motion (``representative_rests``): per
+#: recording and resting posture, this many of the longest ...
+REPRESENTATIVE_RESTS = 2
+#: ... each its first this many seconds.
+REPRESENTATIVE_REST_S = 4.0
+
+
+def representative_rests(
+    kind: NDArray[Any], source: Sequence[str], posture: NDArray[Any], seconds: NDArray[Any]
+) -> NDArray[np.int64]:
+    """The REST clips that stand for each idle recording's small posture variations:
+    among the recordings that also hold balance shifts (TRANSITION clips; a gesture
+    file's standing ends are posture, not idle), per recording and resting posture the
+    ``REPRESENTATIVE_RESTS`` longest (ties: the earlier clip). Without any such
+    recording, every REST clip. ``kind``, ``posture`` (``clip_from``), ``seconds``:
+    ``(C,)`` per clip; ``source`` the C clips' sources. Returns clip indices, ascending.
+
+    The compact built-in database keeps exactly these (their first
+    ``REPRESENTATIVE_REST_S`` seconds) and the idle library measures posture noise on
+    them, so that both give one noise amplitude for the same recordings.
+    """
+    k = np.asarray(kind)
+    rest = np.flatnonzero(k == int(ClipKind.REST))
+    idle_sources = {source[i] for i in np.flatnonzero(k == int(ClipKind.TRANSITION)).tolist()}
+    if not idle_sources:
+        return rest
+    groups: dict[tuple[str, int], list[int]] = {}
+    for i in rest.tolist():
+        if source[i] in idle_sources:
+            groups.setdefault((source[i], int(posture[i])), []).append(i)
+    sec = np.asarray(seconds, np.float64)
+    keep = [i for g in groups.values()
+            for i in sorted(g, key=lambda c: (-sec[c], c))[:REPRESENTATIVE_RESTS]]  # fmt: skip
+    return np.array(sorted(keep), np.int64)
+
+
+def compact_rests(clips: Sequence[ClipData]) -> list[ClipData]:
+    """``clips`` with only the ``representative_rests`` among their REST clips, each cut
+    to its first ``REPRESENTATIVE_REST_S`` seconds (the compact built-in database: the
+    engine plays transitions, supplemental idles and gestures; rests only give posture
+    noise, resting poses and the PCA)."""
+    kind = np.array([int(c.kind) for c in clips])
+    posture = np.array([int(c.from_posture) for c in clips])
+    seconds = np.array([c.num_frames / c.fps for c in clips])
+    keep = set(representative_rests(kind, [c.source for c in clips], posture, seconds).tolist())
+    out = []
+    for i, c in enumerate(clips):
+        if c.kind != ClipKind.REST:
+            out.append(c)
+        elif i in keep:
+            n = min(c.num_frames, max(2, round(REPRESENTATIVE_REST_S * c.fps)))
+            t0 = c.source_time[0]
+            stop = t0 + n / c.fps if t0 >= 0 else c.source_time[1]
+            out.append(dataclasses.replace(c, root_pos=c.root_pos[:n], rotations=c.rotations[:n],
+                                           source_time=(t0, stop)))  # fmt: skip
+    return out
 
 
 def source_family(source: str) -> str:

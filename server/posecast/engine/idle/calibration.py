@@ -1,9 +1,10 @@
 """How much real people differ while they wait: the spread of the per-character traits.
 
-A character's *traits* scale five parameters of its profile: ``sway`` (the pelvis's
+A character's *traits* scale six parameters of its profile: ``sway`` (the pelvis's
 sideways travel in balance shifts), ``pause`` (``pause_min`` and ``pause_offset``
 together: how often it shifts), ``noise_amplitude`` and ``noise_speed`` (its small posture
-variations) and ``foot_motion`` (its planted feet's wander). Each character draws one
+variations), ``foot_motion`` (its planted feet's wander) and ``speed`` (how fast it plays
+its clips). Each character draws one
 standard normal ``z`` per trait from its seed (``character_draws``), once; its parameter is
 the profile's value times ``exp(profile.individuality * TRAIT_SPREAD[trait] * z)``.
 
@@ -21,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 #: The traits, in the order of the draws of ``character_draws``.
-TRAITS = ("sway", "pause", "noise_amplitude", "noise_speed", "foot_motion")
+TRAITS = ("sway", "pause", "noise_amplitude", "noise_speed", "foot_motion", "speed")
 #: Log-standard deviation of each trait among real people (see the module docstring).
 TRAIT_SPREAD: dict[str, float] = {
     "sway": 0.5,
@@ -29,6 +30,7 @@ TRAIT_SPREAD: dict[str, float] = {
     "noise_amplitude": 0.4,
     "noise_speed": 0.3,
     "foot_motion": 0.4,
+    "speed": 0.1,
 }
 #: Second seed word of the traits' generator (``np.random.default_rng([seed, TRAIT_STREAM])``),
 #: so that drawing them leaves the character's own generator (its decisions) as it was.
@@ -37,13 +39,13 @@ TRAIT_STREAM = 0x7EA175
 MAX_Z = 2.5
 
 
-def character_draws(seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def character_draws(seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
     """What the character seeded ``seed`` draws once, from its traits' generator: ``z
-    (len(TRAITS),)`` standard normals clipped to ``MAX_Z``, and its feet's wander phases
-    ``(4,)``."""
+    (len(TRAITS),)`` standard normals clipped to ``MAX_Z``, its feet's wander phases
+    ``(4,)`` and a uniform number in [0, 1) that picks its own performer."""
     g = np.random.default_rng([int(seed) & 0xFFFFFFFFFFFFFFFF, TRAIT_STREAM])
     z = np.clip(g.standard_normal(len(TRAITS)), -MAX_Z, MAX_Z)
-    return z, g.uniform(0.0, 1.0e4, size=4)
+    return z, g.uniform(0.0, 1.0e4, size=4), float(g.random())
 
 
 def trait_factors(z: NDArray[Any], individuality: float,

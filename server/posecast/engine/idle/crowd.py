@@ -86,6 +86,9 @@ _REST = int(Phase.REST)  # numpy compares plain ints several times faster than I
 MAX_JUNCTION_GAP = 2.0
 #: Fastest joint rotation a cross-fade may cause, radians per second (see _start_clip).
 MAX_FADE_SPEED = 6.0
+#: Balance shifts a performer must have recorded to be a character's own
+#: (``Profile.one_performer``).
+MIN_HOME_SHIFTS = 3
 #: Base frequencies of the planted feet's wander (left x, left z, right x, right z), Hz.
 FOOT_FREQ = np.array([0.11, 0.13, 0.12, 0.14], np.float32)
 
@@ -182,7 +185,7 @@ class _Params(SlotArrays):
         self.adapt[slot] = p.adapt_pause
         self.noise_amp[slot] = p.noise_amplitude * f["noise_amplitude"]
         self.noise_speed[slot] = p.noise_speed * f["noise_speed"]
-        self.speed[slot] = p.speed
+        self.speed[slot] = p.speed * f["speed"]
         self.supp_rate[slot] = p.supplemental_rate
         self.blend_time[slot] = p.blend_time
         self.tau[slot] = p.emotion_tau
@@ -210,6 +213,8 @@ class Crowd:
         capacity: slots allocated at first (doubled whenever full).
         backend: the pose pipeline, ``"auto"`` (numba if installed, else numpy),
             ``"numpy"`` or ``"numba"`` (see ``kernels``).
+        trait_spread: log-spread of each trait among the characters
+            (``calibration.TRAIT_SPREAD`` if None; a calibration's own when measuring it).
     """
 
     db: MotionDB
@@ -219,6 +224,7 @@ class Crowd:
     capacity: int = 16
     events: list[Event] = field(default_factory=list)
     backend: str = "auto"
+    trait_spread: dict[str, float] | None = None
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.tick_rate <= 1000.0:
@@ -268,6 +274,15 @@ class Crowd:
         # each character's trait draws (calibration.TRAITS) and its feet's wander: noise
         # phases, and the offset (metres, x and z of each foot) applied to planted feet
         self.traits = np.zeros((n, len(TRAITS)))
+        # each character's own performer (an id of ``lib.decisions.performers``, -1: none),
+        # drawn among those who recorded balance shifts (``Profile.one_performer``)
+        self.home = np.full(n, -1, np.int64)
+        # the pose each character's sway scales its joints about: the mean resting pose of
+        # the performer of the clip it was added in (``IdleLibrary.performer_pose``)
+        self.pose_ref = np.zeros((n, self.db.skeleton.num_joints, 3), np.float32)
+        t = self.lib.decisions
+        shifts = np.bincount(t.performer[~t.supplemental], minlength=len(t.performers))
+        self._home_choices = np.flatnonzero(shifts >= MIN_HOME_SHIFTS)
         self.foot_phase = np.zeros((n, 4))
         self.foot_off = np.zeros((n, 4))
         # Per-slot caches of the coefficients: noise amplitudes follow the profile; in
@@ -309,14 +324,14 @@ class Crowd:
         n = self.capacity * 2
         for name in ("active", "phase", "category", "blend_start", "blend_ticks",
                      "next_event", "last_clip", "lod", "heading", "forced_target",
-                     "spawn_frame", "settled", "mask_row"):  # fmt: skip
+                     "spawn_frame", "settled", "mask_row", "home"):  # fmt: skip
             a = getattr(self, name)
             b = np.zeros(n, dtype=a.dtype)
             b[: a.shape[0]] = a
             setattr(self, name, b)
         for name in ("emotion", "emotion_target", "position", "noise_phase",
                      "noise_amp", "coef", "style_emotion", "style_strength", "traits",
-                     "foot_phase", "foot_off"):  # fmt: skip
+                     "foot_phase", "foot_off", "pose_ref"):  # fmt: skip
             a = getattr(self, name)
             b = np.zeros((n, *a.shape[1:]), dtype=a.dtype)
             b[: a.shape[0]] = a
@@ -349,7 +364,10 @@ class Crowd:
             free = np.flatnonzero(~self.active)
         s = int(free[0])
         rng = np.random.default_rng(seed)
-        self.traits[s], self.foot_phase[s] = character_draws(seed)
+        self.traits[s], self.foot_phase[s], u = character_draws(seed)
+        choices = self._home_choices
+        self.home[s] = int(choices[min(int(u * choices.size), choices.size - 1)]) \
+            if choices.size else -1  # fmt: skip
         self.foot_off[s] = 0.0
         self.set_profile(s, profile or Profile())
         self.active[s] = True
@@ -397,8 +415,13 @@ class Crowd:
             row = self._pools.row_of(mask[self.lib.decisions.clips])
             if not self._pools.has_shift[row] and self._pools.has_shift[0]:
                 raise ValueError(f"no balance shifts recorded by {who}")
+        elif profile.one_performer and self.home[slot] >= 0:
+            # one person: the clips of the character's own performer (drawn at ``add``)
+            mask = self.lib.decisions.clip_performer == self.home[slot]
+            row = self._pools.row_of(mask[self.lib.decisions.clips])
         self.profiles[slot] = profile
-        self.params.set(slot, profile, trait_factors(self.traits[slot], profile.individuality))
+        f = trait_factors(self.traits[slot], profile.individuality, self.trait_spread)
+        self.params.set(slot, profile, f)
         self._unsettle(slot)
         self.noise_amp[slot] = K.noise_amplitudes(
             self.lib.noise_std, self.params.noise_amp[slot : slot + 1], np.ones(1, bool)
@@ -508,6 +531,7 @@ class Crowd:
         self.feet.weight[s] = 0.0
         self.feet.last[s] = _rot_y(np.float64(yaw), feet) + off
         self.spawn_frame[s] = f
+        self.pose_ref[s] = self.lib.performer_pose[self.lib.decisions.clip_performer[clip]]
         self._fresh.add(s)
         self.feet.last_root_yaw[s] = 0.0
         self.blend_start[s] = tick
@@ -737,7 +761,7 @@ class Crowd:
         # 4. Poses, chunk by chunk: one matrix product, then the element-wise pipeline.
         out = T.Output.empty(n, q16=self.kernels.packs_q16)
         state = T.State(self.cur, self.prev, self.blend_start, self.blend_ticks, self.heading,
-                        self.position, self.feet)  # fmt: skip
+                        self.position, self.feet, self.pose_ref)  # fmt: skip
         with _blas_single_thread():
             buf = np.empty((min(n, T.CHUNK), self.basis.shape[1]), np.float32)
             for a in range(0, n, T.CHUNK):

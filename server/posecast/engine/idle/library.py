@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 from posecast.engine.core import rotations as R
 from posecast.engine.core.ik import LEG_JOINTS, leg_fk
+from posecast.engine.database.build import REPRESENTATIVE_REST_S, representative_rests
 from posecast.engine.database.motiondb import ClipKind, MotionDB
 from posecast.engine.idle.decisions import DecisionTables, build_tables
 
@@ -43,7 +44,9 @@ class IdleLibrary:
             supplemental idles; without those, every standing clip (GESTURE), then every
             clip (a database of gestures only still stands and breathes).
         noise_components: ``(K, 78)`` float32 full-body PCA rows carrying noise.
-        noise_std: ``(K,)`` float32 spread of those PCs within resting motion.
+        noise_std: ``(K,)`` float32 spread of those PCs within resting motion: the
+            pooled within-clip spread over the first seconds of each idle recording's
+            representative rests (``database.build.representative_rests``).
         noise_freq: ``(K,)`` float32 base frequency of each PC's noise, Hz (slower for
             the early, larger components).
         style_points: ``(S2, 2)`` float32 emotion (e, a) of each emotional resting style.
@@ -51,6 +54,9 @@ class IdleLibrary:
             posture from the neutral one (upper body only; zeros elsewhere).
         style_names: the styles' names, in the order of ``style_points``.
         decisions: idle-clip tables of the crowd's batched decisions (``decisions``).
+        performer_pose: ``(P, J, 3)`` float32 mean exp maps of each performer's resting
+            frames (REST clips; else its transitions; else all its clips), rows
+            ``decisions.performers``: what a character's sway scales its pose about.
     """
 
     db: MotionDB
@@ -67,16 +73,21 @@ class IdleLibrary:
     style_offsets: NDArray[np.float32]
     style_names: tuple[str, ...]
     decisions: DecisionTables
+    performer_pose: NDArray[np.float32]
 
 
-def _within_clip_std(db: MotionDB, clips: NDArray[np.int64], k: int) -> NDArray[np.float64]:
-    """Pooled within-clip standard deviation of the first ``k`` full-body PCs."""
+def _within_clip_std(db: MotionDB, clips: NDArray[np.int64], k: int,
+                     max_frames: int | None = None) -> NDArray[np.float64]:  # fmt: skip
+    """Pooled within-clip standard deviation of the first ``k`` full-body PCs (over each
+    clip's first ``max_frames`` frames, if given)."""
     pca = db.pca_full
     comps = np.asarray(pca.components[:k], dtype=np.float64)
     sq = np.zeros(k)
     n = 0
     for c in clips:
         s, e = int(db.clip_start[c]), int(db.clip_stop[c])
+        if max_frames is not None:
+            e = min(e, s + max_frames)
         if e - s < 3:
             continue
         root = np.asarray(db.root_pos[s:e], dtype=np.float64)
@@ -111,11 +122,17 @@ def build_library(db: MotionDB) -> IdleLibrary:
         hold = np.arange(db.num_clips, dtype=np.int64)
 
     k = min(NOISE_COMPONENTS, db.pca_full.num_components)
-    idle_clips = rests if rests.size else trans
-    noise_std = _within_clip_std(db, idle_clips, k).astype(np.float32)
+    # posture noise: the spread within the rests that stand for each idle recording (the
+    # same ones, and the same seconds, as the compact built-in database keeps)
+    seconds = (np.asarray(db.clip_stop) - np.asarray(db.clip_start)) / db.fps
+    chosen = representative_rests(kind, db.clip_sources, frm, seconds)
+    idle_clips = chosen if chosen.size else trans
+    first = round(REPRESENTATIVE_REST_S * db.fps)
+    noise_std = _within_clip_std(db, idle_clips, k, first).astype(np.float32)
     noise_freq = (0.25 * np.sqrt(np.arange(1, k + 1))).astype(np.float32)
 
     points, offsets, names = _style_offsets(db, rests)
+    decisions = build_tables(db, transitions_from, supplemental)
     return IdleLibrary(
         db=db,
         foot_pos=_ro(foot_pos),
@@ -130,8 +147,27 @@ def build_library(db: MotionDB) -> IdleLibrary:
         style_points=_ro(points),
         style_offsets=_ro(offsets),
         style_names=names,
-        decisions=build_tables(db, transitions_from, supplemental),
-    )
+        decisions=decisions,
+        performer_pose=_ro(_performer_poses(db, decisions.clip_performer,
+                                            len(decisions.performers))),
+    )  # fmt: skip
+
+
+def _performer_poses(db: MotionDB, clip_performer: NDArray[np.int64], n: int
+                     ) -> NDArray[np.float32]:  # fmt: skip
+    """``(n, J, 3)`` each performer's mean resting pose (``IdleLibrary.performer_pose``)."""
+    kind = np.asarray(db.clip_kind)
+    out = np.zeros((max(n, 1), db.skeleton.num_joints, 3), np.float32)
+    starts, stops = np.asarray(db.clip_start), np.asarray(db.clip_stop)
+    for p in range(n):
+        mine = clip_performer == p
+        for k in (ClipKind.REST, ClipKind.TRANSITION, None):
+            sel = np.flatnonzero(mine & (kind == int(k) if k is not None else mine))
+            if sel.size:
+                break
+        frames = np.concatenate([np.arange(starts[c], stops[c]) for c in sel])
+        out[p] = np.asarray(db.expmap[frames], np.float64).mean(axis=0)
+    return out
 
 
 def _shifts(

@@ -33,8 +33,11 @@ class Profile:
             were recorded; the legs follow by IK, the feet stay planted).
         foot_motion: standard deviation of the slow wander of each planted foot, metres
             (people's planted feet are never quite still: 0 locks them).
+        one_performer: each character keeps to the clips of one performer (drawn from its
+            seed among those who recorded balance shifts), as a person stays one person;
+            ignored when ``performers`` is given.
         individuality: how much characters sharing this profile differ from each other:
-            each character's sway, pauses, noise amplitude and tempo and foot motion are
+            each character's sway, pauses, noise amplitude and tempo, foot motion and speed are
             this profile's values times ``exp(individuality * spread * z)``, ``z`` a
             standard normal drawn once per character from its seed, ``spread`` the
             spread of real people (``calibration.TRAIT_SPREAD``); 0 makes them alike.
@@ -56,6 +59,7 @@ class Profile:
     emotional_posture: float = 1.0
     sway: float = 1.0
     foot_motion: float = 0.0
+    one_performer: bool = False
     individuality: float = 0.0
 
     def __post_init__(self) -> None:

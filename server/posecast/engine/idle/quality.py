@@ -380,8 +380,15 @@ def _tempo(head: NDArray[np.float64], fps: float) -> float:
     p = power[band]
     if not band.any() or p.sum() <= 0:
         return 0.0
+    # the frequency where the cumulative power reaches half, interpolated within its
+    # bin (each bin's power spread evenly over it), so that the tempo is not stepped
+    f = freq[band]
+    df = float(freq[1] - freq[0])
     c = np.cumsum(p)
-    return float(freq[band][int(np.searchsorted(c, 0.5 * c[-1]))])
+    k = int(np.searchsorted(c, 0.5 * c[-1]))
+    before = float(c[k - 1]) if k else 0.0
+    share = (0.5 * float(c[-1]) - before) / float(p[k])
+    return float(f[k] - 0.5 * df + share * df)
 
 
 def heading_frame(root_pos: NDArray[Any], rotations: NDArray[Any]
@@ -496,12 +503,14 @@ def simulate_takes(
     seed: int = 0,
     library: Any = None,
     backend: str = "auto",
+    trait_spread: dict[str, float] | None = None,
 ) -> list[tuple[NDArray[np.float32], NDArray[np.float32]]]:
     """Simulate ``characters`` characters (seeds ``seed + i``, spaced 2 m apart, one
     ``profile`` or one per character) for ``seconds`` at ``tick_rate`` and return each
     one's take ``(root_pos (T, 3), rotations (T, 25, 4))`` in the scene, float32, as
     ``posecast simulate --bvh-out`` writes it; ``take_statistics`` measures it."""
-    crowd = Crowd(db, tick_rate=tick_rate, library=library, backend=backend)
+    crowd = Crowd(db, tick_rate=tick_rate, library=library, backend=backend,
+                  trait_spread=trait_spread)  # fmt: skip
     profiles = profile if isinstance(profile, list | tuple) else [profile] * characters
     for i in range(characters):
         crowd.add(seed + i, profiles[i], emotion=emotion, position=(2.0 * i, 0.0, 0.0))

@@ -290,12 +290,14 @@ def _sample_track(
     expmap: NDArray[np.float32], root_pos: NDArray[np.float32], contacts: NDArray[np.bool_],
     clip_start: NDArray[np.int64], clip_stop: NDArray[np.int64],
     clip: int, pos0: float, t0: int, rate: float, sway: float, tick: int,
+    ref: NDArray[np.float32], s: int,
     e: NDArray[Any], eo: int, T: NDArray[np.float64], t: int,
 ) -> tuple[bool, bool]:  # fmt: skip
-    """One track: exp maps into ``e[eo : eo + 3 J]`` (float32 or float64: the lerp is
-    float32, as the reference's), the clip-space root (its horizontal position times
-    ``sway``) and the root joint's exp map into track row ``t`` of ``T``; returns the
-    foot contacts."""
+    """One track: exp maps into ``e[eo : eo + 3 J]`` (float32 or float64: the lerp and
+    the sway are float32, as the reference's; joints below the root scaled by ``sway``
+    about row ``s`` of ``ref (C, 3J)``), the clip-space root (its horizontal position
+    times ``sway``) and the root joint's exp map into track row ``t`` of ``T``; returns
+    the foot contacts."""
     ne = expmap.shape[1]
     start = clip_start[clip]
     length = clip_stop[clip] - start - 1
@@ -305,9 +307,13 @@ def _sample_track(
     f0 = start + i0
     f1 = start + min(i0 + 1, length)
     af = np.float32(a)
+    sf = np.float32(sway)
     for k in range(ne):
         x0 = expmap[f0, k]
-        e[eo + k] = x0 + af * (expmap[f1, k] - x0)
+        x = x0 + af * (expmap[f1, k] - x0)
+        if k >= 3:
+            x = ref[s, k] + sf * (x - ref[s, k])
+        e[eo + k] = x
     fc = f0 if a < 0.5 else f1
     for c in range(3):
         r0 = np.float64(root_pos[f0, c])
@@ -777,7 +783,7 @@ def _pose_chunk(
     p_rate: NDArray[np.float64], p_yaw: NDArray[np.float64], p_off: NDArray[np.float64],
     p_sway: NDArray[np.float64],
     blend_start: NDArray[np.int64], blend_ticks: NDArray[np.int64],
-    heading: NDArray[np.float64], position: NDArray[np.float64],
+    heading: NDArray[np.float64], position: NDArray[np.float64], pose_ref: NDArray[np.float32],
     # feet
     f_lock: NDArray[np.float64], f_locked: NDArray[np.bool_], f_weight: NDArray[np.float64],
     f_last: NDArray[np.float64], f_yaw: NDArray[np.float64],
@@ -803,8 +809,8 @@ def _pose_chunk(
     for i in range(m):
         s = slots[i]
         c0, c1 = _sample_track(expmap, root_pos, contacts, clip_start, clip_stop, c_clip[s],
-                               c_pos0[s], c_t0[s], c_rate[s], c_sway[s], tick, o_exp[i], 0,
-                               T, i)  # fmt: skip
+                               c_pos0[s], c_t0[s], c_rate[s], c_sway[s], tick, pose_ref, s,
+                               o_exp[i], 0, T, i)  # fmt: skip
         T[_T_YAW * _LT + i] = c_yaw[s]
         for c in range(3):
             T[(_T_OFF + c) * _LT + i] = c_off[s, c]
@@ -813,7 +819,7 @@ def _pose_chunk(
             t = m + nf
             p0, p1 = _sample_track(expmap, root_pos, contacts, clip_start, clip_stop,
                                    p_clip[s], p_pos0[s], p_t0[s], p_rate[s], p_sway[s], tick,
-                                   PE, nf * ne, T, t)  # fmt: skip
+                                   pose_ref, s, PE, nf * ne, T, t)  # fmt: skip
             T[_T_YAW * _LT + t] = p_yaw[s]
             for c in range(3):
                 T[(_T_OFF + c) * _LT + t] = p_off[s, c]
@@ -1040,7 +1046,7 @@ def pose_chunk(
             expmap, fr.root_pos, fr.contacts, fr.clip_start, fr.clip_stop,
             c.clip, c.pos0, c.t0, c.rate, c.yaw, c.off, c.sway,
             p.clip, p.pos0, p.t0, p.rate, p.yaw, p.off, p.sway,
-            st.blend_start, st.blend_ticks, st.heading, st.position,
+            st.blend_start, st.blend_ticks, st.heading, st.position, _flat(st.pose_ref),
             f.lock, f.locked, f.weight, f.last, f.last_root_yaw,
             slots[a:b], int(tick), delta[a:b], _NO_ROW[: b - a] if ov is None else row[a:b],
             g, w, consts, legs,
@@ -1092,7 +1098,7 @@ def _warm_up() -> None:
         a.setflags(write=False)
     st = K.State(K.Tracks.empty(1), K.Tracks.empty(1), np.zeros(1, np.int64),
                  np.ones(1, np.int64), np.zeros(1), np.zeros((1, 3)),
-                 K.FootState.empty(1))  # fmt: skip
+                 K.FootState.empty(1), np.zeros((1, nj, 3), np.float32))  # fmt: skip
     st.blend_start[0] = 1  # a cross-fade runs: compile that path too
     slots = np.zeros(1, np.int64)
     delta = np.zeros((1, 3 + 3 * nj), np.float32)

@@ -133,11 +133,12 @@ def nearest_equivalent(r: NDArray[Any], ref: NDArray[Any]) -> NDArray[Any]:
 
 
 def sample(
-    fr: Frames, tr: Tracks, slots: NDArray[np.int64], tick: int
+    fr: Frames, tr: Tracks, slots: NDArray[np.int64], tick: int, pose_ref: NDArray[np.float32]
 ) -> tuple[NDArray[np.float64], NDArray[np.float32], NDArray[np.bool_]]:
     """Character-space root position ``(n, 3)`` float64 (its clip-space horizontal
     position scaled by the track's ``sway``), exp maps ``(n, J, 3)`` float32 (the root's
-    including the track's yaw) and foot contacts ``(n, 2)`` of one track."""
+    including the track's yaw; the others scaled by ``sway`` about the slot's row of
+    ``pose_ref (C, J, 3)``) and foot contacts ``(n, 2)`` of one track."""
     clip = tr.clip[slots]
     start = fr.clip_start[clip]
     length = fr.clip_stop[clip] - start - 1
@@ -148,6 +149,10 @@ def sample(
     f1 = start + np.minimum(i0 + 1, length)
     e0 = fr.expmap[f0]
     exp = e0 + a.astype(np.float32)[:, None, None] * (fr.expmap[f1] - e0)
+    # the character's sway: joints below the root about its reference pose (float32)
+    ref = pose_ref[slots, 1:]
+    sw = tr.sway[slots].astype(np.float32)[:, None, None]
+    exp[:, 1:] = ref + sw * (exp[:, 1:] - ref)
     r0 = fr.root_pos[f0].astype(np.float64)
     root = r0 + a[:, None] * (fr.root_pos[f1] - r0)
     root[:, 0] *= tr.sway[slots]  # the character's sway (about the clip's feet midpoint)
@@ -174,11 +179,11 @@ def pose_chunk(
     """Poses of the characters in ``slots (n,)`` at ``tick`` into ``out``; updates the foot
     state. ``dt`` seconds since the last tick; ``delta (n, 3 + 3J)``."""
     n = slots.size
-    root, exp, contact = sample(fr, st.cur, slots, tick)
+    root, exp, contact = sample(fr, st.cur, slots, tick, st.pose_ref)
     prog = (tick - st.blend_start[slots]) / np.maximum(st.blend_ticks[slots], 1)
     fading = np.flatnonzero(prog < 1.0)
     if fading.size:
-        proot, pexp, pcontact = sample(fr, st.prev, slots[fading], tick)
+        proot, pexp, pcontact = sample(fr, st.prev, slots[fading], tick, st.pose_ref)
         w = _smoothstep(prog[fading])
         root[fading] = proot + w[:, None] * (root[fading] - proot)
         # Cross-fade on the sphere of rotations (exp-map lerp distorts large angle

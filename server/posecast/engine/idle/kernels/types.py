@@ -38,8 +38,9 @@ class Tracks(SlotArrays):
         rate: ``(C,)`` float64 frames per tick.
         yaw: ``(C,)`` float64 clip -> character space rotation about +Y, radians.
         off: ``(C, 3)`` float64 clip -> character space translation, metres.
-        sway: ``(C,)`` float64 scale of the root's horizontal position in clip space
-            (about the clip's mean feet midpoint): the character's sway, 1 = as recorded.
+        sway: ``(C,)`` float64 the character's sway, 1 = as recorded: the scale of the
+            root's horizontal position in clip space (about the clip's mean feet
+            midpoint) and of the joints' departure from ``State.pose_ref``.
     """
 
     clip: NDArray[np.int64]
@@ -87,7 +88,9 @@ class State:
     """What ``pose_chunk`` reads and updates of the crowd, by slot (capacity ``C``).
 
     ``blend_start``/``blend_ticks`` ``(C,)`` int64 (cross-fade start tick and length);
-    ``heading`` ``(C,)`` float64 radians; ``position`` ``(C, 3)`` float64 metres.
+    ``heading`` ``(C,)`` float64 radians; ``position`` ``(C, 3)`` float64 metres;
+    ``pose_ref`` ``(C, J, 3)`` float32 exp maps: the pose a track's ``sway`` scales the
+    joints below the root about (the character's performer's mean resting pose).
     """
 
     cur: Tracks
@@ -97,6 +100,7 @@ class State:
     heading: NDArray[np.float64]
     position: NDArray[np.float64]
     feet: FootState
+    pose_ref: NDArray[np.float32]
 
 
 @dataclass(frozen=True)
