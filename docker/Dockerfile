@@ -1,5 +1,5 @@
 # posecast daemon image: the server with the compiled engine kernels, the built-in database
-# and the viewer.
+# (real motion capture from ReActIdle and ACCAD, in the package) and the viewer.
 # Build from the repository root:  docker build -f docker/Dockerfile -t posecast .
 
 # 1. The browser viewer: three.js from npm, copied into server/posecast/static.

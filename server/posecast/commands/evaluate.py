@@ -13,7 +13,7 @@ import importlib
 from typing import Any
 
 #: Evaluation sub-command modules, in the order they appear in ``posecast evaluate --help``.
-EVALUATIONS: tuple[str, ...] = ("evaluate_naturalize",)
+EVALUATIONS: tuple[str, ...] = ("evaluate_idle", "evaluate_naturalize")
 
 
 def register(sub: Any) -> None:

@@ -38,7 +38,8 @@ from numpy.typing import NDArray
 from posecast.engine.core.emotion import STYLES
 from posecast.engine.core.kinematics import fk_canonical
 from posecast.engine.database import annotate
-from posecast.engine.database.build import DB_FPS, ClipData, assemble
+from posecast.engine.database.build import DB_FPS, ClipData, assemble, compact_rests
+from posecast.engine.database.clean import clean_motion
 from posecast.engine.database.motiondb import FULL_DISC, SYNC_POINTS, ClipKind, MotionDB
 from posecast.engine.database.segment import SegmentParams, rest_category, segment_idle
 from posecast.engine.database.shift_emotion import annotate_shift_emotions
@@ -49,6 +50,7 @@ from .retarget import RetargetError, retarget
 __all__ = [
     "KINDS",
     "BuildError",
+    "CanonicalTake",
     "Family",
     "Manifest",
     "ManifestError",
@@ -57,6 +59,8 @@ __all__ = [
     "committed_manifest_path",
     "discover_bvh",
     "load_manifest",
+    "read_canonical",
+    "read_motion",
     "select_manifest",
 ]
 
@@ -257,6 +261,70 @@ def _read_motion(path: str | os.PathLike[str]) -> BVHMotion:
         raise BuildError(f"{path.name}: {e}") from e
 
 
+def read_motion(path: str | os.PathLike[str]) -> BVHMotion:
+    """A motion file (BVH or USD) as ``read_bvh`` returns it (``BuildError`` for a USD
+    file that cannot be read, ``BVHError`` for a malformed BVH file)."""
+    return _read_motion(path)
+
+
+@dataclass(frozen=True)
+class CanonicalTake:
+    """A motion file on the canonical skeleton: ``root_pos (F, 3)`` float64 metres,
+    ``rotations (F, 25, 4)`` float64 local (w, x, y, z), ``fps``, and ``reference``:
+    the standing pose it was retargeted against (``"canonical"`` when the file already
+    is on the canonical skeleton, e.g. ``posecast simulate --bvh-out``)."""
+
+    name: str
+    root_pos: NDArray[np.float64]
+    rotations: NDArray[np.float64]
+    fps: float
+    reference: str
+
+
+def read_canonical(path: str | os.PathLike[str]) -> CanonicalTake:
+    """Read a BVH or USD file onto the canonical skeleton.
+
+    A file on the canonical skeleton is taken as it is; any other is retargeted
+    (``formats.retarget``) against its family's reference pose where the committed
+    manifest's rules place it (``reactidle/...``, ``accad-female1/...``: the pose every
+    database clip of the family uses), else against its own first frame.
+
+    Raises:
+        BuildError: unreadable or not retargetable; ``BVHError`` for a malformed BVH.
+    """
+    from posecast.engine.core.skeleton import CANONICAL
+
+    p = Path(path)
+    try:
+        motion = _read_motion(p)
+    except OSError as e:
+        raise BuildError(f"{p}: {e.strerror or e}") from e
+    if tuple(motion.names) == CANONICAL.names:
+        return CanonicalTake(p.name, np.asarray(motion.positions[:, 0], np.float64),
+                             np.asarray(motion.rotations, np.float64), float(motion.fps),
+                             "canonical")  # fmt: skip
+    ref: tuple[BVHMotion, int] | None = None
+    label = "own first frame"
+    man = load_manifest(committed_manifest_path())
+    rule, _ = man.rule_for(p.absolute())
+    fam = man.families.get(rule.family or "")
+    if fam is not None and fam.reference:
+        rp = _find_reference(fam.reference, [], [p.parent])
+        if rp is not None:
+            try:
+                cand = read_bvh(rp)
+            except (OSError, ValueError):
+                cand = None
+            if cand is not None and cand.names == motion.names:
+                ref, label = (_one_frame(cand, fam.frame), 0), fam.reference
+    try:
+        res = retarget(motion, reference=ref)
+    except RetargetError as e:
+        raise BuildError(f"{p.name}: {e}") from e
+    return CanonicalTake(p.name, np.asarray(res.root_pos, np.float64),
+                         np.asarray(res.rotations, np.float64), float(res.fps), label)  # fmt: skip
+
+
 def generic_manifest() -> Manifest:
     """What a build without a manifest does: every file is a standing idle to segment."""
     rule = Rule(glob="*.bvh", kind="idle", emotion="full", neutral=True)
@@ -266,7 +334,9 @@ def generic_manifest() -> Manifest:
 # ---------------------------------------------------------------------------- discovery
 
 
-def discover_bvh(sources: Sequence[str | os.PathLike[str]]) -> list[tuple[Path, str]]:
+def discover_bvh(
+    sources: Sequence[str | os.PathLike[str]], root: str | os.PathLike[str] | None = None
+) -> list[tuple[Path, str]]:
     """Every ``.bvh`` file under ``sources`` (files or folders), sorted, with a display name.
 
     The name is the path relative to the source folder given (a file given directly is
@@ -286,7 +356,8 @@ def discover_bvh(sources: Sequence[str | os.PathLike[str]]) -> list[tuple[Path, 
             continue
         for f in sorted(s.rglob("*")):
             if f.is_file() and f.suffix.lower() in MOTION_SUFFIXES:
-                out.setdefault(f.resolve(), (f.absolute(), f.relative_to(s).as_posix()))
+                base = Path(root) if root is not None else s
+                out.setdefault(f.resolve(), (f.absolute(), f.relative_to(base).as_posix()))
     if not out:
         raise BuildError(
             f"no motion files ({', '.join(MOTION_SUFFIXES)}) found in "
@@ -322,6 +393,7 @@ class _Job:
     reference: BVHMotion | None
     segment: SegmentParams
     bone_map: dict[str, str] | None = None
+    clean: bool = True
 
 
 @dataclass
@@ -391,6 +463,9 @@ def _process(job: _Job) -> _FileResult:
             raise BuildError(f"{job.name}: {e2}") from e2
     root = np.asarray(res.root_pos, dtype=np.float64)
     rot = np.asarray(res.rotations, dtype=np.float64)
+    if job.clean:  # capture spikes and jitter out (engine.database.clean)
+        root, rot, repairs = clean_motion(root, rot, float(res.fps))
+        info["repairs"] = repairs.to_dict()
     g_raw, pos_raw = fk_canonical(root, rot)
     g = np.asarray(g_raw, dtype=np.float64)
     pos = np.asarray(pos_raw, dtype=np.float64)
@@ -580,6 +655,9 @@ def build_database(
     workers: int | None = None,
     fps: float = DB_FPS,
     bone_map: dict[str, str] | None = None,
+    clean: bool = True,
+    compact: bool = False,
+    root: str | os.PathLike[str] | None = None,
 ) -> MotionDB:
     """Build a database from BVH files (see the module docstring).
 
@@ -592,6 +670,12 @@ def build_database(
         fps: database frame rate.
         bone_map: source joint -> canonical joint (``bonemap.load_bone_map``), used for
             every file whose skeleton has all the joints it names.
+        clean: repair isolated capture spikes and take out jitter of every file before
+            it is cut (``engine.database.clean.clean_motion``; ``meta["repairs"]`` says
+            what changed).
+        compact: keep only the representative rests (``engine.database.build.
+            compact_rests``): the built-in database.
+        root: name files relative to this folder (default: to the SOURCE they are in).
 
     Raises:
         BuildError: a missing path, no BVH files, a bad manifest, a file that cannot be
@@ -599,7 +683,7 @@ def build_database(
         BVHError: a malformed BVH file (``"<file>:<line>: ..."``).
     """
     t0 = time.perf_counter()
-    found = discover_bvh(sources)
+    found = discover_bvh(sources, root)
     files = [p for p, _ in found]
     man = select_manifest(files, manifest)
     src_paths = [Path(s) for s in sources]
@@ -623,7 +707,8 @@ def build_database(
                 else:
                     refs[fam.name] = _one_frame(read_bvh(rp), fam.frame)
             ref = refs[fam.name]
-        jobs.append(_Job(i, str(path), name, rule, groups, ref, man.segment, bone_map))
+        jobs.append(_Job(i, str(path), name, rule, groups, ref, man.segment, bone_map,
+                         clean))  # fmt: skip
 
     n_workers = workers or min(len(jobs), os.cpu_count() or 1)
     results: list[_FileResult] = []
@@ -651,6 +736,8 @@ def build_database(
             bar.close()
     results.sort(key=lambda r: r.index)
     clips = [c for r in results for c in r.clips]
+    if compact:
+        clips = compact_rests(clips)
     if not clips:
         raise BuildError(
             "no clips: the manifest excludes every file, or nothing could be segmented"
@@ -672,9 +759,30 @@ def build_database(
         "files": per_file,
         "notes": notes,
         "sync_points": list(SYNC_POINTS),
+        "repairs": repairs_summary(per_file) if clean else None,
     }
     db = assemble(clips, fps=fps, synthetic=False, meta=meta)
     # Unlabelled balance shifts get emotion intervals from how they were performed.
     annotate_shift_emotions(db)
     db.meta["build_seconds"] = round(time.perf_counter() - t0, 2)
     return db
+
+
+def repairs_summary(files: list[dict[str, Any]]) -> dict[str, Any]:
+    """What cleaning did over a build, from the per-file ``info["repairs"]``: joint-frames
+    re-interpolated, spikes found and left, files touched, and joint-frames per joint."""
+    reps = [(f["file"], f["repairs"]) for f in files if f.get("repairs")]
+    joints: dict[str, int] = {}
+    for _, r in reps:
+        for k, v in r["joints"].items():
+            joints[k] = joints.get(k, 0) + int(v)
+    return {
+        "method": "despike + jitter low-pass",
+        "smoothing_frames": max((float(r.get("smoothing", 0.0)) for _, r in reps), default=0.0),
+        "joint_frames": sum(int(r["joint_frames"]) for _, r in reps),
+        "spikes": sum(int(r["spikes"]) for _, r in reps),
+        "left": sum(int(r["left"]) for _, r in reps),
+        "frames": sum(int(r["frames"]) for _, r in reps),
+        "files_repaired": sorted(n for n, r in reps if r["joint_frames"]),
+        "joints": dict(sorted(joints.items(), key=lambda kv: -kv[1])),
+    }

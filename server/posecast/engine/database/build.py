@@ -6,6 +6,14 @@ same way:
 
 1. **Resample** each clip to the database rate (30 Hz by default): linear interpolation
    of the root, slerp of the joint rotations; sync-point frames are rescaled.
+   **Ease-out**: a clip whose last frame the idle engine holds (REST, TRANSITION,
+   SUPPLEMENTAL) and which still moves at its end (a joint faster than ``EASE_SPEED``
+   or the root faster than ``EASE_ROOT_SPEED`` over its last step: a shift cut while an
+   arm still swings) decelerates into its last frame instead of stopping dead: its last
+   ``EASE_S`` seconds of frames are played over twice that time at a speed falling
+   linearly from 1 to 0 (same last pose; the clip grows by ``EASE_S``), so that the rest
+   that holds the pose does not start with a jolt (a pop by ``posecast evaluate``'s
+   measure).
 2. **Placement.** Each *source recording* (clips sharing ``ClipData.source``) gets one
    floor height: the median over its frames of the lower foot's sole height (ankle height
    minus its rest height 0.07 m, or toe height minus 0.02 m, whichever is lower), so
@@ -45,6 +53,7 @@ Everything is deterministic: the same clips in the same order give the same byte
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -87,6 +96,15 @@ FOOT_JOINTS.setflags(write=False)
 
 #: Every clip's own origin after placement (the feet midpoint); see ``_place_clip``.
 _ORIGIN = np.zeros(3)
+
+#: Ease-out of clips held at their end (module docstring, step 1): seconds of source ...
+EASE_S = 0.25
+#: ... applied where the last step turns a joint faster than this (deg/s) ...
+EASE_SPEED = 20.0
+#: ... or moves the root faster than this (m/s).
+EASE_ROOT_SPEED = 0.05
+#: Kinds of clip the idle engine holds at their last frame.
+HELD_KINDS = (ClipKind.REST, ClipKind.TRANSITION, ClipKind.SUPPLEMENTAL)
 
 #: Kinds of clip whose frames the posture PCA is fitted on.
 STANDING_KINDS = (ClipKind.REST, ClipKind.TRANSITION, ClipKind.GESTURE, ClipKind.SUPPLEMENTAL)
@@ -223,6 +241,33 @@ def resample(
     return root_out, rot_out
 
 
+def ease_out(
+    root_pos: NDArray[np.float64], rotations: NDArray[np.float64], fps: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A clip that still moves at its end, decelerating into its last frame (module
+    docstring, step 1): ``root_pos (F, 3)``, ``rotations (F, J, 4)`` at ``fps``; the last
+    ``K = EASE_S * fps`` steps become ``2K`` steps at source positions ``s + i - i^2 /
+    (4K)``. Clips that end still (or are shorter than ``2K + 1`` frames) are returned
+    as they are."""
+    f = root_pos.shape[0]
+    k = max(1, round(EASE_S * fps))
+    if f < 2 * k + 1:
+        return root_pos, rotations
+    turn = float(np.degrees(R.quat_angle(rotations[-2], rotations[-1]).max())) * fps
+    move = float(np.linalg.norm(root_pos[-1] - root_pos[-2])) * fps
+    if turn <= EASE_SPEED and move <= EASE_ROOT_SPEED:
+        return root_pos, rotations
+    s = f - 1 - k
+    i = np.arange(2 * k + 1, dtype=np.float64)
+    p = s + i - i * i / (4.0 * k)
+    i0 = np.minimum(np.floor(p).astype(np.int64), f - 1)
+    i1 = np.minimum(i0 + 1, f - 1)
+    a = p - i0
+    root = root_pos[i0] + (root_pos[i1] - root_pos[i0]) * a[:, None]
+    rot = _f64(R.quat_slerp(rotations[i0], rotations[i1], a[:, None]))
+    return np.concatenate([root_pos[:s], root]), np.concatenate([rotations[:s], rot])
+
+
 #: A joint track whose exp maps stay within this angle (radians) and move less than
 #: ``_SAFE_STEP`` per frame cannot meet a 2*pi ambiguity: unwrapping leaves it unchanged.
 _SAFE_ANGLE = 2.0
@@ -336,6 +381,8 @@ def assemble(
         if not (np.all(np.isfinite(c.root_pos)) and np.all(np.isfinite(c.rotations))):
             raise ValueError(f"clip {c.name!r}: non-finite motion")
         root, rot = resample(c.root_pos, R.quat_normalize(np.asarray(c.rotations)), c.fps, fps)
+        if c.kind in HELD_KINDS:
+            root, rot = ease_out(root, rot, fps)
         roots.append(root)
         rots.append(rot)
 
@@ -429,6 +476,64 @@ def assemble(
         clip_source_time=np.array([c.source_time for c in clips], dtype=np.float32),
     )
     return db.freeze()
+
+
+#: Resting clips that stand for a recording's micro-motion (``representative_rests``): per
+#: recording and resting posture, this many of the longest ...
+REPRESENTATIVE_RESTS = 2
+#: ... each its first this many seconds.
+REPRESENTATIVE_REST_S = 4.0
+
+
+def representative_rests(
+    kind: NDArray[Any], source: Sequence[str], posture: NDArray[Any], seconds: NDArray[Any]
+) -> NDArray[np.int64]:
+    """The REST clips that stand for each idle recording's small posture variations:
+    among the recordings that also hold balance shifts (TRANSITION clips; a gesture
+    file's standing ends are posture, not idle), per recording and resting posture the
+    ``REPRESENTATIVE_RESTS`` longest (ties: the earlier clip). Without any such
+    recording, every REST clip. ``kind``, ``posture`` (``clip_from``), ``seconds``:
+    ``(C,)`` per clip; ``source`` the C clips' sources. Returns clip indices, ascending.
+
+    The compact built-in database keeps exactly these (their first
+    ``REPRESENTATIVE_REST_S`` seconds) and the idle library measures posture noise on
+    them, so that both give one noise amplitude for the same recordings.
+    """
+    k = np.asarray(kind)
+    rest = np.flatnonzero(k == int(ClipKind.REST))
+    idle_sources = {source[i] for i in np.flatnonzero(k == int(ClipKind.TRANSITION)).tolist()}
+    if not idle_sources:
+        return rest
+    groups: dict[tuple[str, int], list[int]] = {}
+    for i in rest.tolist():
+        if source[i] in idle_sources:
+            groups.setdefault((source[i], int(posture[i])), []).append(i)
+    sec = np.asarray(seconds, np.float64)
+    keep = [i for g in groups.values()
+            for i in sorted(g, key=lambda c: (-sec[c], c))[:REPRESENTATIVE_RESTS]]  # fmt: skip
+    return np.array(sorted(keep), np.int64)
+
+
+def compact_rests(clips: Sequence[ClipData]) -> list[ClipData]:
+    """``clips`` with only the ``representative_rests`` among their REST clips, each cut
+    to its first ``REPRESENTATIVE_REST_S`` seconds (the compact built-in database: the
+    engine plays transitions, supplemental idles and gestures; rests only give posture
+    noise, resting poses and the PCA)."""
+    kind = np.array([int(c.kind) for c in clips])
+    posture = np.array([int(c.from_posture) for c in clips])
+    seconds = np.array([c.num_frames / c.fps for c in clips])
+    keep = set(representative_rests(kind, [c.source for c in clips], posture, seconds).tolist())
+    out = []
+    for i, c in enumerate(clips):
+        if c.kind != ClipKind.REST:
+            out.append(c)
+        elif i in keep:
+            n = min(c.num_frames, max(2, round(REPRESENTATIVE_REST_S * c.fps)))
+            t0 = c.source_time[0]
+            stop = t0 + n / c.fps if t0 >= 0 else c.source_time[1]
+            out.append(dataclasses.replace(c, root_pos=c.root_pos[:n], rotations=c.rotations[:n],
+                                           source_time=(t0, stop)))  # fmt: skip
+    return out
 
 
 def source_family(source: str) -> str:

@@ -33,12 +33,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from posecast.engine.core.noise import FRACTAL_STD
 from posecast.engine.core.rng import Streams
 from posecast.engine.core.slots import SlotArrays
 from posecast.engine.database.motiondb import MotionDB, Posture
 from posecast.engine.idle import kernels
+from posecast.engine.idle.calibration import TRAITS, character_draws, trait_factors
 from posecast.engine.idle.decisions import (
     CandidatePools,
+    any_rows,
     count_rows,
     gap_rows,
     kth_true,
@@ -84,6 +87,11 @@ _REST = int(Phase.REST)  # numpy compares plain ints several times faster than I
 MAX_JUNCTION_GAP = 2.0
 #: Fastest joint rotation a cross-fade may cause, radians per second (see _start_clip).
 MAX_FADE_SPEED = 6.0
+#: Balance shifts a performer must have recorded to be a character's own
+#: (``Profile.one_performer``).
+MIN_HOME_SHIFTS = 3
+#: Base frequencies of the planted feet's wander (left x, left z, right x, right z), Hz.
+FOOT_FREQ = np.array([0.11, 0.13, 0.12, 0.14], np.float32)
 
 
 @dataclass
@@ -160,25 +168,31 @@ class _Params(SlotArrays):
     blend_time: NDArray[np.float64]
     tau: NDArray[np.float64]
     emo_posture: NDArray[np.float64]
+    sway: NDArray[np.float64]
+    foot_amp: NDArray[np.float64]
 
     @classmethod
     def empty(cls, n: int) -> _Params:
         return cls(*(np.zeros(n, dtype=bool if f == "adapt" else np.float64)
                      for f in cls.__dataclass_fields__))  # fmt: skip
 
-    def set(self, slot: int, p: Profile) -> None:
-        self.pause_min[slot] = p.pause_min
-        self.pause_offset[slot] = p.pause_offset
+    def set(self, slot: int, p: Profile, f: dict[str, float]) -> None:
+        """Slot ``slot`` gets profile ``p`` scaled by its trait factors ``f``
+        (``calibration.trait_factors``)."""
+        self.pause_min[slot] = p.pause_min * f["pause"]
+        self.pause_offset[slot] = p.pause_offset * f["pause"]
         self.alpha[slot] = p.alpha
         self.beta[slot] = p.beta
         self.adapt[slot] = p.adapt_pause
-        self.noise_amp[slot] = p.noise_amplitude
-        self.noise_speed[slot] = p.noise_speed
-        self.speed[slot] = p.speed
+        self.noise_amp[slot] = p.noise_amplitude * f["noise_amplitude"]
+        self.noise_speed[slot] = p.noise_speed * f["noise_speed"]
+        self.speed[slot] = p.speed * f["speed"]
         self.supp_rate[slot] = p.supplemental_rate
         self.blend_time[slot] = p.blend_time
         self.tau[slot] = p.emotion_tau
         self.emo_posture[slot] = p.emotional_posture
+        self.sway[slot] = min(p.sway * f["sway"], 3.0)
+        self.foot_amp[slot] = min(p.foot_motion * f["foot_motion"], 0.05)
 
 
 def _rot_y(yaw: Any, v: NDArray[Any]) -> NDArray[Any]:
@@ -202,6 +216,8 @@ class Crowd:
             ``"numpy"`` or ``"numba"`` (see ``kernels``).
         wide_vectors: 512-bit vectors for the compiled pipeline on AVX-512 CPUs
             (``kernels.target``; one choice per process).
+        trait_spread: log-spread of each trait among the characters
+            (``calibration.TRAIT_SPREAD`` if None; a calibration's own when measuring it).
     """
 
     db: MotionDB
@@ -212,6 +228,7 @@ class Crowd:
     events: list[Event] = field(default_factory=list)
     backend: str = "auto"
     wide_vectors: bool = True
+    trait_spread: dict[str, float] | None = None
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.tick_rate <= 1000.0:
@@ -258,6 +275,20 @@ class Crowd:
         self.heading = np.zeros(n)
         k = self.lib.noise_components.shape[0]
         self.noise_phase = np.zeros((n, k))
+        # each character's trait draws (calibration.TRAITS) and its feet's wander: noise
+        # phases, and the offset (metres, x and z of each foot) applied to planted feet
+        self.traits = np.zeros((n, len(TRAITS)))
+        # each character's own performer (an id of ``lib.decisions.performers``, -1: none),
+        # drawn among those who recorded balance shifts (``Profile.one_performer``)
+        self.home = np.full(n, -1, np.int64)
+        # the pose each character's sway scales its joints about: the mean resting pose of
+        # the performer of the clip it was added in (``IdleLibrary.performer_pose``)
+        self.pose_ref = np.zeros((n, self.db.skeleton.num_joints, 3), np.float32)
+        t = self.lib.decisions
+        shifts = np.bincount(t.performer[~t.supplemental], minlength=len(t.performers))
+        self._home_choices = np.flatnonzero(shifts >= MIN_HOME_SHIFTS)
+        self.foot_phase = np.zeros((n, 4))
+        self.foot_off = np.zeros((n, 4))
         # Per-slot caches of the coefficients: noise amplitudes follow the profile; in
         # ``coef`` (S style weights, then K noise coefficients, over ``self.basis``) style
         # weights are recomputed only where the emotion or the posture weight changed
@@ -282,6 +313,7 @@ class Crowd:
         self._compatible = pack_rows(self.lib.decisions.gap <= MAX_JUNCTION_GAP)
         self._layout_cache: tuple[NDArray[np.int64], NDArray[np.bool_], bool, bool] | None
         self._layout_cache = None
+        self._foot_cache: NDArray[np.int64] | None = None
         self.last_tick: int | None = None
 
     # ------------------------------------------------------------------ management
@@ -296,13 +328,14 @@ class Crowd:
         n = self.capacity * 2
         for name in ("active", "phase", "category", "blend_start", "blend_ticks",
                      "next_event", "last_clip", "lod", "heading", "forced_target",
-                     "spawn_frame", "settled", "mask_row"):  # fmt: skip
+                     "spawn_frame", "settled", "mask_row", "home"):  # fmt: skip
             a = getattr(self, name)
             b = np.zeros(n, dtype=a.dtype)
             b[: a.shape[0]] = a
             setattr(self, name, b)
         for name in ("emotion", "emotion_target", "position", "noise_phase",
-                     "noise_amp", "coef", "style_emotion", "style_strength"):  # fmt: skip
+                     "noise_amp", "coef", "style_emotion", "style_strength", "traits",
+                     "foot_phase", "foot_off", "pose_ref"):  # fmt: skip
             a = getattr(self, name)
             b = np.zeros((n, *a.shape[1:]), dtype=a.dtype)
             b[: a.shape[0]] = a
@@ -335,6 +368,11 @@ class Crowd:
             free = np.flatnonzero(~self.active)
         s = int(free[0])
         rng = np.random.default_rng(seed)
+        self.traits[s], self.foot_phase[s], u = character_draws(seed)
+        choices = self._home_choices
+        self.home[s] = int(choices[min(int(u * choices.size), choices.size - 1)]) \
+            if choices.size else -1  # fmt: skip
+        self.foot_off[s] = 0.0
         self.set_profile(s, profile or Profile())
         self.active[s] = True
         self._relayout()
@@ -379,10 +417,15 @@ class Crowd:
                     f"{', '.join(sorted(set(self.db.clip_performers)))}"
                 )
             row = self._pools.row_of(mask[self.lib.decisions.clips])
-            if not self._pools.has_shift[row]:
+            if not self._pools.has_shift[row] and self._pools.has_shift[0]:
                 raise ValueError(f"no balance shifts recorded by {who}")
+        elif profile.one_performer and self.home[slot] >= 0:
+            # one person: the clips of the character's own performer (drawn at ``add``)
+            mask = self.lib.decisions.clip_performer == self.home[slot]
+            row = self._pools.row_of(mask[self.lib.decisions.clips])
         self.profiles[slot] = profile
-        self.params.set(slot, profile)
+        f = trait_factors(self.traits[slot], profile.individuality, self.trait_spread)
+        self.params.set(slot, profile, f)
         self._unsettle(slot)
         self.noise_amp[slot] = K.noise_amplitudes(
             self.lib.noise_std, self.params.noise_amp[slot : slot + 1], np.ones(1, bool)
@@ -405,6 +448,7 @@ class Crowd:
         """Forget what ``_layout`` keeps (a character came or went, or its profile or level
         of detail changed)."""
         self._layout_cache = None
+        self._foot_cache = None
 
     def _layout(self) -> tuple[NDArray[np.int64], NDArray[np.bool_], bool, bool]:
         """``(idx, near, any, all)``: the active slots ``(n,)`` ascending (read-only) and
@@ -487,13 +531,12 @@ class Crowd:
     def _start_initial_rest(self, s: int, tick: int, rng: np.random.Generator) -> None:
         """Start ``s`` resting at the end of a balance shift drawn with ``rng`` (its new
         generator, which ``streams`` takes over for the rest's length and later draws)."""
-        pool = np.concatenate(self.lib.transitions_from)
-        if self.clip_masks[s] is not None:
-            mask = self.clip_masks[s]
-            assert mask is not None
+        # Where the character stands: the end of a balance shift (of its performers), or
+        # of any clip a database without shifts has (``IdleLibrary.hold_clips``).
+        pool = self.lib.hold_clips
+        mask = self.clip_masks[s]
+        if mask is not None and mask[pool].any():
             pool = pool[mask[pool]]
-        if pool.size == 0:
-            raise ValueError("the database has no balance-shift transitions")
         clip = int(pool[rng.integers(pool.size)])
         last = self.db.clip_length(clip) - 1
         f = int(self.db.clip_start[clip]) + last
@@ -508,11 +551,13 @@ class Crowd:
             tr.rate[s] = 0.0
             tr.yaw[s] = yaw
             tr.off[s] = off
+            tr.sway[s] = self.params.sway[s]
         self.category[s] = int(self.db.clip_to[clip])
         self.feet.locked[s] = False
         self.feet.weight[s] = 0.0
         self.feet.last[s] = _rot_y(np.float64(yaw), feet) + off
         self.spawn_frame[s] = f
+        self.pose_ref[s] = self.lib.performer_pose[self.lib.decisions.clip_performer[clip]]
         self._fresh.add(s)
         self.feet.last_root_yaw[s] = 0.0
         self.blend_start[s] = tick
@@ -569,6 +614,9 @@ class Crowd:
         built before the draws; each character's generator draws what the one-character
         rules would draw, in the same order."""
         t = self.lib.decisions
+        if t.num_columns == 0:  # no balance shift, no supplemental idle: rest on
+            self._begin_rests(slots, tick, self.cur.clip[slots])
+            return
         pools = self._pools
         n = slots.size
         m = self.mask_row[slots]
@@ -597,9 +645,6 @@ class Crowd:
         supp = prefer_rows(supp, supp & compatible)
         last = self.last_clip[slots]
         avoid = np.where(last >= 0, t.column[np.maximum(last, 0)], -1)
-        shift, matched = eligible_words(prefer_rows(cands, cands & compatible),
-                                        self.emotion[slots], t.words, t.clip_performer[held],
-                                        avoid)  # fmt: skip
         # Each character draws a supplemental idle with the profile's probability (where
         # one is allowed and no shift was requested: random(), the same number as
         # uniform()), then one clip uniformly from the pool that won (integers()).
@@ -607,6 +652,29 @@ class Crowd:
         d = np.flatnonzero(draw)
         if d.size:
             is_supp[d] = self.streams.random(slots[d]) < self.params.supp_rate[slots[d]]
+        # A character with no shift to make (a database without balance shifts, or none
+        # of its performers') and no supplemental idle rests on.
+        go = is_supp | any_rows(cands)
+        if not go.all():
+            again = slots[~go]
+            self._begin_rests(again, tick, self.cur.clip[again])
+            if not go.any():
+                return
+            keep = np.flatnonzero(go)
+            slots, n = slots[keep], keep.size
+            cands, supp, is_supp, held = cands[keep], supp[keep], is_supp[keep], held[keep]
+            pos, col, compatible = pos[keep], col[keep], compatible[keep]
+            gaps = None if gaps is None else gaps[keep]
+            avoid = avoid[keep]
+        shift = np.zeros_like(cands)
+        matched = np.zeros(n, bool)
+        sh = np.flatnonzero(any_rows(cands))  # (a supplemental-only row has none)
+        if sh.size:
+            cs = cands[sh]
+            shift[sh], matched[sh] = eligible_words(
+                prefer_rows(cs, cs & compatible[sh]), self.emotion[slots[sh]], t.words,
+                t.clip_performer[held[sh]], avoid[sh],
+            )  # fmt: skip
         pool_words = np.where(is_supp[:, None], supp, shift)
         k = self.streams.integers(slots, count_rows(pool_words))
         rows = np.arange(n)
@@ -636,7 +704,7 @@ class Crowd:
         track's position now (``_track_pos``)."""
         cur, prev, fs = self.cur, self.prev, self.feet
         # The outgoing track keeps playing (clamped at its end) during the fade.
-        for name in ("clip", "rate", "yaw", "off"):
+        for name in ("clip", "rate", "yaw", "off", "sway"):
             getattr(prev, name)[slots] = getattr(cur, name)[slots]
         prev.pos0[slots] = pos
         prev.t0[slots] = tick
@@ -666,6 +734,7 @@ class Crowd:
         cur.t0[slots] = tick
         cur.rate[slots] = rate
         cur.yaw[slots] = yaw
+        cur.sway[slots] = self.params.sway[slots]
         off = np.zeros((slots.size, 3))
         off[:, 0] = mx - (c * tx + sn * tz)
         off[:, 2] = mz - (-sn * tx + c * tz)
@@ -713,11 +782,12 @@ class Crowd:
         # noise on the principal components (only for characters with level of detail 0).
         coef = self._coefficients(idx, rows, tick, moving)
         ov = self._overlay_rows(idx, overlay)
+        self._wander_feet(tick)
 
         # 4. Poses, chunk by chunk: one matrix product, then the element-wise pipeline.
         out = T.Output.empty(n, q16=self.kernels.packs_q16)
         state = T.State(self.cur, self.prev, self.blend_start, self.blend_ticks, self.heading,
-                        self.position, self.feet)  # fmt: skip
+                        self.position, self.feet, self.pose_ref)  # fmt: skip
         with _blas_single_thread():
             buf = np.empty((min(n, T.CHUNK), self.basis.shape[1]), np.float32)
             for a in range(0, n, T.CHUNK):
@@ -729,6 +799,34 @@ class Crowd:
                                 out.q16)  # fmt: skip
         self._fresh.clear()
         return self.last_poses
+
+    def _foot_rows(self) -> NDArray[np.int64]:
+        """The slots whose planted feet wander (level of detail 0, ``foot_amp > 0``),
+        ascending, kept until ``_relayout``."""
+        if self._foot_cache is None:
+            idx = self._layout()[0]
+            self._foot_cache = idx[(self.lod[idx] == 0) & (self.params.foot_amp[idx] > 0)]
+        return self._foot_cache
+
+    def _wander_feet(self, tick: int) -> None:
+        """Move the planted feet of ``_foot_rows`` by the change of their wander (fractal
+        noise of ``foot_amp`` metres per axis, ``FOOT_FREQ``) since the last tick: the IK
+        keeps them on their target, so they creep by millimetres as people's do."""
+        sel = self._foot_rows()
+        if not sel.size:
+            return
+        amp = np.repeat(self.params.foot_amp[sel, None] / FRACTAL_STD, 4, axis=1)
+        off = np.empty((sel.size, 4), np.float32)
+        self.kernels.noise_coefficients(tick / self.tick_rate, FOOT_FREQ, np.ones(sel.size),
+                                        self.foot_phase[sel], amp, off)  # fmt: skip
+        new = off.astype(np.float64)
+        d = (new - self.foot_off[sel]).reshape(-1, 2, 2)  # (m, foot, x/z)
+        self.foot_off[sel] = new
+        locked = self.feet.locked[sel]
+        lock = self.feet.lock[sel]
+        lock[..., 0] += np.where(locked, d[..., 0], 0.0)
+        lock[..., 2] += np.where(locked, d[..., 1], 0.0)
+        self.feet.lock[sel] = lock
 
     def last_expmap(self, slots: NDArray[np.int64]) -> NDArray[np.float32]:
         """``(n, J, 3)`` float32 exp maps of the characters in ``slots (n,)`` at their last

@@ -25,6 +25,9 @@ RANGES: dict[str, tuple[float, float]] = {
     "blend_time": (0.0, 60.0),
     "emotion_tau": (0.0, 3600.0),
     "emotional_posture": (0.0, 1.0),
+    "sway": (0.0, 3.0),
+    "foot_motion": (0.0, 0.05),
+    "individuality": (0.0, 3.0),
 }
 #: Longest ``name`` and performer name; most performers one profile may name.
 MAX_NAME_LENGTH = 128
@@ -59,6 +62,18 @@ class Profile:
         blend_time: cross-fade between clips, seconds.
         emotion_tau: time constant of emotion smoothing, seconds (0 = jump).
         emotional_posture: weight of the emotional resting-posture offsets (0..1).
+        sway: scale of the pelvis's sideways travel in balance shifts (1 = as the clips
+            were recorded; the legs follow by IK, the feet stay planted).
+        foot_motion: standard deviation of the slow wander of each planted foot, metres
+            (people's planted feet are never quite still: 0 locks them).
+        one_performer: each character keeps to the clips of one performer (drawn from its
+            seed among those who recorded balance shifts), as a person stays one person;
+            ignored when ``performers`` is given.
+        individuality: how much characters sharing this profile differ from each other:
+            each character's sway, pauses, noise amplitude and tempo, foot motion and speed are
+            this profile's values times ``exp(individuality * spread * z)``, ``z`` a
+            standard normal drawn once per character from its seed, ``spread`` the
+            spread of real people (``calibration.TRAIT_SPREAD``); 0 makes them alike.
     """
 
     name: str = "default"
@@ -75,6 +90,10 @@ class Profile:
     blend_time: float = 0.5
     emotion_tau: float = 1.0
     emotional_posture: float = 1.0
+    sway: float = 1.0
+    foot_motion: float = 0.0
+    one_performer: bool = False
+    individuality: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or len(self.name) > MAX_NAME_LENGTH:

@@ -38,6 +38,9 @@ class Tracks(SlotArrays):
         rate: ``(C,)`` float64 frames per tick.
         yaw: ``(C,)`` float64 clip -> character space rotation about +Y, radians.
         off: ``(C, 3)`` float64 clip -> character space translation, metres.
+        sway: ``(C,)`` float64 the character's sway, 1 = as recorded: the scale of the
+            root's horizontal position in clip space (about the clip's mean feet
+            midpoint) and of the joints' departure from ``State.pose_ref``.
     """
 
     clip: NDArray[np.int64]
@@ -46,12 +49,13 @@ class Tracks(SlotArrays):
     rate: NDArray[np.float64]
     yaw: NDArray[np.float64]
     off: NDArray[np.float64]
+    sway: NDArray[np.float64]
 
     @classmethod
     def empty(cls, n: int) -> Tracks:
         return cls(
             np.zeros(n, np.int64), np.zeros(n), np.zeros(n, np.int64), np.zeros(n),
-            np.zeros(n), np.zeros((n, 3)),
+            np.zeros(n), np.zeros((n, 3)), np.ones(n),
         )  # fmt: skip
 
 
@@ -84,7 +88,9 @@ class State:
     """What ``pose_chunk`` reads and updates of the crowd, by slot (capacity ``C``).
 
     ``blend_start``/``blend_ticks`` ``(C,)`` int64 (cross-fade start tick and length);
-    ``heading`` ``(C,)`` float64 radians; ``position`` ``(C, 3)`` float64 metres.
+    ``heading`` ``(C,)`` float64 radians; ``position`` ``(C, 3)`` float64 metres;
+    ``pose_ref`` ``(C, J, 3)`` float32 exp maps: the pose a track's ``sway`` scales the
+    joints below the root about (the character's performer's mean resting pose).
     """
 
     cur: Tracks
@@ -94,6 +100,7 @@ class State:
     heading: NDArray[np.float64]
     position: NDArray[np.float64]
     feet: FootState
+    pose_ref: NDArray[np.float32]
 
 
 @dataclass(frozen=True)
