@@ -60,6 +60,10 @@ BEHAVIOURS: dict[str, tuple[tuple[str, ...], tuple[str, ...], tuple[str, ...]]] 
     "speech": (("start", "end"), (), ()),
     "wait": (("start", "end"), (), ("max-wait",)),
     "faceLexeme": (("start", "attackPeak", "relax", "end"), ("lexeme",), ("amount",)),
+    # BML 1.0's faceFacs (STANDARDS.md: au, side, amount); faceShift, a lasting faceLexeme
+    # (posecast also takes an au for it)
+    "faceFacs": (("start", "attackPeak", "relax", "end"), ("au",), ("side", "amount")),
+    "faceShift": (("start", "end"), (), ("lexeme", "au", "side", "amount")),
     "locomotion": (("start", "end"), ("target",), ("manner",)),
 }  # fmt: skip
 MODES = {"LEFT_HAND", "RIGHT_HAND", "BOTH_HANDS"}

@@ -226,12 +226,14 @@ DOCS: list[Doc] = [
          '<headDirectionShift id="hd" target="-1,0,1" start="5"/>'
          '<posture id="ps" start="0.1"><pose lexeme="DEJECTED"/></posture>'
          '<postureShift id="pz" start="1"><stance type="STANDING"/></postureShift>'
-         '<wait id="w1" max-wait="0.5" start="2"/>'
-         '<faceLexeme id="f1" lexeme="smile" attackPeak="speech1:tm2"/>',
+         '<wait id="w1" max-wait="0.5" start="2"/><faceLexeme id="f1" lexeme="smile" '
+         'attackPeak="speech1:tm2"/><faceFacs id="f2" au="12" side="LEFT" start="1"/>'
+         '<faceShift id="f3" lexeme="RAISE_BROWS" start="2"/><locomotion id="l1" target="door"/>',
          [("bml1:g1:stroke", "==", "bml1:speech1:tm2"), ("bml1:h1:stroke", "==",
                                                           "bml1:speech1:tm3"),
           ("bml1:p1:start", "==", 3.0), ("bml1:w1:end", "==", 2.5),
-          ("bml1:f1:attackPeak", "==", "bml1:speech1:tm2")]),
+          ("bml1:f1:attackPeak", "==", "bml1:speech1:tm2"), ("bml1:f2:start", "==", 1.0)],
+         dropped=("bml1:l1",)),
     _one("a required behaviour that cannot be created: refused", "feedback",
          '<gesture id="g1" lexeme="BEAT"/><required><gesture id="g2" lexeme="juggle"/>'
          '</required>', [], outcome=("rejected",)),
