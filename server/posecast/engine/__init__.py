@@ -1,7 +1,7 @@
 """The animation engine: pure numpy, no I/O, no clock, no sockets, no asyncio.
 
 Arrays in, arrays out; randomness from seeded per-character generators; the tick number is
-the clock. Four wings, each importing only the ones before it (``tests/engine/
+the clock. Five wings, each importing only the ones before it (``tests/engine/
 test_architecture.py`` checks this and that no import cycle exists anywhere):
 
 1. ``core``: rotations (quaternions, exponential maps), kinematics, leg IK, the canonical
@@ -16,11 +16,14 @@ test_architecture.py`` checks this and that no import cycle exists anywhere):
 3. ``idle``: the crowd as arrays (``crowd.Crowd.step`` is the tick), decisions and clip
    selection, the idle library, profiles, idle-quality measures; ``kernels/`` holds the
    batched pose pipeline (``types``, the numpy ``reference``, the numba ``compiled``).
-4. ``gesture``: the BML realizer (blocks -> timed gesture layers and feedback events),
-   behaviours, the scheduler, gesture layers, the lexicon, procedural gestures, the
-   dependent-joint filter.
+4. ``face``: every character's face (FACS action units -> the 52 ARKit blendshapes,
+   emotion prototypes, micro-motion, blinks, eyes, timed face behaviours, speech visemes;
+   ``face.model.Face.step``, after the body).
+5. ``gesture``: the BML realizer (blocks -> timed gesture layers, face rows and feedback
+   events), behaviours, the scheduler, gesture layers, the lexicon, procedural gestures,
+   the dependent-joint filter.
 
-``simulation.Simulation`` (between ``idle`` and ``gesture``) is the front door: a crowd
-with a character roster, stepped one tick at a time; ``gesture.realizer.Realizer`` wraps it
-with BML.
+``simulation.Simulation`` (between ``face`` and ``gesture``) is the front door: a crowd
+and its faces with a character roster, stepped one tick at a time;
+``gesture.realizer.Realizer`` wraps it with BML.
 """
