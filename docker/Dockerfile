@@ -25,6 +25,7 @@ RUN pip install --no-cache-dir '.[usd,fast]'
 ENV NUMBA_CACHE_DIR=/var/cache/posecast/numba
 RUN mkdir -p "$NUMBA_CACHE_DIR" \
  && python -c 'import posecast.engine.idle.kernels.compiled' \
+ && python -c 'from posecast.engine.face.model import Face; Face(backend="numba")' \
  && chmod -R a+rwX /var/cache/posecast
 
 # Inside a container the daemon must bind all interfaces; API keys are then required
