@@ -97,7 +97,7 @@ def load_object(data: Data, max_bytes: int = MAX_MESSAGE_BYTES) -> dict[str, Any
     mtype = obj.get("type")
     named = isinstance(mtype, str) and 0 < len(mtype) <= 32 and mtype.isidentifier()
     try:
-        check_json_value(obj, mtype if named else "message", 0)
+        check_json_value(obj, str(mtype) if named else "message", 0)
     except ProtocolError as e:
         # the answer still names the message's request id when it has a usable one
         rid = obj.get("request_id", obj.get("id") if mtype in ("ping", "pong") else None)
