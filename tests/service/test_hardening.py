@@ -491,3 +491,78 @@ def test_every_number_of_the_socket_messages_refuses_hostile_values(
         assert name in ans["message"], (name, bad, ans["message"])
     after = httpx.get(f"{service.url}/v1/characters/{cid}", headers=_h(ADMIN_KEY)).json()
     assert after == before
+
+
+def test_the_requests_that_used_to_break_the_server_are_refused(serve: Any) -> None:
+    """Issue 17, findings 1, 2 and 8, the requests as the issue gives them: NaN speed
+    (the process segfaulted ~5 s later), 1e39 and 1e300 positions, headings and noise
+    (every subscriber got 0 frames/s), deeply nested JSON (500 and a traceback), 300 KiB
+    of BML (REST took 900 KiB where the socket caps 256 KiB), an 11-day block. Each gets
+    a precise 4xx; afterwards the server still streams at its rate and is healthy."""
+    import asyncio
+
+    from posecast_client import connect
+
+    open_server: RunningServer = serve()  # default limits: 1 MiB bodies, 100 requests/s
+    url = open_server.url
+    nan_body = b'{"id": "x", "profile": {"speed": NaN}}'
+    deep = b"[" * 100_000 + b"]" * 100_000
+    nested = b'{"a":' * 40 + b"1" + b"}" * 40
+    xml = b'<bml xmlns="http://www.bml-initiative.org/bml/bml-1.0" id="big">' + (
+        b"<!-- padding -->" * 20_000) + b'<gesture id="g" lexeme="beat"/></bml>'  # fmt: skip
+    json_h = {"content-type": "application/json"}
+    with httpx.Client(base_url=url, timeout=20.0) as c:
+        assert c.post("/v1/characters", json={"id": "victim"}).status_code == 201
+        cases = [
+            (c.post("/v1/characters", content=nan_body, headers=json_h), 422, "profile.speed"),
+            (c.patch("/v1/characters/victim", content=b'{"profile": {"speed": NaN}}',
+                     headers=json_h), 422, "profile.speed"),
+            (c.post("/v1/characters", json={"id": "a", "position": [1e39, 0, 0]}), 422,
+             "position.0"),
+            (c.post("/v1/characters", json={"id": "a", "position": [0, 1e300, 0]}), 422,
+             "position.1"),
+            (c.post("/v1/characters", json={"id": "a", "heading": 1e300}), 422, "heading"),
+            (c.post("/v1/characters", json={"id": "a", "profile": {"noise_amplitude": 1e300}}),
+             422, "profile.noise_amplitude"),
+            (c.post("/v1/characters", json={"id": "a", "profile": {"performers": [1, 2,
+             {"a": 1}]}}), 422, "profile.performers.0"),
+            (c.post("/v1/characters", json={"id": "a", "profile": {"blend_time": True}}), 422,
+             "profile.blend_time"),
+            (c.post("/v1/characters/victim/bml", content=deep, headers=json_h), 400,
+             "nested too deeply"),
+            (c.put("/v1/characters/victim/emotion", content=deep, headers=json_h), 400,
+             "nested too deeply"),
+            (c.post("/v1/characters", content=deep, headers=json_h), 400, "nested too deeply"),
+            (c.post("/v1/characters/victim/bml", content=nested, headers=json_h), 422,
+             "deeper than 32"),
+            (c.post("/v1/characters/victim/bml", content=xml,
+                    headers={"content-type": "application/xml"}), 413, "262144"),
+            (c.post("/v1/characters/victim/bml", json={"id": "days", "behaviors": [
+                {"type": "wait", "id": "w", "max-wait": 11 * 86400}]}), 422, "600 s"),
+        ]  # fmt: skip
+        for r, status, word in cases:
+            assert r.status_code == status, (word, r.status_code, r.text[:300])
+            assert word in r.json()["error"]["message"], (word, r.json())
+        names = [ch["id"] for ch in c.get("/v1/characters").json()["characters"]]
+        assert names == ["victim"]
+
+    async def stream() -> int:
+        client = await connect(url)
+        await client.subscribe("all", encoding="q16")
+        n = 0
+        t_end = time.monotonic() + 6.0  # the segfault came ~5 s after the request
+        async for _ in client.frames(timeout=5.0):
+            n += 1
+            if time.monotonic() > t_end:
+                break
+        await client.close()
+        return n
+
+    import time
+
+    assert asyncio.run(stream()) >= 0.8 * 30 * 6
+    h = httpx.get(f"{url}/v1/health").json()
+    assert h["status"] == "ok", h
+    assert open_server.proc.poll() is None
+    assert "Traceback" not in open_server.log()
+    open_server.stop()

@@ -196,6 +196,8 @@ class PosecastClient:
         table: the character table (index -> id), kept up to date.
         frames_dropped: frames dropped here because the consumer fell behind.
         bye: the server's last message before it closed the socket, if any.
+        warnings: the last 256 ``warning`` messages (``frames_dropped``,
+            ``character_reset``, ...), oldest first.
     """
 
     def __init__(
@@ -217,6 +219,7 @@ class PosecastClient:
         self.frames_received = 0
         self.bye: dict[str, Any] | None = None
         self.errors: list[dict[str, Any]] = []
+        self.warnings: deque[dict[str, Any]] = deque(maxlen=256)
         self._queue: deque[Frame] = deque(maxlen=queue_size)
         self._frame_ready = asyncio.Event()
         self._pending: dict[str | int, asyncio.Future[dict[str, Any]]] = {}
@@ -303,6 +306,8 @@ class PosecastClient:
             self._on_feedback(msg)
         elif kind == "bye":
             self.bye = msg
+        elif kind == "warning":
+            self.warnings.append(msg)
         elif kind == "error" and msg.get("request_id") not in self._pending:
             self.errors.append(msg)
         rid = msg.get("request_id") if kind != "pong" else msg.get("id")

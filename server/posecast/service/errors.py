@@ -126,6 +126,10 @@ def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400 and exc.detail == "There was an error parsing the body":
+            cause = exc.__cause__  # FastAPI's wrapper of what the JSON parser raised
+            why = "nested too deeply" if isinstance(cause, RecursionError) else str(cause)
+            return answer(400, ErrorCode.MALFORMED_JSON, f"invalid JSON: {why}")
         codes = {404: ErrorCode.NOT_FOUND, 405: ErrorCode.METHOD_NOT_ALLOWED}
         msg = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
         if exc.status_code == 404 and msg == "Not Found":
