@@ -431,3 +431,18 @@ def test_posecast_realize_scene_points_and_xml_feedback(tmp_path: Path) -> None:
         with pytest.raises(SceneError, match=why):
             load_scene(scene)
         assert main(["realize", "--bml", str(doc), "--scene", str(scene)]) == 2
+
+
+@pytest.mark.parametrize("kind", ["before", "after", "synchronize"])
+def test_a_constraint_on_a_sync_point_the_behaviour_lacks_is_left_out(
+    starter_db: MotionDB, kind: str
+) -> None:
+    # found by the fuzz: ``g1:stroke:2`` of a gesture with one stroke raised KeyError
+    sim, r = _world(starter_db)
+    res = r.submit(_bml('<gesture id="g1" lexeme="BEAT"/><gesture id="g2" lexeme="BEAT"/>'
+                        f'<constraint id="c1"><{kind} ref="g1:stroke:2"><sync ref="g2:stroke"/>'
+                        f'</{kind}></constraint>', "bk"))  # fmt: skip
+    assert any("no sync point stroke:2" in w.description for w in res.warnings)
+    assert {b for p in res.predictions for b in p.behaviors} == {"g1", "g2"}
+    for _ in range(90):
+        sim.step()

@@ -591,10 +591,27 @@ class Realizer:
             timings.append(Timing(p.beh.id, p.names, p.natural, p.flexible, p.free, pins,
                                   _stiff(p.names)))  # fmt: skip
         relations: list[Relation] = []
+        names_of = {p.beh.id: set(p.names) for p in plans}
+
+        def conv_sync(r: SyncRefLike, where: str) -> Ref | None:
+            """A constraint's sync point, or None (warned) where its behaviour lacks it."""
+            ref = conv(r, where)
+            if (
+                ref is not None
+                and ref.behavior is not None
+                and ref.sync not in names_of.get(ref.behavior, ())
+            ):
+                warns.extend(WarningEvent(where, "IMPOSSIBLE_TO_SCHEDULE",
+                                          f"{ref.behavior} has no sync point {ref.sync}; it is "
+                                          "left out of the constraint", c)
+                             for c in chars)  # fmt: skip
+                return None
+            return ref
+
         for c in block.constraints:
             where = f"{bid}:{c.id}" if c.id else bid
-            targets = tuple(x for x in (conv(t, where) for t in c.targets) if x is not None)
-            ref = conv(c.ref, where) if c.ref is not None else None
+            targets = tuple(x for x in (conv_sync(t, where) for t in c.targets) if x is not None)
+            ref = conv_sync(c.ref, where) if c.ref is not None else None
             whole = len(targets) == len(c.targets) and (ref is None) == (c.ref is None)
             if not whole and getattr(c, "required", False):
                 lost.add(f"#{len(relations)}")
