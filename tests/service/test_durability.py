@@ -260,3 +260,55 @@ def test_an_unusable_state_directory_is_a_clear_error(
     b: RunningServer = serve(flag, str(blocker / "state"))
     assert b.proc.wait(60) == 2
     assert "state directory" in b.log()
+
+
+def test_scene_points_vmc_targets_and_recordings_survive(serve: Any, tmp_path: Path) -> None:
+    """Scene points, VMC targets added over REST and finished recordings (with their take)
+    come back after SIGTERM; a recording still running at a kill -9 comes back failed."""
+    state = tmp_path / "state"
+    a: RunningServer = serve("--state-dir", str(state))
+    with httpx.Client(base_url=a.url, timeout=30.0) as c:
+        assert c.post("/v1/characters", json={"id": "rec-me"}).status_code == 201
+        r = c.put("/v1/scene/points/stage", json={"position": [1.0, 1.6, 2.5]})
+        assert r.status_code == 200, r.text
+        r = c.post("/v1/vmc", json={"host": "127.0.0.1", "port": 39981, "character": "rec-me"})
+        assert r.status_code == 201, r.text
+        vmc_id = r.json()["id"]
+        rec = c.post("/v1/recordings", json={"characters": ["rec-me"], "seconds": 0.5}).json()
+        done = c.get(f"/v1/recordings/{rec['id']}", params={"wait": 10}).json()
+        assert done["status"] == "done" and done["frames"] == 15
+        bvh = c.get(f"/v1/recordings/{rec['id']}/export", params={"format": "bvh"}).text
+    assert a.stop() == 0
+
+    b: RunningServer = serve("--state-dir", str(state))
+    with httpx.Client(base_url=b.url, timeout=30.0) as c:
+        assert c.get("/v1/scene/points").json() == {"points": {"stage": [1.0, 1.6, 2.5]}}
+        senders = c.get("/v1/vmc").json()
+        assert [(s["id"], s["port"], s["character"]) for s in senders] == [
+            (vmc_id, 39981, "rec-me")]  # fmt: skip
+        again = c.get(f"/v1/recordings/{rec['id']}").json()
+        assert {k: again[k] for k in ("status", "frames", "characters", "first_frame")} == {
+            k: done[k] for k in ("status", "frames", "characters", "first_frame")}  # fmt: skip
+        assert c.get(f"/v1/recordings/{rec['id']}/export",
+                     params={"format": "bvh"}).text == bvh  # fmt: skip
+        # a gaze at the restored point is scheduled (the realizer knows the target)
+        r = c.post("/v1/characters/rec-me/bml", json={"id": "look", "behaviors": [
+            {"type": "gaze", "id": "g", "target": "stage"}]})  # fmt: skip
+        assert r.status_code == 202 and not r.json()["warnings"], r.text
+        long = c.post("/v1/recordings", json={"characters": ["rec-me"], "seconds": 30}).json()
+        time.sleep(1.0)
+    assert b.kill() == -9
+
+    c2: RunningServer = serve("--state-dir", str(state))
+    with httpx.Client(base_url=c2.url, timeout=30.0) as c:
+        failed = c.get(f"/v1/recordings/{long['id']}").json()
+        assert failed["status"] == "failed" and "stopped" in failed["error"]
+        assert c.get(f"/v1/recordings/{rec['id']}").json()["status"] == "done"
+        assert c.delete(f"/v1/vmc/{vmc_id}").status_code == 204
+        assert c.delete(f"/v1/recordings/{rec['id']}").status_code == 204
+    c2.stop()
+    d: RunningServer = serve("--state-dir", str(state))
+    with httpx.Client(base_url=d.url, timeout=30.0) as c:
+        assert c.get("/v1/vmc").json() == []
+        assert c.get(f"/v1/recordings/{rec['id']}").status_code == 404
+    d.stop()
