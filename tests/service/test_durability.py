@@ -312,3 +312,20 @@ def test_scene_points_vmc_targets_and_recordings_survive(serve: Any, tmp_path: P
         assert c.get("/v1/vmc").json() == []
         assert c.get(f"/v1/recordings/{rec['id']}").status_code == 404
     d.stop()
+
+
+def test_a_damaged_snapshot_costs_the_motion_only(serve: Any, tmp_path: Path) -> None:
+    """A snapshot that cannot be read (damaged, or of another database) is ignored: the
+    characters come back from their records, starting afresh."""
+    state = tmp_path / "state"
+    a: RunningServer = serve("--state-dir", str(state))
+    httpx.post(f"{a.url}/v1/characters", json=_body(1))
+    before = _characters(a.url)
+    assert a.stop() == 0
+    (state / "blobs" / SNAPSHOT_BLOB).write_bytes(b"PK\x03\x04 not a zip at all")
+    b: RunningServer = serve("--state-dir", str(state))
+    assert _characters(b.url) == before
+    h = httpx.get(f"{b.url}/v1/health").json()
+    assert h["status"] == "ok" and h["state"]["restored_from_tick"] is None
+    assert "engine snapshot cannot be used" in b.log()
+    b.stop()

@@ -37,7 +37,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from posecast.engine.core.feedback import BlockEvent, WarningEvent
-from posecast.engine.idle.persist import SnapshotError
 from posecast.engine.idle.profile import Profile
 from posecast.engine.simulation import Simulation
 
@@ -190,13 +189,17 @@ class Durability:
         blob = store.get_blob(SNAPSHOT_BLOB)
         if blob is not None:
             try:
-                sim.restore(decode_snapshot(blob))
+                arrays = decode_snapshot(blob)
+                # tried on a scratch simulation first: a snapshot that does not fit (another
+                # database, tick rate or format; a damaged file) leaves the engine as it is
+                probe = Simulation(sim.db, tick_rate=sim.tick_rate, seed=sim.seed,
+                                   library=sim.library, backend="numpy")  # fmt: skip
+                probe.restore(arrays)
+                sim.restore(arrays)
                 self.snapshot_tick = sim.tick
-            except (SnapshotError, KeyError, ValueError, OSError) as e:
-                log.warning("state: the engine snapshot cannot be used (%s); characters "
-                            "start afresh", e)  # fmt: skip
-                for cid in list(sim.characters):
-                    sim.remove_character(cid)
+            except Exception as e:  # (SnapshotError, a bad zip, a missing array, ...)
+                log.warning("state: the engine snapshot cannot be used (%s: %s); characters "
+                            "start afresh", type(e).__name__, e)  # fmt: skip
         self._reconcile(sim, specs)
         st.host.adopt()
         for cid, spec in specs.items():

@@ -139,6 +139,8 @@ class SqliteStore:
         except OSError as e:
             raise StoreError(f"state directory {self.dir}: {e.strerror or e}") from None
         self._lock_file = self._lock()
+        for tmp in (self.dir / "blobs").rglob(".*.tmp"):  # a blob being written at a crash
+            tmp.unlink(missing_ok=True)
         self._mutex = threading.Lock()
         try:
             self._db = sqlite3.connect(
