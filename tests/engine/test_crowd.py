@@ -63,7 +63,8 @@ def test_pause_law_with_and_without_adaptation(starter_db: MotionDB, lib: IdleLi
     for adapt in (True, False):
         for e_a in (-1.0, 0.0, 1.0):
             prof = Profile(pause_min=p_m, pause_offset=p_o, adapt_pause=adapt,
-                           supplemental_rate=0.0, noise_amplitude=0.0)  # fmt: skip
+                           supplemental_rate=0.0, noise_amplitude=0.0,
+                           individuality=0.0, speed=1.0, blend_time=0.5)  # fmt: skip
             for _ in range(60):
                 slot = crowd.add(len(groups), prof, emotion=(0.0, e_a), lod=1)
                 groups[slot] = (adapt, e_a)
@@ -87,7 +88,7 @@ def test_pause_law_with_and_without_adaptation(starter_db: MotionDB, lib: IdleLi
 
 def test_rest_lengths_lie_in_the_law_interval(starter_db: MotionDB, lib: IdleLibrary) -> None:
     crowd = Crowd(starter_db, library=lib, record_events=True)
-    prof = Profile(pause_min=1.0, pause_offset=3.0, alpha=1.5, beta=0.5)
+    prof = Profile(pause_min=1.0, pause_offset=3.0, alpha=1.5, beta=0.5, individuality=0.0)
     for i in range(20):
         crowd.add(i, prof, emotion=(0.0, 0.5), lod=1)
     run(crowd, 30 * 30)
@@ -101,7 +102,7 @@ def test_level_of_detail_switches_noise_off(starter_db: MotionDB, lib: IdleLibra
     quiet = Crowd(starter_db, library=lib)
     near = Crowd(starter_db, library=lib)
     far.add(3, Profile(), lod=2)
-    quiet.add(3, Profile(noise_amplitude=0.0))
+    quiet.add(3, Profile(noise_amplitude=0.0, foot_motion=0.0))
     near.add(3, Profile())
     rf, rq, rn = run(far, 200), run(quiet, 200), run(near, 200)
     assert all(np.array_equal(a.rotations, b.rotations) for a, b in zip(rf, rq, strict=True))
@@ -135,12 +136,18 @@ def test_membership_lod_and_profile_changes_reach_the_next_tick(
 
 
 def test_rest_is_alive_but_feet_stay_planted(starter_db: MotionDB, lib: IdleLibrary) -> None:
+    """During a rest the posture varies; planted feet stay (foot_motion 0) or creep by
+    millimetres (foot_motion 4 mm: their wander), never more."""
     crowd = Crowd(starter_db, library=lib)
-    crowd.add(11, Profile(pause_min=30.0, pause_offset=0.0))
+    rest = Profile(pause_min=30.0, pause_offset=0.0, individuality=0.0)
+    crowd.add(11, rest.updated(foot_motion=0.0))
+    crowd.add(11, rest.updated(foot_motion=0.004), position=(2.0, 0.0, 0.0))
     poses = run(crowd, 300)[30:]  # skip the IK ramp-in
-    feet = np.stack([p.feet[0] for p in poses])
+    feet = np.stack([p.feet for p in poses])
     rot = np.stack([p.rotations[0] for p in poses])
-    assert np.abs(feet - feet[0]).max() < 0.01  # metres
+    still = np.abs(feet[:, 0] - feet[0, 0]).max()
+    creep = np.linalg.norm(feet[:, 1] - feet[0, 1], axis=-1).max()
+    assert still < 0.001 and 0.001 < creep < 0.02  # metres
     assert R.quat_angle(rot[0], rot).max() > 0.005  # the posture varies (radians)
 
 

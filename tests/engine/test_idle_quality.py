@@ -59,7 +59,7 @@ def test_no_pops_at_clip_junctions(db: MotionDB, sim: tuple[Crowd, Q.Recording])
 
 
 def test_feet_do_not_slide(db: MotionDB, sim: tuple[Crowd, Q.Recording]) -> None:
-    _, rec = sim
+    crowd, rec = sim
     rest = Q.rest_foot_motion(rec)
     shift = Q.shift_foot_slide(rec, db)
     src_rest = Q.source_rest_foot_motion(db)
@@ -72,20 +72,25 @@ def test_feet_do_not_slide(db: MotionDB, sim: tuple[Crowd, Q.Recording]) -> None
           f"{np.median(src_shift) * 100:.2f} / max {src_shift.max() * 100:.2f} cm")  # fmt: skip
     assert rest.size > 100 and shift.size > 50
     # The first rest of each character starts before the IK has ramped in: skip 10 ticks.
-    assert Q.rest_foot_motion(rec, skip=10).max() < 0.01
-    assert shift.max() < 0.03
+    # Planted feet wander by ``Profile.foot_motion`` (a few millimetres) and no more.
+    wander = 4.0 * float(crowd.params.foot_amp[crowd.slots()].max())
+    assert Q.rest_foot_motion(rec, skip=10).max() < 0.01 + wander
+    assert shift.max() < 0.03 + wander
 
 
 def test_posture_variation_matches_real_rests(db: MotionDB, sim: tuple[Crowd, Q.Recording]) -> None:
+    """Within a rest the posture varies of the order of the database's rest clips: at
+    least half, at most five times as much. (Not per unit of noise amplitude any more:
+    the amplitude is calibrated to whole genuine recordings, ``posecast evaluate idle``
+    holds it to real people, while the segmenter picks REST clips for their stillness, a
+    centre of mass under 4 cm/s and feet within 1 cm, which underestimates how much people
+    move while they wait.)"""
     _, rec = sim
-    # Only characters whose noise amplitude is 1 (the default preset) compare directly.
-    crowd, _ = sim
     ours = Q.within_rest_pc_spread(rec)
     real = Q.source_rest_pc_spread(db, k=ours.size)
-    amp = crowd.params.noise_amp[crowd.slots()]
-    ratio = ours / real / float(np.sqrt(np.mean(amp**2)))
-    print("PC spread ratio (ours / real, per unit amplitude):", np.round(ratio, 2))
-    assert np.all((ratio >= 0.5) & (ratio <= 2.0))
+    ratio = ours / real
+    print("PC spread ratio (ours / real):", np.round(ratio, 2))
+    assert np.all((ratio >= 0.5) & (ratio <= 5.0))
 
 
 def test_emotion_selects_matching_transitions(db: MotionDB, lib: IdleLibrary) -> None:
@@ -107,8 +112,8 @@ def test_emotion_selects_matching_transitions(db: MotionDB, lib: IdleLibrary) ->
     for emotion, want_match in ((inside, True), (outside, False)):
         crowd = Crowd(db, library=lib, record_events=True)
         for i in range(30):
-            crowd.add(i, Profile(pause_min=0.5, pause_offset=1.0, supplemental_rate=0.0),
-                      emotion=emotion, lod=1)  # fmt: skip
+            crowd.add(i, Profile(pause_min=0.5, pause_offset=1.0, supplemental_rate=0.0,
+                                 one_performer=False), emotion=emotion, lod=1)  # fmt: skip
         for t in range(1, 30 * 60):
             crowd.step(t)
         shifts = [e for e in crowd.events if e.kind == "shift"]

@@ -37,10 +37,13 @@ def _run(db: MotionDB, lib: IdleLibrary, backend: str, n: int, ticks: int) -> li
 def _assert_same(a: list[Poses], b: list[Poses]) -> None:
     for pa, pb in zip(a, b, strict=True):
         dq = np.abs(pa.rotations - pb.rotations)
-        assert np.minimum(dq, np.abs(pa.rotations + pb.rotations)).max() < 2e-6, pa.tick
-        np.testing.assert_allclose(pa.expmap, pb.expmap, atol=4e-6)
-        np.testing.assert_allclose(pa.root_pos, pb.root_pos, atol=4e-6)
-        np.testing.assert_allclose(pa.feet, pb.feet, atol=4e-6)
+        # (3e-6: the default profile's posture noise is three times the old one's, so are
+        # its exp maps' float32 roundings)
+        assert np.minimum(dq, np.abs(pa.rotations + pb.rotations)).max() < 3e-6, pa.tick
+        np.testing.assert_allclose(pa.expmap, pb.expmap, atol=6e-6)
+        # scene positions hundreds of metres out: float32 rounding (1-2 ulp) on top
+        np.testing.assert_allclose(pa.root_pos, pb.root_pos, atol=4e-6, rtol=2.5e-7)
+        np.testing.assert_allclose(pa.feet, pb.feet, atol=4e-6, rtol=2.5e-7)
 
 
 def test_chunks_bigger_than_the_compiled_rows_are_split(

@@ -56,6 +56,11 @@ def register(sub: Any) -> None:
     b.add_argument("--workers", type=int, default=None, help="worker processes (default: CPUs)")
     b.add_argument("--no-progress", action="store_true", help="no progress bar")
     b.add_argument(
+        "--compact",
+        action="store_true",
+        help="keep only representative rests, write a compressed file (as the built-in one)",
+    )
+    b.add_argument(
         "--no-clean",
         action="store_true",
         help="keep isolated capture spikes (default: repair them, see db info)",
@@ -116,8 +121,9 @@ def run_build(args: argparse.Namespace) -> int:
             if args.workers is not None and args.workers < 1:
                 return _fail("build", "--workers must be at least 1")
             db = build_database(args.sources, args.manifest, progress=not args.no_progress,
-                                workers=args.workers, clean=not args.no_clean)  # fmt: skip
-        save_database(db, args.output)
+                                workers=args.workers, clean=not args.no_clean,
+                                compact=args.compact)  # fmt: skip
+        save_database(db, args.output, compact=args.compact)
     except (BuildError, BVHError, DatabaseError) as e:
         return _fail("build", str(e).splitlines()[0] if str(e) else type(e).__name__)
     except OSError as e:

@@ -61,6 +61,34 @@ def register(sub: Any) -> None:
     i.add_argument("--json", action="store_true", help="one JSON object")
     i.set_defaults(func=run_idle)
 
+    c = esub.add_parser(
+        "calibrate",
+        help="fit the idle engine's profile to real recordings (and check it leave-one-out)",
+        description="Fit the idle profile's knobs (sway, pauses, noise amplitude and tempo, "
+        "foot motion, speed) and their spread among characters to REFERENCE recordings "
+        "(engine.idle.fit), on DATABASE; with --leave-one-out, for every reference "
+        "recording: rebuild the database from --sources without that person's "
+        "recordings, fit on the others, measure against it, beside the uncalibrated "
+        "engine (baseline) in the same run.",
+    )
+    c.add_argument("reference", nargs="+", metavar="REFERENCE",
+                   help="real BVH/USD files or folders")  # fmt: skip
+    c.add_argument("--database", default=None, help="database file (default: the built-in one)")
+    c.add_argument("--leave-one-out", action="store_true",
+                   help="check the fit on each reference recording left out")  # fmt: skip
+    c.add_argument("--sources", nargs="+", default=None, metavar="DIR",
+                   help="what --leave-one-out builds its databases from (default: "
+                   "../shared/mocap/reactidle and ../shared/mocap/accad-female1, as the "
+                   "built-in database)")  # fmt: skip
+    c.add_argument("--person", default=r"^(\d+)_", metavar="REGEX",
+                   help="group 1 of this on a file name names the person (default: "
+                   "ReActIdle's leading digits)")  # fmt: skip
+    c.add_argument("--characters", type=int, default=12, help="characters per check")
+    c.add_argument("--seconds", type=float, default=120.0, help="seconds per character")
+    c.add_argument("--design", type=int, default=40, help="characters of the design run")
+    c.add_argument("--json", action="store_true", help="one JSON object")
+    c.set_defaults(func=run_calibrate)
+
 
 def _usage(p: argparse.ArgumentParser) -> int:
     p.print_help()
@@ -187,4 +215,152 @@ def run_idle(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         print(table(result))
+    return 0
+
+
+# --------------------------------------------------------------------------- calibrate
+def _person(name: str, pattern: str) -> str | None:
+    import re
+
+    m = re.search(pattern, Path(name).name)
+    return m.group(1) if m else None
+
+
+def _fold_database(sources: list[str], exclude: str | None, pattern: str) -> Any:
+    """The compact database (as the built-in one) of ``sources`` without the recordings
+    of person ``exclude``."""
+    from posecast.formats.mocapdb import MOTION_SUFFIXES, build_database
+
+    roots = [Path(s) for s in sources]
+    root = Path(*Path(roots[0]).absolute().parts[:-1]) if roots else None
+    files = sorted(str(f) for r in roots for f in r.rglob("*")
+                   if f.suffix.lower() in MOTION_SUFFIXES
+                   and (exclude is None or _person(f.name, pattern) != exclude))  # fmt: skip
+    return build_database(files, None, progress=False, compact=True, root=root)
+
+
+def _summary(takes: list[dict[str, float]]) -> dict[str, Any]:
+    return {"summary": {s.key: percentiles(x[s.key] for x in takes) for s in STATISTICS},
+            "sway_ratio": sway_ratio(takes), "takes": len(takes)}  # fmt: skip
+
+
+def calibrate(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``run_calibrate`` result (see ``--help``)."""
+    from posecast.engine.idle import fit
+    from posecast.engine.idle.library import build_library
+    from posecast.formats.database import open_database
+
+    ref = measure(args.reference)
+    real = ref["takes"]
+    db = open_database(args.database)
+    lib = build_library(db)
+    resp = fit.fit_response(fit.design(db, n=args.design, seconds=args.seconds, library=lib))
+    cal = fit.refine(db, resp, real, library=lib, n=2 * args.characters, seconds=args.seconds)
+    ours = fit.check(db, cal, args.characters, args.seconds, seed=9000, library=lib)
+    base = fit.check(db, fit.Calibration({}, {}, fit.BASELINE, {}), args.characters,
+                     args.seconds, seed=9000, library=lib)  # fmt: skip
+    out: dict[str, Any] = {
+        "calibration": cal.to_dict(),
+        "response": {"stats": list(fit.FIT_STATS), "coef": resp.coef.tolist(),
+                     "resid": resp.resid.tolist()},
+        "real": _summary(real), "ours": _summary(ours), "baseline": _summary(base),
+        "leave_one_out": None,
+    }  # fmt: skip
+    if args.leave_one_out:
+        out["leave_one_out"] = leave_one_out(args, real)
+    return out
+
+
+def leave_one_out(args: argparse.Namespace, real: list[dict[str, Any]]) -> dict[str, Any]:
+    """For each real take: fit on the others, on a database without that person, and
+    measure the calibrated engine and the baseline against the take left out."""
+    from posecast.engine.idle import fit
+    from posecast.engine.idle.library import build_library
+
+    sources = args.sources or ["../shared/mocap/reactidle", "../shared/mocap/accad-female1"]
+    folds = []
+    ours_all: list[dict[str, float]] = []
+    base_all: list[dict[str, float]] = []
+    for i, held in enumerate(real):
+        train = [t for j, t in enumerate(real) if j != i]
+        who = _person(held["name"], args.person)
+        db = _fold_database(sources, who, args.person)
+        lib = build_library(db)
+        d = fit.design(db, n=args.design, seconds=args.seconds, library=lib, seed=1000 + i)
+        cal = fit.refine(db, fit.fit_response(d), train, library=lib, n=2 * args.characters,
+                         seconds=args.seconds, seed=500 + 10 * i)  # fmt: skip
+        ours = fit.check(db, cal, args.characters, args.seconds, seed=7000 + 100 * i,
+                         library=lib)  # fmt: skip
+        base = fit.check(db, fit.Calibration({}, {}, fit.BASELINE, {}), args.characters,
+                         args.seconds, seed=7000 + 100 * i, library=lib)  # fmt: skip
+        ours_all += ours
+        base_all += base
+        fold: dict[str, Any] = {"held_out": held["name"], "person": who,
+                                # recordings of the held-out person left in the database: 0
+                                "person_sources": sum(1 for s in set(db.clip_sources)
+                                                      if who and _person(s, args.person) == who),
+                                "knobs": cal.knobs, "spread": cal.spread, "stats": {}}  # fmt: skip
+        for s in STATISTICS:
+            o = percentiles(x[s.key] for x in ours)
+            b = percentiles(x[s.key] for x in base)
+            v = float(held[s.key])
+            fold["stats"][s.key] = {
+                "real": v, "ours": o, "baseline": b,
+                "ours_covers": bool(o["p10"] <= v <= o["p90"]),
+                "baseline_covers": bool(b["p10"] <= v <= b["p90"]),
+            }  # fmt: skip
+        folds.append(fold)
+    cover = {s.key: {"ours": sum(f["stats"][s.key]["ours_covers"] for f in folds),
+                     "baseline": sum(f["stats"][s.key]["baseline_covers"] for f in folds),
+                     "of": len(folds)} for s in STATISTICS}  # fmt: skip
+    return {"folds": folds, "ours": _summary(ours_all), "baseline": _summary(base_all),
+            "real": _summary(real), "coverage": cover}  # fmt: skip
+
+
+def calibration_table(res: dict[str, Any]) -> str:
+    """The human-readable report of ``run_calibrate``."""
+
+    def trio(s: dict[str, float]) -> str:
+        return f"{_fmt(s['p10'])} / {_fmt(s['median'])} / {_fmt(s['p90'])}"
+
+    lines = [
+        "knobs  " + ", ".join(f"{k} {v:.3g}" for k, v in res["calibration"]["knobs"].items()),
+        "spread " + ", ".join(f"{k} {v:.3g}" for k, v in res["calibration"]["spread"].items()),
+    ]
+    parts = [("fit on all", res)]
+    if res["leave_one_out"]:
+        parts.append(("leave-one-out", res["leave_one_out"]))
+    for title, r in parts:
+        real = r["real"]["summary"]
+        lines.append(f"{title}: real {r['real']['takes']}, ours {r['ours']['takes']}, "
+                     f"baseline {r['baseline']['takes']} takes (p10 / median / p90)")  # fmt: skip
+        lines.append(f"{'statistic':<30}{'real':>24}{'ours':>26}{'baseline':>26}")
+        for s in STATISTICS:
+            o, b = r["ours"]["summary"][s.key], r["baseline"]["summary"][s.key]
+            ok = "*" if real[s.key]["p10"] <= o["median"] <= real[s.key]["p90"] else " "
+            row = f"{s.label:<30}{trio(real[s.key]):>24}{trio(o):>25}{ok}{trio(b):>26}"
+            if "coverage" in r:
+                cv = r["coverage"][s.key]
+                row += f"   held-out covered {cv['ours']}/{cv['of']} vs {cv['baseline']}/{cv['of']}"
+            lines.append(row)
+        ratios = [_fmt(r[k]["sway_ratio"]) for k in ("real", "ours", "baseline")]
+        lines.append(f"{SWAY_RATIO.label:<30}{ratios[0]:>24}{ratios[1]:>26}{ratios[2]:>26}")
+    return "\n".join(lines)
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    from posecast.formats.bvh import BVHError
+    from posecast.formats.database import DatabaseError
+
+    if args.characters < 2 or args.design < 12 or not (10.0 <= args.seconds <= 3600.0):
+        return _fail("--characters >= 2, --design >= 12 and --seconds in [10, 3600]")
+    try:
+        res = calibrate(args)
+    except (ValueError, BVHError, DatabaseError) as e:
+        return _fail(str(e).splitlines()[0] if str(e) else type(e).__name__)
+    if args.json:
+        json.dump(res, sys.stdout, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print(calibration_table(res))
     return 0

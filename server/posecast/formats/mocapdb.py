@@ -340,7 +340,8 @@ def discover_bvh(
     """Every ``.bvh`` file under ``sources`` (files or folders), sorted, with a display name.
 
     The name is the path relative to the source folder given (a file given directly is
-    named by itself). Raises ``BuildError`` for a missing path or when nothing is found.
+    named by itself), or to ``root`` when given. Raises ``BuildError`` for a missing path
+    or when nothing is found.
     """
     if not sources:
         raise BuildError("no SOURCE given")
@@ -352,7 +353,8 @@ def discover_bvh(
         if s.is_file():
             if s.suffix.lower() not in MOTION_SUFFIXES:
                 raise BuildError(f"{s}: not a motion file ({', '.join(MOTION_SUFFIXES)})")
-            out.setdefault(s.resolve(), (s.absolute(), s.name))
+            name = s.absolute().relative_to(Path(root).absolute()).as_posix() if root else s.name
+            out.setdefault(s.resolve(), (s.absolute(), name))
             continue
         for f in sorted(s.rglob("*")):
             if f.is_file() and f.suffix.lower() in MOTION_SUFFIXES:

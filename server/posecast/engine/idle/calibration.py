@@ -23,14 +23,50 @@ from numpy.typing import NDArray
 
 #: The traits, in the order of the draws of ``character_draws``.
 TRAITS = ("sway", "pause", "noise_amplitude", "noise_speed", "foot_motion", "speed")
-#: Log-standard deviation of each trait among real people (see the module docstring).
+#: Log-standard deviation of each trait among real people (see the module docstring):
+#: ``posecast evaluate calibrate ../shared/mocap/reactidle/genuine --leave-one-out
+#: --design 60 --characters 16`` on the built-in database (``benchmarks/reference/
+#: idle-calibrate-genuine-loo.json``): the median of the five leave-one-out fits' spreads
+#: (each capped by ``fit.MAX_SPREAD``; the feet's at 0.3 since: the real spread of foot
+#: micro-motion without the person who walks about is about that, and 0.5 let the
+#: busiest feet creep 4 cm in a shift).
 TRAIT_SPREAD: dict[str, float] = {
-    "sway": 0.5,
-    "pause": 0.5,
-    "noise_amplitude": 0.4,
+    "sway": 0.8,
+    "pause": 0.6,
+    "noise_amplitude": 0.5,
     "noise_speed": 0.3,
-    "foot_motion": 0.4,
-    "speed": 0.1,
+    "foot_motion": 0.3,
+    "speed": 0.0,
+}
+#: The shape every calibrated profile shares (``fit.BASE``): pauses of ``pause`` times
+#: ``BASE_PAUSE`` (p_m, p_o) seconds, cross-fades between idle clips of ``BASE_BLEND``
+#: seconds, supplemental idles after ``BASE_SUPPLEMENTAL`` of the rests, each character
+#: one performer.
+BASE_PAUSE = (0.5, 5.0)
+BASE_BLEND = 1.5
+BASE_SUPPLEMENTAL = 0.05
+#: The default profile's knobs: the median of the five leave-one-out fits of the same
+#: run (each on four genuine recordings, a database without the fifth person). One fit
+#: on all five (in the file too: sway 0.096, pause 1.48, noise 3.03 x 0.22, foot 5.0 mm,
+#: speed 0.6) missed the real medians by up to 40% in its own check: with five people,
+#: the median of five fits is the steadier estimate.
+GENUINE_KNOBS: dict[str, float] = {
+    "sway": 0.17,
+    "pause": 1.26,
+    "noise_amplitude": 2.48,
+    "noise_speed": 0.211,
+    "foot_motion": 0.0048,
+    "speed": 0.835,
+}
+#: The lively "acted" preset's knobs: the same fit on the twelve acted recordings
+#: (``benchmarks/reference/idle-calibrate-acted.json``).
+ACTED_KNOBS: dict[str, float] = {
+    "sway": 0.474,
+    "pause": 1.58,
+    "noise_amplitude": 1.55,
+    "noise_speed": 0.291,
+    "foot_motion": 0.0071,
+    "speed": 0.94,
 }
 #: Second seed word of the traits' generator (``np.random.default_rng([seed, TRAIT_STREAM])``),
 #: so that drawing them leaves the character's own generator (its decisions) as it was.

@@ -467,7 +467,8 @@ class Crowd:
         self.params.adapt[slot] = on
 
     def set_lod(self, slot: int, lod: int) -> None:
-        """Level of detail: 0 = full (posture noise on), >= 1 = far away (noise off)."""
+        """Level of detail: 0 = full (posture noise and foot wander on), >= 1 = far away
+        (both off)."""
         self._check(slot)
         self.lod[slot] = lod
         self._relayout()

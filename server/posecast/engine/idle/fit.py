@@ -37,7 +37,12 @@ from numpy.typing import NDArray
 
 from posecast.engine.database.motiondb import MotionDB
 from posecast.engine.idle import quality as Q
-from posecast.engine.idle.calibration import TRAITS
+from posecast.engine.idle.calibration import (
+    BASE_BLEND,
+    BASE_PAUSE,
+    BASE_SUPPLEMENTAL,
+    TRAITS,
+)
 from posecast.engine.idle.profile import Profile
 
 #: The statistics the knobs are fitted on (log scale).
@@ -52,15 +57,19 @@ PRIMARY = {"sway": "sway_cm", "pause": "shifts_per_min", "noise_amplitude": "nec
            "speed": "tempo_hz"}  # fmt: skip
 #: Range of each knob in the design (and of the solution), as a factor on ``BASE`` (the
 #: foot motion in metres).
-DESIGN_RANGE = {"sway": (0.15, 1.2), "pause": (0.3, 4.0), "noise_amplitude": (0.5, 10.0),
+DESIGN_RANGE = {"sway": (0.05, 1.2), "pause": (0.3, 4.0), "noise_amplitude": (0.5, 10.0),
                 "noise_speed": (0.05, 1.0), "foot_motion": (0.0008, 0.012),
                 "speed": (0.6, 1.2)}  # fmt: skip
 #: Weight of the pull toward the design's centre in ``solve`` (log units squared).
 RIDGE = 0.05
 #: Share of the observed miss that one ``refine`` round corrects.
 DAMPING = 0.6
-#: Largest trait spread a fit may give (log units).
-MAX_SPREAD = 1.0
+#: Largest spread a fit may give each trait (log units): people differ by tens of times
+#: in how much they sway, but a character playing its clips at three times the speed of
+#: another, or whose noise runs at twice its tempo, no longer looks like a person (the
+#: real spread of the statistic such a knob answers has other causes too).
+MAX_SPREAD = {"sway": 0.8, "pause": 0.6, "noise_amplitude": 0.5, "noise_speed": 0.3,
+              "foot_motion": 0.3, "speed": 0.15}  # fmt: skip
 #: The profile the knobs apply to: each character one performer; a short minimum rest
 #: and a long offset, so that rests vary as people's do (a uniform pause in [p_m, p_m +
 #: p_o] with p_o = 10 p_m: its coefficient of variation is 0.48, not the 0.29 of 2 s +
@@ -68,8 +77,15 @@ MAX_SPREAD = 1.0
 #: cross-fades of 1.5 s between idle clips: a 0.5 s fade from the pose held in a rest
 #: into the next clip's first frame moved the head in bursts at about 1 Hz (the median
 #: frequency of its velocity was 0.5-0.65 Hz, real people's 0.15-0.3 Hz; 1.5 s: 0.15-0.2).
-BASE = Profile(name="base", pause_min=0.5, pause_offset=5.0, supplemental_rate=0.05,
-               one_performer=True, blend_time=1.5)  # fmt: skip
+BASE = Profile(name="base", pause_min=BASE_PAUSE[0], pause_offset=BASE_PAUSE[1],
+               supplemental_rate=BASE_SUPPLEMENTAL, one_performer=True, blend_time=BASE_BLEND,
+               noise_amplitude=1.0, noise_speed=1.0, speed=1.0, sway=1.0, foot_motion=0.0,
+               individuality=0.0)  # fmt: skip
+#: The engine before calibration (its default profile until then): the baseline every
+#: calibration is compared with, in the same run.
+BASELINE = Profile(name="baseline", pause_min=2.0, pause_offset=4.0, noise_amplitude=1.0,
+                   noise_speed=1.0, speed=1.0, supplemental_rate=0.15, blend_time=0.5,
+                   sway=1.0, foot_motion=0.0, one_performer=False, individuality=0.0)  # fmt: skip
 
 
 def knob_profile(knobs: dict[str, float], base: Profile = BASE, **changes: Any) -> Profile:
@@ -191,7 +207,7 @@ def solve(resp: Response, real: list[dict[str, float]], base: Profile = BASE,
         i = FIT_STATS.index(PRIMARY[t])
         slope = abs(float(a[i, k]))
         extra = max(float(sd[i]) ** 2 - float(resp.resid[i]) ** 2, 0.0)
-        spread[t] = float(min(np.sqrt(extra) / slope, MAX_SPREAD)) if slope > 1e-3 else 0.0
+        spread[t] = float(min(np.sqrt(extra) / slope, MAX_SPREAD[t])) if slope > 1e-3 else 0.0
     knobs = {t: float(np.exp(m[k])) for k, t in enumerate(TRAITS)}
     prof = knob_profile(knobs, base, name=name, individuality=1.0)
     targets = {s: (float(mu[i]), float(sd[i])) for i, s in enumerate(FIT_STATS)}
@@ -202,11 +218,12 @@ def check(db: MotionDB, cal: Calibration, n: int = 12, seconds: float = 120.0, s
           tick_rate: float = 30.0, library: Any = None) -> list[dict[str, float]]:  # fmt: skip
     """The take statistics of ``n`` characters of ``cal.profile`` (with its spread)."""
     takes = Q.simulate_takes(db, n, seconds, tick_rate=tick_rate, profile=cal.profile,
-                             seed=seed, library=library, trait_spread=cal.spread)  # fmt: skip
+                             seed=seed, library=library,
+                             trait_spread=cal.spread or None)  # fmt: skip
     return [Q.take_statistics(r, q, tick_rate) for r, q in takes]
 
 
-def refine(db: MotionDB, resp: Response, real: list[dict[str, float]], rounds: int = 2,
+def refine(db: MotionDB, resp: Response, real: list[dict[str, float]], rounds: int = 3,
            base: Profile = BASE, name: str = "calibrated", library: Any = None,
            n: int = 12, seconds: float = 120.0, seed: int = 500) -> Calibration:  # fmt: skip
     """``solve``, then ``rounds`` corrections: simulate the solution (``check``, seeds

@@ -1,10 +1,26 @@
-"""Character profiles: the individual parameters of a character's idle behaviour."""
+"""Character profiles: the individual parameters of a character's idle behaviour.
+
+The defaults are the calibration to people waiting unaware of being recorded
+(``calibration.GENUINE_KNOBS``: ReActIdle's genuine recordings, ``posecast evaluate
+calibrate``); ``PRESETS["acted"]`` is the same fit to the acted recordings, livelier;
+the other presets are variations of the default.
+"""
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
+
+from posecast.engine.idle.calibration import (
+    ACTED_KNOBS,
+    BASE_BLEND,
+    BASE_PAUSE,
+    BASE_SUPPLEMENTAL,
+    GENUINE_KNOBS,
+)
+
+_G = GENUINE_KNOBS
 
 
 @dataclass(frozen=True)
@@ -44,23 +60,23 @@ class Profile:
     """
 
     name: str = "default"
-    pause_min: float = 2.0
-    pause_offset: float = 4.0
+    pause_min: float = round(BASE_PAUSE[0] * _G["pause"], 3)
+    pause_offset: float = round(BASE_PAUSE[1] * _G["pause"], 3)
     alpha: float = 1.0
     beta: float = 1.0
     adapt_pause: bool = True
-    noise_amplitude: float = 1.0
-    noise_speed: float = 1.0
-    speed: float = 1.0
-    supplemental_rate: float = 0.15
+    noise_amplitude: float = _G["noise_amplitude"]
+    noise_speed: float = _G["noise_speed"]
+    speed: float = _G["speed"]
+    supplemental_rate: float = BASE_SUPPLEMENTAL
     performers: tuple[str, ...] = ()
-    blend_time: float = 0.5
+    blend_time: float = BASE_BLEND
     emotion_tau: float = 1.0
     emotional_posture: float = 1.0
-    sway: float = 1.0
-    foot_motion: float = 0.0
-    one_performer: bool = False
-    individuality: float = 0.0
+    sway: float = _G["sway"]
+    foot_motion: float = _G["foot_motion"]
+    one_performer: bool = True
+    individuality: float = 1.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -111,15 +127,35 @@ class Profile:
         return replace(self, **changes)
 
 
-#: Named presets, so that a demo crowd and API users can pick distinct individuals.
+def _varied(
+    name: str,
+    pause: float = 1.0,
+    noise: float = 1.0,
+    sway: float = 1.0,
+    base: Profile | None = None,
+    **changes: Any,
+) -> Profile:
+    """``base`` (the default) with its pauses, noise amplitude and sway scaled."""
+    b = base or Profile()
+    return b.updated(name=name, pause_min=round(b.pause_min * pause, 3),
+                     pause_offset=round(b.pause_offset * pause, 3),
+                     noise_amplitude=round(b.noise_amplitude * noise, 3),
+                     sway=round(b.sway * sway, 3), **changes)  # fmt: skip
+
+
+_A = ACTED_KNOBS
+#: Named presets, so that a demo crowd and API users can pick distinct individuals. Every
+#: preset has ``individuality`` 1: characters sharing one still differ as people do.
 PRESETS: dict[str, Profile] = {
     "default": Profile(),
-    "calm": Profile(name="calm", pause_min=3.0, pause_offset=6.0, noise_amplitude=0.7,
-                    speed=0.9, supplemental_rate=0.1),
-    "restless": Profile(name="restless", pause_min=1.0, pause_offset=2.5, noise_amplitude=1.3,
-                        speed=1.1, supplemental_rate=0.3),
-    "fidgety": Profile(name="fidgety", pause_min=1.5, pause_offset=3.0, noise_amplitude=1.5,
-                       noise_speed=1.4, supplemental_rate=0.45),
-    "stoic": Profile(name="stoic", pause_min=4.0, pause_offset=8.0, noise_amplitude=0.5,
-                     speed=0.85, supplemental_rate=0.05),
+    "acted": Profile(name="acted", pause_min=round(BASE_PAUSE[0] * _A["pause"], 3),
+                     pause_offset=round(BASE_PAUSE[1] * _A["pause"], 3),
+                     noise_amplitude=_A["noise_amplitude"], noise_speed=_A["noise_speed"],
+                     speed=_A["speed"], sway=_A["sway"], foot_motion=_A["foot_motion"]),
+    "calm": _varied("calm", pause=1.5, noise=0.8, sway=0.8, supplemental_rate=0.02),
+    "restless": _varied("restless", pause=0.5, noise=1.3, sway=2.0, speed=0.8,
+                        supplemental_rate=0.15),
+    "fidgety": _varied("fidgety", pause=0.6, noise=1.5, noise_speed=0.35,
+                       supplemental_rate=0.3),
+    "stoic": _varied("stoic", pause=2.0, noise=0.6, sway=0.6, supplemental_rate=0.0),
 }  # fmt: skip

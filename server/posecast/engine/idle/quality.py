@@ -36,6 +36,7 @@ class Recording:
             character space (root relative to its position at the tick of recording).
         events: the crowd's decisions.
         first_tick: tick number of row 0.
+        slots: ``(N,)`` int64 the slot of each column.
     """
 
     step: NDArray[np.float32]
@@ -44,6 +45,7 @@ class Recording:
     pcs: NDArray[np.float32]
     events: list[Event]
     first_tick: int
+    slots: NDArray[np.int64] | None = None
 
 
 def record(crowd: Crowd, ticks: int, start: int = 1, pcs: int = 10) -> Recording:
@@ -68,7 +70,7 @@ def record(crowd: Crowd, ticks: int, start: int = 1, pcs: int = 10) -> Recording
         root = p.root_pos.astype(np.float64) - crowd.position[p.slots]
         vec = np.concatenate([root, p.expmap.reshape(n, -1).astype(np.float64)], axis=1)
         coef[t] = (vec - mean) @ comps.T
-    return Recording(step, feet, phase, coef, list(crowd.events), start)
+    return Recording(step, feet, phase, coef, list(crowd.events), start, crowd.slots())
 
 
 def junction_steps(rec: Recording, crowd: Crowd, slots: NDArray[np.int64]) -> NDArray[np.float32]:
@@ -131,9 +133,11 @@ def shift_foot_slide(rec: Recording, db: MotionDB) -> NDArray[np.float64]:
     """
     out = []
     for i in range(rec.phase.shape[1]):
+        slot = None if rec.slots is None else int(rec.slots[i])
         for a, b in _segments(rec.phase[:, i], int(Phase.SHIFT)):
             ev = [e for e in rec.events
-                  if e.kind == "shift" and e.tick - rec.first_tick == a]  # fmt: skip
+                  if e.kind == "shift" and e.tick - rec.first_tick == a
+                  and (slot is None or e.slot == slot)]  # fmt: skip
             if not ev:
                 continue
             c = ev[0].clip

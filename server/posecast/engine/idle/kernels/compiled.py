@@ -62,6 +62,8 @@ from posecast.engine.idle.kernels import types as K
 
 #: Characters per call of the compiled chunk (``pose_chunk`` splits bigger chunks).
 ROWS = 1024
+#: The first exp-map number a track's sway scales (``K.SWAY_FIRST_JOINT``'s).
+_SWAY_K = 3 * K.SWAY_FIRST_JOINT
 #: Characters per block of the leg stage (its rows, ~0.3 MB, stay in L2).
 BLOCK = 256
 
@@ -294,7 +296,7 @@ def _sample_track(
     e: NDArray[Any], eo: int, T: NDArray[np.float64], t: int,
 ) -> tuple[bool, bool]:  # fmt: skip
     """One track: exp maps into ``e[eo : eo + 3 J]`` (float32 or float64: the lerp and
-    the sway are float32, as the reference's; joints below the root scaled by ``sway``
+    the sway are float32, as the reference's; the upper body scaled by ``sway``
     about row ``s`` of ``ref (C, 3J)``), the clip-space root (its horizontal position
     times ``sway``) and the root joint's exp map into track row ``t`` of ``T``; returns
     the foot contacts."""
@@ -311,7 +313,7 @@ def _sample_track(
     for k in range(ne):
         x0 = expmap[f0, k]
         x = x0 + af * (expmap[f1, k] - x0)
-        if k >= 3:
+        if k >= _SWAY_K:
             x = ref[s, k] + sf * (x - ref[s, k])
         e[eo + k] = x
     fc = f0 if a < 0.5 else f1

@@ -137,8 +137,8 @@ def sample(
 ) -> tuple[NDArray[np.float64], NDArray[np.float32], NDArray[np.bool_]]:
     """Character-space root position ``(n, 3)`` float64 (its clip-space horizontal
     position scaled by the track's ``sway``), exp maps ``(n, J, 3)`` float32 (the root's
-    including the track's yaw; the others scaled by ``sway`` about the slot's row of
-    ``pose_ref (C, J, 3)``) and foot contacts ``(n, 2)`` of one track."""
+    including the track's yaw; the upper body's scaled by ``sway`` about the slot's row
+    of ``pose_ref (C, J, 3)``) and foot contacts ``(n, 2)`` of one track."""
     clip = tr.clip[slots]
     start = fr.clip_start[clip]
     length = fr.clip_stop[clip] - start - 1
@@ -149,10 +149,11 @@ def sample(
     f1 = start + np.minimum(i0 + 1, length)
     e0 = fr.expmap[f0]
     exp = e0 + a.astype(np.float32)[:, None, None] * (fr.expmap[f1] - e0)
-    # the character's sway: joints below the root about its reference pose (float32)
-    ref = pose_ref[slots, 1:]
+    # the character's sway: the upper body about its reference pose (float32)
+    j0 = T.SWAY_FIRST_JOINT
+    ref = pose_ref[slots, j0:]
     sw = tr.sway[slots].astype(np.float32)[:, None, None]
-    exp[:, 1:] = ref + sw * (exp[:, 1:] - ref)
+    exp[:, j0:] = ref + sw * (exp[:, j0:] - ref)
     r0 = fr.root_pos[f0].astype(np.float64)
     root = r0 + a[:, None] * (fr.root_pos[f1] - r0)
     root[:, 0] *= tr.sway[slots]  # the character's sway (about the clip's feet midpoint)

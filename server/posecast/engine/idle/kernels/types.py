@@ -21,6 +21,10 @@ IK_RAMP = 0.3
 MAX_REACH = 0.995
 #: A planted foot whose animated position strays farther than this (metres) re-plants.
 RELOCK_DISTANCE = 0.25
+#: The first joint a track's ``sway`` scales (``vl5``: the upper body, 3 exp-map numbers
+#: each): the legs are left to the foot IK, and scaling a hip flexed by a bend (the end
+#: of a shift where the person leans forward) lifts the feet off the floor beyond it.
+SWAY_FIRST_JOINT = 9
 #: Width of the kernel that interpolates emotional resting postures on the disc.
 STYLE_SIGMA = 0.35
 
@@ -40,7 +44,8 @@ class Tracks(SlotArrays):
         off: ``(C, 3)`` float64 clip -> character space translation, metres.
         sway: ``(C,)`` float64 the character's sway, 1 = as recorded: the scale of the
             root's horizontal position in clip space (about the clip's mean feet
-            midpoint) and of the joints' departure from ``State.pose_ref``.
+            midpoint) and of the upper body's departure from ``State.pose_ref``
+            (joints from ``SWAY_FIRST_JOINT``).
     """
 
     clip: NDArray[np.int64]
