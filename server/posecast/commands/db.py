@@ -62,6 +62,11 @@ def register(sub: Any) -> None:
         "files whose skeleton has every joint it names",
     )
     b.add_argument(
+        "--compact",
+        action="store_true",
+        help="keep only representative rests, write a compressed file (as the built-in one)",
+    )
+    b.add_argument(
         "--no-clean",
         action="store_true",
         help="keep isolated capture spikes (default: repair them, see db info)",
@@ -125,9 +130,9 @@ def run_build(args: argparse.Namespace) -> int:
             bone_map = load_bone_map(args.bone_map) if args.bone_map else None
             db = build_database(
                 args.sources, args.manifest, progress=not args.no_progress, workers=args.workers,
-                bone_map=bone_map, clean=not args.no_clean,
+                bone_map=bone_map, clean=not args.no_clean, compact=args.compact,
             )  # fmt: skip
-        save_database(db, args.output)
+        save_database(db, args.output, compact=args.compact)
     except (BuildError, BVHError, DatabaseError, BoneMapError) as e:
         return _fail("build", str(e).splitlines()[0] if str(e) else type(e).__name__)
     except OSError as e:

@@ -32,7 +32,7 @@ import logging
 import time
 import uuid
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -41,12 +41,34 @@ from posecast.engine.idle.profile import Profile
 from posecast.engine.simulation import Simulation
 
 from ..formats.bml import feedback_to_json
-from .host import CharacterSpec
+from .host import CharacterSpec, EngineHost
 from .store import StateStore
 
 if TYPE_CHECKING:
-    from .characters import CharacterRecord
-    from .state import ServiceState
+    from posecast.engine.gesture.realizer import Realizer
+
+    from .characters import CharacterRecord, Roster
+    from .clock import ServerClock
+    from .control import Control
+    from .settings import Settings
+    from .ticker import Ticker
+
+
+class ServiceState(Protocol):
+    """The parts of ``state.ServiceState`` that durability reads and drives (a protocol, so
+    that this module does not import ``state``, which owns it)."""
+
+    clock: ServerClock
+    control: Control
+    host: EngineHost
+    realizer: Realizer | None
+    roster: Roster
+    settings: Settings
+    sim: Simulation
+    ticker: Ticker
+
+    def spawn(self, coro: Any) -> asyncio.Task[Any]: ...
+
 
 log = logging.getLogger("posecast.durable")
 
