@@ -136,5 +136,5 @@ def test_every_profile_field_is_in_the_snapshot() -> None:
     parameter or a text field)."""
     from dataclasses import fields
 
-    assert {f.name for f in fields(Profile)} == set(persist.PARAM_OF_FIELD) | set(
+    assert {f.name for f in fields(Profile)} == set(persist.NUMBER_FIELDS) | set(
         persist.TEXT_FIELDS)  # fmt: skip

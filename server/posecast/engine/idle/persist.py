@@ -15,6 +15,7 @@ so one added to ``Crowd`` later cannot be silently left out.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
@@ -33,6 +34,7 @@ SLOT_ARRAYS = (
     "active", "phase", "category", "blend_start", "blend_ticks", "next_event", "last_clip",
     "forced_target", "emotion", "emotion_target", "settled", "lod", "position", "heading",
     "noise_phase", "noise_amp", "coef", "style_emotion", "style_strength", "spawn_frame",
+    "traits", "home", "pose_ref", "foot_phase", "foot_off",
 )  # fmt: skip
 #: Its per-slot tables (``SlotArrays`` dataclasses): every field of each.
 SLOT_TABLES = ("cur", "prev", "params", "feet", "streams")
@@ -49,16 +51,12 @@ class SnapshotError(ValueError):
 _SEP = "\x1f"
 
 
-#: Profile fields kept as the crowd's per-slot parameters (``crowd._Params``): restored
-#: from those arrays (``params.<name>``), the others from ``profile.<field>``.
-PARAM_OF_FIELD = {
-    "pause_min": "pause_min", "pause_offset": "pause_offset", "alpha": "alpha",
-    "beta": "beta", "adapt_pause": "adapt", "noise_amplitude": "noise_amp",
-    "noise_speed": "noise_speed", "speed": "speed", "supplemental_rate": "supp_rate",
-    "blend_time": "blend_time", "emotion_tau": "tau", "emotional_posture": "emo_posture",
-}  # fmt: skip
-#: The other profile fields, one string per slot.
+#: Profile fields kept as strings, one per slot; every other field is kept as one number
+#: (or bool) per slot, ``profile.<field>``: the per-slot parameters (``crowd._Params``) hold
+#: each character's values after its traits, not the profile it was given.
 TEXT_FIELDS = ("name", "performers")
+NUMBER_FIELDS = tuple(f.name for f in fields(Profile) if f.name not in TEXT_FIELDS)
+BOOL_FIELDS = tuple(f.name for f in fields(Profile) if f.type in ("bool", bool))
 
 
 def _profile_arrays(profiles: list[Profile | None]) -> dict[str, NDArray[Any]]:
@@ -71,7 +69,9 @@ def _profile_arrays(profiles: list[Profile | None]) -> dict[str, NDArray[Any]]:
         "profile.performers": np.array(
             [_SEP.join(p.performers) if p is not None else "" for p in profiles], str
         ),
-    }
+        **{f"profile.{f}": np.array([getattr(p, f) if p is not None else 0 for p in profiles])
+           for f in NUMBER_FIELDS},
+    }  # fmt: skip
 
 
 def _profiles_of(arrays: dict[str, NDArray[Any]], n: int) -> list[Profile | None]:
@@ -79,8 +79,8 @@ def _profiles_of(arrays: dict[str, NDArray[Any]], n: int) -> list[Profile | None
         present = np.asarray(arrays["profile.present"]).tolist()
         cols: dict[str, list[Any]] = {f: np.asarray(arrays[f"profile.{f}"]).tolist()
                                       for f in TEXT_FIELDS}  # fmt: skip
-        for f, param in PARAM_OF_FIELD.items():
-            cols[f] = np.asarray(arrays[f"params.{param}"]).tolist()
+        for f in NUMBER_FIELDS:
+            cols[f] = np.asarray(arrays[f"profile.{f}"]).tolist()
     except KeyError as e:
         raise SnapshotError(f"the snapshot has no profile array {e}") from None
     out: list[Profile | None] = []
@@ -90,7 +90,8 @@ def _profiles_of(arrays: dict[str, NDArray[Any]], n: int) -> list[Profile | None
             continue
         d = {k: v[i] for k, v in cols.items()}
         d["performers"] = tuple(x for x in str(d["performers"]).split(_SEP) if x)
-        d["adapt_pause"] = bool(d["adapt_pause"])
+        for f in BOOL_FIELDS:
+            d[f] = bool(d[f])
         out.append(Profile(**d))
     return out
 
@@ -195,6 +196,10 @@ def restore(crowd: Crowd, arrays: dict[str, NDArray[Any]]) -> dict[str, Any] | N
             raise SnapshotError(f"slot {s} is active without a profile")
         if prof.performers:  # the candidate pool rows of this crowd, not the old one's
             mask = np.isin(np.asarray(crowd.db.clip_performers), list(prof.performers))
+            crowd.clip_masks[s] = mask
+            crowd.mask_row[s] = crowd._pools.row_of(mask[crowd.lib.decisions.clips])
+        elif prof.one_performer and crowd.home[s] >= 0:  # as Crowd.set_profile does
+            mask = crowd.lib.decisions.clip_performer == crowd.home[s]
             crowd.clip_masks[s] = mask
             crowd.mask_row[s] = crowd._pools.row_of(mask[crowd.lib.decisions.clips])
     last = int(get("last_tick"))
