@@ -17,7 +17,8 @@ def test_a_short_soak_reports_memory_latency_and_no_errors(
 ) -> None:
     rc = main(["bench", "soak", "--minutes", "0.3", "--warmup", "5", "--sample-seconds", "3",
                "--characters", "20", "--churn", "3", "--subscribers", "3",
-               "--dialogue-managers", "2", "--database", str(starter_db_file), "--json"])  # fmt: skip
+               "--dialogue-managers", "2", "--database", str(starter_db_file),
+               "--json"])  # fmt: skip
     out = json.loads(capsys.readouterr().out)
     assert rc == 0, out["errors"]
     assert out["errors"] == {} and out["server_exit_code"] == 0
