@@ -30,6 +30,11 @@ RUN mkdir -p "$NUMBA_CACHE_DIR" \
 # Inside a container the daemon must bind all interfaces; API keys are then required
 # (POSECAST_API_KEYS='{"KEY": ["admin"]}').
 ENV POSECAST_HOST=0.0.0.0 POSECAST_PORT=8765
+# What survives a restart (characters, scene points, VMC targets, recordings, engine
+# snapshots; README "Operations"): a volume, so that it outlives the container too.
+ENV POSECAST_STATE_DIR=/var/lib/posecast/state
+RUN mkdir -p "$POSECAST_STATE_DIR" && chown -R nobody /var/lib/posecast
+VOLUME /var/lib/posecast
 EXPOSE 8765 8766
 USER nobody
 ENTRYPOINT ["posecast"]

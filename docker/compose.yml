@@ -11,7 +11,10 @@ services:
     environment:
       POSECAST_API_KEYS: ${POSECAST_API_KEYS:?set POSECAST_API_KEYS, e.g. {"KEY": ["admin"]}}
       POSECAST_TICK_RATE: "30"
+    volumes:
+      - posecast-state:/var/lib/posecast   # the state kept across restarts
     # A real database built from your motion capture, mounted read-only:
-    # volumes:
     #   - ./build/mocap.db:/data/mocap.db:ro
     # command: ["serve", "--demo", "--database", "/data/mocap.db"]
+volumes:
+  posecast-state:
