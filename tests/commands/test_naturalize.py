@@ -97,5 +97,19 @@ def test_regress_estimates_free_joints_only_and_checks_its_options(
     ):
         assert main(["naturalize", str(src), "-o", str(out), *bad]) == 2, bad
         assert msg in capsys.readouterr().err, bad
-    assert main(["naturalize", str(src), "-o", str(out), "--family", "synthetic"]) == 0
+    assert (
+        main(
+            [
+                "naturalize",
+                str(src),
+                "-o",
+                str(out),
+                "--family",
+                "synthetic",
+                "--database",
+                "starter",
+            ]
+        )
+        == 0
+    )  # the procedural database's family
     assert "rest posture of synthetic" in capsys.readouterr().err

@@ -267,8 +267,26 @@ def test_db_build_takes_a_bone_map(tmp_path: Path, capsys: pytest.CaptureFixture
     bm = tmp_path / "map.toml"
     save_bone_map(bm, no_collar)
     out = tmp_path / "db.db"
-    assert main(["db", "build", str(folder), "--manifest", str(manifest), "--bone-map", str(bm),
-                 "-o", str(out), "--workers", "1", "--no-progress"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "db",
+                "build",
+                str(folder),
+                "--manifest",
+                str(manifest),
+                "--bone-map",
+                str(bm),
+                "-o",
+                str(out),
+                "--workers",
+                "1",
+                "--no-progress",
+                "--no-clean",
+            ]
+        )
+        == 0
+    )  # fmt: skip  (the mapping alone, not the cleaning)
     db = load_database(out)
     want = retarget(read_bvh(f), bone_map=no_collar).rotations
     got = np.asarray(db.rotations[: want.shape[0]])

@@ -166,7 +166,7 @@ async def soak(args: argparse.Namespace, url: str, pid: int | None) -> dict[str,
     http = httpx.AsyncClient(base_url=url, headers=headers, timeout=30.0)
     pool: list[str] = []
     serial = 0
-    presets = ["default", "calm", "restless", "fidgety", "stoic"]
+    presets = ["default", "acted", "calm", "restless", "fidgety", "stoic"]
     stop = asyncio.Event()
     lexicon = (await http.get("/v1/lexicon")).json()["lexemes"]
     lexemes = [lx for lx in ("beat", "wave", "nod", "shrug", "offer") if lx in lexicon] or lexicon[

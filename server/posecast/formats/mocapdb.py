@@ -39,7 +39,7 @@ from posecast.engine.core.emotion import STYLES
 from posecast.engine.core.kinematics import fk_canonical
 from posecast.engine.database import annotate
 from posecast.engine.database.build import DB_FPS, ClipData, assemble, compact_rests
-from posecast.engine.database.clean import clean_motion
+from posecast.engine.database.clean import clean_motion, despike
 from posecast.engine.database.motiondb import FULL_DISC, SYNC_POINTS, ClipKind, MotionDB
 from posecast.engine.database.segment import SegmentParams, rest_category, segment_idle
 from posecast.engine.database.shift_emotion import annotate_shift_emotions
@@ -466,7 +466,12 @@ def _process(job: _Job) -> _FileResult:
     root = np.asarray(res.root_pos, dtype=np.float64)
     rot = np.asarray(res.rotations, dtype=np.float64)
     if job.clean:  # capture spikes and jitter out (engine.database.clean)
-        root, rot, repairs = clean_motion(root, rot, float(res.fps))
+        if job.rule.kind == "gesture":
+            # spikes only: the jitter low-pass would flatten a gesture's stroke, whose
+            # hand-speed peak the realizer times to BML sync points
+            root, rot, repairs = despike(root, rot, float(res.fps))
+        else:
+            root, rot, repairs = clean_motion(root, rot, float(res.fps))
         info["repairs"] = repairs.to_dict()
     g_raw, pos_raw = fk_canonical(root, rot)
     g = np.asarray(g_raw, dtype=np.float64)

@@ -45,7 +45,7 @@ Vec3 = tuple[FloorCoordinate, Height, FloorCoordinate]
 Heading = Annotated[float, number(-MAX_HEADING, MAX_HEADING)]
 CharacterId = Annotated[str, Field(pattern=CHARACTER_ID_PATTERN)]
 Name = Annotated[str, Field(strict=True, min_length=1, max_length=128)]
-PresetName = Literal["default", "calm", "restless", "fidgety", "stoic"]
+PresetName = Literal["default", "acted", "calm", "restless", "fidgety", "stoic"]
 assert set(get_args(PresetName)) == set(PRESETS), "PresetName must list engine.idle.profile.PRESETS"
 
 
@@ -83,6 +83,14 @@ class ProfileFields(TypedDict, total=False):
         float, number(*RANGES["emotion_tau"], description="emotion smoothing, seconds")
     ]
     emotional_posture: Annotated[float, number(*RANGES["emotional_posture"], description="weight")]
+    sway: Annotated[float, number(*RANGES["sway"], description="pelvis travel of balance shifts")]
+    foot_motion: Annotated[
+        float, number(*RANGES["foot_motion"], description="planted-foot wander, metres")
+    ]
+    one_performer: Annotated[bool, Field(strict=True)]
+    individuality: Annotated[
+        float, number(*RANGES["individuality"], description="spread of per-character traits")
+    ]
 
 
 def _profile_form(v: Any) -> str:
@@ -93,8 +101,8 @@ ProfileIn = Annotated[
     Annotated[PresetName, Tag(TAG + "preset")] | Annotated[ProfileFields, Tag(TAG + "fields")],
     Discriminator(_profile_form),
     Field(
-        description="a preset name (default, calm, restless, fidgety, stoic) or an object of "
-        "Profile fields, optionally with 'preset' naming the base",
+        description="a preset name (default, acted, calm, restless, fidgety, stoic) or an "
+        "object of Profile fields, optionally with 'preset' naming the base",
         examples=["calm", {"preset": "calm", "pause_min": 1.5}],
     ),
 ]
