@@ -490,6 +490,9 @@ def test_every_number_of_the_socket_messages_refuses_hostile_values(
         assert ans["code"] in ("invalid_field", "invalid_emotion"), (name, bad, ans)
         assert name in ans["message"], (name, bad, ans["message"])
     after = httpx.get(f"{service.url}/v1/characters/{cid}", headers=_h(ADMIN_KEY)).json()
+    # the face is live animation (blinks, micro-motion), not state a message could change
+    before.pop("face", None)
+    after.pop("face", None)
     assert after == before
 
 

@@ -120,6 +120,7 @@ class Simulation:
         self.library = library or build_library(db)
         self.crowd = Crowd(db, tick_rate=self.tick_rate, library=self.library, capacity=capacity,
                            backend=backend, wide_vectors=wide_vectors)  # fmt: skip
+        self._face_args = (backend, wide_vectors)
         self.face: Face | None = (Face(self.tick_rate, capacity=capacity, backend=backend,
                                        wide_vectors=wide_vectors)
                                   if faces else None)  # fmt: skip
@@ -336,6 +337,14 @@ class Simulation:
             self._slot_ids[int(slot)] = cid
             self._ids_by_slot[int(slot)] = cid
         self._ids = None
+        if self.face is not None:
+            # Faces are not part of the snapshot: each restored character gets a fresh face
+            # (its seed's, at the restored tick), sized to the restored crowd.
+            backend, wide = self._face_args
+            self.face = Face(self.tick_rate, capacity=self.crowd.capacity, backend=backend,
+                             wide_vectors=wide)  # fmt: skip
+            for info in self.characters.values():
+                self.face.add(info.slot, info.seed, self.tick)
         for i, layer in enumerate(self.layers):
             fn = getattr(layer, "restore", None)
             prefix = f"layer.{i}."
