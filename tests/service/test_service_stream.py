@@ -24,6 +24,7 @@ from websockets.frames import Opcode
 from websockets.protocol import State
 from websockets.uri import parse_uri
 
+from posecast.engine.idle.profile import PRESETS
 from posecast_client import Box, Region, connect
 from posecast_protocol import decode_frame, parse_server_message
 from posecast_protocol.wire import BinaryKind, binary_kind
@@ -521,7 +522,7 @@ def test_demo_crowd_and_graceful_shutdown(serve: Any) -> None:
     r = asyncio.run(run())
     crowd = r["crowd"]
     assert len(crowd) == 12 and r["frame"].header.count == 12
-    assert len({c["profile"]["name"] for c in crowd}) == 5
+    assert len({c["profile"]["name"] for c in crowd}) == len(PRESETS)  # profiles cycle
     emotions = {(c["emotion"]["evaluation"], c["emotion"]["activation"]) for c in crowd}
     assert len(emotions) == 12 and all(e * e + a * a <= 1.0 for e, a in emotions)
     xz = np.array([[c["position"][0], c["position"][2]] for c in crowd])
