@@ -105,7 +105,7 @@ def start_server(
 ) -> tuple[subprocess.Popen[bytes], str, Path]:
     """``posecast serve`` on a free loopback port with its state in ``state_dir``."""
     log_path = state_dir.parent / "server.log"
-    log = open(log_path, "wb")  # the child writes it; closed with the process
+    log = open(log_path, "wb")  # handed to the child, closed right after
     cmd = [
         sys.executable,
         "-m",
@@ -123,6 +123,7 @@ def start_server(
     if database:
         cmd += ["--database", database]
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    log.close()  # the child has its own copy of the descriptor
     t_end = time.monotonic() + 180
     while time.monotonic() < t_end:
         m = re.search(r"posecast: listening on (http://\S+)", log_path.read_text(errors="replace"))
@@ -132,6 +133,7 @@ def start_server(
             break
         time.sleep(0.1)
     proc.kill()
+    proc.wait()
     raise RuntimeError(f"the server did not start:\n{log_path.read_text(errors='replace')[-3000:]}")
 
 
