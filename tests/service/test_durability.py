@@ -204,10 +204,13 @@ def test_kill9_loses_no_acknowledged_change(serve: Any, tmp_path: Path) -> None:
     assert after == before, json.dumps(
         {k: (before.get(k), after.get(k)) for k in set(before) | set(after)
          if before.get(k) != after.get(k)}, indent=1)  # fmt: skip
-    # the motion state came back from the last snapshot (at most ~1 s before the kill)
+    # the motion state came back from the last snapshot: at most one snapshot interval
+    # (1 s here, 30 ticks; 2.5 s allowed for a loaded machine) before the kill
     h = httpx.get(f"{b.url}/v1/health").json()
-    assert h["tick"] >= tick_snap and h["status"] in ("ok", "degraded")
-    assert tick_kill - tick_snap < 30 * 10
+    assert h["status"] in ("ok", "degraded")
+    restored = h["state"]["restored_from_tick"]
+    assert tick_snap <= restored <= tick_kill and tick_kill - restored <= 75, (
+        tick_snap, restored, tick_kill)  # fmt: skip
     blk = httpx.get(f"{b.url}/v1/characters/p15/bml/crash").json()
     assert blk["done"] is True
     kinds = [(f["feedback"], f.get("interrupted")) for f in blk["feedback"]]
