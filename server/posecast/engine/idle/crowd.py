@@ -494,8 +494,9 @@ class Crowd:
         if self.phase[slot] == Phase.REST:
             if int(self.category[slot]) == target:
                 self.forced_target[slot] = -1
-            else:
-                self.next_event[slot] = min(int(self.next_event[slot]), tick)
+            else:  # (once the last cross-fade is over, as a rest is)
+                fade_end = int(self.blend_start[slot] + self.blend_ticks[slot])
+                self.next_event[slot] = max(min(int(self.next_event[slot]), tick), fade_end)
 
     # ------------------------------------------------------------------ decisions
     def generator(self, slot: int) -> np.random.Generator:
@@ -572,6 +573,10 @@ class Crowd:
         offset = np.where(p.adapt[slots], adapted, fixed)
         pause = p.pause_min[slots] + u * np.maximum(offset, 0.0)
         ticks = np.maximum(1.0, np.rint(pause * self.tick_rate)).astype(np.int64)
+        # A rest lasts at least until the last cross-fade is over: a clip that started
+        # within a fade would cut it short, and the pose would jump to the faded-out clip.
+        fade_end = self.blend_start[slots] + self.blend_ticks[slots]
+        ticks = np.maximum(ticks, fade_end - tick)
         self.phase[slots] = int(Phase.REST)
         self.next_event[slots] = tick + ticks
         if record and self.record_events:

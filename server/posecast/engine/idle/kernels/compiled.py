@@ -517,8 +517,11 @@ def _plant_leg(S: NDArray[np.float64], i: int, leg: int, relock: float, ramp: fl
     lz = S[(la + 2) * _B + i] if new else lz
     S[lk * _B + i], S[(lk + 1) * _B + i], S[(lk + 2) * _B + i] = lx, ly, lz
     S[(_S_LOCKED + leg) * _B + i] = S[(_S_CON + leg) * _B + i]
-    wl = S[(_S_WGT + leg) * _B + i] + (ramp if contact else -ramp)
+    w0 = S[(_S_WGT + leg) * _B + i]
+    wl = w0 + (ramp if contact else -ramp)
     wl = min(max(wl, 0.0), 1.0)
+    if new and w0 > 0.0:  # planted again while being released: it stays where it is
+        wl = 1.0
     S[(_S_WGT + leg) * _B + i] = wl
     # the ankle shown when the legs are not solved
     S[(_S_ANK + leg * 3) * _B + i] = ax

@@ -240,7 +240,12 @@ def _plant_feet(
     lock = np.where(new[..., None], fs.last[slots], lock)
     locked = contact
     ramp = dt / T.IK_RAMP
-    weight = np.clip(fs.weight[slots] + np.where(locked, ramp, -ramp), 0.0, 1.0)
+    w0 = fs.weight[slots]
+    weight = np.clip(w0 + np.where(locked, ramp, -ramp), 0.0, 1.0)
+    # A foot planted again while its release is under way stays where it is shown (weight
+    # 1 on the new plant, which is where it is): ramping up again from part way made it
+    # follow the animation for a tick, then turn back, a kink of the whole leg.
+    weight = np.where(new & (w0 > 0.0), 1.0, weight)
     active = np.flatnonzero(weight.max(axis=1) > 0)
     if active.size:
         # Lower the pelvis where a planted foot would need a (nearly) straight leg:
