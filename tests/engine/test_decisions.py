@@ -207,12 +207,13 @@ def test_a_profile_without_balance_shifts_is_refused(db: MotionDB, lib: IdleLibr
     none = sorted(set(db.clip_performers) - trans)[0]
     crowd = Crowd(db, library=lib, capacity=2)
     s = crowd.add(1)
+    mask = crowd.clip_masks[s]  # its own performer's clips (Profile.one_performer)
     with pytest.raises(ValueError, match=f"no balance shifts recorded by {none}"):
         crowd.add(2, Profile(performers=(none,)))
     assert crowd.num_characters == 1
     with pytest.raises(ValueError, match=f"no balance shifts recorded by {none}"):
         crowd.set_profile(s, Profile(performers=(none,)))
-    assert crowd.profiles[s] == Profile() and crowd.clip_masks[s] is None
+    assert crowd.profiles[s] == Profile() and crowd.clip_masks[s] is mask
     with pytest.raises(ValueError, match="no clips recorded by nobody"):
         crowd.set_profile(s, Profile(performers=("nobody",)))
     for tick in range(1, 200):  # still steps

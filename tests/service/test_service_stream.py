@@ -521,7 +521,7 @@ def test_demo_crowd_and_graceful_shutdown(serve: Any) -> None:
     r = asyncio.run(run())
     crowd = r["crowd"]
     assert len(crowd) == 12 and r["frame"].header.count == 12
-    assert len({c["profile"]["name"] for c in crowd}) == 5
+    assert len({c["profile"]["name"] for c in crowd}) == 6  # the presets
     emotions = {(c["emotion"]["evaluation"], c["emotion"]["activation"]) for c in crowd}
     assert len(emotions) == 12 and all(e * e + a * a <= 1.0 for e, a in emotions)
     xz = np.array([[c["position"][0], c["position"][2]] for c in crowd])

@@ -26,8 +26,10 @@ same rule on its speed with ``ROOT_SPEED`` in place of ``POP_SPEED``):
 3. repeat until nothing is flagged (at most ``MAX_PASSES`` passes): a repair can leave a
    smaller step beside it.
 
-Then ``smooth`` takes out frame-to-frame *jitter* (marker noise that turns a joint by a
-degree or so back and forth every frame: most of ACCAD's tracks): a Gaussian low-pass of
+Then, in a jittery recording (more than ``JITTER_SPIKES_PER_MIN`` flagged steps per minute:
+every ACCAD file, 60-370; ReActIdle's and Bandai's have 0-8), ``smooth`` takes out
+frame-to-frame *jitter* (marker noise that turns a joint by a degree or so back and forth
+every frame): a Gaussian low-pass of
 ``JITTER_SIGMA`` (0.7) source frames over every joint's rotation (a weighted mean of its
 neighbours' rotations relative to it, in the tangent space) and the root's translation.
 At 30 Hz it keeps 96% of 2 Hz and 91% of 3 Hz motion (real movement: a gesture's peak
@@ -68,6 +70,8 @@ MAX_RUN = 6
 MAX_PASSES = 6
 #: Width (standard deviation) of the jitter low-pass, source frames.
 JITTER_SIGMA = 0.7
+#: A recording is jittery, and low-passed, with more flagged steps than this per minute.
+JITTER_SPIKES_PER_MIN = 20.0
 
 
 @dataclass
@@ -260,9 +264,15 @@ def smooth(
 def clean_motion(
     root_pos: NDArray[Any], rotations: NDArray[Any], fps: float, sigma: float = JITTER_SIGMA
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], Repairs]:
-    """``despike`` then ``smooth`` (``sigma`` source frames): what ``db build`` does to
-    every recording before it is cut. Returns float64 copies and the report."""
+    """``despike``, then ``smooth`` (``sigma`` source frames) where the recording is
+    jittery (more than ``JITTER_SPIKES_PER_MIN`` flagged steps per minute on the first
+    pass: all of ACCAD's; ReActIdle's and Bandai's are clean, and a low-pass, however
+    gentle, would move which of two nearly equal speed peaks of a gesture is its
+    stroke): what ``db build`` does to every recording before it is cut. Returns
+    float64 copies and the report."""
     root, rot, rep = despike(root_pos, rotations, fps)
-    root, rot = smooth(root, rot, sigma)
-    rep.smoothing = float(sigma)
+    minutes = max(rep.frames / fps / 60.0, 1e-9)
+    if rep.spikes / minutes > JITTER_SPIKES_PER_MIN:
+        root, rot = smooth(root, rot, sigma)
+        rep.smoothing = float(sigma)
     return root, rot, rep

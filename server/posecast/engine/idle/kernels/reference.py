@@ -57,12 +57,17 @@ from posecast.engine.idle.kernels.types import (
 def basis(style_offsets: NDArray[Any], noise_components: NDArray[Any]) -> NDArray[np.float32]:
     """``(S + K, 3 + 3J)`` float32: style offsets (root position zero) over noise PCs.
 
-    A character's ``delta`` row is its coefficients ``(S + K,)`` times this matrix.
+    A character's ``delta`` row is its coefficients ``(S + K,)`` times this matrix. The
+    noise rows leave the legs' joints out (``LEG_JOINTS``): the feet are planted by IK,
+    which overrides the legs' noise but for the knee's swing plane, and noise there made
+    the solution flip by a few degrees from one tick to the next.
     """
     s = style_offsets.shape[0]
     b = np.zeros((s + noise_components.shape[0], 3 + 3 * NUM_JOINTS), np.float32)
     b[:s, 3:] = np.asarray(style_offsets, np.float32).reshape(s, 3 * NUM_JOINTS)
     b[s:] = noise_components
+    legs = 3 + 3 * LEG_JOINTS.reshape(-1)
+    b[s:, (legs[:, None] + np.arange(3)[None, :]).reshape(-1)] = 0.0
     return b
 
 
