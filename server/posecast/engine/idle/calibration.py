@@ -47,16 +47,16 @@ BASE_BLEND = 1.5
 BASE_SUPPLEMENTAL = 0.05
 #: The default profile's knobs: the median of the five leave-one-out fits of the same
 #: run (each on four genuine recordings, a database without the fifth person). One fit
-#: on all five (in the file too: sway 0.096, pause 1.48, noise 3.03 x 0.22, foot 5.0 mm,
-#: speed 0.6) missed the real medians by up to 40% in its own check: with five people,
+#: on all five (in the file too: sway 0.070, pause 1.70, noise 3.22 x 0.215, foot 4.9 mm,
+#: speed 0.94) missed the real medians by up to 45% in its own check: with five people,
 #: the median of five fits is the steadier estimate.
 GENUINE_KNOBS: dict[str, float] = {
-    "sway": 0.17,
-    "pause": 1.26,
-    "noise_amplitude": 2.48,
-    "noise_speed": 0.211,
-    "foot_motion": 0.0048,
-    "speed": 0.835,
+    "sway": 0.128,
+    "pause": 1.33,
+    "noise_amplitude": 2.79,
+    "noise_speed": 0.197,
+    "foot_motion": 0.0044,
+    "speed": 1.02,
 }
 #: The lively "acted" preset's knobs: the same fit on the twelve acted recordings
 #: (``benchmarks/reference/idle-calibrate-acted.json``).

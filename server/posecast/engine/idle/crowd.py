@@ -309,7 +309,9 @@ class Crowd:
         self._compatible = pack_rows(self.lib.decisions.gap <= MAX_JUNCTION_GAP)
         self._layout_cache: tuple[NDArray[np.int64], NDArray[np.bool_], bool, bool] | None
         self._layout_cache = None
-        self._foot_cache: NDArray[np.int64] | None = None
+        self._foot_cache: (
+            tuple[slice | NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]] | None
+        ) = None
         self.last_tick: int | None = None
 
     # ------------------------------------------------------------------ management
@@ -780,33 +782,40 @@ class Crowd:
         self._fresh.clear()
         return self.last_poses
 
-    def _foot_rows(self) -> NDArray[np.int64]:
-        """The slots whose planted feet wander (level of detail 0, ``foot_amp > 0``),
-        ascending, kept until ``_relayout``."""
+    def _foot_rows(self) -> tuple[slice | NDArray[np.int64], NDArray[np.float64],
+                                  NDArray[np.float64]]:  # fmt: skip
+        """The slots whose planted feet wander (level of detail 0, ``foot_amp > 0``) as
+        per-slot rows (a slice where they are 0 .. m-1), their fractal amplitudes ``(m,
+        4)`` and noise speeds ``(m,)`` (ones), kept until ``_relayout``."""
         if self._foot_cache is None:
             idx = self._layout()[0]
-            self._foot_cache = idx[(self.lod[idx] == 0) & (self.params.foot_amp[idx] > 0)]
+            sel = idx[(self.lod[idx] == 0) & (self.params.foot_amp[idx] > 0)]
+            rows: slice | NDArray[np.int64] = sel
+            if sel.size and sel[-1] == sel.size - 1:
+                rows = slice(0, sel.size)
+            amp = np.repeat(self.params.foot_amp[sel, None] / FRACTAL_STD, 4, axis=1)
+            self._foot_cache = (rows, amp, np.ones(sel.size))
         return self._foot_cache
 
     def _wander_feet(self, tick: int) -> None:
         """Move the planted feet of ``_foot_rows`` by the change of their wander (fractal
         noise of ``foot_amp`` metres per axis, ``FOOT_FREQ``) since the last tick: the IK
         keeps them on their target, so they creep by millimetres as people's do."""
-        sel = self._foot_rows()
-        if not sel.size:
+        rows, amp, ones = self._foot_rows()
+        m = amp.shape[0]
+        if not m:
             return
-        amp = np.repeat(self.params.foot_amp[sel, None] / FRACTAL_STD, 4, axis=1)
-        off = np.empty((sel.size, 4), np.float32)
-        self.kernels.noise_coefficients(tick / self.tick_rate, FOOT_FREQ, np.ones(sel.size),
-                                        self.foot_phase[sel], amp, off)  # fmt: skip
-        new = off.astype(np.float64)
-        d = (new - self.foot_off[sel]).reshape(-1, 2, 2)  # (m, foot, x/z)
-        self.foot_off[sel] = new
-        locked = self.feet.locked[sel]
-        lock = self.feet.lock[sel]
-        lock[..., 0] += np.where(locked, d[..., 0], 0.0)
-        lock[..., 2] += np.where(locked, d[..., 1], 0.0)
-        self.feet.lock[sel] = lock
+        off = np.empty((m, 4), np.float32)
+        self.kernels.noise_coefficients(tick / self.tick_rate, FOOT_FREQ, ones,
+                                        self.foot_phase[rows], amp, off)  # fmt: skip
+        d = off - self.foot_off[rows]  # (m, 4): left x, left z, right x, right z
+        self.foot_off[rows] = off
+        locked = self.feet.locked[rows]
+        lock = self.feet.lock[rows]  # (m, 2, 3), a view where rows is a slice
+        lock[..., 0] += d[:, 0::2] * locked
+        lock[..., 2] += d[:, 1::2] * locked
+        if not isinstance(rows, slice):
+            self.feet.lock[rows] = lock
 
     def last_expmap(self, slots: NDArray[np.int64]) -> NDArray[np.float32]:
         """``(n, J, 3)`` float32 exp maps of the characters in ``slots (n,)`` at their last
