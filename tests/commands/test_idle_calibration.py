@@ -48,7 +48,10 @@ def test_the_default_idle_is_within_real_people(
     for key in STATISTIC_KEYS:
         m, r = ours["summary"][key]["median"], real["summary"][key]
         print(f"{key:16} ours {m:8.3f}  real {r['p10']:.3f} / {r['median']:.3f} / {r['p90']:.3f}")
-        if key != "period_s":  # the lag of a weak peak: reported, not a property to match
+        # period_s is the lag of a weak peak: reported, not a property to match; frozen
+        # frames and pops are faults, bounded from above below (real takes have a few frozen
+        # frame pairs from the BVH's rounding: fewer is not worse)
+        if key not in ("period_s", "frozen_share", "pops_per_min"):
             assert cmp[key]["inside"], (key, m, r)
     for key in NEAR_MEDIAN:
         assert 0.5 <= cmp[key]["ratio"] <= 2.0, (key, cmp[key]["ratio"])

@@ -57,12 +57,17 @@ from posecast.engine.idle.kernels.types import (
 def basis(style_offsets: NDArray[Any], noise_components: NDArray[Any]) -> NDArray[np.float32]:
     """``(S + K, 3 + 3J)`` float32: style offsets (root position zero) over noise PCs.
 
-    A character's ``delta`` row is its coefficients ``(S + K,)`` times this matrix.
+    A character's ``delta`` row is its coefficients ``(S + K,)`` times this matrix. The
+    noise rows leave the legs' joints out (``LEG_JOINTS``): the feet are planted by IK,
+    which overrides the legs' noise but for the knee's swing plane, and noise there made
+    the solution flip by a few degrees from one tick to the next.
     """
     s = style_offsets.shape[0]
     b = np.zeros((s + noise_components.shape[0], 3 + 3 * NUM_JOINTS), np.float32)
     b[:s, 3:] = np.asarray(style_offsets, np.float32).reshape(s, 3 * NUM_JOINTS)
     b[s:] = noise_components
+    legs = 3 + 3 * LEG_JOINTS.reshape(-1)
+    b[s:, (legs[:, None] + np.arange(3)[None, :]).reshape(-1)] = 0.0
     return b
 
 
@@ -240,7 +245,12 @@ def _plant_feet(
     lock = np.where(new[..., None], fs.last[slots], lock)
     locked = contact
     ramp = dt / T.IK_RAMP
-    weight = np.clip(fs.weight[slots] + np.where(locked, ramp, -ramp), 0.0, 1.0)
+    w0 = fs.weight[slots]
+    weight = np.clip(w0 + np.where(locked, ramp, -ramp), 0.0, 1.0)
+    # A foot planted again while its release is under way stays where it is shown (weight
+    # 1 on the new plant, which is where it is): ramping up again from part way made it
+    # follow the animation for a tick, then turn back, a kink of the whole leg.
+    weight = np.where(new & (w0 > 0.0), 1.0, weight)
     active = np.flatnonzero(weight.max(axis=1) > 0)
     if active.size:
         # Lower the pelvis where a planted foot would need a (nearly) straight leg:
