@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -136,10 +137,15 @@ def vmc_server(serve, vmc_receiver: Any) -> RunningServer:  # type: ignore[no-un
     return serve("--demo", "2", "--vmc", f"127.0.0.1:{vmc_receiver[1]}:demo01")  # type: ignore[no-any-return]
 
 
-def _receive(sock: socket.socket, seconds: float) -> list[bytes]:
+def _receive(
+    sock: socket.socket, seconds: float, stop: threading.Event | None = None
+) -> list[bytes]:
+    """Datagrams for ``seconds``, or until 0.3 s after ``stop`` is set."""
     out = []
     t_end = time.monotonic() + seconds
     while time.monotonic() < t_end:
+        if stop is not None and stop.is_set():
+            t_end = min(t_end, time.monotonic() + 0.3)  # the last datagrams in flight
         try:
             out.append(sock.recv(65536))
         except TimeoutError:
@@ -156,19 +162,24 @@ def test_server_sends_the_streamed_pose(vmc_server: RunningServer, vmc_receiver:
         client = await connect(url)
         try:
             await client.subscribe(["demo01"], encoding="f32")
-            t_end = time.monotonic() + 2.0
+            # 60 frames (2 s at 30 Hz; longer on a loaded machine, at most 20 s)
+            t_end = time.monotonic() + 20.0
             async for fr in client.frames(timeout=5.0):
                 d = fr.decoded
                 out[d.timestamp] = (d.frame_number, d.root_positions[0], d.rotations_wxyz()[0])
-                if time.monotonic() > t_end:
+                if len(out) >= 60 or time.monotonic() > t_end:
                     break
         finally:
             await client.close()
         return out
 
     async def main() -> tuple[dict[float, Any], list[bytes]]:
-        recv = asyncio.create_task(asyncio.to_thread(_receive, sock, 2.5))
-        frames = await stream()
+        stop = threading.Event()
+        recv = asyncio.create_task(asyncio.to_thread(_receive, sock, 25.0, stop))
+        try:
+            frames = await stream()
+        finally:
+            stop.set()
         return frames, await recv
 
     _ = vmc_server.url
