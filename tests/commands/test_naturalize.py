@@ -11,6 +11,7 @@ import pytest
 from posecast.cli import main
 from posecast.engine.core import rotations as R
 from posecast.engine.core.skeleton import CANONICAL, LOWER_MASK
+from posecast.engine.gesture.dependent import DEPENDENT_JOINTS
 from posecast.engine.gesture.pcafilter import joint_mask
 from posecast.formats.bvh import read_bvh, write_bvh
 
@@ -94,6 +95,12 @@ def test_regress_estimates_free_joints_only_and_checks_its_options(
         (["--free", "vl5", "--mode", "scale"], "--free needs --mode regress or map"),
         (["--family", "synthetic", "--mode", "map"], "--family needs --mode regress"),
         (["--family", "nobody"], "--family 'nobody' is not a family of the database"),
+        (["--style", "sad"], "--style needs --family"),
+        (
+            ["--family", "synthetic", "--style", "calm", "--database", "starter"],
+            "--style 'calm': the database has no rest posture of synthetic in that style "
+            "(styles: angry, happy, normal, proud, sad, tired)",
+        ),
     ):
         assert main(["naturalize", str(src), "-o", str(out), *bad]) == 2, bad
         assert msg in capsys.readouterr().err, bad
@@ -113,3 +120,9 @@ def test_regress_estimates_free_joints_only_and_checks_its_options(
         == 0
     )  # the procedural database's family
     assert "rest posture of synthetic" in capsys.readouterr().err
+    args = ["--family", "synthetic", "--style", "sad", "--database", "starter"]
+    assert main(["naturalize", str(src), "-o", str(out), *args]) == 0
+    assert "rest posture of synthetic in style sad" in capsys.readouterr().err
+    d = np.degrees(R.quat_angle(_out_rotations(out), q))
+    dep = joint_mask(" ".join(DEPENDENT_JOINTS))
+    assert float(d[:, ~dep].max()) < 1e-3 and float(d[:, dep].max()) > 0.01

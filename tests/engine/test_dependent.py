@@ -3,6 +3,7 @@ gesture layers and the realizer, and the held-out protocol on ../shared/mocap.""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -13,15 +14,19 @@ from posecast.engine.core import rotations as R
 from posecast.engine.core.skeleton import CANONICAL, NUM_JOINTS
 from posecast.engine.database.motiondb import MotionDB
 from posecast.engine.gesture.dependent import (
+    DEFAULT_RIDGE,
     DEPENDENT_JOINTS,
     KEYED_JOINTS,
     NUM_FEATURES,
+    RIDGE_GRID,
     DependentModel,
+    choose_ridge,
     dependent_joint_mask,
     dependent_model,
     features,
     fit_dependent_model,
     mirror_expmap,
+    session_key,
 )
 from posecast.engine.gesture.dependent_eval import CANDIDATES, evaluate, folds
 from posecast.engine.gesture.pcafilter import joint_mask
@@ -133,6 +138,57 @@ def test_weights_shape_and_empty_fit(starter_db: MotionDB) -> None:
     np.testing.assert_array_equal(none.predict(_poses(3)), 0.0)
 
 
+def test_a_session_rest_posture_and_its_weights(starter_db: MotionDB) -> None:
+    """With a family and a style, the session's rest posture and weights are used; a
+    session the model does not know, or a style without a family, is refused."""
+    m = fit_dependent_model(starter_db)
+    styles = ("angry", "happy", "normal", "proud", "sad", "tired")
+    assert set(m.session_rests) == {session_key("synthetic", s) for s in styles}
+    assert m.session_weights is not None and m.session_ridge is not None
+    assert m.ridge.shape == m.session_ridge.shape == (9,)
+    assert set(m.ridge.tolist()) <= set(RIDGE_GRID)
+    rest = m.session_rests["synthetic:sad"]
+    dep = [CANONICAL.index[n] for n in DEPENDENT_JOINTS]
+    x = _poses(5)
+    got = R.quat_from_expmap(m.predict(x, family="synthetic", style="sad"))
+    q = R.quat_mul(R.quat_conj(rest), R.quat_from_expmap(x))
+    y = (features(R.expmap_from_quat(q)) @ m.session_weights).reshape(5, 9, 3)
+    want = R.quat_mul(rest[dep], R.quat_from_expmap(y))
+    assert float(np.degrees(R.quat_angle(got, want)).max()) < 1e-6
+    assert m.has_session("synthetic", "sad") and not m.has_session("synthetic", "calm")
+    with pytest.raises(ValueError, match="unknown style 'calm' of family 'synthetic'; the "
+                       "model knows angry, happy, normal, proud, sad, tired"):  # fmt: skip
+        m.predict(x, family="synthetic", style="calm")
+    with pytest.raises(ValueError, match="a style needs a family"):
+        m.predict(x, style="sad")
+    plain = fit_dependent_model(starter_db, sessions=False)
+    assert plain.session_weights is None and not plain.session_rests
+    np.testing.assert_array_equal(plain.weights, m.weights)
+
+
+def test_choose_ridge_per_joint_by_leave_one_group_out() -> None:
+    """A joint that is a clean linear function of the features gets a weak ridge, one
+    that is noise the strongest of the grid; one group leaves nothing to hold out."""
+    rng = np.random.default_rng(5)
+    n = 600
+    x = rng.normal(0, 0.3, (2 * n, NUM_FEATURES))
+    y = 0.02 * rng.normal(size=(2 * n, 27))  # noise: nothing to learn
+    y[:, 0:3] = x[:, :3] * 0.5  # joint 0 (vl5) follows three features exactly
+    groups = np.repeat(np.array(["a", "b", "c"]), n // 3)
+    lam = choose_ridge(x, y, groups)
+    assert lam is not None and lam.shape == (9,)
+    assert lam[0] == RIDGE_GRID[0]
+    assert np.all(lam[1:] == RIDGE_GRID[-1])
+    assert choose_ridge(x, y, np.full(n, "a")) is None
+
+
+def test_one_lexeme_leaves_no_ridge_to_choose(starter_db: MotionDB) -> None:
+    one = dataclasses.replace(starter_db, clip_lexemes=["beat"] * starter_db.num_clips)
+    m = fit_dependent_model(one, sessions=False)
+    np.testing.assert_array_equal(m.ridge, DEFAULT_RIDGE)
+    np.testing.assert_array_equal(fit_dependent_model(starter_db, ridge=0.01).ridge, 0.01)
+
+
 def test_the_layers_estimate_free_joints_of_keyed_gestures(starter_db: MotionDB) -> None:
     """A procedural gesture in the realizer: its dependent joints come from the model of
     its arms and head (the joints it keys and the protected ones stay as keyed), an
@@ -191,25 +247,29 @@ def real(mocap_db: Path) -> MotionDB:
 
 
 def test_held_out_lexemes_and_styles(real: MotionDB) -> None:
-    """The protocol of ``posecast evaluate naturalize`` on ../shared/mocap: every held-out
-    style and the four large Bandai lexemes and ACCAD's conversation gestures at least
-    20% below the neutral error, the two small lexemes (call: 4 clips, respond: 2) below
-    it too; keyed joints exactly as given. The paper's filter does far less."""
-    res = evaluate(real, folds(real), ("neutral", "regress", "scale"))
+    """The protocol of ``posecast evaluate naturalize`` on ../shared/mocap (issue 15's
+    target): every held-out lexeme at least 20% below the neutral error (measured 21-56%:
+    respond, one recording, 21.4%), every held-out style at least 30% (measured 34-66%),
+    keyed joints exactly as given. Without the session rest postures (``regress-family``)
+    call and respond miss the target; the paper's filter does far less and moves the keyed
+    joints."""
+    res = evaluate(real, folds(real), ("neutral", "regress", "regress-family", "scale"))
     table = {(r.fold.by, r.fold.name): r for r in res}
-    print("\nheld out                regress   scale  (share of the neutral error removed)")
+    print("\nheld out                regress  family   scale  (share of the neutral error removed)")
     for (by, name), r in table.items():
-        print(f"  {by:6s} {name:14s} {100 * r.gain('regress'):6.1f}% {100 * r.gain('scale'):6.1f}%")
+        print(f"  {by:6s} {name:14s} {100 * r.gain('regress'):6.1f}% "
+              f"{100 * r.gain('regress-family'):6.1f}% {100 * r.gain('scale'):6.1f}%")  # fmt: skip
     lexemes = {n: r for (b, n), r in table.items() if b == "lexeme"}
     styles = {n: r for (b, n), r in table.items() if b == "style"}
     assert set(lexemes) == {"bow", "bye", "byebye", "call", "conversation", "guide", "respond"}
     assert len(styles) == 15
-    for n in ("bow", "bye", "byebye", "conversation", "guide"):
-        assert lexemes[n].gain("regress") >= 0.2, n
-    for n in ("call", "respond"):
-        assert lexemes[n].gain("regress") > 0.0, n
-    for n, r in styles.items():
+    for n, r in lexemes.items():
         assert r.gain("regress") >= 0.2, n
+    for n in ("bow", "bye", "byebye", "conversation", "guide"):
+        assert lexemes[n].gain("regress") >= 0.4, n
+    assert min(lexemes[n].gain("regress-family") for n in ("call", "respond")) < 0.2
+    for n, r in styles.items():
+        assert r.gain("regress") >= 0.3, n
     for r in res:
         assert r.keyed_moved["regress"][1] < 1e-9  # exactly as given (up to rounding)
         assert r.gain("regress") > r.gain("scale")

@@ -90,7 +90,8 @@ def register(sub: Any) -> None:
         default=None,
         metavar="NAMES",
         help="comma-separated estimators (default neutral,regress,scale,map; 'all' for "
-        "every one: also regress-canonical, regress-raw, ridge-exp, ridge-exp-vel, knn)",
+        "every one: also regress-family, regress-canonical, regress-raw, regress-fixed, "
+        "ridge-exp, ridge-exp-vel, knn)",
     )
     p.add_argument("--per-joint", action="store_true", help="also the error of each joint")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")

@@ -22,8 +22,9 @@ def register(sub: Any) -> None:
         "the canonical skeleton. The default, --mode regress, estimates the dependent "
         "joints the input leaves at neutral (or --free) from the arms and head with a "
         "model fitted on the database's gestures and keeps every other joint exactly as "
-        "given (on held-out lexemes of ../shared/mocap 5-54% below the error of leaving "
-        "them at neutral: `posecast evaluate naturalize`). --mode scale is the paper's "
+        "given (on held-out lexemes of ../shared/mocap with the recording's family and "
+        "style 21-56% below the error of leaving them at neutral: `posecast evaluate "
+        "naturalize`). --mode scale is the paper's "
         "PC-scaling filter (section 4 of Egges & Magnenat-Thalmann 2005: every upper-body "
         "joint changes, the keyed ones too); --mode map the Gaussian conditional mean "
         "under the upper-body PCA. The root and legs are never changed.",
@@ -45,6 +46,14 @@ def register(sub: Any) -> None:
         help="regress mode: the input was retargeted from this skeleton family of the "
         "database (e.g. bandai-namco): estimate relative to its rest posture (default: "
         "the canonical neutral posture, for motion keyed on our skeleton)",
+    )
+    p.add_argument(
+        "--style",
+        default=None,
+        metavar="NAME",
+        help="regress mode, with --family: the input comes from the capture session of "
+        "the database's gestures of this style (e.g. normal): estimate relative to that "
+        "session's rest posture, with the weights fitted that way",
     )
     p.add_argument(
         "--filter-start", type=float, default=None, help="components kept whole (default 20 of 48)"
@@ -118,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--mode regress estimates {', '.join(DEPENDENT_JOINTS)} only")
         if args.family is not None and args.mode != "regress":
             raise ValueError("--family needs --mode regress")
+        if args.style is not None and args.family is None:
+            raise ValueError("--style needs --family")
     except ValueError as e:
         return _fail(str(e))
     try:
@@ -153,7 +164,12 @@ def run(args: argparse.Namespace) -> int:
             known = ", ".join(sorted(dep.rests)) or "none"
             return _fail(f"--family {args.family!r} is not a family of the database "
                          f"(families with rest postures: {known})")  # fmt: skip
-        out = dep.apply(exp, est, args.family)
+        if args.style is not None and not dep.has_session(args.family, args.style):
+            known = ", ".join(sorted(k.split(":", 1)[1] for k in dep.session_rests
+                                     if k.split(":", 1)[0] == args.family)) or "none"  # fmt: skip
+            return _fail(f"--style {args.style!r}: the database has no rest posture of "
+                         f"{args.family} in that style (styles: {known})")  # fmt: skip
+        out = dep.apply(exp, est, args.family, args.style)
     else:
         out = apply_matrix(exp, model, spec.matrix(model, est), keep)
     q_out = R.quat_from_expmap(out)
@@ -183,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
         names = " ".join(CANONICAL.names[j] for j in np.flatnonzero(est))
         what = "learned estimate" if spec.mode == "regress" else "MAP estimate"
         rest = f", rest posture of {args.family}" if args.family else ""
+        rest += f" in style {args.style}" if args.style else ""
         how = f"{what} of {names}{rest}"
     print(f"naturalized {rt.num_frames} frames ({skel}, {how}); most changed joints: "
           f"{changed}", file=sys.stderr)  # fmt: skip

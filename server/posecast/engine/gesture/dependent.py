@@ -26,34 +26,46 @@ The model (``DependentModel``, fitted by ``fit_dependent_model``):
   model keeps those rest postures (``rests``); ``predict(..., family=f)`` applies one
   (input keyed joints taken relative to it, the estimate composed with it), without a
   family the rest is the canonical neutral posture (keyed gestures, the realizer).
+* **Sessions.** Within a family the standing posture differs from one capture session
+  to the next by 5-15 degrees (Bandai's ``normal`` recordings stand with the pelvis
+  ~1 degree from our neutral, its other styles ~6; one recording's right clavicle sits
+  13 degrees from the family's mean): more than the motion the arms imply. A *session*
+  is a family and a style (``session_key``); a second set of weights
+  (``session_weights``) is fitted on frames relative to their session's rest posture
+  (its REST clips; the family's where it has none), and ``predict(..., family=f,
+  style=s)`` uses it for input from a session the database has recorded.
 * **Ridge regression**, no intercept, on every GESTURE frame and its left/right mirror
   (so the model treats both sides alike and a left-handed gesture is covered by
   right-handed data): ``y = phi(x) W`` with ``y`` the 27 exp-map components of the
-  dependent joints. The ridge term is ``ridge * trace(A) / 30`` on ``A = Phi^T Phi / n``.
-  A family's rest maps to its rest (the neutral posture maps to about neutral: the
-  realizer's keyed gestures do not start bent).
+  dependent joints. Joint ``j``'s ridge term is ``ridge[j] * trace(A) / 30`` on
+  ``A = Phi^T Phi / n``, its strength chosen from ``RIDGE_GRID`` by leave-one-lexeme-out
+  *within the training gestures* (``choose_ridge``): the spine (vl5 .. vt1) ends up
+  strongly regularised (0.1-3: the arms say little about it), the neck and clavicles
+  weakly (1e-4 .. 3e-2). A family's rest maps to its rest (the neutral posture maps to
+  about neutral: the realizer's keyed gestures do not start bent).
 
-Everything is deterministic (no random numbers; the same database gives the same model)
-and cheap: fitting on ``../shared/mocap``'s 11,000 gesture frames (and the rest postures of
-its 44,000 REST frames) takes ~0.3 s, a frame
+Everything is deterministic (no random numbers; the same database gives the same model).
+Fitting on ``../shared/mocap``'s 11,000 gesture frames (and the rest postures of its
+44,000 REST frames), both weight sets with their ridge choice, takes ~1.4 s; a frame
 costs a few quaternion products and a ``(30, 27)`` matrix product, batched over any
-leading axes. The realizer fits the model when it is created (``dependent_model`` caches
-one per database object).
+leading axes (the per-joint ridge changes the weights, not the cost). The realizer fits
+the model when it is created (``dependent_model`` caches one per database object).
 
 Measured (``posecast evaluate naturalize``, ``dependent_eval``, BENCHMARKS.md): leave one
-lexeme or one style of the Bandai and ACCAD gestures of ``../shared/mocap`` out of the fit, put
-its dependent joints at neutral and estimate them: 40-54% below the neutral error on the held-out
-lexemes bow, bye, byebye, guide and conversation, 10% on call and 5% on respond (2 and 1
-recordings), 26-62% on every held-out style, keyed joints exact. Geometric features beat exp maps
-of the same joints (ridge on exp maps: -47% to +39%, worse than neutral on raised arms); taking
-the family rest postures out adds up to 40 points on held-out lexemes (ACCAD's conversation: its
-clavicles' rig offset) and costs 3 on call and respond; k nearest neighbours in the same feature
-space stay near neutral (-22% to +33%).
+lexeme or one style of the Bandai and ACCAD gestures of ``../shared/mocap`` out of the fit
+(its recordings' REST clips too), put its dependent joints at neutral and estimate them:
+21-56% below the neutral error on every held-out lexeme (respond, one recording, 21%;
+call 27%), 34-66% on every held-out style, keyed joints exact. Without the session rest
+postures call and respond reach 18% and 7%; with one fixed ridge (the previous model) 10%
+and 5%. Geometric features beat exp maps of the same joints (ridge on exp maps: -47% to
++39%, worse than neutral on raised arms); k nearest neighbours in the same feature space
+stay near neutral.
 """
 
 from __future__ import annotations
 
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -69,7 +81,9 @@ __all__ = [
     "DEPENDENT_JOINTS",
     "KEYED_JOINTS",
     "NUM_FEATURES",
+    "RIDGE_GRID",
     "DependentModel",
+    "choose_ridge",
     "dependent_joint_mask",
     "dependent_model",
     "family_of",
@@ -77,6 +91,7 @@ __all__ = [
     "fit_dependent_model",
     "mirror_expmap",
     "rest_posture",
+    "session_key",
 ]
 
 #: Joints estimated: the spine, neck and shoulder girdle.
@@ -85,9 +100,11 @@ DEPENDENT_JOINTS = ("vl5", "vl1", "vt10", "vt6", "vt1", "vc4", "vc2",
 #: Joints the estimate is made from: the arms and the head, as an animator keys them.
 KEYED_JOINTS = ("l_shoulder", "l_elbow", "l_radiocarpal", "r_shoulder", "r_elbow",
                 "r_radiocarpal", "skullbase")  # fmt: skip
-#: Ridge strength relative to the mean feature variance: the best of 3e-4 .. 1e-2 on the
-#: leave-one-lexeme-out protocol (1e-3 and 3e-3 within 0.3 points of each other).
+#: Ridge strength relative to the mean feature variance where none can be chosen (fewer
+#: than two training lexemes): the best single strength on the leave-one-lexeme-out protocol.
 DEFAULT_RIDGE = 1e-3
+#: The ridge strengths ``choose_ridge`` tries for each dependent joint.
+RIDGE_GRID = (1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0)
 NUM_FEATURES = 30
 
 _J = CANONICAL.index
@@ -161,55 +178,96 @@ def rest_posture(db: MotionDB, clips: NDArray[np.int64]) -> NDArray[np.float64]:
     return _quat_mean(q)
 
 
+def session_key(family: str, style: str) -> str:
+    """The key of a capture session in ``DependentModel.session_rests``: ``family:style``."""
+    return f"{family}:{style}"
+
+
 @dataclass(frozen=True)
 class DependentModel:
     """A fitted dependent-joint estimator (module docstring).
 
     Attributes:
         weights: ``(30, 27)`` float64, ``y = features @ weights`` with ``y`` the exp maps
-            (radians) of ``DEPENDENT_JOINTS`` relative to the rest posture.
+            (radians) of ``DEPENDENT_JOINTS`` relative to the family rest posture (or to
+            the canonical neutral one): used without a session.
         rests: family name -> ``(25, 4)`` float64 rest posture (local quaternions).
-        ridge: the ridge strength it was fitted with.
+        ridge: ``(9,)`` float64 ridge strength of each dependent joint's columns of
+            ``weights`` (relative to the mean feature variance).
         num_frames: training frames (before mirroring).
         families: the families of the training frames.
+        session_weights: ``(30, 27)`` float64, the same fitted on frames relative to their
+            session's rest posture; used with a session of ``session_rests``.
+        session_rests: ``session_key(family, style)`` -> ``(25, 4)`` float64 rest posture.
+        session_ridge: ``(9,)`` float64 ridge strengths of ``session_weights``.
     """
 
     weights: NDArray[np.float64]
     rests: dict[str, NDArray[np.float64]] = field(default_factory=dict)
-    ridge: float = DEFAULT_RIDGE
+    ridge: NDArray[np.float64] = field(
+        default_factory=lambda: np.full(len(DEPENDENT_JOINTS), DEFAULT_RIDGE)
+    )
     num_frames: int = 0
     families: tuple[str, ...] = ()
+    session_weights: NDArray[np.float64] | None = None
+    session_rests: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+    session_ridge: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
-        if self.weights.shape != (NUM_FEATURES, 3 * len(DEPENDENT_JOINTS)):
+        shape = (NUM_FEATURES, 3 * len(DEPENDENT_JOINTS))
+        if self.weights.shape != shape:
             raise ValueError(f"weights must have shape ({NUM_FEATURES}, 27)")
-        self.weights.setflags(write=False)
-        for r in self.rests.values():
-            r.setflags(write=False)
+        if self.session_weights is not None and self.session_weights.shape != shape:
+            raise ValueError(f"session_weights must have shape ({NUM_FEATURES}, 27)")
+        if self.session_rests and self.session_weights is None:
+            raise ValueError("session_rests need session_weights")
+        for a in (self.weights, self.session_weights, self.ridge, self.session_ridge,
+                  *self.rests.values(), *self.session_rests.values()):  # fmt: skip
+            if a is not None:
+                a.setflags(write=False)
 
-    def _rest(self, family: str | None) -> NDArray[np.float64] | None:
+    def _rest(self, family: str | None, style: str | None
+              ) -> tuple[NDArray[np.float64] | None, NDArray[np.float64]]:  # fmt: skip
+        """The rest posture (None: canonical) and the weights for a family and style."""
         if family is None:
-            return None
-        try:
-            return self.rests[family]
-        except KeyError:
+            if style is not None:
+                raise ValueError("a style needs a family")
+            return None, self.weights
+        if family not in self.rests:
             raise ValueError(
                 f"unknown family {family!r}; the model knows {', '.join(sorted(self.rests))}"
-            ) from None
+            )
+        if style is None:
+            return self.rests[family], self.weights
+        key = session_key(family, style)
+        if key not in self.session_rests:
+            known = sorted(k.split(":", 1)[1] for k in self.session_rests
+                           if k.split(":", 1)[0] == family)  # fmt: skip
+            raise ValueError(f"unknown style {style!r} of family {family!r}; the model knows "
+                             f"{', '.join(known) or 'none'}")  # fmt: skip
+        assert self.session_weights is not None
+        return self.session_rests[key], self.session_weights
 
-    def predict(self, expmap: ArrayLike, family: str | None = None) -> NDArray[np.float64]:
+    def has_session(self, family: str, style: str) -> bool:
+        """Whether ``family`` and ``style`` name a session with a rest posture."""
+        return session_key(family, style) in self.session_rests
+
+    def predict(self, expmap: ArrayLike, family: str | None = None,
+                style: str | None = None) -> NDArray[np.float64]:  # fmt: skip
         """Estimated dependent joints of poses ``(..., 25, 3)`` (exp maps, radians).
 
         Only the keyed joints of the input are read. ``family``: a key of ``rests`` (the
         input's keyed joints are relative to that rest, and so is the estimate), or None
-        for the canonical neutral posture. Returns ``(..., 9, 3)`` float64 exp maps of
-        ``DEPENDENT_JOINTS`` (principal: angles up to pi).
+        for the canonical neutral posture. ``style``: with a family, the capture session
+        (``session_rests``) the input comes from: its rest posture and ``session_weights``
+        instead. Returns ``(..., 9, 3)`` float64 exp maps of ``DEPENDENT_JOINTS``
+        (principal: angles up to pi).
         """
         q = _quat(expmap)
-        rest = self._rest(family)
+        rest, weights = self._rest(family, style)
         if rest is not None:
             q = R.quat_mul(R.quat_conj(rest), q)
-        y = (_features_q(q) @ self.weights).reshape(*q.shape[:-2], len(_DEP), 3)
+        y = (_features_q(q) @ weights).reshape(*q.shape[:-2], len(_DEP), 3)
         if rest is None:
             return np.asarray(y)
         out = R.quat_mul(rest[_DEP], R.quat_from_expmap(y))
@@ -225,11 +283,13 @@ class DependentModel:
         expmap: ArrayLike,
         free: ArrayLike | None = None,
         family: str | None = None,
+        style: str | None = None,
     ) -> NDArray[np.float64]:
         """Poses ``(..., 25, 3)`` with the ``free`` joints estimated, every other joint
         exactly as given (float64 copy).
 
-        ``free``: ``(25,)`` bool, a subset of ``DEPENDENT_JOINTS`` (default all nine).
+        ``free``: ``(25,)`` bool, a subset of ``DEPENDENT_JOINTS`` (default all nine);
+        ``family``, ``style``: as ``predict``.
         """
         e = np.array(expmap, dtype=np.float64)
         f = dependent_joint_mask() if free is None else np.asarray(free, dtype=bool)
@@ -242,7 +302,7 @@ class DependentModel:
                              f"{[CANONICAL.names[j] for j in extra]}")  # fmt: skip
         if not f.any():
             return e
-        y = self.predict(e, family)
+        y = self.predict(e, family, style)
         sel = f[_DEP]
         e[..., _DEP[sel], :] = y[..., sel, :]
         return e
@@ -255,12 +315,101 @@ def dependent_joint_mask() -> NDArray[np.bool_]:
     return m
 
 
+def _design(q: _F) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Features ``(2n, 30)`` and targets ``(2n, 27)`` of local quaternions ``q (n, 25, 4)``
+    (relative to their rest postures) and their mirrors (rows ``n ..``)."""
+    e = np.asarray(R.expmap_from_quat(np.where(q[..., :1] < 0, -q, q)))
+    e_m = mirror_expmap(e)
+    x = np.concatenate([_features_q(q), features(e_m)])
+    y = np.concatenate([e[:, _DEP].reshape(len(e), -1), e_m[:, _DEP].reshape(len(e), -1)])
+    return np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+
+
+def _solve(gram: NDArray[np.float64], xty: NDArray[np.float64], n: int,
+           ridge: NDArray[np.float64]) -> NDArray[np.float64]:  # fmt: skip
+    """``(30, 27)`` ridge weights from ``X^T X (30, 30)``, ``X^T Y (30, 27)`` of ``n`` rows,
+    joint ``j``'s three columns with ridge ``ridge[j] * trace(A) / 30`` on ``A = X^T X / n``."""
+    a = gram / n
+    scale = np.trace(a) / NUM_FEATURES
+    w = np.empty_like(xty)
+    for lam in np.unique(ridge):
+        cols = np.repeat(ridge == lam, 3)
+        w[:, cols] = np.linalg.solve(a + lam * scale * np.eye(NUM_FEATURES), xty[:, cols] / n)
+    return np.asarray(w, dtype=np.float64)
+
+
+def _angle(a: _F, b: _F) -> NDArray[np.float64]:
+    """Angles (radians) between rotations given as exp maps ``(..., 3)`` (broadcast)."""
+    dot = np.abs(np.sum(R.quat_from_expmap(a) * R.quat_from_expmap(b), axis=-1))
+    return np.asarray(2.0 * np.arccos(np.minimum(dot, 1.0)))
+
+
+def choose_ridge(x: NDArray[np.float64], y: NDArray[np.float64], groups: NDArray[Any],
+                 grid: tuple[float, ...] = RIDGE_GRID) -> NDArray[np.float64] | None:  # fmt: skip
+    """Each dependent joint's ridge strength by leave-one-group-out on the training rows.
+
+    ``x (m, 30)``, ``y (m, 27)``: the design (``_design``: rows ``m/2 ..`` the mirrors of
+    rows ``.. m/2``); ``groups (m/2,)``: the label (lexeme) of each unmirrored row. For
+    each group, the rows of every other group (and their mirrors) are fitted and the
+    group's unmirrored rows predicted; the score of a strength and joint is the sum over
+    groups of that joint's mean angle error divided by the group's mean angle from the
+    rest posture over the nine joints (each group counts alike, whatever its size).
+    Returns ``(9,)`` float64, the best of ``grid`` per joint, or None with fewer than two
+    groups (nothing to hold out).
+    """
+    n = len(groups)
+    labels = sorted(set(groups.tolist()))
+    if len(labels) < 2:
+        return None
+    g2 = np.concatenate([groups, groups])
+    gram_all, xty_all = x.T @ x, x.T @ y
+    nj = len(DEPENDENT_JOINTS)
+    score = np.zeros((len(grid), nj))
+    for lab in labels:
+        held = g2 == lab
+        test = np.flatnonzero(held[:n])
+        xh, yh = x[held], y[held]
+        gram, xty, m = gram_all - xh.T @ xh, xty_all - xh.T @ yh, int(len(x) - held.sum())
+        truth = y[test].reshape(-1, nj, 3)
+        base = float(np.mean(np.linalg.norm(truth, axis=-1)))
+        if base <= 0:
+            continue
+        w = np.stack([_solve(gram, xty, m, np.full(nj, lam)) for lam in grid])
+        pred = np.matmul(x[test][None], w).reshape(len(grid), -1, nj, 3)
+        score += _angle(pred, truth[None]).mean(axis=1) / base
+    return np.asarray(np.asarray(grid)[np.argmin(score, axis=0)], dtype=np.float64)
+
+
+def _relative(db: MotionDB, clips: NDArray[np.int64],
+              rest_of: Callable[[int], NDArray[np.float64] | None]) -> _F:  # fmt: skip
+    """``(n, 25, 4)`` local quaternions of ``clips``' frames, each relative to its rest."""
+    qs = []
+    for c in clips:
+        q: _F = R.quat_normalize(np.asarray(db.rotations[db.clip_start[c] : db.clip_stop[c]],
+                                            dtype=np.float64))  # fmt: skip
+        rest = rest_of(int(c))
+        if rest is not None:
+            q = R.quat_mul(R.quat_conj(rest), q)
+        qs.append(q)
+    return np.asarray(np.concatenate(qs), dtype=np.float64)
+
+
+def _fit_weights(x: NDArray[np.float64], y: NDArray[np.float64], groups: NDArray[Any],
+                 ridge: float | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:  # fmt: skip  # noqa: E501
+    """Weights ``(30, 27)`` and the ridge strengths ``(9,)`` they were solved with."""
+    lam = None if ridge is not None else choose_ridge(x, y, groups)
+    if lam is None:
+        lam = np.full(len(DEPENDENT_JOINTS), DEFAULT_RIDGE if ridge is None else ridge)
+    return _solve(x.T @ x, x.T @ y, len(x), lam), lam
+
+
 def fit_dependent_model(
     db: MotionDB,
     *,
     exclude: ArrayLike | None = None,
-    ridge: float = DEFAULT_RIDGE,
+    ridge: float | None = None,
     normalize_families: bool = True,
+    sessions: bool = True,
 ) -> DependentModel:
     """Fit the estimator on ``db``'s GESTURE clips (module docstring).
 
@@ -268,15 +417,21 @@ def fit_dependent_model(
         db: the database.
         exclude: optional ``(C,)`` bool, clips to leave out of everything (the gestures
             and the rest postures): a held-out set.
-        ridge: ridge strength relative to the mean feature variance, > 0.
+        ridge: one ridge strength (relative to the mean feature variance, > 0) for every
+            joint, or None (the default): each joint's strength chosen from
+            ``RIDGE_GRID`` by leave-one-lexeme-out on the training gestures
+            (``choose_ridge``; ``DEFAULT_RIDGE`` with fewer than two lexemes).
         normalize_families: express frames relative to their family's rest posture (the
             mean of its REST clips; families without REST clips are taken as they are).
+        sessions: also fit ``session_weights`` on frames relative to their session's rest
+            posture (the REST clips of the same family and style; the family's where the
+            session has none), for input whose session is known.
 
     Returns:
         A ``DependentModel``; with no gesture frame at all, one whose weights are 0
         (every dependent joint stays at the rest posture).
     """
-    if not (np.isfinite(ridge) and ridge > 0):
+    if ridge is not None and not (np.isfinite(ridge) and ridge > 0):
         raise ValueError(f"ridge must be a finite number > 0, got {ridge!r}")
     kind = np.asarray(db.clip_kind)
     use = np.ones(db.num_clips, dtype=bool)
@@ -286,37 +441,42 @@ def fit_dependent_model(
             raise ValueError(f"exclude must have shape ({db.num_clips},), got {ex.shape}")
         use &= ~ex
     fam = np.array([family_of(s) for s in db.clip_sources], dtype=object)
+    ses = np.array([session_key(f, s) for f, s in zip(fam, db.clip_styles, strict=True)],
+                   dtype=object)  # fmt: skip
+    is_rest = kind == int(ClipKind.REST)
     rests: dict[str, NDArray[np.float64]] = {}
+    session_rests: dict[str, NDArray[np.float64]] = {}
     if normalize_families:
-        for f in sorted(set(fam[use])):
-            cl = np.flatnonzero(use & (fam == f) & (kind == int(ClipKind.REST)))
-            if cl.size:
-                rests[f] = rest_posture(db, cl)
+        rest_clips = np.flatnonzero(use & is_rest)
+        if rest_clips.size:
+            lengths = np.asarray(db.clip_stop - db.clip_start)[rest_clips]
+            idx = np.concatenate([np.arange(db.clip_start[c], db.clip_stop[c]) for c in rest_clips])
+            q_rest = R.quat_normalize(np.asarray(db.rotations[idx], dtype=np.float64))
+            levels = [(fam, rests), (ses, session_rests)] if sessions else [(fam, rests)]
+            for keys, out in levels:
+                frame_keys = np.repeat(keys[rest_clips], lengths)
+                for k in sorted(set(frame_keys.tolist())):
+                    out[str(k)] = _quat_mean(q_rest[frame_keys == k])
     gest = np.flatnonzero(use & (kind == int(ClipKind.GESTURE)))
-    weights = np.zeros((NUM_FEATURES, 3 * len(_DEP)))
+    n_out = 3 * len(_DEP)
     if gest.size == 0:
-        return DependentModel(weights, rests, float(ridge), 0, ())
-    qs: list[_F] = []
-    ys = []
-    for c in gest:
-        q: _F = R.quat_normalize(np.asarray(db.rotations[db.clip_start[c] : db.clip_stop[c]],
-                                            dtype=np.float64))  # fmt: skip
-        rest = rests.get(str(fam[c]))
-        if rest is not None:
-            q = R.quat_mul(R.quat_conj(rest), q)
-        qs.append(q)
-    q_all = np.asarray(np.concatenate(qs), dtype=np.float64)
-    e = np.asarray(R.expmap_from_quat(np.where(q_all[..., :1] < 0, -q_all, q_all)))
-    e_m = mirror_expmap(e)
-    x = np.concatenate([_features_q(q_all), features(e_m)])
-    for ee in (e, e_m):
-        ys.append(ee[:, _DEP].reshape(len(ee), -1))
-    y = np.concatenate(ys)
-    a = x.T @ x / len(x)
-    a += ridge * np.trace(a) / NUM_FEATURES * np.eye(NUM_FEATURES)
-    weights = np.asarray(np.linalg.solve(a, x.T @ y / len(x)), dtype=np.float64)
+        zero = np.zeros((NUM_FEATURES, n_out))
+        lam0 = np.full(len(DEPENDENT_JOINTS), DEFAULT_RIDGE if ridge is None else ridge)
+        return DependentModel(zero, rests, lam0, 0, (), zero.copy() if session_rests else None,
+                              session_rests, lam0.copy() if session_rests else None)  # fmt: skip
+    lengths = np.asarray(db.clip_stop - db.clip_start)[gest]
+    groups = np.repeat(np.array(db.clip_lexemes, dtype=object)[gest], lengths)
+    q = _relative(db, gest, lambda c: rests.get(str(fam[c])))
+    x, y = _design(q)
+    weights, lam = _fit_weights(x, y, groups, ridge)
+    s_weights = s_lam = None
+    if session_rests:
+        q = _relative(db, gest, lambda c: session_rests.get(str(ses[c]), rests.get(str(fam[c]))))
+        x, y = _design(q)
+        s_weights, s_lam = _fit_weights(x, y, groups, ridge)
     families = tuple(sorted({str(f) for f in fam[gest]}))
-    return DependentModel(weights, rests, float(ridge), len(e), families)
+    return DependentModel(weights, rests, lam, len(q), families, s_weights, session_rests,
+                          s_lam)  # fmt: skip
 
 
 _CACHE: dict[int, DependentModel] = {}

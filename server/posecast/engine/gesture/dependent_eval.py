@@ -13,13 +13,19 @@ estimate and the recorded rotation, for every candidate and for the *neutral* ba
 Candidates (``CANDIDATES``):
 
 * ``neutral``: the baseline, nothing estimated;
-* ``regress``: ``dependent.DependentModel`` (geometric features, family rest postures
-  taken out, ridge; the default of ``naturalize`` and of the realizer); a test frame of
-  a family the model knows (from other recordings of it) is estimated relative to that
-  family's rest posture;
+* ``regress``: ``dependent.DependentModel`` (geometric features, rest postures taken
+  out, per-joint ridge chosen by leave-one-lexeme-out inside the training gestures; the
+  default of ``naturalize`` and of the realizer); a test frame of a session (family and
+  style) the fit has REST clips of, from other recordings, is estimated relative to that
+  session's rest posture with the session weights, else of a family the model knows
+  relative to the family's, else relative to the canonical neutral posture;
+* ``regress-family``: the same with family rest postures only (no sessions);
 * ``regress-canonical``: the same model applied as to motion of an unknown rig (the
-  rest posture the canonical neutral one: ``naturalize`` without ``--family``);
+  rest posture the canonical neutral one: ``naturalize`` without ``--family``, the
+  realizer's keyed gestures);
 * ``regress-raw``: the same without the family rest postures (absolute postures);
+* ``regress-fixed``: family rest postures and one ridge strength (``DEFAULT_RIDGE``) for
+  every joint: the model before the sessions and the per-joint ridge;
 * ``scale``: the paper's PC-scaling filter (section 4) on an upper-body PCA fitted the
   way the database fits it (gesture frames, families weighted equally), start 20 of 48;
   it moves the keyed joints too;
@@ -49,6 +55,7 @@ from posecast.engine.database.build import upper_pca_weights
 from posecast.engine.database.motiondb import ClipKind, MotionDB
 from posecast.engine.database.pca import fit_pca, upper_body_vectors
 from posecast.engine.gesture.dependent import (
+    DEFAULT_RIDGE,
     DEPENDENT_JOINTS,
     KEYED_JOINTS,
     family_of,
@@ -169,21 +176,26 @@ class _Data:
     train: NDArray[np.int64]  # training GESTURE frames of ``db``
     keyed: NDArray[np.float64]  # (T, 25, 3) test input, dependent joints at neutral
     families: list[str]  # family of each test frame
+    styles: list[str]  # style of each test frame
     velocity: NDArray[np.float64]  # (T, 25, 3) exp-map velocity of the test input, rad/s
 
 
 Candidate = Callable[[_Data], NDArray[np.float64]]
 
 
-def _regress(normalize: bool, use_family: bool = True) -> Candidate:
+def _regress(normalize: bool, use_family: bool = True, use_session: bool = True,
+             ridge: float | None = None) -> Candidate:  # fmt: skip
     def run(d: _Data) -> NDArray[np.float64]:
-        model = fit_dependent_model(d.db, exclude=d.exclude, normalize_families=normalize)
+        model = fit_dependent_model(d.db, exclude=d.exclude, normalize_families=normalize,
+                                    sessions=use_session, ridge=ridge)  # fmt: skip
         out = d.keyed.copy()
-        fams = np.array(d.families, dtype=object)
-        for f in sorted(set(d.families)):
-            sel = fams == f
-            known = use_family and f in model.rests
-            out[sel] = model.apply(d.keyed[sel], family=f if known else None)
+        keys = np.array([f"{f}\0{s}" for f, s in zip(d.families, d.styles, strict=True)])
+        for k in sorted(set(keys.tolist())):
+            sel = keys == k
+            f, s = k.split("\0")
+            family = f if use_family and f in model.rests else None
+            style = s if family is not None and model.has_session(f, s) else None
+            out[sel] = model.apply(d.keyed[sel], family=family, style=style)
         return out
 
     return run
@@ -262,8 +274,10 @@ def _knn(d: _Data) -> NDArray[np.float64]:
 CANDIDATES: dict[str, Candidate] = {
     "neutral": lambda d: d.keyed.copy(),
     "regress": _regress(True),
+    "regress-family": _regress(True, use_session=False),
     "regress-canonical": _regress(True, use_family=False),
     "regress-raw": _regress(False),
+    "regress-fixed": _regress(True, use_session=False, ridge=DEFAULT_RIDGE),
     "scale": _scale,
     "map": _map,
     "ridge-exp": _ridge_exp(False),
@@ -314,8 +328,9 @@ def evaluate(
         train = _frames(fdb, train_clips) if train_clips.size else np.zeros(0, np.int64)
         fams = [family_of(db.clip_sources[c]) for c in fold.test
                 for _ in range(db.clip_length(int(c)))]  # fmt: skip
+        stys = [db.clip_styles[c] for c in fold.test for _ in range(db.clip_length(int(c)))]
         vel = _velocity(db, tf, keyed) if "ridge-exp-vel" in names else keyed
-        data = _Data(fdb, exclude, train, keyed, fams, vel)
+        data = _Data(fdb, exclude, train, keyed, fams, stys, vel)
         res = FoldResult(fold, int(tf.size))
         for c in names:
             if c != "neutral" and train.size == 0:
