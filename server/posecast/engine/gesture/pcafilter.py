@@ -53,7 +53,7 @@ spine, neck and clavicles at neutral, estimate them; BENCHMARKS.md has the table
 scaling filter removes 1-17% of the neutral error on held-out lexemes (worse than neutral
 on two of seven) and moves the keyed joints ~3 degrees; "map" ranges from 32% better
 (bow) to 104% worse (byebye: raised arms, outside the data's range, extrapolated
-linearly); "regress" 5-54% better. "map" and "scale" stay selectable.
+linearly); "regress" 21-56% better. "map" and "scale" stay selectable.
 
 ``scale_matrix`` gives the scaling filter as the same kind of matrix, and
 ``apply_matrix`` applies either to whole poses.
