@@ -110,4 +110,4 @@ def test_on_the_real_database(mocap_db: Path, capsys: pytest.CaptureFixture[str]
     got = {f["held_out"]: f["candidates"]["regress"]["error_deg"] for f in out["folds"]}
     assert got == {r.fold.name: round(r.error("regress"), 4) for r in want}
     gains = [f["candidates"]["regress"]["gain"] for f in out["folds"]]
-    assert np.min(gains) > 0.0
+    assert np.min(gains) >= 0.2  # issue 15's target on every held-out lexeme (measured 21-56%)

@@ -96,7 +96,11 @@ def run(args: argparse.Namespace) -> int:
     from posecast.engine.core import rotations as R
     from posecast.engine.core.skeleton import CANONICAL, LOWER_MASK, UPPER_MASK
     from posecast.engine.database.pca import upper_body_vectors
-    from posecast.engine.gesture.dependent import DEPENDENT_JOINTS, dependent_model
+    from posecast.engine.gesture.dependent import (
+        DEPENDENT_JOINTS,
+        dependent_model,
+        fit_dependent_model,
+    )
     from posecast.engine.gesture.pcafilter import (
         DEFAULT_NOISE,
         FilterSpec,
@@ -159,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
         if keep is not None and np.all(keep[UPPER_MASK]):
             return _fail("nothing to filter: --keep protects every upper-body joint")
     if spec.mode == "regress":
-        dep = dependent_model(db)
+        dep = fit_dependent_model(db) if args.style is not None else dependent_model(db)
         if args.family is not None and args.family not in dep.rests:
             known = ", ".join(sorted(dep.rests)) or "none"
             return _fail(f"--family {args.family!r} is not a family of the database "

@@ -46,7 +46,9 @@ The model (``DependentModel``, fitted by ``fit_dependent_model``):
 
 Everything is deterministic (no random numbers; the same database gives the same model).
 Fitting on ``../shared/mocap``'s 11,000 gesture frames (and the rest postures of its
-44,000 REST frames), both weight sets with their ridge choice, takes ~1.4 s; a frame
+44,000 REST frames), both weight sets with their ridge choice, takes ~1.4 s (~0.7 s
+without the session weights: ``dependent_model``, the realizer's; 0.5 s before the
+per-joint ridge); a frame
 costs a few quaternion products and a ``(30, 27)`` matrix product, batched over any
 leading axes (the per-joint ridge changes the weights, not the cost). The realizer fits
 the model when it is created (``dependent_model`` caches one per database object).
@@ -483,11 +485,13 @@ _CACHE: dict[int, DependentModel] = {}
 
 
 def dependent_model(db: MotionDB) -> DependentModel:
-    """``fit_dependent_model(db)``, fitted once per database object (cached while it lives)."""
+    """``fit_dependent_model(db, sessions=False)``, fitted once per database object (cached
+    while it lives): the realizer's model (keyed gestures are on our skeleton, no session
+    applies; without the session weights the fit takes a third of the time)."""
     key = id(db)
     model = _CACHE.get(key)
     if model is None:
-        model = fit_dependent_model(db)
+        model = fit_dependent_model(db, sessions=False)
         _CACHE[key] = model
         weakref.finalize(db, _CACHE.pop, key, None)
     return model
