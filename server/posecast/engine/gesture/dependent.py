@@ -358,6 +358,10 @@ def choose_ridge(x: NDArray[np.float64], y: NDArray[np.float64], groups: NDArray
     rest posture over the nine joints (each group counts alike, whatever its size).
     Returns ``(9,)`` float64, the best of ``grid`` per joint, or None with fewer than two
     groups (nothing to hold out).
+
+    The rows come relative to rest postures computed on all the training data, so a held-out
+    group's own standing clips are in the rests of its inner fold (never anything outside the
+    training data: ``fit_dependent_model``'s ``exclude`` removes a held-out set from both).
     """
     n = len(groups)
     labels = sorted(set(groups.tolist()))
