@@ -59,6 +59,13 @@ def test_a_folder_of_gestures(gesture_folder: Path, capsys: pytest.CaptureFixtur
     text = capsys.readouterr().out
     assert "held-out lexeme" in text and "regress" in text and "vc2" in text
     assert text.count("_normal_") + text.count("_happy_") + text.count("_sad_") >= 1
+    # the realizer's case: relative to the family's rest posture, no family given
+    rc = main(["evaluate", "naturalize", str(gesture_folder), "--gestures", "--by", "lexeme",
+               "--candidates", "regress", "--at-rest", "--json", "--workers", "1"])  # fmt: skip
+    assert rc == 0
+    rest = json.loads(capsys.readouterr().out)
+    assert rest["at_rest"] is True and len(rest["folds"]) == 6
+    assert all(f["candidates"]["regress"]["keyed_moved_max_deg"] < 1e-6 for f in rest["folds"])
 
 
 def test_a_database_tested_on_another_capture(

@@ -284,3 +284,27 @@ def test_every_candidate_runs(real: MotionDB) -> None:
         assert e.shape == (9,) and np.all(np.isfinite(e)), c
     with pytest.raises(ValueError, match="unknown candidates"):
         evaluate(real, one, ["oracle"])
+
+
+def test_the_realizers_case_is_relative_to_the_family_rest(starter_db: MotionDB) -> None:
+    """``at_rest``: the held-out frames relative to their family's rest posture (from the
+    fit's REST clips), estimated without family: the neutral baseline is their angle from
+    the identity and regress is the realizer's model on them."""
+    fold = [f for f in folds(starter_db, ("lexeme",)) if f.name == "wave"]
+    (res,) = evaluate(starter_db, fold, ("neutral", "regress"), at_rest=True)
+    (plain,) = evaluate(starter_db, fold, ("neutral", "regress"))
+    model = fit_dependent_model(starter_db, exclude=fold[0].exclude)
+    dep = [CANONICAL.index[n] for n in DEPENDENT_JOINTS]
+    frames = np.concatenate([np.arange(starter_db.clip_start[c], starter_db.clip_stop[c])
+                             for c in fold[0].test])  # fmt: skip
+    q = R.quat_normalize(np.asarray(starter_db.rotations[frames], np.float64))
+    rel = R.quat_mul(R.quat_conj(model.rests["synthetic"]), q)
+    truth = R.expmap_from_quat(np.where(rel[..., :1] < 0, -rel, rel))
+    keyed = truth.copy()
+    keyed[:, dep] = 0.0
+    want_neutral = np.degrees(R.quat_angle(rel[:, dep], np.array([1.0, 0, 0, 0]))).mean(axis=0)
+    np.testing.assert_allclose(res.errors["neutral"], want_neutral, atol=1e-6)
+    pred = R.quat_from_expmap(model.predict(keyed))
+    want = np.degrees(R.quat_angle(pred, rel[:, dep])).mean(axis=0)
+    np.testing.assert_allclose(res.errors["regress"], want, atol=1e-6)
+    assert not np.allclose(res.errors["neutral"], plain.errors["neutral"])

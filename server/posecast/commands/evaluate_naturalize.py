@@ -93,6 +93,13 @@ def register(sub: Any) -> None:
         "every one: also regress-family, regress-canonical, regress-raw, regress-fixed, "
         "ridge-exp, ridge-exp-vel, knn)",
     )
+    p.add_argument(
+        "--at-rest",
+        action="store_true",
+        help="the realizer's case: express every held-out frame relative to its family's "
+        "rest posture first (standing at rest = our neutral, as a gesture keyed on our "
+        "skeleton) and estimate without family or style",
+    )
     p.add_argument("--per-joint", action="store_true", help="also the error of each joint")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument("--workers", type=int, default=None, help="build workers (default: CPUs)")
@@ -234,16 +241,20 @@ def run(args: argparse.Namespace) -> int:
         if not args.json and sys.stderr.isatty():
             print(f"  {msg} ...", file=sys.stderr)
 
-    results = evaluate(db, fold_list, cands, progress=progress, fit_db=fit_db)
+    results = evaluate(db, fold_list, cands, progress=progress, fit_db=fit_db,
+                       at_rest=args.at_rest)  # fmt: skip
     if args.json:
         print(json.dumps({
             "protocol": "held-out" if fit_db is None else f"fitted on {args.database}",
+            "at_rest": bool(args.at_rest),
             "sources": args.sources, "candidates": cands,
             "folds": [r.to_dict() for r in results], "summary": summary(results),
         }, indent=2))  # fmt: skip
     else:
         where = (f"fitted on {args.database}, tested on every gesture of SOURCE"
                  if fit_db is not None else "each fold left out of the fit")  # fmt: skip
+        if args.at_rest:
+            where += "; relative to each family's rest posture"
         print(f"dependent joints (spine, neck, clavicles) from arms and head: mean angle "
               f"error, degrees ({n_gest} gesture clips; {where})\n")  # fmt: skip
         print(_table(results, cands, args.per_joint))

@@ -62,6 +62,7 @@ from posecast.engine.gesture.dependent import (
     features,
     fit_dependent_model,
     mirror_expmap,
+    rest_posture,
 )
 from posecast.engine.gesture.pcafilter import FilterSpec, filter_pose, joint_mask, map_pose
 
@@ -189,10 +190,9 @@ def _regress(normalize: bool, use_family: bool = True, use_session: bool = True,
         model = fit_dependent_model(d.db, exclude=d.exclude, normalize_families=normalize,
                                     sessions=use_session, ridge=ridge)  # fmt: skip
         out = d.keyed.copy()
-        keys = np.array([f"{f}\0{s}" for f, s in zip(d.families, d.styles, strict=True)])
-        for k in sorted(set(keys.tolist())):
-            sel = keys == k
-            f, s = k.split("\0")
+        pairs = list(zip(d.families, d.styles, strict=True))
+        for f, s in sorted(set(pairs)):
+            sel = np.array([p == (f, s) for p in pairs])
             family = f if use_family and f in model.rests else None
             style = s if family is not None and model.has_session(f, s) else None
             out[sel] = model.apply(d.keyed[sel], family=family, style=style)
@@ -289,6 +289,22 @@ CANDIDATES: dict[str, Candidate] = {
 DEFAULT_CANDIDATES = ("neutral", "regress", "scale", "map")
 
 
+def _relative_to_rests(db: MotionDB, exclude: NDArray[np.bool_], q: NDArray[np.float64],
+                       families: list[str]) -> NDArray[np.float64]:  # fmt: skip
+    """``q (T, 25, 4)`` relative to the rest posture of each frame's family in ``db``'s
+    clips that ``exclude`` leaves in (frames of a family without REST clips unchanged)."""
+    kind = np.asarray(db.clip_kind)
+    fam = np.array([family_of(s) for s in db.clip_sources], dtype=object)
+    fams = np.array(families, dtype=object)
+    out = q.copy()
+    for f in sorted(set(families)):
+        cl = np.flatnonzero(~exclude & (fam == f) & (kind == int(ClipKind.REST)))
+        if cl.size:
+            sel = fams == f
+            out[sel] = R.quat_mul(R.quat_conj(rest_posture(db, cl)), q[sel])
+    return out
+
+
 def _angle_deg(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.asarray(np.degrees(R.quat_angle(R.quat_from_expmap(a), R.quat_from_expmap(b))))
 
@@ -299,12 +315,20 @@ def evaluate(
     candidates: Sequence[str] = DEFAULT_CANDIDATES,
     progress: Callable[[str], None] | None = None,
     fit_db: MotionDB | None = None,
+    at_rest: bool = False,
 ) -> list[FoldResult]:
     """Run ``candidates`` on every fold (module docstring); ``neutral`` is always included.
 
     ``fit_db``: fit every candidate on this whole database instead (the folds' gestures
     then only select what is tested, and ``exclude`` is not used): a database tested on
     another capture.
+
+    ``at_rest``: the realizer's case. Every held-out frame is first expressed relative to
+    its family's rest posture (``rest^-1 q`` per joint, the rest from the fit's REST clips;
+    a family without any is taken as it is), so that standing at rest is the canonical
+    neutral posture, as for a gesture keyed on our skeleton; the candidates are then given
+    no family or style (``regress`` estimates as the realizer does) and the truth and the
+    *neutral* baseline are those relative frames.
 
     Raises:
         ValueError: an unknown candidate.
@@ -320,15 +344,19 @@ def evaluate(
         if progress is not None:
             progress(f"{fold.by} {fold.name}")
         tf = _frames(db, fold.test)
-        truth = _principal(np.asarray(db.rotations[tf], np.float64))
-        keyed = truth.copy()
-        keyed[:, _DEP] = 0.0
         exclude = fold.exclude if fit_db is None else np.zeros(fdb.num_clips, dtype=bool)
-        train_clips = np.flatnonzero(~exclude & (fkind == int(ClipKind.GESTURE)))
-        train = _frames(fdb, train_clips) if train_clips.size else np.zeros(0, np.int64)
         fams = [family_of(db.clip_sources[c]) for c in fold.test
                 for _ in range(db.clip_length(int(c)))]  # fmt: skip
         stys = [db.clip_styles[c] for c in fold.test for _ in range(db.clip_length(int(c)))]
+        q = np.asarray(R.quat_normalize(np.asarray(db.rotations[tf], np.float64)), np.float64)
+        if at_rest:
+            q = _relative_to_rests(fdb, exclude, q, fams)
+            fams, stys = [""] * len(fams), [""] * len(stys)
+        truth = _principal(q)
+        keyed = truth.copy()
+        keyed[:, _DEP] = 0.0
+        train_clips = np.flatnonzero(~exclude & (fkind == int(ClipKind.GESTURE)))
+        train = _frames(fdb, train_clips) if train_clips.size else np.zeros(0, np.int64)
         vel = _velocity(db, tf, keyed) if "ridge-exp-vel" in names else keyed
         data = _Data(fdb, exclude, train, keyed, fams, stys, vel)
         res = FoldResult(fold, int(tf.size))
