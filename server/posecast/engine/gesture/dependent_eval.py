@@ -8,7 +8,10 @@ neck and clavicles (``DEPENDENT_JOINTS``) are put at the neutral posture, as an 
 keys a gesture on the arms and head only, and estimated again from the arms and the
 head. Reported per fold and per dependent joint: the mean angle (degrees) between the
 estimate and the recorded rotation, for every candidate and for the *neutral* baseline
-(the joints left at neutral), and how far each candidate moves the keyed joints.
+(the joints left at neutral), and how far each candidate moves the keyed joints. With
+``evaluate(..., at_rest=True)`` (``--at-rest``, the realizer's case) the held-out frames
+are first expressed relative to their family's rest posture, so that they stand at our
+neutral as a gesture keyed on our skeleton does, and no family or style is given.
 
 Candidates (``CANDIDATES``):
 
