@@ -8,18 +8,27 @@ neck and clavicles (``DEPENDENT_JOINTS``) are put at the neutral posture, as an 
 keys a gesture on the arms and head only, and estimated again from the arms and the
 head. Reported per fold and per dependent joint: the mean angle (degrees) between the
 estimate and the recorded rotation, for every candidate and for the *neutral* baseline
-(the joints left at neutral), and how far each candidate moves the keyed joints.
+(the joints left at neutral), and how far each candidate moves the keyed joints. With
+``evaluate(..., at_rest=True)`` (``--at-rest``, the realizer's case) the held-out frames
+are first expressed relative to their family's rest posture, so that they stand at our
+neutral as a gesture keyed on our skeleton does, and no family or style is given.
 
 Candidates (``CANDIDATES``):
 
 * ``neutral``: the baseline, nothing estimated;
-* ``regress``: ``dependent.DependentModel`` (geometric features, family rest postures
-  taken out, ridge; the default of ``naturalize`` and of the realizer); a test frame of
-  a family the model knows (from other recordings of it) is estimated relative to that
-  family's rest posture;
+* ``regress``: ``dependent.DependentModel`` (geometric features, rest postures taken
+  out, per-joint ridge chosen by leave-one-lexeme-out inside the training gestures; the
+  default of ``naturalize`` and of the realizer); a test frame of a session (family and
+  style) the fit has REST clips of, from other recordings, is estimated relative to that
+  session's rest posture with the session weights, else of a family the model knows
+  relative to the family's, else relative to the canonical neutral posture;
+* ``regress-family``: the same with family rest postures only (no sessions);
 * ``regress-canonical``: the same model applied as to motion of an unknown rig (the
-  rest posture the canonical neutral one: ``naturalize`` without ``--family``);
+  rest posture the canonical neutral one: ``naturalize`` without ``--family``, the
+  realizer's keyed gestures);
 * ``regress-raw``: the same without the family rest postures (absolute postures);
+* ``regress-fixed``: family rest postures and one ridge strength (``DEFAULT_RIDGE``) for
+  every joint: the model before the sessions and the per-joint ridge;
 * ``scale``: the paper's PC-scaling filter (section 4) on an upper-body PCA fitted the
   way the database fits it (gesture frames, families weighted equally), start 20 of 48;
   it moves the keyed joints too;
@@ -49,12 +58,14 @@ from posecast.engine.database.build import upper_pca_weights
 from posecast.engine.database.motiondb import ClipKind, MotionDB
 from posecast.engine.database.pca import fit_pca, upper_body_vectors
 from posecast.engine.gesture.dependent import (
+    DEFAULT_RIDGE,
     DEPENDENT_JOINTS,
     KEYED_JOINTS,
     family_of,
     features,
     fit_dependent_model,
     mirror_expmap,
+    rest_posture,
 )
 from posecast.engine.gesture.pcafilter import FilterSpec, filter_pose, joint_mask, map_pose
 
@@ -169,21 +180,25 @@ class _Data:
     train: NDArray[np.int64]  # training GESTURE frames of ``db``
     keyed: NDArray[np.float64]  # (T, 25, 3) test input, dependent joints at neutral
     families: list[str]  # family of each test frame
+    styles: list[str]  # style of each test frame
     velocity: NDArray[np.float64]  # (T, 25, 3) exp-map velocity of the test input, rad/s
 
 
 Candidate = Callable[[_Data], NDArray[np.float64]]
 
 
-def _regress(normalize: bool, use_family: bool = True) -> Candidate:
+def _regress(normalize: bool, use_family: bool = True, use_session: bool = True,
+             ridge: float | None = None) -> Candidate:  # fmt: skip
     def run(d: _Data) -> NDArray[np.float64]:
-        model = fit_dependent_model(d.db, exclude=d.exclude, normalize_families=normalize)
+        model = fit_dependent_model(d.db, exclude=d.exclude, normalize_families=normalize,
+                                    sessions=use_session, ridge=ridge)  # fmt: skip
         out = d.keyed.copy()
-        fams = np.array(d.families, dtype=object)
-        for f in sorted(set(d.families)):
-            sel = fams == f
-            known = use_family and f in model.rests
-            out[sel] = model.apply(d.keyed[sel], family=f if known else None)
+        pairs = list(zip(d.families, d.styles, strict=True))
+        for f, s in sorted(set(pairs)):
+            sel = np.array([p == (f, s) for p in pairs])
+            family = f if use_family and f in model.rests else None
+            style = s if family is not None and model.has_session(f, s) else None
+            out[sel] = model.apply(d.keyed[sel], family=family, style=style)
         return out
 
     return run
@@ -262,8 +277,10 @@ def _knn(d: _Data) -> NDArray[np.float64]:
 CANDIDATES: dict[str, Candidate] = {
     "neutral": lambda d: d.keyed.copy(),
     "regress": _regress(True),
+    "regress-family": _regress(True, use_session=False),
     "regress-canonical": _regress(True, use_family=False),
     "regress-raw": _regress(False),
+    "regress-fixed": _regress(True, use_session=False, ridge=DEFAULT_RIDGE),
     "scale": _scale,
     "map": _map,
     "ridge-exp": _ridge_exp(False),
@@ -273,6 +290,22 @@ CANDIDATES: dict[str, Candidate] = {
 #: What ``posecast evaluate naturalize`` runs without ``--candidates``: the modes of
 #: ``naturalize`` and the baseline.
 DEFAULT_CANDIDATES = ("neutral", "regress", "scale", "map")
+
+
+def _relative_to_rests(db: MotionDB, exclude: NDArray[np.bool_], q: NDArray[np.float64],
+                       families: list[str]) -> NDArray[np.float64]:  # fmt: skip
+    """``q (T, 25, 4)`` relative to the rest posture of each frame's family in ``db``'s
+    clips that ``exclude`` leaves in (frames of a family without REST clips unchanged)."""
+    kind = np.asarray(db.clip_kind)
+    fam = np.array([family_of(s) for s in db.clip_sources], dtype=object)
+    fams = np.array(families, dtype=object)
+    out = q.copy()
+    for f in sorted(set(families)):
+        cl = np.flatnonzero(~exclude & (fam == f) & (kind == int(ClipKind.REST)))
+        if cl.size:
+            sel = fams == f
+            out[sel] = R.quat_mul(R.quat_conj(rest_posture(db, cl)), q[sel])
+    return out
 
 
 def _angle_deg(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -285,12 +318,20 @@ def evaluate(
     candidates: Sequence[str] = DEFAULT_CANDIDATES,
     progress: Callable[[str], None] | None = None,
     fit_db: MotionDB | None = None,
+    at_rest: bool = False,
 ) -> list[FoldResult]:
     """Run ``candidates`` on every fold (module docstring); ``neutral`` is always included.
 
     ``fit_db``: fit every candidate on this whole database instead (the folds' gestures
     then only select what is tested, and ``exclude`` is not used): a database tested on
     another capture.
+
+    ``at_rest``: the realizer's case. Every held-out frame is first expressed relative to
+    its family's rest posture (``rest^-1 q`` per joint, the rest from the fit's REST clips;
+    a family without any is taken as it is), so that standing at rest is the canonical
+    neutral posture, as for a gesture keyed on our skeleton; the candidates are then given
+    no family or style (``regress`` estimates as the realizer does) and the truth and the
+    *neutral* baseline are those relative frames.
 
     Raises:
         ValueError: an unknown candidate.
@@ -306,16 +347,21 @@ def evaluate(
         if progress is not None:
             progress(f"{fold.by} {fold.name}")
         tf = _frames(db, fold.test)
-        truth = _principal(np.asarray(db.rotations[tf], np.float64))
-        keyed = truth.copy()
-        keyed[:, _DEP] = 0.0
         exclude = fold.exclude if fit_db is None else np.zeros(fdb.num_clips, dtype=bool)
-        train_clips = np.flatnonzero(~exclude & (fkind == int(ClipKind.GESTURE)))
-        train = _frames(fdb, train_clips) if train_clips.size else np.zeros(0, np.int64)
         fams = [family_of(db.clip_sources[c]) for c in fold.test
                 for _ in range(db.clip_length(int(c)))]  # fmt: skip
+        stys = [db.clip_styles[c] for c in fold.test for _ in range(db.clip_length(int(c)))]
+        q = np.asarray(R.quat_normalize(np.asarray(db.rotations[tf], np.float64)), np.float64)
+        if at_rest:
+            q = _relative_to_rests(fdb, exclude, q, fams)
+            fams, stys = [""] * len(fams), [""] * len(stys)
+        truth = _principal(q)
+        keyed = truth.copy()
+        keyed[:, _DEP] = 0.0
+        train_clips = np.flatnonzero(~exclude & (fkind == int(ClipKind.GESTURE)))
+        train = _frames(fdb, train_clips) if train_clips.size else np.zeros(0, np.int64)
         vel = _velocity(db, tf, keyed) if "ridge-exp-vel" in names else keyed
-        data = _Data(fdb, exclude, train, keyed, fams, vel)
+        data = _Data(fdb, exclude, train, keyed, fams, stys, vel)
         res = FoldResult(fold, int(tf.size))
         for c in names:
             if c != "neutral" and train.size == 0:
