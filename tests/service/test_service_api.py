@@ -147,6 +147,22 @@ def test_emotionml_and_bml_xml(api: httpx.Client) -> None:
     api.delete(f"/v1/characters/{cid}")
 
 
+def test_a_deleted_characters_block_records_go_with_it(api: httpx.Client) -> None:
+    """The feedback of a deleted character's blocks is forgotten (a soak with character
+    churn kept 10,000 of them, 72 MiB); a character created again under the same id has
+    none of its predecessor's blocks."""
+    cid = _uid("gone")
+    assert api.post("/v1/characters", json={"id": cid}).status_code == 201
+    bml = f'<bml xmlns="{BML_NS}" id="old1"><head id="h1" lexeme="NOD"/></bml>'
+    r = api.post(f"/v1/characters/{cid}/bml", content=bml, headers={"content-type": "text/xml"})
+    assert r.status_code == 202, r.text
+    assert api.get(f"/v1/characters/{cid}/bml/old1").status_code == 200
+    assert api.delete(f"/v1/characters/{cid}").status_code == 204
+    assert api.post("/v1/characters", json={"id": cid}).status_code == 201
+    _error(api.get(f"/v1/characters/{cid}/bml/old1"), 404, "unknown_block")
+    api.delete(f"/v1/characters/{cid}")
+
+
 def test_reference_data(service: RunningServer) -> None:
     with httpx.Client(base_url=service.url, headers=_h(STREAM_KEY)) as c:
         sk = c.get("/v1/skeleton").json()

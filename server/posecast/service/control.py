@@ -113,6 +113,8 @@ class Control:
         self.max_bytes = max_bytes
         self.tick_rate = tick_rate
         self.blocks: OrderedDict[tuple[str, str], BlockRecord] = OrderedDict()
+        #: character -> the ids of its blocks in ``blocks`` (to forget them with it)
+        self._blocks_of: dict[str, set[str]] = {}
         #: Called when a block is accepted on a character, and when it ends there
         #: (``durable``: the blocks running at a crash end as interrupted at the restart).
         self.on_block_open: Callable[[str, str, int], None] | None = None
@@ -235,16 +237,39 @@ class Control:
         return self.host.call(run, done)
 
     def _open(self, char: str, block_id: str, tick: int, listener: Listener | None) -> None:
-        key = (char, block_id)
         rec = BlockRecord(char, block_id, tick)
         if listener is not None:
             rec.listeners.append(listener)
-        self.blocks.pop(key, None)
-        self.blocks[key] = rec
-        while len(self.blocks) > MAX_BLOCK_RECORDS:
-            self.blocks.popitem(last=False)
+        self.keep(rec)
         if self.on_block_open is not None:
             self.on_block_open(char, block_id, tick)
+
+    def keep(self, rec: BlockRecord) -> None:
+        """Keep ``rec`` for ``GET .../bml/{block}`` (replacing one of the same block; the
+        oldest forgotten beyond ``MAX_BLOCK_RECORDS``)."""
+        key = (rec.character, rec.block_id)
+        self.blocks.pop(key, None)
+        self.blocks[key] = rec
+        self._blocks_of.setdefault(rec.character, set()).add(rec.block_id)
+        while len(self.blocks) > MAX_BLOCK_RECORDS:
+            (c, b), _ = self.blocks.popitem(last=False)
+            self._unindex(c, b)
+
+    def _unindex(self, char: str, block_id: str) -> None:
+        ids = self._blocks_of.get(char)
+        if ids is not None:
+            ids.discard(block_id)
+            if not ids:
+                del self._blocks_of[char]
+
+    def forget_character(self, char: str) -> None:
+        """Drop the feedback records of a deleted character's blocks (a long poll on one
+        returns what it has). Without this, a server with character churn held up to
+        ``MAX_BLOCK_RECORDS`` records of characters long gone (~7 KB each)."""
+        for block_id in self._blocks_of.pop(char, ()):
+            rec = self.blocks.pop((char, block_id), None)
+            if rec is not None:
+                rec.changed.set()
 
     def block(self, char: str, block_id: str) -> BlockRecord:
         rec = self.blocks.get((char, block_id))

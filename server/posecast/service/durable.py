@@ -291,7 +291,7 @@ class Durability:
                              tick, now, interrupted=True)  # fmt: skip
             rec.feedback = [feedback_to_json(warn), feedback_to_json(end)]
             rec.done = True
-            st.control.blocks[(char, bid)] = rec
+            st.control.keep(rec)
             self.interrupted_blocks += 1
         if self.interrupted_blocks:
             log.info("state: %d BML blocks were running at the stop: ended as interrupted",

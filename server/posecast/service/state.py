@@ -157,7 +157,7 @@ class ServiceState:
         self.roster = Roster(
             settings.limits.max_characters,
             on_save=self.durable.character_saved,
-            on_delete=self.durable.character_deleted,
+            on_delete=self._character_deleted,
         )
         # the motion programs' recent decisions, BML blocks and emotions, per character
         self.timeline = Timeline(db, settings.tick_rate)
@@ -230,6 +230,12 @@ class ServiceState:
         self.control.route(out.events, out.tick, stamp)
         self.timeline.record(out, self.host.table_entries if out.table_delta else None)
         self.fanout.publish(out)
+
+    def _character_deleted(self, char_id: str) -> None:
+        """A character left the roster: its state leaves the store, its BML feedback records
+        the memory."""
+        self.durable.character_deleted(char_id)
+        self.control.forget_character(char_id)
 
     def _isolated(self, faults: list[Fault]) -> None:
         """Count, log and announce the characters the tick isolated (``engine.idle.faults``):
