@@ -158,6 +158,35 @@ def register(sub: Any) -> None:
         default=None,
         help="allow VMC targets outside loopback",
     )
+    c = p.add_argument_group(
+        "cluster",
+        "run as one process of a cluster on NATS (README: Running a cluster); without "
+        "--nats, one process does everything",
+    )
+    c.add_argument(
+        "--nats",
+        metavar="URL",
+        help="NATS server URL(s), comma-separated "
+        "(nats://host:4222, tls://...); JetStream must be on",
+    )
+    c.add_argument(
+        "--role",
+        choices=("engine", "gateway"),
+        help="engine: an engine shard (no HTTP); gateway: the API, sockets and viewer, no engine",
+    )
+    c.add_argument(
+        "--shard-id",
+        metavar="ID",
+        help="an engine shard's id (default: random; "
+        "give a fixed one to restart a shard as itself)",
+    )
+    c.add_argument("--nats-creds", metavar="FILE", help="NATS credentials file (JWT + NKey)")
+    c.add_argument("--nats-tls-ca", metavar="FILE", help="CA file to verify a tls:// server")
+    c.add_argument(
+        "--nats-prefix",
+        default="posecast",
+        help="first token of the cluster's subjects and buckets (default posecast)",
+    )
     g = p.add_argument_group("limits")
     for name, kind in LIMIT_FLAGS.items():
         field = Limits.model_fields[name]
@@ -235,12 +264,38 @@ def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def cluster_options(args: argparse.Namespace) -> Any:
+    """The NATS options of ``--nats`` (None: one process); ValueError for flags that do
+    not go together."""
+    from ..service.cluster.bus import BusOptions, check_prefix, check_shard_id
+
+    if args.nats is None:
+        if args.role or args.shard_id or args.nats_creds or args.nats_tls_ca:
+            raise ValueError("--role, --shard-id, --nats-creds and --nats-tls-ca need --nats")
+        return None
+    if args.role is None:
+        raise ValueError("--nats needs --role engine or --role gateway")
+    if args.shard_id is not None:
+        if args.role != "engine":
+            raise ValueError("--shard-id is for --role engine")
+        check_shard_id(args.shard_id)
+    for f in (args.nats_creds, args.nats_tls_ca):
+        if f is not None and not open(f, "rb").read(1):
+            raise ValueError(f"{f} is empty")
+    return BusOptions(args.nats, args.nats_creds, check_prefix(args.nats_prefix), args.nats_tls_ca)
+
+
 def run(args: argparse.Namespace) -> int:
     from ..service.runner import run as serve
 
     try:
         settings = load_settings(args.config, **overrides_from(args))
-        return serve(settings)
+        cluster = cluster_options(args)
+        if cluster is not None and args.role == "engine":
+            from ..service.cluster.shard import run_shard
+
+            return run_shard(settings, cluster, args.shard_id)
+        return serve(settings, cluster)
     except ValidationError as e:
         print(f"posecast serve: error: {describe_validation(e.errors())}", file=sys.stderr)
         return 2

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import inspect
 import json
 import logging
 import socket
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, WebSocket
@@ -172,12 +173,15 @@ def create_app(
     database: MotionDB | None = None,
     stream_socket: socket.socket | None = None,
     store: StateStore | None = None,
+    configure: Callable[[ServiceState], Awaitable[None] | None] | None = None,
 ) -> FastAPI:
     """A new app; ``database`` (already loaded) saves loading ``settings.database``;
     ``stream_socket`` (listening) is where the broadcast stream serves (default: bound by
     the lifespan as ``settings.stream_port`` says, see :mod:`.broadcast`); ``store`` is
     where its state survives restarts (default: opened by the lifespan as
-    ``settings.state_dir`` and ``settings.state`` say, see :mod:`.durable`)."""
+    ``settings.state_dir`` and ``settings.state`` say, see :mod:`.durable`); ``configure``
+    is called with the new state before it restores and starts (a cluster's shard and
+    gateway put their ticker and hooks in, ``service.cluster``)."""
     settings = settings or Settings()
     metrics = Metrics()
 
@@ -187,6 +191,10 @@ def create_app(
         st_store = store if store is not None else open_store(settings.state_dir, settings.state)
         state = ServiceState(settings, db, metrics, st_store)
         app.state.posecast = state
+        if configure is not None:
+            done = configure(state)
+            if inspect.isawaitable(done):
+                await done
         warm = await asyncio.to_thread(state.warm_up)
         log.info("engine warmed up in %.2f s", warm)
         state.durable.restore(state)  # what the last run left (before the first tick)

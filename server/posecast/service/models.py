@@ -272,3 +272,11 @@ class Health(BaseModel):
         description="the state store: durable (false: --no-state), engine snapshots written, "
         "characters restored at the start and the tick of the snapshot they resumed from",
     )
+    role: str | None = Field(
+        default=None, description="gateway, on a cluster's gateway (absent: one process)"
+    )
+    shards: list[dict[str, Any]] | None = Field(
+        default=None,
+        description="a gateway's engine shards: id, characters, the last tick merged from "
+        "it, and whether it is alive (heartbeat within 1.5 s)",
+    )

@@ -19,6 +19,7 @@ from fastapi import FastAPI
 
 from .app import create_app
 from .broadcast import PATH, bind_stream_socket, event_loop_name
+from .cluster.bus import BusOptions
 from .connections import ConnectionGuard, automatic_cap, guarded_protocol, raise_open_files
 from .logs import install_redaction
 from .settings import Settings, SettingsError, check_bind
@@ -77,16 +78,18 @@ def bind(host: str, port: int) -> socket.socket:
 
 
 def build_server(
-    settings: Settings, **uvicorn_options: Any
+    settings: Settings, cluster: BusOptions | None = None, **uvicorn_options: Any
 ) -> tuple[PosecastServer, socket.socket]:
-    """The server and its bound socket (raises ``SettingsError`` for a refused bind)."""
+    """The server and its bound socket (raises ``SettingsError`` for a refused bind);
+    with ``cluster``, a gateway of that cluster (``service.cluster.gateway``: no engine,
+    no state of its own)."""
     check_bind(settings)
     install_redaction()  # no API key reaches a log line of this process from now on
     lim = settings.limits
     cap = lim.max_connections or automatic_cap(raise_open_files())
     guard = ConnectionGuard(cap, lim.header_timeout_seconds)
     try:
-        store = open_store(settings.state_dir, settings.state)
+        store = open_store(settings.state_dir, settings.state and cluster is None)
     except StoreError as e:
         raise SettingsError(str(e)) from None
     try:
@@ -101,7 +104,12 @@ def build_server(
         if stream_sock is not None:
             stream_sock.close()
         raise
-    app = create_app(settings, stream_socket=stream_sock, store=store)
+    if cluster is not None:
+        from .cluster.gateway import gateway_app
+
+        app, _gw = gateway_app(settings, cluster, stream_socket=stream_sock, store=store)
+    else:
+        app = create_app(settings, stream_socket=stream_sock, store=store)
     app.state.connections = guard
     host, port = sock.getsockname()[:2]
     app.state.origins.add_ports([port])
@@ -129,9 +137,10 @@ def build_server(
     return PosecastServer(config, app, f"http://{shown}:{port}", stream_url), sock
 
 
-def run(settings: Settings) -> int:
-    """Serve until SIGINT/SIGTERM; returns the exit code (0 after a graceful shutdown)."""
-    server, sock = build_server(settings)
+def run(settings: Settings, cluster: BusOptions | None = None) -> int:
+    """Serve until SIGINT/SIGTERM; returns the exit code (0 after a graceful shutdown).
+    With ``cluster``: a gateway of that cluster."""
+    server, sock = build_server(settings, cluster)
     # uvicorn re-raises the signal it caught once it has shut down; with this handler a
     # SIGTERM then ends the process normally instead of killing it.
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: None)

@@ -109,6 +109,8 @@ class SessionBase:
         self.kind: SessionKind = kind
         self.id = state.sessions.next_id()
         self.conn = None
+        #: The message being handled, as it came (a gateway forwards it to a shard).
+        self.raw: str | bytes = b""
 
     def send(self, msg: str | bytes) -> None:
         raise NotImplementedError
@@ -163,6 +165,7 @@ class SessionBase:
             err = self.state.limiter.api_error(wait)
             self.error(err.code, err.message, _rid(parsed))
             return
+        self.raw = data
         try:
             self.handle(parsed)
         except ProtocolError as e:
@@ -194,10 +197,16 @@ class SessionBase:
             pass
         elif isinstance(m, Bml):
             st.auth.require(self.principal, KeyScope.CONTROL, "sending BML")
-            self._bml(m)
+            if st.cluster is not None:  # a gateway: the owning shard answers
+                st.cluster.socket(self, m, self.raw)
+            else:
+                self._bml(m)
         elif isinstance(m, Emotion):
             st.auth.require(self.principal, KeyScope.CONTROL, "setting emotions")
-            self._emotion(m)
+            if st.cluster is not None:
+                st.cluster.socket(self, m, self.raw)
+            else:
+                self._emotion(m)
 
     def _bml(self, m: Bml) -> None:
         ctl = self.state.control

@@ -10,6 +10,7 @@ import logging
 import math
 import time
 from collections import Counter as Tally
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -38,7 +39,7 @@ from .clock import ServerClock
 from .control import Control
 from .durable import Durability
 from .fanout import BroadcastConnection, Fanout, StreamConnection
-from .host import EngineHost
+from .host import EngineHost, TickOutput
 from .metrics import Metrics
 from .sessions import CLOSE_NORMAL, CLOSE_POLICY, SessionRegistry
 from .settings import Settings
@@ -211,6 +212,12 @@ class ServiceState:
         #: Monotonic time and description of the last character isolated (health).
         self.last_fault: tuple[float, str] | None = None
         self._warned: dict[str, float] = {}
+        #: Called with every tick's output after the fan-out (an engine shard of a cluster
+        #: publishes it on NATS, ``service.cluster.shard``).
+        self.tick_sinks: list[Callable[[TickOutput], None]] = []
+        #: The cluster this process serves as a gateway of (``service.cluster.gateway``;
+        #: None: a single process, the routes run on the local engine).
+        self.cluster: Any = None
 
     # ------------------------------------------------------------------ the tick
     async def _tick(self, stamp: float) -> None:
@@ -230,6 +237,8 @@ class ServiceState:
         self.control.route(out.events, out.tick, stamp)
         self.timeline.record(out, self.host.table_entries if out.table_delta else None)
         self.fanout.publish(out)
+        for sink in self.tick_sinks:
+            sink(out)
 
     def _isolated(self, faults: list[Fault]) -> None:
         """Count, log and announce the characters the tick isolated (``engine.idle.faults``):
@@ -293,6 +302,8 @@ class ServiceState:
         if tasks:
             await asyncio.wait(tasks, timeout=5.0)
         self._executor.shutdown(wait=True)
+        if self.cluster is not None:
+            await self.cluster.close()
         self.durable.close()
 
     async def close_sessions(self, reason: str) -> None:
@@ -385,4 +396,5 @@ class ServiceState:
                 "restored_characters": self.durable.restored_characters,
                 "restored_from_tick": self.durable.snapshot_tick,
             },
+            **({} if self.cluster is None else self.cluster.health()),
         }

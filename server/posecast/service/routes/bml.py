@@ -61,6 +61,8 @@ async def post_bml(char_id: str, request: Request, st: State) -> Any:
     Scheduling problems come back as ``warnings`` (BML warningFeedback); the block's
     progress is at ``GET .../bml/{block_id}`` and on a control socket.
     """
+    if st.cluster is not None:
+        return await st.cluster.forward(request, char_id)
     st.roster.get(char_id)
     mt = media_type(request)
     if mt in XML_TYPES:
@@ -84,12 +86,15 @@ async def get_block(
     char_id: str,
     block_id: str,
     st: State,
+    request: Request,
     wait: Annotated[
         float,
         Query(ge=0.0, le=60.0, description="seconds to wait for the block to end (long poll)"),
     ] = 0.0,
 ) -> Any:
     """The feedback of a block so far; with ``wait``, answer when it ends (or times out)."""
+    if st.cluster is not None:
+        return await st.cluster.forward(request, char_id, timeout=wait)
     rec = st.control.block(char_id, block_id)
     if wait > 0 and not rec.done:
         loop = asyncio.get_running_loop()

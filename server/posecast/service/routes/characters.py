@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 
 from posecast.engine.simulation import Simulation
 
@@ -25,7 +25,9 @@ errs = error_responses
     dependencies=[StreamDep],
     responses=errs(401, 403, 429),
 )
-def list_characters(st: State) -> CharacterList:
+async def list_characters(st: State) -> Any:
+    if st.cluster is not None:
+        return await st.cluster.list()
     recs = [rec.public() for rec in st.roster.list()]
     return CharacterList(characters=recs, count=len(recs))
 
@@ -38,8 +40,12 @@ def list_characters(st: State) -> CharacterList:
     dependencies=[AdminDep],
     responses=errs(400, 401, 403, 409, 413, 422, 429),
 )
-async def create_character(body: CharacterCreate, st: State, response: Response) -> Any:
+async def create_character(
+    body: CharacterCreate, st: State, response: Response, request: Request
+) -> Any:
     """Add a character; it appears in the stream from the next tick."""
+    if st.cluster is not None:
+        return await st.cluster.create(request, body.id)
     profile = profile_from(body.profile)
     emotion = (0.0, 0.0)
     if body.emotion is not None:
@@ -73,8 +79,10 @@ async def create_character(body: CharacterCreate, st: State, response: Response)
     dependencies=[StreamDep],
     responses=errs(401, 403, 404, 429),
 )
-async def get_character(char_id: str, st: State) -> Any:
+async def get_character(char_id: str, st: State, request: Request) -> Any:
     """The character's requested state, and its face at the last tick (``face``)."""
+    if st.cluster is not None:
+        return await st.cluster.forward(request, char_id)
     pub = st.roster.get(char_id).public()
 
     def face_of(sim: Simulation) -> Any:
@@ -93,8 +101,10 @@ async def get_character(char_id: str, st: State) -> Any:
     dependencies=[AdminDep],
     responses=errs(400, 401, 403, 404, 413, 422, 429),
 )
-async def patch_character(char_id: str, body: CharacterPatch, st: State) -> Any:
+async def patch_character(char_id: str, body: CharacterPatch, st: State, request: Request) -> Any:
     """Change profile, level of detail, position or heading (from the next tick)."""
+    if st.cluster is not None:
+        return await st.cluster.forward(request, char_id)
     rec = st.roster.get(char_id)
     changes: dict[str, Any] = {}
     if body.profile is not None:
@@ -115,8 +125,11 @@ async def patch_character(char_id: str, body: CharacterPatch, st: State) -> Any:
     dependencies=[AdminDep],
     responses=errs(401, 403, 404, 429),
 )
-async def delete_character(char_id: str, st: State) -> Response:
+async def delete_character(char_id: str, st: State, request: Request) -> Response:
     """Remove a character; it leaves the stream at the next tick."""
+    if st.cluster is not None:
+        forwarded: Response = await st.cluster.forward(request, char_id)
+        return forwarded
     st.roster.get(char_id)
     st.roster.discard(char_id)
     await engine(st.host.remove_character(char_id))

@@ -50,6 +50,8 @@ EMOTION_BODY = {
 )
 async def put_emotion(char_id: str, request: Request, st: State) -> Any:
     """Set the emotion the character approaches (activation-evaluation disc)."""
+    if st.cluster is not None:
+        return await st.cluster.forward(request, char_id)
     st.roster.get(char_id)
     mt = media_type(request)
     req: EmotionRequest

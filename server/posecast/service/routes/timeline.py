@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request
 from pydantic import BaseModel, Field
 
 from ..errors import error_responses
@@ -97,6 +97,7 @@ class TimelinePublic(BaseModel):
 async def get_timeline(
     char_id: str,
     st: State,
+    request: Request,
     seconds: Annotated[
         float, Query(gt=0.0, le=SECONDS, description="how far back, seconds")
     ] = SECONDS,
@@ -106,6 +107,8 @@ async def get_timeline(
     blocks (behaviours, sync points as predicted and as reached), its emotion sampled at
     5 Hz, and what it does now (phase, clip, posture, the tick of its next decision).
     Ticks are the stream's frame numbers."""
+    if st.cluster is not None:
+        return await st.cluster.forward(request, char_id)
     st.roster.get(char_id)
     state = await engine(st.host.call(lambda sim: sim.motion_state(char_id)))
     return st.timeline.view(char_id, seconds, st.timeline.now(state))

@@ -1,0 +1,283 @@
+"""What every process of a cluster shares: how to reach NATS, the subject and bucket names
+under one prefix, the keys of the character directory, the clock, and the wire form of one
+shard's tick output (msgpack maps of raw little-endian arrays, split in parts).
+
+Subjects (``P`` is the prefix, default ``posecast``):
+
+==============================  ===========================================================
+``P.tick.<shard>``              a shard's tick output, one message per part
+``P.shard.<shard>.http``        request-reply: an HTTP request for the shard's API
+``P.shard.<shard>.socket``      a control-socket message (BML, emotion) for the shard
+``P.shard.<shard>.table``       request-reply: the shard's whole character table
+``P.gw.<gateway>.s.<session>``  a shard's answers and feedback for one gateway session
+==============================  ===========================================================
+
+JetStream buckets: ``P-directory`` (KV: character -> owning shard and durable spec),
+``P-shards`` (KV: each shard's heartbeat), ``P-cluster`` (KV: the clock's epoch and
+rate, the id counter), ``P-state`` (KV: each shard's other records), ``P-blobs`` (object
+store: each shard's engine snapshot).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import ssl
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+from numpy.typing import NDArray
+
+#: Largest part of a tick message we publish, as a fraction of the server's max_payload
+#: (the rest is headroom for the map's keys and the subject).
+PART_FRACTION = 0.9
+#: Seconds without a heartbeat after which a shard is taken for dead.
+DEAD_AFTER = 1.5
+#: Seconds between two heartbeats of a shard.
+HEARTBEAT_SECONDS = 0.3
+
+_PREFIX_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+_SHARD_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def check_prefix(prefix: str) -> str:
+    if not _PREFIX_RE.match(prefix):
+        raise ValueError(f"--nats-prefix must be 1-32 letters, digits, - or _ (got {prefix!r})")
+    return prefix
+
+
+def check_shard_id(shard: str) -> str:
+    if not _SHARD_RE.match(shard):
+        raise ValueError(f"--shard-id must be 1-64 letters, digits, - or _ (got {shard!r})")
+    return shard
+
+
+@dataclass(frozen=True)
+class BusOptions:
+    """How to reach NATS and where in it this cluster lives.
+
+    Attributes:
+        url: one server URL or several, comma-separated (``nats://``, ``tls://``).
+        creds: a NATS credentials file (JWT and NKey seed), or None.
+        prefix: first token of every subject and bucket name.
+        tls_ca: a CA file to verify the server with (``tls://`` URLs), or None.
+    """
+
+    url: str
+    creds: str | None = None
+    prefix: str = "posecast"
+    tls_ca: str | None = None
+
+    def subject(self, *tokens: str) -> str:
+        return ".".join((self.prefix, *tokens))
+
+    def bucket(self, name: str) -> str:
+        return f"{self.prefix}-{name}"
+
+    async def connect(self, name: str, **options: Any) -> Any:
+        """A nats-py client connected with these options (``name`` shows in the server's
+        monitoring), reconnecting for ever."""
+        import nats
+
+        kw: dict[str, Any] = {
+            "servers": [u.strip() for u in self.url.split(",") if u.strip()],
+            "name": name,
+            "max_reconnect_attempts": -1,
+            "reconnect_time_wait": 0.5,
+            "allow_reconnect": True,
+            **options,
+        }
+        if self.creds:
+            kw["user_credentials"] = self.creds
+        if self.tls_ca or any(u.strip().startswith("tls://") for u in self.url.split(",")):
+            ctx = ssl.create_default_context(cafile=self.tls_ca)
+            kw["tls"] = ctx
+        return await nats.connect(**kw)
+
+
+async def buckets(js: Any, opts: BusOptions) -> dict[str, Any]:
+    """The cluster's KV buckets and object store, created when missing (file storage)."""
+    from nats.js.api import KeyValueConfig, ObjectStoreConfig, StorageType
+
+    out: dict[str, Any] = {}
+    for name, history in (("directory", 1), ("shards", 1), ("cluster", 1), ("state", 1)):
+        bucket = opts.bucket(name)
+        try:
+            out[name] = await js.key_value(bucket)
+        except Exception:
+            out[name] = await js.create_key_value(
+                KeyValueConfig(bucket=bucket, history=history, storage=StorageType.FILE)
+            )
+    bucket = opts.bucket("blobs")
+    try:
+        out["blobs"] = await js.object_store(bucket)
+    except Exception:
+        out["blobs"] = await js.create_object_store(
+            bucket, ObjectStoreConfig(bucket=bucket, storage=StorageType.FILE)
+        )
+    return out
+
+
+# ---------------------------------------------------------------------- keys
+def key_of(char_id: str) -> str:
+    """The directory key of a character id (ids may hold ``:`` and ``.``, which KV keys
+    cannot or should not: they become ``=3A`` and ``=2E``)."""
+    return char_id.replace(":", "=3A").replace(".", "=2E")
+
+
+def id_of(key: str) -> str:
+    return key.replace("=2E", ".").replace("=3A", ":")
+
+
+def dumps(value: Any) -> bytes:
+    return json.dumps(value, allow_nan=False, separators=(",", ":"), sort_keys=True).encode()
+
+
+def loads(data: bytes) -> Any:
+    return json.loads(data)
+
+
+# ---------------------------------------------------------------------- the clock
+@dataclass(frozen=True)
+class ClusterClock:
+    """One clock for every shard: tick ``n`` is due at ``epoch + n / rate`` (Unix
+    seconds; the machines' clocks are assumed NTP-synchronized)."""
+
+    epoch: float
+    rate: float
+
+    def tick_at(self, t: float) -> int:
+        """``floor((t - epoch) * rate)``: the tick due last at time ``t``."""
+        return math.floor((t - self.epoch) * self.rate + 1e-9)
+
+    def time_of(self, tick: int) -> float:
+        return self.epoch + tick / self.rate
+
+
+async def cluster_clock(kv: Any, rate: float) -> ClusterClock:
+    """The clock in the ``cluster`` bucket, written by the first process to ask (its own
+    time and ``rate``; later processes read it: a process started with another
+    ``--tick-rate`` follows the cluster's)."""
+    import nats.js.errors as jse
+
+    try:
+        await kv.create("clock", dumps({"epoch": time.time(), "rate": rate}))
+    except jse.KeyWrongLastSequenceError:
+        pass
+    d = loads((await kv.get("clock")).value)
+    epoch, r = float(d["epoch"]), float(d["rate"])
+    if not (math.isfinite(epoch) and math.isfinite(r) and 1.0 <= r <= 120.0):
+        raise ValueError(f"the cluster clock in NATS is not valid: {d!r}")
+    return ClusterClock(epoch, r)
+
+
+# ---------------------------------------------------------------------- tick parts
+_ARRAYS = ("indices", "root_pos", "rotations", "face_weights", "eyes", "valid")
+_DTYPES = {
+    "indices": np.int64,
+    "root_pos": np.float32,
+    "rotations": np.float32,
+    "face_weights": np.float32,
+    "eyes": np.float32,
+    "valid": np.bool_,
+}
+
+
+@dataclass(frozen=True, eq=False)
+class Part:
+    """One part of one shard's tick output (rows ``[first, first + n)`` of its arrays).
+
+    Attributes:
+        shard: the shard's id; ``gen``: its process generation (a restarted shard of the
+            same id has another one).
+        tick: the cluster tick; ``stamp``: its scheduled time, Unix seconds.
+        part, parts: this part's number and how many the tick has.
+        table_version: the shard's table version that ``indices`` refer to.
+        delta: the shard's table change of this tick (``version``, ``added`` as
+            ``[index, id, name]`` rows, ``removed`` indices), on part 0 only, or None.
+        arrays: ``indices`` (n,) int64 shard table indices, ``root_pos`` (n, 3) float32
+            metres, ``rotations`` (n, J, 4) float32 w, x, y, z, and when the shard has
+            them ``face_weights`` (n, 52) float32, ``eyes`` (n, 2, 2) float32 radians,
+            ``valid`` (n,) bool.
+        step_seconds: the shard's engine step, seconds.
+    """
+
+    shard: str
+    gen: str
+    tick: int
+    stamp: float
+    part: int
+    parts: int
+    table_version: int
+    delta: dict[str, Any] | None
+    arrays: dict[str, NDArray[Any]]
+    step_seconds: float
+
+
+def encode_parts(
+    shard: str,
+    gen: str,
+    tick: int,
+    stamp: float,
+    table_version: int,
+    delta: dict[str, Any] | None,
+    arrays: dict[str, NDArray[Any] | None],
+    step_seconds: float,
+    max_bytes: int,
+) -> list[bytes]:
+    """One shard's tick as messages of at most ``max_bytes`` (rows split evenly; at least
+    one part, even with no rows)."""
+    present: dict[str, NDArray[Any]] = {
+        k: np.ascontiguousarray(v, _DTYPES[k]) for k, v in arrays.items() if v is not None
+    }
+    n = int(present["indices"].shape[0])
+    row_bytes = sum(a[:1].nbytes if a.shape[0] else a.dtype.itemsize for a in present.values())
+    per = max(1, int(max_bytes * PART_FRACTION - 4096) // max(1, row_bytes))
+    parts = max(1, math.ceil(n / per))
+    out = []
+    for p in range(parts):
+        lo, hi = p * per, min(n, (p + 1) * per)
+        msg = {
+            "s": shard,
+            "g": gen,
+            "t": tick,
+            "ts": stamp,
+            "p": p,
+            "np": parts,
+            "v": table_version,
+            "d": delta if p == 0 else None,
+            "st": step_seconds,
+            "a": {k: [a.shape[1:], a[lo:hi].tobytes()] for k, a in present.items()},
+        }
+        out.append(msgpack.packb(msg, use_bin_type=True))
+    return out
+
+
+def decode_part(data: bytes) -> Part:
+    """A part from its message (ValueError if it is not one)."""
+    try:
+        m = msgpack.unpackb(data, raw=False)
+        arrays: dict[str, NDArray[Any]] = {}
+        for k, (shape, raw) in m["a"].items():
+            if k not in _DTYPES:
+                continue
+            flat: NDArray[Any] = np.frombuffer(raw, dtype=_DTYPES[k])
+            arrays[k] = flat.reshape((-1, *[int(s) for s in shape]))
+        return Part(
+            str(m["s"]),
+            str(m["g"]),
+            int(m["t"]),
+            float(m["ts"]),
+            int(m["p"]),
+            int(m["np"]),
+            int(m["v"]),
+            m["d"],
+            arrays,
+            float(m["st"]),
+        )
+    except (KeyError, TypeError, ValueError, msgpack.UnpackException) as e:
+        raise ValueError(f"not a tick part: {e}") from None

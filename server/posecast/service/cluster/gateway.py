@@ -1,0 +1,795 @@
+"""A gateway: ``posecast serve --nats URL --role gateway``.
+
+The single process's app (REST API, both sockets, the broadcast port, the viewer) whose
+engine is the cluster: its :class:`~posecast.service.state.ServiceState` never steps its
+own simulation. Instead:
+
+* **Routing.** The character routes and the control socket's BML and emotion messages go
+  to the shard that owns the character (the directory, watched into memory) by
+  request-reply; the shard's answer (status, body, errors included) is returned as it
+  is, except ``index``, which becomes this gateway's table index. A create places the
+  character first: ``create`` of its directory key (fails if the key exists, so two
+  gateways never place one id twice) on the alive shard with the fewest characters; a
+  create the shard refuses removes the entry again. Ids left out are ``c<n>`` from a
+  counter in ``P-cluster`` (compare-and-swap). ``GET /v1/characters`` asks every alive
+  shard and merges the lists.
+* **Merging.** Every shard's tick parts (``P.tick.*``) are collected per cluster tick;
+  a tick is merged when every alive shard's parts are in, or half a tick after its first
+  part arrived (the shards missing are counted late: their characters are absent from
+  that frame). Ticks merge in order; a part of a tick already merged is dropped
+  (counted). The merged tick goes to the unchanged fan-out as one ``TickOutput``: one
+  frame-number sequence (the cluster tick), one character table (this gateway's indices,
+  mapped from each shard's), so subscriptions, selections by id, region or box, both
+  sockets and the broadcast port work across shards as on one process.
+* **Fencing.** A shard's rows count only while the directory names it as the owner of
+  the character; when a character moves (failover), the old shard's rows are dropped from
+  then on even if it still publishes. A shard whose table version jumps (a part lost, a
+  restart) is asked for its whole table and its rows are dropped until it answers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import msgpack
+import numpy as np
+from fastapi import Request, Response
+from numpy.typing import NDArray
+
+from posecast.engine.core.skeleton import CANONICAL
+from posecast_protocol.client_messages import Bml, Emotion
+from posecast_protocol.errors import ErrorCode
+
+from ..control import Listener
+from ..errors import ApiError
+from ..host import TickOutput, _Table
+from ..metrics import Counter, Histogram, Metrics, _fmt, _labels, _Metric
+from ..settings import Settings
+from ..ticker import Ticker
+from .bus import (
+    DEAD_AFTER,
+    BusOptions,
+    ClusterClock,
+    Part,
+    buckets,
+    cluster_clock,
+    decode_part,
+    dumps,
+    id_of,
+    key_of,
+    loads,
+)
+
+if TYPE_CHECKING:
+    from ..sockets import SessionBase
+    from ..state import ServiceState
+
+log = logging.getLogger("posecast.cluster.gateway")
+
+#: Seconds a forwarded request waits for the shard (beyond a long poll's own wait).
+REQUEST_TIMEOUT = 15.0
+#: Headers of a shard's answer passed on (the rest are the gateway's own).
+PASSED_HEADERS = ("content-type", "location", "retry-after", "www-authenticate")
+
+
+class ShardGauge(_Metric):
+    """A gauge per shard, read from a function at render time."""
+
+    kind = "gauge"
+
+    def __init__(self, name: str, help: str, fn: Any) -> None:
+        super().__init__(name, help, ("shard",))
+        self.fn = fn
+
+    def samples(self) -> list[str]:
+        return [
+            f"{self.name}{_labels(self.label_names, (k,))} {_fmt(v)}"
+            for k, v in sorted(self.fn().items())
+        ]
+
+
+@dataclass
+class ShardView:
+    """What the gateway knows of one shard's table and ticks."""
+
+    id: str
+    gen: str | None = None
+    version: int | None = None
+    resyncing: bool = False
+    #: This gateway's index of each of the shard's table indices (-1: none, or fenced).
+    g_of_local: NDArray[np.int64] = field(default_factory=lambda: np.full(64, -1, np.int64))
+    ids: dict[int, tuple[str, str]] = field(default_factory=dict)  # local -> (id, name)
+    local_of: dict[str, int] = field(default_factory=dict)  # id -> local
+    last_tick: int | None = None
+    seen: float = -math.inf  # monotonic time of its last heartbeat
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def set_global(self, local: int, g: int) -> None:
+        if local >= self.g_of_local.size:
+            grown = np.full(max(local + 1, 2 * self.g_of_local.size), -1, np.int64)
+            grown[: self.g_of_local.size] = self.g_of_local
+            self.g_of_local = grown
+        self.g_of_local[local] = g
+
+
+class GatewayTicker(Ticker):
+    """The gateway's "ticker": merges the shards' ticks as they arrive (see the module
+    docstring) and hands each merged tick to the fan-out."""
+
+    def __init__(self, gw: Gateway, metrics: Metrics) -> None:
+        super().__init__(gw.clock.rate, self._unused, metrics)
+        self.gw = gw
+
+    async def _unused(self, stamp: float) -> None:  # pragma: no cover - never called
+        raise AssertionError
+
+    async def run(self) -> None:
+        await self.gw.merge_loop(self._stop)
+
+
+class Gateway:
+    """The cluster side of one gateway process (see the module docstring)."""
+
+    def __init__(self, settings: Settings, opts: BusOptions, gateway_id: str | None = None) -> None:
+        self.settings = settings
+        self.opts = opts
+        self.id = gateway_id or uuid.uuid4().hex[:8]
+        self.shards: dict[str, ShardView] = {}
+        #: The directory as last watched: character id -> (revision, value).
+        self.directory: dict[str, tuple[int, dict[str, Any]]] = {}
+        self.table = _Table()
+        #: Which shard's copy of a character is in this gateway's table: id -> shard.
+        self.owner_in_table: dict[str, str] = {}
+        self.pending: dict[int, dict[str, list[Part | None]]] = {}
+        self.first_seen: dict[int, float] = {}
+        self.last_merged: int | None = None
+        self._wake = asyncio.Event()
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self.st: ServiceState | None = None
+        self.sessions: dict[str, SessionBase] = {}
+
+    # ------------------------------------------------------------------ start, stop
+    async def connect(self) -> None:
+        """Reach NATS, open the buckets, read the clock."""
+        self.nc = await self.opts.connect(f"posecast-gateway-{self.id}")
+        js = self.nc.jetstream(timeout=10.0)
+        b = await buckets(js, self.opts)
+        self.kv_dir, self.kv_shards, self.kv_cluster = b["directory"], b["shards"], b["cluster"]
+        self.clock: ClusterClock = await cluster_clock(self.kv_cluster, self.settings.tick_rate)
+
+    async def configure(self, st: ServiceState) -> None:
+        """``create_app``'s hook: this gateway becomes the state's engine."""
+        await self.connect()
+        if abs(self.clock.rate - st.settings.tick_rate) > 1e-9:
+            raise ValueError(
+                f"the cluster ticks at {self.clock.rate:g} Hz: start the gateway "
+                f"with --tick-rate {self.clock.rate:g}"
+            )
+        self.st = st
+        st.cluster = self
+        st.ticker = GatewayTicker(self, st.metrics)
+        m = st.metrics
+        self.m_parts = Counter(
+            "posecast_cluster_parts_total", "Tick parts received, by shard.", ("shard",)
+        )
+        self.m_late_parts = Counter(
+            "posecast_cluster_late_parts_total",
+            "Tick parts that came after their tick was merged (dropped), by shard.",
+            ("shard",),
+        )
+        self.m_late = Counter(
+            "posecast_cluster_late_shards_total",
+            "Ticks merged without this shard (it was more than half a tick late).",
+            ("shard",),
+        )
+        self.m_fenced = Counter(
+            "posecast_cluster_fenced_rows_total",
+            "Rows dropped because their shard does not own the character (failover) or its "
+            "table is being resynchronized, by shard.",
+            ("shard",),
+        )
+        self.m_forwarded = Counter(
+            "posecast_cluster_requests_total",
+            "Requests forwarded to shards, by shard and outcome.",
+            ("shard", "outcome"),
+        )
+        self.m_merge = Histogram(
+            "posecast_cluster_merge_delay_seconds",
+            "From a tick's scheduled time to its merge on this gateway.",
+            (0.001, 0.002, 0.005, 0.01, 0.02, 0.033, 0.05, 0.1, 0.2, 0.5),
+        )
+        self.m_chars = ShardGauge(
+            "posecast_cluster_shard_characters",
+            "Characters per shard (its heartbeat).",
+            lambda: {s.id: s.info.get("characters", 0) for s in self.shards.values()},
+        )
+        self.m_alive = ShardGauge(
+            "posecast_cluster_shard_alive",
+            "1 if the shard's heartbeat is recent.",
+            lambda: {s.id: float(self._alive(s)) for s in self.shards.values()},
+        )
+        m.all.extend(
+            [
+                self.m_parts,
+                self.m_late_parts,
+                self.m_late,
+                self.m_fenced,
+                self.m_forwarded,
+                self.m_merge,
+                self.m_chars,
+                self.m_alive,
+            ]
+        )
+        m.characters.fn = lambda: float(len(self.directory))
+        await self._start_watches()
+
+    def _spawn(self, coro: Any) -> None:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._done)
+
+    def _done(self, task: asyncio.Task[Any]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("gateway %s: task failed", self.id, exc_info=task.exception())
+
+    async def _start_watches(self) -> None:
+        await self.nc.subscribe(
+            self.opts.subject("tick", "*"),
+            cb=self._on_part,
+            pending_msgs_limit=100_000,
+            pending_bytes_limit=1 << 30,
+        )
+        await self.nc.subscribe(self.opts.subject("gw", self.id, "s", "*"), cb=self._on_reply)
+        self._spawn(self._watch_shards())
+        self._spawn(self._watch_directory())
+
+    async def close(self) -> None:
+        for t in list(self._tasks):
+            t.cancel()
+        try:
+            await self.nc.drain()
+        except Exception:
+            pass
+
+    # ------------------------------------------------------------------ watches
+    async def _watch_shards(self) -> None:
+        w = await self.kv_shards.watchall()
+        async for e in w:
+            if e is None:
+                continue
+            if e.operation in ("DEL", "PURGE") or not e.value:
+                sv = self.shards.get(e.key)
+                if sv is not None:
+                    sv.seen = -math.inf
+                continue
+            sv = self._shard(e.key)
+            sv.seen = time.monotonic()
+            sv.info = loads(e.value)
+
+    def _shard(self, sid: str) -> ShardView:
+        sv = self.shards.get(sid)
+        if sv is None:
+            sv = self.shards[sid] = ShardView(sid)
+        return sv
+
+    def _alive(self, sv: ShardView) -> bool:
+        return time.monotonic() - sv.seen < DEAD_AFTER
+
+    def alive(self) -> list[str]:
+        return sorted(s.id for s in self.shards.values() if self._alive(s))
+
+    async def _watch_directory(self) -> None:
+        w = await self.kv_dir.watchall()
+        async for e in w:
+            if e is None:
+                continue
+            cid = id_of(e.key)
+            if e.operation in ("DEL", "PURGE") or not e.value:
+                self.directory.pop(cid, None)
+                continue
+            value = loads(e.value)
+            self.directory[cid] = (e.revision, value)
+            self._placed(cid, str(value.get("shard")))
+
+    def owner(self, cid: str) -> str | None:
+        d = self.directory.get(cid)
+        return None if d is None else str(d[1].get("shard"))
+
+    # ------------------------------------------------------------------ the table
+    def _placed(self, cid: str, shard: str) -> None:
+        """The directory says ``shard`` owns ``cid``: fence another shard's copy, and let
+        the owner's copy in if this gateway has seen it."""
+        held = self.owner_in_table.get(cid)
+        if held is not None and held != shard:
+            sv = self.shards[held]
+            local = sv.local_of.get(cid)
+            if local is not None:
+                sv.set_global(local, -1)
+            self.table.remove(cid)
+            del self.owner_in_table[cid]
+        if cid not in self.owner_in_table:
+            sv2 = self.shards.get(shard)
+            if sv2 is not None and cid in sv2.local_of and not sv2.resyncing:
+                self._admit(sv2, sv2.local_of[cid], cid, sv2.ids[sv2.local_of[cid]][1])
+
+    def _admit(self, sv: ShardView, local: int, cid: str, name: str) -> None:
+        owner = self.owner(cid)
+        if owner is not None and owner != sv.id:
+            sv.set_global(local, -1)  # fenced: the directory names another shard
+            return
+        held = self.owner_in_table.get(cid)
+        if held is not None and held != sv.id:  # (directory not seen yet): the newest wins
+            other = self.shards[held]
+            if cid in other.local_of:
+                other.set_global(other.local_of[cid], -1)
+            self.table.remove(cid)
+            del self.owner_in_table[cid]
+        elif held == sv.id:
+            self.table.remove(cid)
+        g = self.table.add(cid, name)
+        self.owner_in_table[cid] = sv.id
+        sv.set_global(local, g)
+
+    def _shard_add(self, sv: ShardView, local: int, cid: str, name: str) -> None:
+        sv.ids[local] = (cid, name)
+        sv.local_of[cid] = local
+        self._admit(sv, local, cid, name)
+
+    def _shard_remove(self, sv: ShardView, local: int) -> None:
+        got = sv.ids.pop(local, None)
+        if local < sv.g_of_local.size:
+            sv.g_of_local[local] = -1
+        if got is None:
+            return
+        cid = got[0]
+        if sv.local_of.get(cid) == local:
+            del sv.local_of[cid]
+        if self.owner_in_table.get(cid) == sv.id:
+            self.table.remove(cid)
+            del self.owner_in_table[cid]
+
+    def _shard_reset(self, sv: ShardView) -> None:
+        for local in list(sv.ids):
+            self._shard_remove(sv, local)
+        sv.g_of_local[:] = -1
+
+    async def _resync(self, sv: ShardView) -> None:
+        """Ask a shard for its whole table and take it as its state."""
+        try:
+            r = await self.nc.request(self.opts.subject("shard", sv.id, "table"), b"", timeout=2.0)
+            t = msgpack.unpackb(r.data, raw=False)
+        except Exception as e:
+            log.warning("gateway %s: table of shard %s: %s", self.id, sv.id, e)
+            sv.resyncing = False  # the next part tries again
+            sv.version = None
+            return
+        self._shard_reset(sv)
+        for idx, cid, name in t["e"]:
+            self._shard_add(sv, int(idx), str(cid), str(name))
+        sv.version = int(t["v"])
+        sv.gen = str(t["g"])
+        sv.resyncing = False
+
+    # ------------------------------------------------------------------ merging
+    async def _on_part(self, msg: Any) -> None:
+        try:
+            part = decode_part(msg.data)
+        except ValueError as e:
+            log.warning("gateway %s: %s", self.id, e)
+            return
+        self.m_parts.inc(1.0, part.shard)
+        if self.last_merged is not None and part.tick <= self.last_merged:
+            self.m_late_parts.inc(1.0, part.shard)
+            return
+        slots = self.pending.setdefault(part.tick, {})
+        have = slots.get(part.shard)
+        if have is None or len(have) != part.parts:
+            have = slots[part.shard] = [None] * part.parts
+        if part.part < len(have):
+            have[part.part] = part
+        self.first_seen.setdefault(part.tick, time.monotonic())
+        self._wake.set()
+
+    def _complete(self, tick: int) -> bool:
+        slots = self.pending.get(tick, {})
+        for sid in self.alive():
+            parts = slots.get(sid)
+            if parts is None or any(p is None for p in parts):
+                return False
+        return True
+
+    async def merge_loop(self, stop: asyncio.Event) -> None:
+        half = 0.5 / self.clock.rate
+        while not stop.is_set():
+            timeout = half
+            if self.pending:
+                oldest = min(self.pending)
+                timeout = max(0.0, self.first_seen[oldest] + half - time.monotonic())
+            try:
+                await asyncio.wait_for(self._wake.wait(), timeout)
+            except TimeoutError:
+                pass
+            self._wake.clear()
+            now = time.monotonic()
+            for tick in sorted(self.pending):
+                if not self._complete(tick) and now < self.first_seen[tick] + half:
+                    break
+                try:
+                    self._merge(tick)
+                except Exception as e:
+                    self.ticker_failed(tick, e)
+
+    def ticker_failed(self, tick: int, e: Exception) -> None:
+        assert self.st is not None
+        self.st.ticker._failed(tick, e)
+
+    def _merge(self, tick: int) -> None:
+        st = self.st
+        assert st is not None
+        slots = self.pending.pop(tick)
+        self.first_seen.pop(tick, None)
+        self.last_merged = tick
+        for sid in self.alive():
+            if sid not in slots or any(p is None for p in slots[sid]):
+                self.m_late.inc(1.0, sid)
+        cols: dict[str, list[NDArray[Any]]] = {
+            k: [] for k in ("g", "root_pos", "rotations", "face_weights", "eyes", "valid")
+        }
+        stamp = self.clock.time_of(tick)
+        step = 0.0
+        n_rows = 0
+        for sid in sorted(slots):
+            parts = slots[sid]
+            if any(p is None for p in parts):
+                continue  # incomplete: counted late above (when alive)
+            sv = self._shard(sid)
+            p0 = parts[0]
+            assert p0 is not None
+            if not self._follow(sv, p0):
+                for p in parts:
+                    assert p is not None
+                    self.m_fenced.inc(float(p.arrays["indices"].shape[0]), sid)
+                continue
+            sv.last_tick = tick
+            step = max(step, p0.step_seconds)
+            for p in parts:
+                assert p is not None
+                a = p.arrays
+                local = a["indices"]
+                if local.size == 0:
+                    continue
+                gl = sv.g_of_local
+                g = np.where(local < gl.size, gl[np.minimum(local, gl.size - 1)], -1)
+                keep = g >= 0
+                dropped = int(keep.size - np.count_nonzero(keep))
+                if dropped:
+                    self.m_fenced.inc(float(dropped), sid)
+                cols["g"].append(g[keep])
+                for k in ("root_pos", "rotations", "face_weights", "eyes", "valid"):
+                    if k in a:
+                        cols[k].append(a[k][keep])
+                n_rows += int(np.count_nonzero(keep))
+        delta = self.table.take_delta()
+        out = _merged(tick, stamp, self.table.version, delta, cols, n_rows, step)
+        if delta is not None:
+            st.host.table_entries = self.table.entries()
+        st.host.table_version = self.table.version
+        st.host.tick = tick
+        self.m_merge.observe(max(0.0, time.time() - stamp))
+        st.metrics.ticks.inc()
+        st.control.last_tick = (tick, stamp)
+        st.fanout.publish(out)
+
+    def _follow(self, sv: ShardView, p0: Part) -> bool:
+        """Bring the shard's view up to its part 0 (table delta); False: its rows cannot
+        be mapped now (a gap: its table is being fetched)."""
+        if sv.resyncing:
+            return False
+        if sv.gen != p0.gen or sv.version is None:
+            sv.resyncing = True
+            self._spawn(self._resync(sv))
+            return False
+        d = p0.delta
+        if d is not None:
+            dv = int(d["version"])
+            if dv == (sv.version + 1) % 2**32:
+                for idx in d["removed"]:
+                    self._shard_remove(sv, int(idx))
+                for idx, cid, name in d["added"]:
+                    self._shard_add(sv, int(idx), str(cid), str(name))
+                sv.version = dv
+            elif not 0 <= (sv.version - dv) % 2**32 < 2**31:  # ahead of us: a gap
+                sv.resyncing = True
+                self._spawn(self._resync(sv))
+                return False
+        return p0.table_version == sv.version
+
+    # ------------------------------------------------------------------ REST routing
+    async def forward(self, request: Request, char_id: str, timeout: float = 0.0) -> Response:
+        """Send this request to the shard owning ``char_id``; its answer, unchanged but
+        for ``index``. 404 as the single process when no shard has the character."""
+        shard = self.owner(char_id)
+        if shard is None or self.directory[char_id][1].get("spec") is None:
+            raise ApiError(404, ErrorCode.UNKNOWN_CHARACTER, f"no character {char_id!r}")
+        body = await request.body()
+        path = request.url.path + (f"?{request.url.query}" if request.url.query else "")
+        status, headers, content = await self._request(
+            shard, request.method, path, request.headers.get("content-type"), body, timeout
+        )
+        return self._response(status, headers, content)
+
+    async def _request(
+        self,
+        shard: str,
+        method: str,
+        path: str,
+        content_type: str | None,
+        body: bytes,
+        timeout: float = 0.0,
+    ) -> tuple[int, list[tuple[str, str]], bytes]:
+        msg = {
+            "m": method,
+            "p": path,
+            "b": body,
+            "h": [["content-type", content_type]] if content_type else [],
+        }
+        try:
+            r = await self.nc.request(
+                self.opts.subject("shard", shard, "http"),
+                msgpack.packb(msg, use_bin_type=True),
+                timeout=REQUEST_TIMEOUT + timeout,
+            )
+        except Exception as e:
+            self.m_forwarded.inc(1.0, shard, "unavailable")
+            raise ApiError(
+                503,
+                ErrorCode.ENGINE_UNAVAILABLE,
+                f"engine shard {shard!r} did not answer ({type(e).__name__})",
+            ) from None
+        out = msgpack.unpackb(r.data, raw=False)
+        self.m_forwarded.inc(1.0, shard, str(out["s"]))
+        return int(out["s"]), [(str(k), str(v)) for k, v in out["h"]], bytes(out["b"])
+
+    def _response(self, status: int, headers: list[tuple[str, str]], content: bytes) -> Response:
+        kept = {k: v for k, v in headers if k.lower() in PASSED_HEADERS}
+        if status < 300 and kept.get("content-type", "").startswith("application/json"):
+            content = self._reindex(content)
+        kept.pop("content-length", None)
+        return Response(content=content, status_code=status, headers=kept)
+
+    def _reindex(self, content: bytes) -> bytes:
+        """A shard's character (or list) with this gateway's table indices."""
+        try:
+            d = json.loads(content)
+        except ValueError:
+            return content
+        items = d.get("characters") if isinstance(d, dict) else None
+        targets = items if isinstance(items, list) else [d] if isinstance(d, dict) else []
+        changed = False
+        for c in targets:
+            if isinstance(c, dict) and "index" in c and "id" in c:
+                c["index"] = self.table.index_of.get(str(c["id"]))
+                changed = True
+        return json.dumps(d, separators=(",", ":")).encode() if changed else content
+
+    async def create(self, request: Request, char_id: str | None) -> Response:
+        """``POST /v1/characters`` (body already checked by the route): place, forward."""
+        import nats.js.errors as jse
+
+        alive = self.alive()
+        if not alive:
+            raise ApiError(503, ErrorCode.ENGINE_UNAVAILABLE, "no engine shard is alive")
+        body = json.loads(await request.body())
+        cid = char_id or await self._new_id()
+        body["id"] = cid
+        counts = {s: 0 for s in alive}
+        for _rev, v in self.directory.values():
+            if v.get("shard") in counts:
+                counts[str(v["shard"])] += 1
+        shard = min(alive, key=lambda s: (counts[s], s))
+        key = key_of(cid)
+        try:
+            rev = await self.kv_dir.create(key, dumps({"shard": shard, "spec": None}))
+        except jse.KeyWrongLastSequenceError:
+            raise ApiError(
+                409, ErrorCode.ALREADY_EXISTS, f"a character with id {cid!r} exists"
+            ) from None
+        try:
+            status, headers, content = await self._request(
+                shard, "POST", "/v1/characters", "application/json", json.dumps(body).encode()
+            )
+        except ApiError:
+            await self._unplace(key, rev)
+            raise
+        if status != 201:
+            await self._unplace(key, rev)
+        else:
+            await self._wait_index(cid)
+        return self._response(status, headers, content)
+
+    async def _unplace(self, key: str, rev: int) -> None:
+        try:
+            await self.kv_dir.delete(key, last=rev)
+        except Exception:
+            pass  # the shard wrote it after all (it owns the entry now)
+
+    async def _wait_index(self, cid: str, timeout: float = 1.0) -> None:
+        t_end = time.monotonic() + timeout
+        while cid not in self.table.index_of and time.monotonic() < t_end:
+            await asyncio.sleep(0.25 / self.clock.rate)
+
+    async def _new_id(self) -> str:
+        import nats.js.errors as jse
+
+        while True:
+            try:
+                e = await self.kv_cluster.get("ids")
+                n, rev = int(loads(e.value)) + 1, e.revision
+            except jse.KeyNotFoundError:
+                n, rev = 1, 0
+            try:
+                if rev:
+                    await self.kv_cluster.update("ids", dumps(n), last=rev)
+                else:
+                    await self.kv_cluster.create("ids", dumps(n))
+            except jse.KeyWrongLastSequenceError:
+                continue
+            cid = f"c{n}"
+            if cid not in self.directory:
+                return cid
+
+    async def list(self) -> Response:
+        """``GET /v1/characters``: every alive shard's list, merged."""
+        answers = await asyncio.gather(
+            *(self._request(s, "GET", "/v1/characters", None, b"") for s in self.alive()),
+            return_exceptions=True,
+        )
+        chars: list[Any] = []
+        for a in answers:
+            if isinstance(a, BaseException):
+                continue
+            status, _h, content = a
+            if status == 200:
+                chars.extend(json.loads(content)["characters"])
+        for c in chars:
+            c["index"] = self.table.index_of.get(str(c["id"]))
+        chars.sort(key=lambda c: (c["index"] is None, c["index"] or 0, c["id"]))
+        return Response(
+            json.dumps({"characters": chars, "count": len(chars)}).encode(),
+            200,
+            media_type="application/json",
+        )
+
+    # ------------------------------------------------------------------ sockets
+    def socket(self, session: SessionBase, m: Bml | Emotion, raw: str | bytes) -> None:
+        """A control socket's BML or emotion message: to the owning shard, whose answers
+        and feedback come back to this session (:meth:`_on_reply`)."""
+        st = self.st
+        assert st is not None
+        char = m.character
+        block_id = None
+        if isinstance(m, Bml) and char is None:
+            listener = Listener(session.send, m.feedback_format, m.request_id, session.fmt)
+            try:
+                block = st.control.parse_bml(
+                    m.xml if m.xml is not None else m.block or {},
+                    "xml" if m.xml is not None else "json",
+                )
+                block_id = block.id
+                char = block.character_ids[0] if block.character_ids else None
+                if char is None:
+                    raise ApiError(
+                        422,
+                        ErrorCode.INVALID_BML,
+                        "the block names no character: set characterId or 'character'",
+                    )
+            except ApiError as err:
+                for fb in st.control.refusal(listener, None, block_id, err):
+                    session.send(fb)
+                raise
+        assert char is not None
+        shard = self.owner(char)
+        if shard is None:
+            unknown = ApiError(404, ErrorCode.UNKNOWN_CHARACTER, f"no character {char!r}")
+            if isinstance(m, Bml):
+                listener = Listener(session.send, m.feedback_format, m.request_id, session.fmt)
+                for fb in st.control.refusal(listener, char, block_id, unknown):
+                    session.send(fb)
+            raise unknown
+        self.sessions[session.id] = session
+        data = {"gw": self.id, "sid": session.id, "fmt": session.fmt, "d": raw}
+        self._spawn(
+            self.nc.publish(
+                self.opts.subject("shard", shard, "socket"), msgpack.packb(data, use_bin_type=True)
+            )
+        )
+
+    async def _on_reply(self, msg: Any) -> None:
+        sid = msg.subject.rsplit(".", 1)[-1]
+        session = self.sessions.get(sid)
+        if session is None:
+            return
+        if self.st is not None and session not in set(self.st.sessions):
+            del self.sessions[sid]  # closed
+            return
+        session.send(msg.data if session.fmt == "msgpack" else msg.data.decode())
+
+    # ------------------------------------------------------------------ health
+    def health(self) -> dict[str, Any]:
+        shards = [
+            {
+                "id": s.id,
+                "characters": int(s.info.get("characters", 0)),
+                "tick": s.last_tick,
+                "alive": self._alive(s),
+            }
+            for s in sorted(self.shards.values(), key=lambda s: s.id)
+        ]
+        out: dict[str, Any] = {
+            "role": "gateway",
+            "shards": shards,
+            "characters": len(self.directory),
+        }
+        if not any(s["alive"] for s in shards):
+            out["status"] = "degraded"
+            out["reasons"] = ["no engine shard is alive"]
+        return out
+
+
+def _merged(
+    tick: int,
+    stamp: float,
+    version: int,
+    delta: Any,
+    cols: dict[str, list[NDArray[Any]]],
+    n: int,
+    step: float,
+) -> TickOutput:
+    """The ``TickOutput`` of the merged rows (``ids`` is not filled: the fan-out does not
+    read it)."""
+
+    def cat(k: str, shape: tuple[int, ...], dtype: Any) -> NDArray[Any]:
+        return np.concatenate(cols[k]) if cols[k] else np.zeros((0, *shape), dtype)
+
+    nj = len(CANONICAL.names)
+    face = cols["face_weights"]
+    full = bool(face) and sum(a.shape[0] for a in face) == n
+    valid = (
+        cat("valid", (), np.bool_)
+        if cols["valid"] and sum(a.shape[0] for a in cols["valid"]) == n
+        else None
+    )
+    return TickOutput(
+        tick=tick,
+        timestamp=stamp,
+        table_version=version,
+        indices=cat("g", (), np.int64),
+        ids=np.empty(n, dtype=object),
+        root_pos=cat("root_pos", (3,), np.float32),
+        rotations=cat("rotations", (nj, 4), np.float32),
+        rotations_q16=None,
+        events=[],
+        table_delta=delta,
+        step_seconds=step,
+        face_weights=cat("face_weights", (52,), np.float32) if full else None,
+        eyes=cat("eyes", (2, 2), np.float32) if full and cols["eyes"] else None,
+        valid=valid,
+    )
+
+
+def gateway_app(settings: Settings, opts: BusOptions, **kw: Any) -> tuple[Any, Gateway]:
+    """A gateway's app (``create_app`` with the gateway wired in: it connects in the
+    app's lifespan) and its gateway."""
+    from ..app import create_app
+
+    gw = Gateway(settings, opts)
+    s = settings.model_copy(update={"demo": 0, "vmc": []})
+    return create_app(s, configure=gw.configure, **kw), gw

@@ -1,0 +1,511 @@
+"""An engine shard: ``posecast serve --nats URL --role engine [--shard-id ID]``.
+
+The shard runs the single process's app (``create_app``: engine host, roster, control,
+realizer, durability) without an HTTP listener; NATS is its only way in and out:
+
+* ``P.shard.<id>.http`` (request-reply): a gateway's HTTP request (method, path, query,
+  content type, body), answered by the shard's own app through an in-process ASGI call:
+  status, headers and body come back as the single process would send them, errors
+  included;
+* ``P.shard.<id>.socket``: a control-socket message (BML, emotion) of a gateway session;
+  a :class:`RemoteSession` runs it as the single process's socket does, and its acks,
+  errors and BML feedback go to ``P.gw.<gateway>.s.<session>``;
+* ``P.shard.<id>.table`` (request-reply): the shard's whole character table;
+* ``P.tick.<id>``: each tick's output (:func:`.bus.encode_parts`), labelled with the
+  cluster tick (:class:`.ticker.ClusterTicker`).
+
+Its state store is :class:`.store.NatsStore`: the characters it owns in the directory
+(compare-and-swap), its snapshot in the object store. It heartbeats in ``P-shards``
+every 0.3 s, watches the other shards' heartbeats and the directory, and when a shard has
+been silent for 1.5 s it claims that shard's characters (rendezvous hashing picks one
+survivor per character; the claim is a compare-and-swap of the directory entry, so two
+survivors never both win) and adds them from their durable spec (profile, emotion,
+position, heading, level of detail, seed, name). A character whose entry names another
+shard (it was claimed while this shard was unreachable) is removed here at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import logging
+import signal
+import time
+import uuid
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+import msgpack
+
+from posecast_protocol.client_messages import parse_client_message
+from posecast_protocol.errors import ErrorCode, ProtocolError
+from posecast_protocol.wire import Format
+
+from ..app import create_app
+from ..auth import AuthError, Principal
+from ..errors import ApiError
+from ..host import TickOutput
+from ..settings import Scope, Settings
+from ..sockets import SessionBase
+from ..state import ServiceState
+from .bus import (
+    DEAD_AFTER,
+    HEARTBEAT_SECONDS,
+    BusOptions,
+    ClusterClock,
+    buckets,
+    cluster_clock,
+    dumps,
+    encode_parts,
+    id_of,
+    key_of,
+    loads,
+)
+from .store import NatsStore
+from .ticker import ClusterTicker, tick_of
+
+log = logging.getLogger("posecast.cluster.shard")
+
+#: The principal of requests a gateway forwards (it checked the key and scope already).
+GATEWAY_PRINCIPAL = Principal("gateway", frozenset(Scope))
+#: Seconds between two passes of the claim loop.
+CLAIM_SECONDS = 0.25
+
+
+class Lifespan:
+    """Drive an ASGI app's lifespan (startup, shutdown) without a server."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+        self._in: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+        self._out: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+        self._task: asyncio.Task[None] | None = None
+
+    async def _wait(self, kind: str) -> None:
+        assert self._task is not None
+        get = asyncio.ensure_future(self._out.get())
+        done, _ = await asyncio.wait({get, self._task}, return_when=asyncio.FIRST_COMPLETED)
+        if get not in done:
+            get.cancel()
+            self._task.result()  # raises what the app raised
+            raise RuntimeError(f"the app ended during its {kind}")
+        msg = get.result()
+        if msg["type"].endswith(".failed"):
+            raise RuntimeError(f"the app's {kind} failed: {msg.get('message', '')}")
+
+    async def start(self) -> None:
+        scope = {"type": "lifespan", "asgi": {"version": "3.0"}, "state": {}}
+        self._task = asyncio.get_running_loop().create_task(
+            self.app(scope, self._in.get, self._out.put)
+        )
+        await self._in.put({"type": "lifespan.startup"})
+        await self._wait("startup")
+
+    async def stop(self) -> None:
+        if self._task is None or self._task.done():
+            return
+        await self._in.put({"type": "lifespan.shutdown"})
+        await self._wait("shutdown")
+        await self._task
+
+
+class RemoteSession(SessionBase):
+    """A gateway's control-socket session as seen by the shard that owns the character:
+    its messages run here as on a local socket; what it sends goes back over NATS."""
+
+    conn = None
+
+    def __init__(
+        self, shard: Shard, st: ServiceState, gateway: str, session: str, fmt: Format
+    ) -> None:
+        super().__init__(st, GATEWAY_PRINCIPAL, "control", fmt)
+        self.shard = shard
+        self.subject = shard.opts.subject("gw", gateway, "s", session)
+
+    def send(self, msg: str | bytes) -> None:
+        data = msg.encode() if isinstance(msg, str) else msg
+        self.shard.publish(self.subject, data)
+
+    def close(self, code: ErrorCode, reason: str, ws_code: int) -> asyncio.Task[None]:
+        return asyncio.get_running_loop().create_task(asyncio.sleep(0))
+
+    def run(self, data: str | bytes) -> None:
+        """Handle one client message (parsed again here: the gateway only read its
+        character), answering every failure as the single process does."""
+        lim = self.state.settings.limits
+        try:
+            parsed = parse_client_message(data, max_bytes=lim.max_ws_message_bytes)
+        except ProtocolError as e:
+            self.error(e.code, e.message, e.request_id)
+            return
+        rid = getattr(parsed, "request_id", None)
+        try:
+            self.handle(parsed)
+        except ProtocolError as e:
+            self.error(e.code, e.message, e.request_id)
+        except (ApiError, AuthError) as e:
+            self.error(e.code, e.message, rid)
+
+
+@dataclass
+class Peer:
+    """Another shard as this one sees it (its heartbeat)."""
+
+    id: str
+    seen: float  # monotonic time of its last heartbeat
+    info: dict[str, Any]
+
+
+def rendezvous(char_id: str, shards: list[str]) -> str:
+    """The shard of ``shards`` that takes over ``char_id`` (highest hash wins: when a
+    shard leaves, only its characters move)."""
+    return max(
+        shards, key=lambda s: hashlib.blake2b(f"{s}/{char_id}".encode(), digest_size=8).digest()
+    )
+
+
+class Shard:
+    """One engine shard process (see the module docstring).
+
+    Args:
+        settings: the server's settings (``tick_rate`` is the cluster's if the clock
+            exists already; the HTTP and broadcast ports are not used).
+        opts: how to reach NATS.
+        shard_id: this shard's id (default: a random one).
+        database: an already loaded motion database (tests), else ``settings.database``.
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        opts: BusOptions,
+        shard_id: str | None = None,
+        database: Any = None,
+    ) -> None:
+        self.settings = settings
+        self.opts = opts
+        self.id = shard_id or uuid.uuid4().hex[:8]
+        self.gen = uuid.uuid4().hex[:8]
+        self.database = database
+        self.peers: dict[str, Peer] = {}
+        #: The directory as last watched: character id -> (revision, value).
+        self.directory: dict[str, tuple[int, dict[str, Any]]] = {}
+        self.claimed = 0
+        self.lost = 0
+        self.started = time.monotonic()
+        self.st: ServiceState | None = None
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._claiming: set[str] = set()
+
+    # ------------------------------------------------------------------ wiring
+    def publish(self, subject: str, data: bytes) -> None:
+        self._spawn(self.nc.publish(subject, data))
+
+    def _spawn(self, coro: Any) -> asyncio.Task[Any]:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._done)
+        return task
+
+    def _done(self, task: asyncio.Task[Any]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("shard %s: task failed", self.id, exc_info=task.exception())
+
+    def _configure(self, st: ServiceState) -> None:
+        self.st = st
+        st.ticker = ClusterTicker(self.clock, st._tick, st.metrics)
+        st.tick_sinks.append(self._publish_tick)
+
+    def _publish_tick(self, out: TickOutput) -> None:
+        tick = tick_of(self.clock, out.timestamp)
+        d = out.table_delta
+        delta = None
+        if d is not None:
+            delta = {
+                "version": d.version,
+                "added": [[e.index, e.id, e.name] for e in d.added],
+                "removed": list(d.removed),
+            }
+        parts = encode_parts(
+            self.id,
+            self.gen,
+            tick,
+            out.timestamp,
+            out.table_version,
+            delta,
+            {
+                "indices": out.indices,
+                "root_pos": out.root_pos,
+                "rotations": out.rotations,
+                "face_weights": out.face_weights,
+                "eyes": out.eyes,
+                "valid": out.valid,
+            },
+            out.step_seconds,
+            self.nc.max_payload,
+        )
+        subject = self.opts.subject("tick", self.id)
+        for p in parts:
+            self.publish(subject, p)
+
+    # ------------------------------------------------------------------ run
+    async def run(self, stop: asyncio.Event | None = None) -> None:
+        """Serve until ``stop`` is set (default: SIGINT or SIGTERM)."""
+        stop = stop or _signal_event()
+        self.nc = await self.opts.connect(f"posecast-shard-{self.id}")
+        js = self.nc.jetstream(timeout=10.0)
+        b = await buckets(js, self.opts)
+        self.kv_dir, self.kv_shards = b["directory"], b["shards"]
+        self.clock: ClusterClock = await cluster_clock(b["cluster"], self.settings.tick_rate)
+        settings = self.settings.model_copy(
+            update={
+                "tick_rate": self.clock.rate,
+                "stream_port": -1,
+                "demo": 0,
+                "vmc": [],
+                "limits": self.settings.limits.model_copy(
+                    update={"requests_per_second": 1e9, "request_burst": 1_000_000}
+                ),
+            }
+        )
+        store = await asyncio.to_thread(NatsStore, self.opts, self.id)
+        self.app = create_app(settings, self.database, store=store, configure=self._configure)
+        self.life = Lifespan(self.app)
+        await self.life.start()
+        assert self.st is not None
+        self.http = httpx.AsyncClient(
+            transport=httpx.ASGITransport(app=self.app), base_url="http://127.0.0.1", timeout=120.0
+        )
+        subs = [
+            await self.nc.subscribe(self.opts.subject("shard", self.id, "http"), cb=self._on_http),
+            await self.nc.subscribe(
+                self.opts.subject("shard", self.id, "socket"), cb=self._on_socket
+            ),
+            await self.nc.subscribe(
+                self.opts.subject("shard", self.id, "table"), cb=self._on_table
+            ),
+        ]
+        await self._heartbeat()
+        loops = [
+            self._spawn(self._heartbeats()),
+            self._spawn(self._watch_shards()),
+            self._spawn(self._watch_directory()),
+            self._spawn(self._claims()),
+        ]
+        print(
+            f"posecast: engine shard {self.id} on {self.opts.url} "
+            f"(prefix {self.opts.prefix}, {self.clock.rate:g} Hz)",
+            flush=True,
+        )
+        try:
+            await stop.wait()
+        finally:
+            for t in loops:
+                t.cancel()
+            for s in subs:
+                await s.unsubscribe()
+            st = self.st
+            try:
+                await st.durable.shutdown(st)
+            except Exception:
+                log.exception("the state could not be saved at shutdown")
+            await self.life.stop()
+            await self.http.aclose()
+            try:  # a clean stop hands the characters over at once
+                await self.kv_shards.delete(self.id)
+            except Exception:
+                pass
+            await self.nc.drain()
+
+    # ------------------------------------------------------------------ requests
+    async def _on_http(self, msg: Any) -> None:
+        self._spawn(self._http(msg))
+
+    async def _http(self, msg: Any) -> None:
+        try:
+            req = msgpack.unpackb(msg.data, raw=False)
+            headers = [(str(k), str(v)) for k, v in req.get("h", [])]
+            r = await self.http.request(
+                str(req["m"]), str(req["p"]), headers=headers, content=bytes(req.get("b") or b"")
+            )
+            out = {"s": r.status_code, "h": [[k, v] for k, v in r.headers.items()], "b": r.content}
+        except Exception as e:
+            log.exception("shard %s: a forwarded request failed", self.id)
+            body = json.dumps(
+                {"error": {"code": "internal_error", "message": f"the shard failed: {e}"}}
+            ).encode()
+            out = {"s": 500, "h": [["content-type", "application/json"]], "b": body}
+        await msg.respond(msgpack.packb(out, use_bin_type=True))
+
+    async def _on_socket(self, msg: Any) -> None:
+        assert self.st is not None
+        try:
+            m = msgpack.unpackb(msg.data, raw=False)
+            fmt: Format = "msgpack" if m["fmt"] == "msgpack" else "json"
+            data = m["d"]
+            sess = RemoteSession(self, self.st, str(m["gw"]), str(m["sid"]), fmt)
+        except Exception as e:
+            log.warning("shard %s: a malformed socket message: %s", self.id, e)
+            return
+        sess.run(data)
+
+    async def _on_table(self, msg: Any) -> None:
+        assert self.st is not None
+        host = self.st.host
+        entries = [[e.index, e.id, e.name] for e in host.table_entries]
+        await msg.respond(
+            msgpack.packb({"v": host.table_version, "e": entries, "g": self.gen}, use_bin_type=True)
+        )
+
+    # ------------------------------------------------------------------ liveness
+    async def _heartbeat(self) -> None:
+        assert self.st is not None
+        tick = getattr(self.st.ticker, "tick", 0)
+        await self.kv_shards.put(
+            self.id,
+            dumps(
+                {
+                    "id": self.id,
+                    "gen": self.gen,
+                    "characters": len(self.st.roster),
+                    "tick": tick,
+                    "t": time.time(),
+                    "claimed": self.claimed,
+                    "lost": self.lost,
+                }
+            ),
+        )
+
+    async def _heartbeats(self) -> None:
+        while True:
+            await asyncio.sleep(HEARTBEAT_SECONDS)
+            try:
+                await self._heartbeat()
+            except Exception as e:  # NATS reconnecting: the next one
+                log.warning("shard %s: heartbeat failed: %s", self.id, e)
+
+    async def _watch_shards(self) -> None:
+        w = await self.kv_shards.watchall()
+        async for e in w:
+            if e is None:
+                continue
+            if e.operation in ("DEL", "PURGE") or not e.value:
+                self.peers.pop(e.key, None)
+                continue
+            self.peers[e.key] = Peer(e.key, time.monotonic(), loads(e.value))
+
+    def alive(self) -> list[str]:
+        now = time.monotonic()
+        return sorted({p.id for p in self.peers.values() if now - p.seen < DEAD_AFTER} | {self.id})
+
+    async def _watch_directory(self) -> None:
+        w = await self.kv_dir.watchall()
+        async for e in w:
+            if e is None:
+                continue
+            cid = id_of(e.key)
+            if e.operation in ("DEL", "PURGE") or not e.value:
+                self.directory.pop(cid, None)
+                continue
+            value = loads(e.value)
+            self.directory[cid] = (e.revision, value)
+            if value.get("shard") != self.id:
+                self._fence(cid)
+
+    def _fence(self, cid: str) -> None:
+        """Another shard owns ``cid`` now: remove it here without touching the store."""
+        st = self.st
+        if st is None or cid not in st.roster.records:
+            return
+        rec = st.roster.records.pop(cid)
+        rec.on_change = None
+        st.host.remove_character(cid)
+        self.lost += 1
+        log.warning(
+            "shard %s: character %r is placed on another shard now; removed here", self.id, cid
+        )
+
+    # ------------------------------------------------------------------ failover
+    async def _claims(self) -> None:
+        while True:
+            await asyncio.sleep(CLAIM_SECONDS)
+            if time.monotonic() - self.started < DEAD_AFTER:
+                continue  # first learn who is alive
+            try:
+                await self._claim_pass()
+            except Exception:
+                log.exception("shard %s: claiming failed", self.id)
+
+    async def _claim_pass(self) -> None:
+        alive = self.alive()
+        mine = []
+        for cid, (rev, value) in list(self.directory.items()):
+            owner = value.get("shard")
+            if owner == self.id or owner in alive or cid in self._claiming:
+                continue
+            if rendezvous(cid, alive) == self.id:
+                mine.append((cid, rev, value))
+        for cid, rev, value in mine:
+            self._claiming.add(cid)
+            try:
+                await self._claim(cid, rev, value)
+            finally:
+                self._claiming.discard(cid)
+
+    async def _claim(self, cid: str, rev: int, value: dict[str, Any]) -> None:
+        import nats.js.errors as jse
+
+        spec = value.get("spec")
+        key = key_of(cid)
+        try:
+            if spec is None:  # placed but never created (its shard died first): drop it
+                await self.kv_dir.delete(key, last=rev)
+                return
+            await self.kv_dir.update(key, dumps({"shard": self.id, "spec": spec}), last=rev)
+        except jse.KeyWrongLastSequenceError:
+            return  # another survivor (or its owner) was first
+        body = {
+            "id": spec["id"],
+            "name": spec["name"],
+            "profile": spec["profile"],
+            "emotion": {"evaluation": spec["emotion"][0], "activation": spec["emotion"][1]},
+            "position": spec["position"],
+            "heading": spec["heading"],
+            "lod": spec["lod"],
+            "seed": spec.get("seed"),
+        }
+        r = await self.http.post("/v1/characters", json=body)
+        if r.status_code != 201:
+            log.error(
+                "shard %s: claimed character %r could not be added: %s %s",
+                self.id,
+                cid,
+                r.status_code,
+                r.text[:300],
+            )
+            return
+        self.claimed += 1
+        log.info("shard %s: took over character %r from shard %r", self.id, cid, value.get("shard"))
+
+
+def _signal_event() -> asyncio.Event:
+    ev = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, ev.set)
+    return ev
+
+
+def run_shard(settings: Settings, opts: BusOptions, shard_id: str | None) -> int:
+    """``posecast serve --role engine``: run a shard until SIGINT/SIGTERM."""
+    try:
+        import uvloop
+
+        uvloop.install()
+    except ImportError:
+        pass
+    asyncio.run(Shard(settings, opts, shard_id).run())
+    return 0
