@@ -154,6 +154,7 @@ class Gateway:
         self._tasks: set[asyncio.Task[Any]] = set()
         self.st: ServiceState | None = None
         self.sessions: dict[str, SessionBase] = {}
+        self._placing: dict[str, int] = {}
 
     # ------------------------------------------------------------------ start, stop
     async def connect(self) -> None:
@@ -207,8 +208,8 @@ class Gateway:
         )
         self.m_chars = ShardGauge(
             "posecast_cluster_shard_characters",
-            "Characters per shard (its heartbeat).",
-            lambda: {s.id: s.info.get("characters", 0) for s in self.shards.values()},
+            "Characters per shard (as the directory places them).",
+            lambda: {s.id: float(self.counts().get(s.id, 0)) for s in self.shards.values()},
         )
         self.m_alive = ShardGauge(
             "posecast_cluster_shard_alive",
@@ -298,6 +299,14 @@ class Gateway:
             value = loads(e.value)
             self.directory[cid] = (e.revision, value)
             self._placed(cid, str(value.get("shard")))
+
+    def counts(self) -> dict[str, int]:
+        """Characters per shard, as the directory places them."""
+        out: dict[str, int] = {}
+        for _rev, v in self.directory.values():
+            s = str(v.get("shard"))
+            out[s] = out.get(s, 0) + 1
+        return out
 
     def owner(self, cid: str) -> str | None:
         d = self.directory.get(cid)
@@ -590,18 +599,20 @@ class Gateway:
         body = json.loads(await request.body())
         cid = char_id or await self._new_id()
         body["id"] = cid
-        counts = {s: 0 for s in alive}
-        for _rev, v in self.directory.values():
-            if v.get("shard") in counts:
-                counts[str(v["shard"])] += 1
-        shard = min(alive, key=lambda s: (counts[s], s))
+        counts = self.counts()
+        shard = min(alive, key=lambda s: (counts.get(s, 0) + self._placing.get(s, 0), s))
         key = key_of(cid)
+        self._placing[shard] = self._placing.get(shard, 0) + 1  # (creates in flight count)
         try:
             rev = await self.kv_dir.create(key, dumps({"shard": shard, "spec": None}))
         except jse.KeyWrongLastSequenceError:
             raise ApiError(
                 409, ErrorCode.ALREADY_EXISTS, f"a character with id {cid!r} exists"
             ) from None
+        finally:
+            self._placing[shard] -= 1
+        if cid not in self.directory:  # counted at once (the watch confirms it later)
+            self.directory[cid] = (rev, {"shard": shard, "spec": None})
         try:
             status, headers, content = await self._request(
                 shard, "POST", "/v1/characters", "application/json", json.dumps(body).encode()
@@ -616,6 +627,9 @@ class Gateway:
         return self._response(status, headers, content)
 
     async def _unplace(self, key: str, rev: int) -> None:
+        d = self.directory.get(id_of(key))
+        if d is not None and d[0] == rev:
+            del self.directory[id_of(key)]
         try:
             await self.kv_dir.delete(key, last=rev)
         except Exception:
@@ -724,10 +738,11 @@ class Gateway:
 
     # ------------------------------------------------------------------ health
     def health(self) -> dict[str, Any]:
+        counts = self.counts()
         shards = [
             {
                 "id": s.id,
-                "characters": int(s.info.get("characters", 0)),
+                "characters": counts.get(s.id, 0),
                 "tick": s.last_tick,
                 "alive": self._alive(s),
             }

@@ -1,0 +1,136 @@
+"""A real nats-server (JetStream, a temporary store, a free loopback port) and posecast
+cluster processes (engine shards, gateways) for the cluster tests."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+#: Seconds a process of the cluster may take to start (the test machine is shared).
+START_SECONDS = 300.0
+
+
+def nats_server_binary() -> str:
+    """The nats-server binary; without one the tests skip, or fail when ``CI`` is set
+    (``.ci/run`` installs it from Debian)."""
+    found = shutil.which("nats-server") or (
+        "/usr/sbin/nats-server" if os.path.exists("/usr/sbin/nats-server") else None
+    )
+    if found is None:
+        if os.environ.get("CI"):
+            pytest.fail("nats-server is not installed (apt-get install nats-server)")
+        pytest.skip("nats-server is not installed")
+    return found
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class NatsServer:
+    """``nats-server -js`` on 127.0.0.1:``port`` with its store in ``store``."""
+
+    def __init__(self, store: Path, log: Path, port: int | None = None) -> None:
+        self.binary = nats_server_binary()
+        self.store = store
+        self.log_path = log
+        self.port = port or free_port()
+        self.url = f"nats://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.start()
+
+    def start(self) -> None:
+        self._log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(
+            [self.binary, "-js", "-sd", str(self.store), "-a", "127.0.0.1", "-p", str(self.port)],
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+        )
+        t_end = time.monotonic() + 20.0
+        while time.monotonic() < t_end:
+            try:
+                with socket.create_connection(("127.0.0.1", self.port), 0.5):
+                    return
+            except OSError:
+                if self.proc.poll() is not None:
+                    break
+                time.sleep(0.05)
+        pytest.fail(f"nats-server did not start:\n{self.log_path.read_text(errors='replace')}")
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(15.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+
+
+class ClusterProcess:
+    """One ``posecast serve --nats ... --role ...`` subprocess."""
+
+    def __init__(self, args: list[str], log: Path) -> None:
+        self.args = args
+        self.log_path = log
+        self._log = open(log, "wb")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "posecast.cli", "serve", *args],
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+        )
+        self._url: str | None = None
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def wait_for(self, pattern: str) -> re.Match[str]:
+        t_end = time.monotonic() + START_SECONDS
+        while True:
+            m = re.search(pattern, self.log())
+            if m:
+                return m
+            if self.proc.poll() is not None:
+                pytest.fail(f"{self.args} exited with {self.proc.returncode}:\n{self.log()}")
+            if time.monotonic() > t_end:
+                self.kill()
+                pytest.fail(f"{self.args} did not start in time:\n{self.log()}")
+            time.sleep(0.1)
+
+    @property
+    def url(self) -> str:
+        if self._url is None:
+            self._url = self.wait_for(r"posecast: listening on (http://\S+)").group(1)
+        return self._url
+
+    def ready(self) -> None:
+        self.wait_for(r"posecast: engine shard \S+ on")
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self._log.close()
+
+    def stop(self, timeout: float = 20.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        return int(self.proc.returncode)

@@ -1,0 +1,451 @@
+"""Issue 18: a cluster on a real nats-server (JetStream, temporary store, free loopback
+port): two engine shards and two gateways as ``posecast serve`` processes. Placement,
+routing of every operation, merged frames over real WebSockets, selections across
+shards, BML feedback over a gateway's control socket, a stalled subscriber, then the
+failures: a gateway killed, a shard killed (kill -9: its characters resume on the other
+within 3 s), nats-server restarted on its store.
+
+The tests of this module share one cluster and run in order (the failures come last).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from cluster_support import ClusterProcess, NatsServer
+from websockets.asyncio.client import connect as ws_connect
+
+from posecast_client import Box, Region, connect
+
+pytestmark = pytest.mark.server
+
+ADMIN = "cluster-admin-key-01"
+STREAM = "cluster-stream-key-1"
+H = {"X-API-Key": ADMIN}
+XML = '<bml id="{b}"><gesture id="g1" lexeme="beat"/></bml>'
+
+
+class Cluster:
+    def __init__(self, root: Path, db: Path) -> None:
+        self.root = root
+        self.nats = NatsServer(root / "js", root / "nats.log")
+        common = ["--database", str(db), "--nats", self.nats.url, "--log-level", "warning"]
+        self.shards = {
+            s: ClusterProcess([*common, "--role", "engine", "--shard-id", s,
+                               "--snapshot-seconds", "1"], root / f"{s}.log")
+            for s in ("s1", "s2")
+        }  # fmt: skip
+        for sh in self.shards.values():  # the clock and buckets exist before the gateways
+            sh.ready()
+        keys = ["--api-key", f"{ADMIN}=admin", "--api-key", f"{STREAM}=stream"]
+        self.gateways = [
+            ClusterProcess([*common, "--role", "gateway", "--port", "0", "--stream-port", "0",
+                            "--slow-subscriber-seconds", "1.5",
+                            "--stream-send-buffer-bytes", "65536", *keys], root / f"g{i}.log")
+            for i in (1, 2)
+        ]  # fmt: skip
+        self.urls = [g.url for g in self.gateways]
+
+    def close(self) -> None:
+        for p in [*self.gateways, *self.shards.values()]:
+            p.stop()
+        self.nats.stop()
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory: pytest.TempPathFactory, starter_db_file: Path) -> Iterator[Cluster]:
+    c = Cluster(tmp_path_factory.mktemp("cluster"), starter_db_file)
+    try:
+        _wait(lambda: all(s["alive"] for s in _health(c.urls[0])["shards"])
+              and len(_health(c.urls[0])["shards"]) == 2, 30.0, "both shards alive")  # fmt: skip
+        yield c
+    finally:
+        c.close()
+
+
+def _health(url: str) -> dict[str, Any]:
+    return httpx.get(f"{url}/v1/health", timeout=10).json()  # type: ignore[no-any-return]
+
+
+def _wait(cond: Any, seconds: float, what: str) -> float:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > seconds:
+            pytest.fail(f"not within {seconds} s: {what}")
+        time.sleep(0.05)
+    return time.monotonic() - t0
+
+
+def _owners(url: str) -> dict[str, str]:
+    """Character -> shard, from each shard's own list (through the gateway)."""
+    out = {}
+    for c in httpx.get(f"{url}/v1/characters", headers=H, timeout=20).json()["characters"]:
+        out[c["id"]] = c
+    return out
+
+
+def _directory(c: Cluster) -> dict[str, str]:
+    """The directory as NATS holds it: character id -> shard."""
+    import nats
+
+    async def read() -> dict[str, str]:
+        nc = await nats.connect(c.nats.url)
+        try:
+            kv = await nc.jetstream().key_value("posecast-directory")
+            out = {}
+            try:
+                keys = await kv.keys()
+            except Exception:
+                keys = []
+            for k in keys:
+                out[k.replace("=2E", ".").replace("=3A", ":")] = json.loads(
+                    (await kv.get(k)).value)["shard"]  # fmt: skip
+            return out
+        finally:
+            await nc.close()
+
+    return asyncio.run(read())
+
+
+async def _frames(url: str, n: int, **sub: Any) -> list[Any]:
+    client = await connect(url, STREAM)
+    out = []
+    try:
+        await client.subscribe(**sub)
+        async for fr in client.frames(timeout=20.0):
+            out.append(fr)
+            if len(out) >= n:
+                break
+    finally:
+        await client.close()
+    return out
+
+
+# ---------------------------------------------------------------------- placement
+def test_placement_never_twice_and_spread(cluster: Cluster) -> None:
+    g1, g2 = cluster.urls
+    ids = [f"p{i}" for i in range(10)]
+
+    async def race() -> list[tuple[str, int]]:
+        async with httpx.AsyncClient(headers=H, timeout=30) as h:
+            reqs = []
+            for i, cid in enumerate(ids):  # each id asked of both gateways at once
+                body = {"id": cid, "position": [float(i), 0.0, 0.0], "name": f"P {i}"}
+                reqs += [h.post(f"{g}/v1/characters", json=body) for g in (g1, g2)]
+            rs = await asyncio.gather(*reqs)
+        return [(r.json().get("id") or r.json()["error"]["code"], r.status_code) for r in rs]
+
+    got = asyncio.run(race())
+    for i, cid in enumerate(ids):
+        pair = sorted(s for _, s in got[2 * i : 2 * i + 2])
+        assert pair == [201, 409], (cid, got[2 * i : 2 * i + 2])
+    d = _directory(cluster)
+    assert set(ids) <= set(d)
+    spread = {s: sum(1 for c in ids if d[c] == s) for s in ("s1", "s2")}
+    assert min(spread.values()) >= 3, spread  # placed on the shard with fewer characters
+    # ids left out come from one counter: no two gateways give the same
+    made = [httpx.post(f"{g}/v1/characters", headers=H, json={}, timeout=30).json()["id"]
+            for g in (g1, g2, g1, g2)]  # fmt: skip
+    assert len(set(made)) == 4 and all(m.startswith("c") for m in made), made
+    h = _health(g2)
+    assert h["role"] == "gateway" and h["characters"] == 14
+    assert {s["id"] for s in h["shards"]} == {"s1", "s2"}
+    assert all(s["alive"] and s["tick"] is not None for s in h["shards"])
+    assert sum(s["characters"] for s in h["shards"]) == 14
+
+
+# ---------------------------------------------------------------------- routing
+def test_routing_of_every_operation(cluster: Cluster) -> None:
+    g1, g2 = cluster.urls
+    d = _directory(cluster)
+    a = next(c for c in sorted(d) if d[c] == "s1" and c.startswith("p"))
+    b = next(c for c in sorted(d) if d[c] == "s2" and c.startswith("p"))
+    with httpx.Client(headers=H, timeout=30) as h:
+        for cid in (a, b):
+            r = h.get(f"{g2}/v1/characters/{cid}")
+            assert r.status_code == 200 and r.json()["id"] == cid
+            assert r.json()["index"] is not None
+            r = h.patch(f"{g1}/v1/characters/{cid}", json={"position": [5.0, 0.0, 5.0],
+                                                          "name": f"moved {cid}"})  # fmt: skip
+            assert r.status_code == 200 and r.json()["position"] == [5.0, 0.0, 5.0]
+            assert h.get(f"{g2}/v1/characters/{cid}").json()["name"] == f"moved {cid}"
+            r = h.put(f"{g2}/v1/characters/{cid}/emotion",
+                      json={"evaluation": 0.5, "activation": -0.25})  # fmt: skip
+            assert r.status_code == 200 and r.json()["evaluation"] == 0.5, r.text
+            r = h.post(f"{g1}/v1/characters/{cid}/bml", content=XML.format(b=f"b{cid}"),
+                       headers={"content-type": "application/xml"})  # fmt: skip
+            assert r.status_code == 202 and r.json()["block_id"] == f"b{cid}", r.text
+            r = h.get(f"{g2}/v1/characters/{cid}/bml/b{cid}", params={"wait": 15})
+            assert r.status_code == 200 and r.json()["done"], r.text
+            kinds = [f["feedback"] for f in r.json()["feedback"]]
+            assert "blockProgress" in kinds or "predictionFeedback" in kinds, kinds
+            r = h.get(f"{g1}/v1/characters/{cid}/timeline", params={"seconds": 5})
+            assert r.status_code == 200 and r.json()["character"] == cid
+            assert any(bl["block_id"] == f"b{cid}" for bl in r.json()["blocks"]), r.json()
+        # the shard's errors come back as they are
+        r = h.put(f"{g1}/v1/characters/{a}/emotion", json={"evaluation": 5, "activation": 0})
+        assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_emotion"
+        assert "'evaluation' must lie in [-1, 1], got 5" in r.json()["error"]["message"]
+        r = h.post(f"{g1}/v1/characters/{b}/bml", content=XML.format(b="x").replace(
+            "beat", "nosuchlexeme"), headers={"content-type": "application/xml"})  # fmt: skip
+        assert r.status_code == 422 and r.json()["error"]["code"] == "unknown_lexeme", r.text
+        r = h.get(f"{g1}/v1/characters/{b}/bml/nosuchblock")
+        assert r.status_code == 404 and r.json()["error"]["code"] == "unknown_block"
+        r = h.get(f"{g1}/v1/characters/nobody")
+        assert r.status_code == 404 and r.json()["error"] == {
+            "code": "unknown_character", "message": "no character 'nobody'"}  # fmt: skip
+        r = h.post(f"{g2}/v1/characters", json={"id": "bad", "profile": "nosuchpreset"})
+        assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_field"
+        assert "bad" not in _directory(cluster)  # a refused create leaves no placement
+        # keys and scopes are the gateway's
+        r = httpx.post(f"{g1}/v1/characters", json={}, headers={"X-API-Key": STREAM})
+        assert r.status_code == 403 and r.json()["error"]["code"] == "forbidden"
+        assert httpx.get(f"{g1}/v1/characters/{a}").status_code == 401
+        # delete, on the owner, through either gateway
+        r = h.post(f"{g1}/v1/characters", json={"id": "gone"})
+        assert r.status_code == 201
+        assert h.delete(f"{g2}/v1/characters/gone").status_code == 204
+        assert h.get(f"{g1}/v1/characters/gone").status_code == 404
+        assert "gone" not in _directory(cluster)
+
+
+# ---------------------------------------------------------------------- frames
+def test_merged_frames_over_websocket(cluster: Cluster) -> None:
+    g1, g2 = cluster.urls
+    listed = _owners(g1)
+    d = _directory(cluster)
+    frames = asyncio.run(_frames(g2, 60, characters="all", encoding="f32"))
+    nums = np.array([f.frame_number for f in frames])
+    assert np.all(np.diff(nums) >= 1), nums  # one increasing sequence
+    assert np.mean(np.diff(nums) == 1) > 0.9, nums  # and (nearly) every tick
+    last = frames[-1]
+    assert set(last.ids) == set(listed), (sorted(last.ids), sorted(listed))
+    assert {d[c] for c in last.ids} == {"s1", "s2"}  # rows of both shards in one frame
+    # the broadcast port carries the same merged frames
+    frames_b = asyncio.run(_frames(g2.rsplit(":", 1)[0] + ":" + str(
+        _health(g2)["stream_port"]), 5, characters="all"))  # fmt: skip
+    assert set(frames_b[-1].ids) == set(listed)
+    # both gateways number the same tick alike (one clock)
+    f1 = asyncio.run(_frames(g1, 3, characters="all", encoding="f32"))
+    assert abs(f1[-1].frame_number - frames[-1].frame_number) < 30 * 60
+    pos = {c: p for c, p in zip(f1[-1].ids, f1[-1].root_positions, strict=True)}
+    for cid, c in listed.items():
+        assert np.allclose(pos[cid][[0, 2]], np.array(c["position"])[[0, 2]], atol=0.5), cid
+
+
+def test_selection_across_shards(cluster: Cluster) -> None:
+    g1, _ = cluster.urls
+    d = _directory(cluster)
+    a = next(c for c in sorted(d) if d[c] == "s1" and c.startswith("p"))
+    b = next(c for c in sorted(d) if d[c] == "s2" and c.startswith("p"))
+    got = asyncio.run(_frames(g1, 5, characters=[a, b], encoding="f32"))
+    assert all(sorted(f.ids) == sorted([a, b]) for f in got), [f.ids for f in got]
+    # p0..p9 stand at x = i (those not moved); a region and a box across both shards
+    placed = {c: p for c, p in _owners(g1).items()}
+    near = sorted(c for c, v in placed.items()
+                  if (v["position"][0] - 2.0) ** 2 + v["position"][2] ** 2 <= 2.6**2)  # fmt: skip
+    assert {d[c] for c in near} == {"s1", "s2"}, (near, d)
+    got = asyncio.run(_frames(g1, 5, characters=Region(2.0, 0.0, 2.6)))
+    assert sorted(got[-1].ids) == near
+    inbox = sorted(c for c, v in placed.items()
+                   if 0.5 <= v["position"][0] <= 6.5 and -1 <= v["position"][2] <= 1)  # fmt: skip
+    got = asyncio.run(_frames(g1, 5, characters=Box(0.5, -1.0, 6.5, 1.0)))
+    assert sorted(got[-1].ids) == inbox and {d[c] for c in inbox} == {"s1", "s2"}
+
+
+def test_feedback_routed_to_the_asking_socket(cluster: Cluster) -> None:
+    g1, g2 = cluster.urls
+    d = _directory(cluster)
+    targets = [next(c for c in sorted(d) if d[c] == s and c.startswith("p")) for s in ("s1", "s2")]
+
+    async def run(url: str) -> list[dict[str, Any]]:
+        ws_url = url.replace("http://", "ws://") + f"/v1/control?key={ADMIN}"
+        got: list[dict[str, Any]] = []
+        async with ws_connect(ws_url) as ws:
+            for i, cid in enumerate(targets):
+                await ws.send(json.dumps({"type": "bml", "character": cid, "request_id": i,
+                                          "xml": XML.format(b=f"fb{i}")}))  # fmt: skip
+            await ws.send(json.dumps({"type": "emotion", "character": targets[1],
+                                      "evaluation": 0.3, "activation": 0.1,
+                                      "request_id": "e"}))  # fmt: skip
+            await ws.send(json.dumps({"type": "bml", "character": "nobody", "request_id": "x",
+                                      "xml": XML.format(b="fbx")}))  # fmt: skip
+            t_end = time.monotonic() + 30
+            ends = set()
+            while len(ends) < 2 and time.monotonic() < t_end:
+                m = json.loads(await asyncio.wait_for(ws.recv(), 30))
+                got.append(m)
+                if m["type"] == "feedback" and m.get("kind") == "blockProgress" and \
+                        m["id"].endswith(":end"):  # fmt: skip
+                    ends.add(m["character"])
+        return got
+
+    got = asyncio.run(run(g2))
+    acks = {m["request_id"]: m for m in got if m["type"] == "ack"}
+    assert acks[0]["of"] == "bml" and acks[0]["character"] == targets[0]
+    assert acks[1]["character"] == targets[1] and acks["e"]["of"] == "emotion"
+    fb = [m for m in got if m["type"] == "feedback" and m["request_id"] != "x"]
+    assert {m["character"] for m in fb} == set(targets), fb
+    # a block for no known character: refused as on one process (warning, then error)
+    refusal = [m for m in got if m["type"] == "feedback" and m["request_id"] == "x"]
+    assert refusal and refusal[0]["kind"] == "warningFeedback"
+    assert {m["request_id"] for m in fb} >= {0, 1}
+    err = next(m for m in got if m["type"] == "error")
+    assert err["request_id"] == "x" and err["code"] == "unknown_character"
+
+
+def test_stalled_subscriber_slows_nobody(cluster: Cluster) -> None:
+    from test_service_stream import RawSubscriber
+
+    g1, _ = cluster.urls
+
+    async def run() -> dict[str, Any]:
+        healthy = await connect(g1, STREAM)
+        await healthy.subscribe("all", encoding="f32")
+        stalled = await asyncio.to_thread(RawSubscriber, g1, f"/v1/stream?key={STREAM}")
+        await asyncio.to_thread(stalled.send, {"type": "subscribe", "request_id": "s",
+                                               "encoding": "f32", "world_positions": True})
+        numbers: list[int] = []
+
+        async def consume() -> None:
+            async for f in healthy.frames():
+                numbers.append(f.frame_number)
+
+        task = asyncio.create_task(consume())
+        await asyncio.to_thread(stalled.read_for, 0.5)
+        t0 = time.monotonic()
+        n0 = len(numbers)
+        dropped = None
+        while time.monotonic() - t0 < 20:
+            await asyncio.sleep(0.1)
+            h = await asyncio.to_thread(_health, g1)
+            if h["subscribers"] == 1:
+                dropped = time.monotonic() - t0
+                break
+        await asyncio.sleep(1.0)
+        elapsed = time.monotonic() - t0
+        task.cancel()
+        await healthy.close()
+        await asyncio.to_thread(stalled.read_all)
+        return {"dropped": dropped, "numbers": numbers[n0:], "elapsed": elapsed}
+
+    r = asyncio.run(run())
+    assert r["dropped"] is not None and r["dropped"] >= 1.5, r["dropped"]
+    n = np.asarray(r["numbers"])
+    # the healthy subscriber kept getting (nearly) every tick while the other stalled
+    assert len(n) >= 0.8 * 30 * r["elapsed"], (len(n), r["elapsed"])
+    assert np.all(np.diff(n) >= 1)
+
+
+# ---------------------------------------------------------------------- failures
+def test_gateway_loss_costs_only_its_connections(cluster: Cluster) -> None:
+    g1, g2 = cluster.urls
+
+    async def run() -> tuple[list[int], int]:
+        client = await connect(g1, STREAM)
+        await client.subscribe("all")
+        nums: list[int] = []
+
+        async def consume() -> None:
+            async for f in client.frames():
+                nums.append(f.frame_number)
+
+        task = asyncio.create_task(consume())
+        await asyncio.sleep(1.0)
+        cluster.gateways[1].kill()  # kill -9 of the other gateway
+        n_kill = len(nums)
+        await asyncio.sleep(2.0)
+        task.cancel()
+        await client.close()
+        return nums, n_kill
+
+    nums, n_kill = asyncio.run(run())
+    after = np.asarray(nums[n_kill:])
+    assert len(after) >= 0.8 * 60 and np.all(np.diff(after) >= 1), after
+    with httpx.Client(headers=H, timeout=30) as h:
+        assert h.post(f"{g1}/v1/characters", json={"id": "after-gw"}).status_code == 201
+        assert h.get(f"{g1}/v1/characters/after-gw").status_code == 200
+    with pytest.raises(httpx.TransportError):
+        httpx.get(f"{g2}/v1/health", timeout=2)
+
+
+def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster) -> None:
+    g1 = cluster.urls[0]
+    before = _directory(cluster)
+    moved = sorted(c for c in before if before[c] == "s2")
+    assert moved
+    specs = _owners(g1)
+
+    async def run() -> tuple[float, list[Any]]:
+        client = await connect(g1, STREAM)
+        await client.subscribe("all", encoding="f32")
+        frames: list[Any] = []
+        t_kill = 0.0
+        resumed = None
+
+        async def consume() -> None:
+            nonlocal resumed
+            async for f in client.frames():
+                frames.append(f)
+                if t_kill and resumed is None and set(moved) <= set(f.ids):
+                    if time.monotonic() - t_kill > 0.1 and len(frames) > 1:
+                        resumed = time.monotonic() - t_kill
+
+        task = asyncio.create_task(consume())
+        await asyncio.sleep(1.0)
+        cluster.shards["s2"].kill()
+        t_kill = time.monotonic()
+        gap_seen = False
+        while time.monotonic() - t_kill < 15:
+            await asyncio.sleep(0.05)
+            if frames and not set(moved) <= set(frames[-1].ids):
+                gap_seen = True
+            if gap_seen and resumed is not None:
+                break
+        task.cancel()
+        await client.close()
+        assert gap_seen, "the killed shard's characters never left the frames"
+        assert resumed is not None, "the killed shard's characters never came back"
+        return resumed, frames
+
+    resumed, frames = asyncio.run(run())
+    assert resumed < 3.0, resumed
+    after = _directory(cluster)
+    assert all(after[c] == "s1" for c in moved)
+    now = _owners(g1)
+    for c in moved:  # restored from its durable spec
+        for k in ("name", "position", "heading", "lod", "profile", "emotion"):
+            assert now[c][k] == specs[c][k], (c, k)
+    h = _health(g1)
+    dead = next(s for s in h["shards"] if s["id"] == "s2")
+    assert dead["alive"] is False and dead["characters"] == 0
+    metrics = httpx.get(f"{g1}/metrics", headers=H).text
+    assert 'posecast_cluster_shard_alive{shard="s2"} 0' in metrics
+    assert 'posecast_cluster_shard_characters{shard="s1"}' in metrics
+
+
+def test_nats_restart_keeps_the_store(cluster: Cluster) -> None:
+    g1 = cluster.urls[0]
+    before = _directory(cluster)
+    cluster.nats.stop()
+    time.sleep(1.0)
+    cluster.nats.start()  # same port, same store directory
+    assert _directory(cluster) == before
+    # the processes reconnect: frames flow again with every character, and writes work
+    _wait(lambda: all(s["alive"] for s in _health(g1)["shards"] if s["id"] == "s1"),
+          20.0, "shard s1 alive again")  # fmt: skip
+    frames = asyncio.run(_frames(g1, 10, characters="all"))
+    assert set(frames[-1].ids) == set(before)
+    with httpx.Client(headers=H, timeout=30) as h:
+        assert h.post(f"{g1}/v1/characters", json={"id": "after-nats"}).status_code == 201
+        r = h.put(f"{g1}/v1/characters/after-nats/emotion",
+                  json={"evaluation": 0.1, "activation": 0.1})  # fmt: skip
+        assert r.status_code == 200
