@@ -311,8 +311,10 @@ def test_stalled_subscriber_slows_nobody(cluster: Cluster) -> None:
         healthy = await connect(g1, STREAM)
         await healthy.subscribe("all", encoding="f32")
         stalled = await asyncio.to_thread(RawSubscriber, g1, f"/v1/stream?key={STREAM}")
-        await asyncio.to_thread(stalled.send, {"type": "subscribe", "request_id": "s",
-                                               "encoding": "f32", "world_positions": True})
+        await asyncio.to_thread(
+            stalled.send,
+            {"type": "subscribe", "request_id": "s", "encoding": "f32", "world_positions": True},
+        )
         numbers: list[int] = []
 
         async def consume() -> None:
@@ -443,9 +445,17 @@ def test_nats_restart_keeps_the_store(cluster: Cluster) -> None:
     _wait(lambda: all(s["alive"] for s in _health(g1)["shards"] if s["id"] == "s1"),
           20.0, "shard s1 alive again")  # fmt: skip
     frames = asyncio.run(_frames(g1, 10, characters="all"))
-    assert set(frames[-1].ids) == set(before)
+    assert set(frames[-1].ids) == set(before), (
+        _health(g1)["shards"],
+        [
+            x
+            for x in httpx.get(f"{g1}/metrics", headers=H).text.splitlines()
+            if x.startswith("posecast_cluster")
+        ],
+    )
     with httpx.Client(headers=H, timeout=30) as h:
-        assert h.post(f"{g1}/v1/characters", json={"id": "after-nats"}).status_code == 201
+        r = h.post(f"{g1}/v1/characters", json={"id": "after-nats"})
+        assert r.status_code == 201, (r.text, _health(g1))
         r = h.put(f"{g1}/v1/characters/after-nats/emotion",
                   json={"evaluation": 0.1, "activation": 0.1})  # fmt: skip
         assert r.status_code == 200

@@ -20,11 +20,14 @@ store: each shard's engine snapshot).
 
 from __future__ import annotations
 
+import asyncio
 import json
+import logging
 import math
 import re
 import ssl
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,6 +42,8 @@ PART_FRACTION = 0.9
 DEAD_AFTER = 1.5
 #: Seconds between two heartbeats of a shard.
 HEARTBEAT_SECONDS = 0.3
+
+log = logging.getLogger("posecast.cluster")
 
 _PREFIX_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 _SHARD_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -281,3 +286,63 @@ def decode_part(data: bytes) -> Part:
         )
     except (KeyError, TypeError, ValueError, msgpack.UnpackException) as e:
         raise ValueError(f"not a tick part: {e}") from None
+
+
+async def watch_kv(
+    kv: Any,
+    on_snapshot: Callable[[dict[str, Any]], None],
+    on_update: Callable[[str, Any | None, int], None],
+    restart: asyncio.Event,
+) -> None:
+    """Mirror a KV bucket for ever: ``on_snapshot({key: (value, revision)})`` with every
+    live entry when a watch starts, then ``on_update(key, value or None for a delete,
+    revision)`` per change. The watch starts again when ``restart`` is set (after a
+    reconnection to NATS, whose restart may end a watch without a word)."""
+    while True:
+        restart.clear()
+        try:
+            w = await kv.watchall()
+        except Exception as e:
+            log.warning("watch of %s: %s; trying again", getattr(kv, "_name", "?"), e)
+            await asyncio.sleep(0.5)
+            continue
+        try:
+            snapshot: dict[str, Any] = {}
+            got: asyncio.Task[Any] | None = None
+            initial = True
+            while not restart.is_set():
+                got = asyncio.ensure_future(w.updates(timeout=3600.0))
+                stop = asyncio.ensure_future(restart.wait())
+                done, _ = await asyncio.wait({got, stop}, return_when=asyncio.FIRST_COMPLETED)
+                stop.cancel()
+                if got not in done:
+                    got.cancel()
+                    break
+                entry = got.result()
+                if entry is None:
+                    if initial:
+                        initial = False
+                        on_snapshot(snapshot)
+                    continue
+                deleted = entry.operation in ("DEL", "PURGE") or not entry.value
+                value = None if deleted else loads(entry.value)
+                if initial:
+                    if deleted:
+                        snapshot.pop(entry.key, None)
+                    else:
+                        snapshot[entry.key] = (value, entry.revision)
+                    if entry.delta == 0:
+                        initial = False
+                        on_snapshot(snapshot)
+                else:
+                    on_update(entry.key, value, entry.revision)
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:
+            log.warning("watch of %s ended: %s; starting again", getattr(kv, "_name", "?"), e)
+            await asyncio.sleep(0.2)
+        finally:
+            try:
+                await w.stop()
+            except Exception:
+                pass

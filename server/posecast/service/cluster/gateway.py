@@ -65,6 +65,7 @@ from .bus import (
     id_of,
     key_of,
     loads,
+    watch_kv,
 )
 
 if TYPE_CHECKING:
@@ -159,7 +160,14 @@ class Gateway:
     # ------------------------------------------------------------------ start, stop
     async def connect(self) -> None:
         """Reach NATS, open the buckets, read the clock."""
-        self.nc = await self.opts.connect(f"posecast-gateway-{self.id}")
+        self._restart_shards = asyncio.Event()
+        self._restart_dir = asyncio.Event()
+        self._lost_at = time.monotonic()
+        self.nc = await self.opts.connect(
+            f"posecast-gateway-{self.id}",
+            reconnected_cb=self._reconnected,
+            disconnected_cb=self._disconnected,
+        )
         js = self.nc.jetstream(timeout=10.0)
         b = await buckets(js, self.opts)
         self.kv_dir, self.kv_shards, self.kv_cluster = b["directory"], b["shards"], b["cluster"]
@@ -262,18 +270,41 @@ class Gateway:
 
     # ------------------------------------------------------------------ watches
     async def _watch_shards(self) -> None:
-        w = await self.kv_shards.watchall()
-        async for e in w:
-            if e is None:
-                continue
-            if e.operation in ("DEL", "PURGE") or not e.value:
-                sv = self.shards.get(e.key)
-                if sv is not None:
-                    sv.seen = -math.inf
-                continue
-            sv = self._shard(e.key)
+        await watch_kv(
+            self.kv_shards, self._shards_snapshot, self._shard_update, self._restart_shards
+        )
+
+    def _shards_snapshot(self, snap: dict[str, Any]) -> None:
+        now = time.monotonic()
+        for sv in self.shards.values():
+            if sv.id not in snap:
+                sv.seen = -math.inf
+        for k, (v, _rev) in snap.items():
+            sv = self._shard(k)
+            if sv.seen == -math.inf:
+                sv.seen = now
+            sv.info = v
+
+    def _shard_update(self, key: str, value: Any, rev: int) -> None:
+        sv = self._shard(key)
+        if value is None:
+            sv.seen = -math.inf
+        else:
             sv.seen = time.monotonic()
-            sv.info = loads(e.value)
+            sv.info = value
+
+    async def _disconnected(self) -> None:
+        self._lost_at = time.monotonic()
+
+    async def _reconnected(self) -> None:
+        """Back on NATS after a break: watch again; the shards' silence was ours."""
+        now = time.monotonic()
+        for sv in self.shards.values():
+            if sv.seen > self._lost_at - DEAD_AFTER:  # alive when the connection broke
+                sv.seen = now
+        self._restart_shards.set()
+        self._restart_dir.set()
+        log.warning("gateway %s: reconnected to NATS", self.id)
 
     def _shard(self, sid: str) -> ShardView:
         sv = self.shards.get(sid)
@@ -288,17 +319,22 @@ class Gateway:
         return sorted(s.id for s in self.shards.values() if self._alive(s))
 
     async def _watch_directory(self) -> None:
-        w = await self.kv_dir.watchall()
-        async for e in w:
-            if e is None:
-                continue
-            cid = id_of(e.key)
-            if e.operation in ("DEL", "PURGE") or not e.value:
-                self.directory.pop(cid, None)
-                continue
-            value = loads(e.value)
-            self.directory[cid] = (e.revision, value)
-            self._placed(cid, str(value.get("shard")))
+        await watch_kv(self.kv_dir, self._dir_snapshot, self._dir_update, self._restart_dir)
+
+    def _dir_snapshot(self, snap: dict[str, Any]) -> None:
+        new = {id_of(k): (rev, v) for k, (v, rev) in snap.items()}
+        for cid in set(self.directory) - set(new):
+            self._dir_update(key_of(cid), None, 0)
+        for cid, (rev, v) in new.items():
+            self._dir_update(key_of(cid), v, rev)
+
+    def _dir_update(self, key: str, value: Any, rev: int) -> None:
+        cid = id_of(key)
+        if value is None:
+            self.directory.pop(cid, None)
+            return
+        self.directory[cid] = (rev, value)
+        self._placed(cid, str(value.get("shard")))
 
     def counts(self) -> dict[str, int]:
         """Characters per shard, as the directory places them."""

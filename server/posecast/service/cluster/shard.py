@@ -61,7 +61,7 @@ from .bus import (
     encode_parts,
     id_of,
     key_of,
-    loads,
+    watch_kv,
 )
 from .store import NatsStore
 from .ticker import ClusterTicker, tick_of
@@ -255,7 +255,14 @@ class Shard:
     async def run(self, stop: asyncio.Event | None = None) -> None:
         """Serve until ``stop`` is set (default: SIGINT or SIGTERM)."""
         stop = stop or _signal_event()
-        self.nc = await self.opts.connect(f"posecast-shard-{self.id}")
+        self._restart_shards = asyncio.Event()
+        self._restart_dir = asyncio.Event()
+        self._lost_at = time.monotonic()
+        self.nc = await self.opts.connect(
+            f"posecast-shard-{self.id}",
+            reconnected_cb=self._reconnected,
+            disconnected_cb=self._disconnected,
+        )
         js = self.nc.jetstream(timeout=10.0)
         b = await buckets(js, self.opts)
         self.kv_dir, self.kv_shards = b["directory"], b["shards"]
@@ -388,32 +395,59 @@ class Shard:
                 log.warning("shard %s: heartbeat failed: %s", self.id, e)
 
     async def _watch_shards(self) -> None:
-        w = await self.kv_shards.watchall()
-        async for e in w:
-            if e is None:
-                continue
-            if e.operation in ("DEL", "PURGE") or not e.value:
-                self.peers.pop(e.key, None)
-                continue
-            self.peers[e.key] = Peer(e.key, time.monotonic(), loads(e.value))
+        await watch_kv(
+            self.kv_shards, self._shards_snapshot, self._shard_update, self._restart_shards
+        )
+
+    def _shards_snapshot(self, snap: dict[str, Any]) -> None:
+        now = time.monotonic()
+        self.peers = {
+            k: Peer(k, self.peers[k].seen if k in self.peers else now, v)
+            for k, (v, _rev) in snap.items()
+        }
+
+    def _shard_update(self, key: str, value: Any, rev: int) -> None:
+        if value is None:
+            self.peers.pop(key, None)
+        else:
+            self.peers[key] = Peer(key, time.monotonic(), value)
+
+    async def _disconnected(self) -> None:
+        self._lost_at = time.monotonic()
+
+    async def _reconnected(self) -> None:
+        """Back on NATS after a break: watch again, and judge nobody dead on silence that
+        was ours (no claims for a while)."""
+        now = time.monotonic()
+        self.started = now
+        for p in self.peers.values():
+            if p.seen > self._lost_at - DEAD_AFTER:  # alive when the connection broke
+                p.seen = now
+        self._restart_shards.set()
+        self._restart_dir.set()
+        log.warning("shard %s: reconnected to NATS", self.id)
 
     def alive(self) -> list[str]:
         now = time.monotonic()
         return sorted({p.id for p in self.peers.values() if now - p.seen < DEAD_AFTER} | {self.id})
 
     async def _watch_directory(self) -> None:
-        w = await self.kv_dir.watchall()
-        async for e in w:
-            if e is None:
-                continue
-            cid = id_of(e.key)
-            if e.operation in ("DEL", "PURGE") or not e.value:
-                self.directory.pop(cid, None)
-                continue
-            value = loads(e.value)
-            self.directory[cid] = (e.revision, value)
-            if value.get("shard") != self.id:
+        await watch_kv(self.kv_dir, self._dir_snapshot, self._dir_update, self._restart_dir)
+
+    def _dir_snapshot(self, snap: dict[str, Any]) -> None:
+        self.directory = {id_of(k): (rev, v) for k, (v, rev) in snap.items()}
+        for cid, (_rev, v) in list(self.directory.items()):
+            if v.get("shard") != self.id:
                 self._fence(cid)
+
+    def _dir_update(self, key: str, value: Any, rev: int) -> None:
+        cid = id_of(key)
+        if value is None:
+            self.directory.pop(cid, None)
+            return
+        self.directory[cid] = (rev, value)
+        if value.get("shard") != self.id:
+            self._fence(cid)
 
     def _fence(self, cid: str) -> None:
         """Another shard owns ``cid`` now: remove it here without touching the store."""
