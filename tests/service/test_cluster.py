@@ -262,7 +262,7 @@ def test_selection_across_shards(cluster: Cluster) -> None:
 
 
 def test_feedback_routed_to_the_asking_socket(cluster: Cluster) -> None:
-    g1, g2 = cluster.urls
+    g2 = cluster.urls[1]
     d = _directory(cluster)
     targets = [next(c for c in sorted(d) if d[c] == s and c.startswith("p")) for s in ("s1", "s2")]
 
@@ -418,7 +418,7 @@ def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster) -> None:
         assert resumed is not None, "the killed shard's characters never came back"
         return resumed, frames
 
-    resumed, frames = asyncio.run(run())
+    resumed, _frames_seen = asyncio.run(run())
     assert resumed < 3.0, resumed
     after = _directory(cluster)
     assert all(after[c] == "s1" for c in moved)

@@ -156,35 +156,9 @@ class Gateway:
         self.st: ServiceState | None = None
         self.sessions: dict[str, SessionBase] = {}
         self._placing: dict[str, int] = {}
+        self._metrics()
 
-    # ------------------------------------------------------------------ start, stop
-    async def connect(self) -> None:
-        """Reach NATS, open the buckets, read the clock."""
-        self._restart_shards = asyncio.Event()
-        self._restart_dir = asyncio.Event()
-        self._lost_at = time.monotonic()
-        self.nc = await self.opts.connect(
-            f"posecast-gateway-{self.id}",
-            reconnected_cb=self._reconnected,
-            disconnected_cb=self._disconnected,
-        )
-        js = self.nc.jetstream(timeout=10.0)
-        b = await buckets(js, self.opts)
-        self.kv_dir, self.kv_shards, self.kv_cluster = b["directory"], b["shards"], b["cluster"]
-        self.clock: ClusterClock = await cluster_clock(self.kv_cluster, self.settings.tick_rate)
-
-    async def configure(self, st: ServiceState) -> None:
-        """``create_app``'s hook: this gateway becomes the state's engine."""
-        await self.connect()
-        if abs(self.clock.rate - st.settings.tick_rate) > 1e-9:
-            raise ValueError(
-                f"the cluster ticks at {self.clock.rate:g} Hz: start the gateway "
-                f"with --tick-rate {self.clock.rate:g}"
-            )
-        self.st = st
-        st.cluster = self
-        st.ticker = GatewayTicker(self, st.metrics)
-        m = st.metrics
+    def _metrics(self) -> None:
         self.m_parts = Counter(
             "posecast_cluster_parts_total", "Tick parts received, by shard.", ("shard",)
         )
@@ -224,6 +198,35 @@ class Gateway:
             "1 if the shard's heartbeat is recent.",
             lambda: {s.id: float(self._alive(s)) for s in self.shards.values()},
         )
+
+    # ------------------------------------------------------------------ start, stop
+    async def connect(self) -> None:
+        """Reach NATS, open the buckets, read the clock."""
+        self._restart_shards = asyncio.Event()
+        self._restart_dir = asyncio.Event()
+        self._lost_at = time.monotonic()
+        self.nc = await self.opts.connect(
+            f"posecast-gateway-{self.id}",
+            reconnected_cb=self._reconnected,
+            disconnected_cb=self._disconnected,
+        )
+        js = self.nc.jetstream(timeout=10.0)
+        b = await buckets(js, self.opts)
+        self.kv_dir, self.kv_shards, self.kv_cluster = b["directory"], b["shards"], b["cluster"]
+        self.clock: ClusterClock = await cluster_clock(self.kv_cluster, self.settings.tick_rate)
+
+    async def configure(self, st: ServiceState) -> None:
+        """``create_app``'s hook: this gateway becomes the state's engine."""
+        await self.connect()
+        if abs(self.clock.rate - st.settings.tick_rate) > 1e-9:
+            raise ValueError(
+                f"the cluster ticks at {self.clock.rate:g} Hz: start the gateway "
+                f"with --tick-rate {self.clock.rate:g}"
+            )
+        self.st = st
+        st.cluster = self
+        st.ticker = GatewayTicker(self, st.metrics)
+        m = st.metrics
         m.all.extend(
             [
                 self.m_parts,

@@ -1,0 +1,166 @@
+"""Issue 18, without NATS: the wire form of a shard's tick (parts below the payload limit),
+the cluster clock, directory keys, rendezvous hashing, and the gateway's merge (one table,
+one sequence), fencing of a shard that lost a character, late and incomplete shards."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from posecast.service.cluster.bus import (
+    BusOptions,
+    ClusterClock,
+    decode_part,
+    encode_parts,
+    id_of,
+    key_of,
+)
+from posecast.service.cluster.gateway import Gateway
+from posecast.service.cluster.shard import rendezvous
+from posecast.service.cluster.ticker import tick_of
+from posecast.service.settings import Settings
+
+J = 25
+
+
+def _arrays(n: int, x0: float = 0.0, idx0: int = 0) -> dict[str, Any]:
+    rng = np.random.default_rng(n)
+    rot = rng.normal(size=(n, J, 4)).astype(np.float32)
+    return {
+        "indices": np.arange(idx0, idx0 + n, dtype=np.int64),
+        "root_pos": np.column_stack([x0 + np.arange(n), np.zeros(n), np.zeros(n)]).astype(
+            np.float32
+        ),
+        "rotations": rot,
+        "face_weights": None,
+        "eyes": None,
+        "valid": None,
+    }
+
+
+def test_parts_split_below_the_limit_and_round_trip() -> None:
+    a = _arrays(1000)
+    limit = 64 * 1024
+    msgs = encode_parts("s1", "g", 7, 1.25, 3, {"version": 3, "added": [], "removed": []}, a,
+                        0.002, limit)  # fmt: skip
+    assert len(msgs) > 1 and all(len(m) <= limit for m in msgs)
+    parts = [decode_part(m) for m in msgs]
+    assert [p.part for p in parts] == list(range(len(msgs)))
+    assert parts[0].delta is not None and all(p.delta is None for p in parts[1:])
+    rot = np.concatenate([p.arrays["rotations"] for p in parts])
+    assert np.array_equal(rot, a["rotations"])  # exact float32
+    assert np.array_equal(np.concatenate([p.arrays["indices"] for p in parts]), a["indices"])
+    empty = encode_parts("s1", "g", 8, 1.3, 3, None, _arrays(0), 0.0, limit)
+    assert len(empty) == 1 and decode_part(empty[0]).arrays["indices"].shape == (0,)
+    with pytest.raises(ValueError, match="not a tick part"):
+        decode_part(b"\x93\x01\x02\x03")
+
+
+def test_clock_keys_rendezvous_and_options() -> None:
+    c = ClusterClock(1000.0, 30.0)
+    assert c.tick_at(1000.0) == 0 and c.tick_at(1000.0 + 10 / 30) == 10
+    assert c.tick_at(1000.0 + 10 / 30 - 1e-6) == 9
+    assert tick_of(c, c.time_of(12345)) == 12345
+    for cid in ("a", "with:colon", "dot.ted", "x-y_z"):
+        assert id_of(key_of(cid)) == cid
+        assert ":" not in key_of(cid) and "." not in key_of(cid)
+    shards = ["s1", "s2", "s3"]
+    ids = [f"c{i}" for i in range(300)]
+    first = {c: rendezvous(c, shards) for c in ids}
+    assert min(sum(1 for v in first.values() if v == s) for s in shards) > 60
+    second = {c: rendezvous(c, ["s1", "s3"]) for c in ids}  # s2 left: only its move
+    assert all(second[c] == first[c] for c in ids if first[c] != "s2")
+    o = BusOptions("nats://127.0.0.1:4222", prefix="px")
+    assert o.subject("tick", "s1") == "px.tick.s1" and o.bucket("directory") == "px-directory"
+
+
+class _Msg:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+
+def _gateway() -> tuple[Gateway, list[Any]]:
+    gw = Gateway(Settings(), BusOptions("nats://127.0.0.1:1"), "gwtest")
+    gw.clock = ClusterClock(time.time() - 100.0, 30.0)
+    published: list[Any] = []
+    counter = SimpleNamespace(inc=lambda *a: None)
+    gw.st = SimpleNamespace(  # type: ignore[assignment]
+        host=SimpleNamespace(table_entries=[], table_version=0, tick=0),
+        metrics=SimpleNamespace(ticks=counter),
+        control=SimpleNamespace(last_tick=(0, 0.0)),
+        fanout=SimpleNamespace(publish=published.append),
+    )
+    for s in ("s1", "s2"):
+        sv = gw._shard(s)
+        sv.gen, sv.version, sv.seen = "g", 0, time.monotonic() + 3600
+    return gw, published
+
+
+async def _feed(gw: Gateway, shard: str, tick: int, version: int, delta: Any, arrays: Any,
+                max_bytes: int = 1 << 20) -> None:  # fmt: skip
+    for m in encode_parts(shard, "g", tick, 0.0, version, delta, arrays, 0.0, max_bytes):
+        await gw._on_part(_Msg(m))
+
+
+def test_merge_one_table_fencing_and_late_shards() -> None:
+    async def run() -> None:
+        gw, out = _gateway()
+        gw._dir_update(key_of("a"), {"shard": "s1", "spec": {}}, 1)
+        gw._dir_update(key_of("b"), {"shard": "s2", "spec": {}}, 2)
+        add_a = {"version": 1, "added": [[0, "a", "A"]], "removed": []}
+        add_b = {"version": 1, "added": [[0, "b", "B"]], "removed": []}
+        await _feed(gw, "s1", 10, 1, add_a, _arrays(1, 0.0))
+        await _feed(gw, "s2", 10, 1, add_b, _arrays(1, 50.0))
+        assert gw._complete(10)
+        gw._merge(10)
+        o = out[-1]
+        assert o.tick == 10 and sorted(o.indices.tolist()) == [0, 1]
+        assert o.table_delta is not None and {e.id for e in o.table_delta.added} == {"a", "b"}
+        pos = {gw.table.entries()[int(i)].id: float(p[0])
+               for i, p in zip(o.indices, o.root_pos, strict=True)}  # fmt: skip
+        assert pos == {"a": 0.0, "b": 50.0}
+        # failover: "a" now belongs to s2; s1 (cut off, still alive) goes on publishing it
+        gw._dir_update(key_of("a"), {"shard": "s2", "spec": {}}, 3)
+        await _feed(gw, "s1", 11, 1, None, _arrays(1, 0.0))
+        add_a2 = {"version": 2, "added": [[1, "a", "A"]], "removed": []}
+        both = _arrays(2, 50.0)
+        await _feed(gw, "s2", 11, 2, add_a2, both)
+        gw._merge(11)
+        o = out[-1]
+        ids = {gw.table.entries()[[e.index for e in gw.table.entries()].index(int(i))].id:
+               float(p[0]) for i, p in zip(o.indices, o.root_pos, strict=True)}  # fmt: skip
+        assert ids == {"b": 50.0, "a": 51.0}  # s1's row of "a" was dropped
+        assert gw.m_fenced.get("s1") == 1.0
+        assert gw.owner_in_table["a"] == "s2"
+        # a part of a tick already merged is dropped and counted
+        await _feed(gw, "s1", 11, 1, None, _arrays(1, 0.0))
+        assert gw.m_late_parts.get("s1") == 1.0
+        # s2 sends only one of its two parts: the tick merges without it (late)
+        await _feed(gw, "s1", 12, 1, None, _arrays(1, 0.0))
+        msgs = encode_parts("s2", "g", 12, 0.0, 2, None, both, 0.0, 4096 + 2 * 500)
+        assert len(msgs) == 2
+        await gw._on_part(_Msg(msgs[0]))
+        assert not gw._complete(12)
+        gw._merge(12)
+        assert gw.m_late.get("s2") == 1.0
+        assert len(out[-1].indices) == 0  # s1 owns nothing now; s2 was incomplete
+        # a gap in a shard's table versions: its rows wait for its whole table
+        asked: list[str] = []
+
+        async def resync(sv: Any) -> None:
+            asked.append(sv.id)
+
+        gw._resync = resync  # type: ignore[method-assign]
+        await _feed(gw, "s2", 13, 5, {"version": 5, "added": [], "removed": []}, both)
+        await _feed(gw, "s1", 13, 1, None, _arrays(0))
+        gw._merge(13)
+        await asyncio.sleep(0)
+        assert asked == ["s2"] and len(out[-1].indices) == 0
+        assert [o.tick for o in out] == [10, 11, 12, 13]
+
+    asyncio.run(run())
