@@ -48,6 +48,7 @@ class Cluster:
         keys = ["--api-key", f"{ADMIN}=admin", "--api-key", f"{STREAM}=stream"]
         self.gateways = [
             ClusterProcess([*common, "--role", "gateway", "--port", "0", "--stream-port", "0",
+                            *(["--demo", "3"] if i == 1 else []),
                             "--slow-subscriber-seconds", "1.5",
                             "--stream-send-buffer-bytes", "65536", *keys], root / f"g{i}.log")
             for i in (1, 2)
@@ -66,6 +67,8 @@ def cluster(tmp_path_factory: pytest.TempPathFactory, starter_db_file: Path) -> 
     try:
         _wait(lambda: all(s["alive"] for s in _health(c.urls[0])["shards"])
               and len(_health(c.urls[0])["shards"]) == 2, 30.0, "both shards alive")  # fmt: skip
+        # g1's --demo crowd: 3 characters, once (only into an empty cluster)
+        _wait(lambda: _health(c.urls[1])["characters"] == 3, 30.0, "the demo crowd")
         yield c
     finally:
         c.close()
@@ -156,10 +159,15 @@ def test_placement_never_twice_and_spread(cluster: Cluster) -> None:
             for g in (g1, g2, g1, g2)]  # fmt: skip
     assert len(set(made)) == 4 and all(m.startswith("c") for m in made), made
     h = _health(g2)
-    assert h["role"] == "gateway" and h["characters"] == 14
+    assert h["role"] == "gateway" and h["characters"] == 14 + 3
     assert {s["id"] for s in h["shards"]} == {"s1", "s2"}
     assert all(s["alive"] and s["tick"] is not None for s in h["shards"])
-    assert sum(s["characters"] for s in h["shards"]) == 14
+    assert sum(s["characters"] for s in h["shards"]) == 14 + 3
+    assert {c for c in _directory(cluster) if c.startswith("demo")} == {
+        "demo01",
+        "demo02",
+        "demo03",
+    }
 
 
 # ---------------------------------------------------------------------- routing

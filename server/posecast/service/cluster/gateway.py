@@ -241,6 +241,8 @@ class Gateway:
         )
         m.characters.fn = lambda: float(len(self.directory))
         await self._start_watches()
+        if self.settings.demo:
+            self._spawn(self._demo(self.settings.demo))
 
     def _spawn(self, coro: Any) -> None:
         task = asyncio.get_running_loop().create_task(coro)
@@ -630,12 +632,19 @@ class Gateway:
 
     async def create(self, request: Request, char_id: str | None) -> Response:
         """``POST /v1/characters`` (body already checked by the route): place, forward."""
+        body = json.loads(await request.body())
+        return self._response(*await self.create_json(body, char_id))
+
+    async def create_json(
+        self, body: dict[str, Any], char_id: str | None
+    ) -> tuple[int, list[tuple[str, str]], bytes]:
+        """Place a character (``body``: a ``CharacterCreate``'s JSON) and create it on its
+        shard: the shard's status, headers and body."""
         import nats.js.errors as jse
 
         alive = self.alive()
         if not alive:
             raise ApiError(503, ErrorCode.ENGINE_UNAVAILABLE, "no engine shard is alive")
-        body = json.loads(await request.body())
         cid = char_id or await self._new_id()
         body["id"] = cid
         counts = self.counts()
@@ -663,7 +672,28 @@ class Gateway:
             await self._unplace(key, rev)
         else:
             await self._wait_index(cid)
-        return self._response(status, headers, content)
+        return status, headers, content
+
+    async def _demo(self, n: int) -> None:
+        """``--demo N`` on a gateway: the demo crowd, once, into an empty cluster (as one
+        process adds it into a new state only; no scheduled gestures)."""
+        from ..demo import demo_crowd
+
+        while not self.alive():
+            await asyncio.sleep(0.2)
+        await asyncio.sleep(DEAD_AFTER)  # the directory as it is, and every shard known
+        if self.directory:
+            return
+        for d in demo_crowd(n, self.settings.seed):
+            s = d.spec
+            body = {"id": s.id, "name": s.name, "profile": s.profile.to_dict(),
+                    "emotion": {"evaluation": s.emotion[0], "activation": s.emotion[1]},
+                    "position": list(s.position), "heading": s.heading}  # fmt: skip
+            try:
+                await self.create_json(body, s.id)
+            except ApiError as e:
+                if e.code != ErrorCode.ALREADY_EXISTS:  # (another gateway's demo: fine)
+                    log.warning("gateway %s: demo character %s: %s", self.id, s.id, e)
 
     async def _unplace(self, key: str, rev: int) -> None:
         d = self.directory.get(id_of(key))
