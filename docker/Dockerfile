@@ -21,7 +21,7 @@ COPY --from=web /src/server/posecast/static ./server/posecast/static
 # The compiled kernels (the `fast` extra: numba) are what BENCHMARKS.md measures; the numpy
 # backend is ~15x slower per character-tick. They are compiled here, at build time, into a
 # cache the unprivileged user can read (and extend, should the run host's CPU differ).
-RUN pip install --no-cache-dir '.[usd,fast]'
+RUN pip install --no-cache-dir '.[usd,fast,cluster]'
 ENV NUMBA_CACHE_DIR=/var/cache/posecast/numba
 RUN mkdir -p "$NUMBA_CACHE_DIR" \
  && python -c 'import posecast.engine.idle.kernels.compiled' \

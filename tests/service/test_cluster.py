@@ -37,7 +37,10 @@ class Cluster:
     def __init__(self, root: Path, db: Path) -> None:
         self.root = root
         self.nats = NatsServer(root / "js", root / "nats.log")
-        common = ["--database", str(db), "--nats", self.nats.url, "--log-level", "warning"]
+        keys = ["--api-key", f"{ADMIN}=admin", "--api-key", f"{STREAM}=stream"]
+        # (the shards get the keys too, as from a shared environment: they ignore them)
+        common = ["--database", str(db), "--nats", self.nats.url, "--log-level", "warning",
+                  *keys]  # fmt: skip
         self.shards = {
             s: ClusterProcess([*common, "--role", "engine", "--shard-id", s,
                                "--snapshot-seconds", "1"], root / f"{s}.log")
@@ -45,12 +48,11 @@ class Cluster:
         }  # fmt: skip
         for sh in self.shards.values():  # the clock and buckets exist before the gateways
             sh.ready()
-        keys = ["--api-key", f"{ADMIN}=admin", "--api-key", f"{STREAM}=stream"]
         self.gateways = [
             ClusterProcess([*common, "--role", "gateway", "--port", "0", "--stream-port", "0",
                             *(["--demo", "3"] if i == 1 else []),
                             "--slow-subscriber-seconds", "1.5",
-                            "--stream-send-buffer-bytes", "65536", *keys], root / f"g{i}.log")
+                            "--stream-send-buffer-bytes", "65536"], root / f"g{i}.log")
             for i in (1, 2)
         ]  # fmt: skip
         self.urls = [g.url for g in self.gateways]

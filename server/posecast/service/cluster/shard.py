@@ -273,6 +273,12 @@ class Shard:
                 "stream_port": -1,
                 "demo": 0,
                 "vmc": [],
+                # keys and scopes are checked at the gateways; the shard is reached
+                # only through NATS (whose own credentials guard it)
+                "api_keys": {},
+                "host": "127.0.0.1",
+                "allowed_hosts": [],
+                "allowed_origins": [],
                 "limits": self.settings.limits.model_copy(
                     update={"requests_per_second": 1e9, "request_burst": 1_000_000}
                 ),
