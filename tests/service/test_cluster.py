@@ -219,6 +219,10 @@ def test_routing_of_every_operation(cluster: Cluster) -> None:
         r = httpx.post(f"{g1}/v1/characters", json={}, headers={"X-API-Key": STREAM})
         assert r.status_code == 403 and r.json()["error"]["code"] == "forbidden"
         assert httpx.get(f"{g1}/v1/characters/{a}").status_code == 401
+        # what lives on one process only is refused plainly, not answered wrongly
+        for path in ("/v1/recordings", "/v1/vmc", "/v1/scene/points"):
+            r = h.get(f"{g1}{path}")
+            assert r.status_code == 503 and "cluster gateway" in r.json()["error"]["message"]
         # delete, on the owner, through either gateway
         r = h.post(f"{g1}/v1/characters", json={"id": "gone"})
         assert r.status_code == 201

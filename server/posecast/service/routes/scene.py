@@ -12,9 +12,9 @@ from posecast_protocol.errors import ErrorCode
 
 from ..errors import ApiError, error_responses
 from ..models import Vec3
-from .deps import ControlDep, State, StreamDep, engine
+from .deps import ControlDep, State, StreamDep, engine, single_process
 
-router = APIRouter()
+router = APIRouter(dependencies=[single_process("scene points")])
 errs = error_responses
 
 #: Points a server holds.

@@ -9,9 +9,9 @@ from fastapi import APIRouter, Depends, Request, Response
 
 from ..errors import error_responses
 from ..vmc_sender import VmcSenders, VmcTarget, VmcTargetIn
-from .deps import AdminDep, State
+from .deps import AdminDep, State, single_process
 
-router = APIRouter(tags=["vmc"])
+router = APIRouter(tags=["vmc"], dependencies=[single_process("VMC senders")])
 
 
 def senders_of(request: Request) -> VmcSenders:
