@@ -132,6 +132,9 @@ def register(sub: Any) -> None:
     from .soak import register as register_soak
 
     register_soak(bs)
+    from .bench_cluster import register as register_cluster
+
+    register_cluster(bs)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 

@@ -33,11 +33,13 @@ import logging
 import signal
 import time
 import uuid
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import httpx
 import msgpack
+import numpy as np
 
 from posecast_protocol.client_messages import parse_client_message
 from posecast_protocol.errors import ErrorCode, ProtocolError
@@ -198,6 +200,8 @@ class Shard:
         self.st: ServiceState | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self._claiming: set[str] = set()
+        #: The engine step of the last 90 ticks, seconds (the heartbeat reports the median).
+        self.steps: deque[float] = deque(maxlen=90)
 
     # ------------------------------------------------------------------ wiring
     def publish(self, subject: str, data: bytes) -> None:
@@ -220,6 +224,7 @@ class Shard:
         st.tick_sinks.append(self._publish_tick)
 
     def _publish_tick(self, out: TickOutput) -> None:
+        self.steps.append(out.step_seconds)
         tick = tick_of(self.clock, out.timestamp)
         d = out.table_delta
         delta = None
@@ -388,6 +393,8 @@ class Shard:
                     "t": time.time(),
                     "claimed": self.claimed,
                     "lost": self.lost,
+                    "step_p50": float(np.median(self.steps)) if self.steps else None,
+                    "skipped": self.st.ticker.skipped,
                 }
             ),
         )
