@@ -41,11 +41,10 @@ class Cluster:
         # (the shards get the keys too, as from a shared environment: they ignore them)
         common = ["--database", str(db), "--nats", self.nats.url, "--log-level", "warning",
                   *keys]  # fmt: skip
-        self.shards = {
-            s: ClusterProcess([*common, "--role", "engine", "--shard-id", s,
-                               "--snapshot-seconds", "1"], root / f"{s}.log")
-            for s in ("s1", "s2")
-        }  # fmt: skip
+        self.common = common
+        self.shards: dict[str, ClusterProcess] = {}
+        for s in ("s1", "s2"):
+            self.add_shard(s)
         for sh in self.shards.values():  # the clock and buckets exist before the gateways
             sh.ready()
         self.gateways = [
@@ -56,6 +55,12 @@ class Cluster:
             for i in (1, 2)
         ]  # fmt: skip
         self.urls = [g.url for g in self.gateways]
+
+    def add_shard(self, s: str) -> ClusterProcess:
+        p = ClusterProcess([*self.common, "--role", "engine", "--shard-id", s,
+                            "--snapshot-seconds", "1"], self.root / f"{s}.log")  # fmt: skip
+        self.shards[s] = p
+        return p
 
     def close(self) -> None:
         for p in [*self.gateways, *self.shards.values()]:
@@ -448,6 +453,25 @@ def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster) -> None:
     assert 'posecast_cluster_shard_characters{shard="s1"}' in metrics
 
 
+def test_new_shard_then_sigterm_hands_over(cluster: Cluster) -> None:
+    g1 = cluster.urls[0]
+    cluster.add_shard("s3").ready()
+    _wait(lambda: any(s["id"] == "s3" and s["alive"] for s in _health(g1)["shards"]), 30.0,
+          "shard s3 alive")  # fmt: skip
+    with httpx.Client(headers=H, timeout=30) as h:  # new characters go to the emptiest shard
+        assert h.post(f"{g1}/v1/characters", json={"id": "on-s3"}).status_code == 201
+    assert _directory(cluster)["on-s3"] == "s3"
+    before = _directory(cluster)
+    on_s1 = sorted(c for c, s in before.items() if s == "s1")
+    assert on_s1
+    t0 = time.monotonic()
+    assert cluster.shards["s1"].stop() == 0  # SIGTERM: a clean stop
+    took = _wait(lambda: set(_directory(cluster).values()) == {"s3"}, 10.0, "s1 handed over")
+    frames = asyncio.run(_frames(g1, 3, characters="all"))
+    assert set(frames[-1].ids) == set(before)
+    assert time.monotonic() - t0 < 30.0 and took < 3.0, took
+
+
 def test_nats_restart_keeps_the_store(cluster: Cluster) -> None:
     g1 = cluster.urls[0]
     before = _directory(cluster)
@@ -456,8 +480,8 @@ def test_nats_restart_keeps_the_store(cluster: Cluster) -> None:
     cluster.nats.start()  # same port, same store directory
     assert _directory(cluster) == before
     # the processes reconnect: frames flow again with every character, and writes work
-    _wait(lambda: all(s["alive"] for s in _health(g1)["shards"] if s["id"] == "s1"),
-          20.0, "shard s1 alive again")  # fmt: skip
+    _wait(lambda: all(s["alive"] for s in _health(g1)["shards"] if s["id"] == "s3"),
+          20.0, "shard s3 alive again")  # fmt: skip
     frames = asyncio.run(_frames(g1, 10, characters="all"))
     assert set(frames[-1].ids) == set(before), (
         _health(g1)["shards"],
