@@ -289,7 +289,7 @@ class Shard:
                 ),
             }
         )
-        store = await asyncio.to_thread(NatsStore, self.opts, self.id)
+        self.store = store = await asyncio.to_thread(NatsStore, self.opts, self.id)
         self.app = create_app(settings, self.database, store=store, configure=self._configure)
         self.life = Lifespan(self.app)
         await self.life.start()
@@ -306,9 +306,10 @@ class Shard:
                 self.opts.subject("shard", self.id, "table"), cb=self._on_table
             ),
         ]
-        await self._heartbeat()
+        # heartbeats from the store's thread: a tick or a burst of requests that holds
+        # this loop for a while is no death (the gateways count late ticks instead)
+        self.store.heartbeat(self._beat, HEARTBEAT_SECONDS)
         loops = [
-            self._spawn(self._heartbeats()),
             self._spawn(self._watch_shards()),
             self._spawn(self._watch_directory()),
             self._spawn(self._claims()),
@@ -379,33 +380,24 @@ class Shard:
         )
 
     # ------------------------------------------------------------------ liveness
-    async def _heartbeat(self) -> None:
-        assert self.st is not None
-        tick = getattr(self.st.ticker, "tick", 0)
-        await self.kv_shards.put(
-            self.id,
-            dumps(
-                {
-                    "id": self.id,
-                    "gen": self.gen,
-                    "characters": len(self.st.roster),
-                    "tick": tick,
-                    "t": time.time(),
-                    "claimed": self.claimed,
-                    "lost": self.lost,
-                    "step_p50": float(np.median(self.steps)) if self.steps else None,
-                    "skipped": self.st.ticker.skipped,
-                }
-            ),
+    def _beat(self) -> bytes:
+        """This shard's heartbeat (called in the store's thread: reads plain values)."""
+        st = self.st
+        assert st is not None
+        steps = list(self.steps)
+        return dumps(
+            {
+                "id": self.id,
+                "gen": self.gen,
+                "characters": len(st.roster.records),
+                "tick": getattr(st.ticker, "tick", 0),
+                "t": time.time(),
+                "claimed": self.claimed,
+                "lost": self.lost,
+                "step_p50": float(np.median(steps)) if steps else None,
+                "skipped": st.ticker.skipped,
+            }
         )
-
-    async def _heartbeats(self) -> None:
-        while True:
-            await asyncio.sleep(HEARTBEAT_SECONDS)
-            try:
-                await self._heartbeat()
-            except Exception as e:  # NATS reconnecting: the next one
-                log.warning("shard %s: heartbeat failed: %s", self.id, e)
 
     async def _watch_shards(self) -> None:
         await watch_kv(
@@ -478,7 +470,12 @@ class Shard:
     # ------------------------------------------------------------------ failover
     async def _claims(self) -> None:
         while True:
+            t0 = time.monotonic()
             await asyncio.sleep(CLAIM_SECONDS)
+            if time.monotonic() - t0 > CLAIM_SECONDS + 0.3:
+                # this loop was held (a long tick, a burst of requests): heartbeats may be
+                # waiting in the watch's queue; judge nobody on what it has not read yet
+                continue
             if time.monotonic() - self.started < DEAD_AFTER:
                 continue  # first learn who is alive
             try:

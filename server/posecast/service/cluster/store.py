@@ -15,14 +15,17 @@ waits for its round trip (~0.2-1 ms on loopback).
 from __future__ import annotations
 
 import asyncio
+import logging
 import threading
-from collections.abc import Coroutine, Mapping
+from collections.abc import Callable, Coroutine, Mapping
 from typing import Any, TypeVar
 
 from ..store import StoreError
 from .bus import BusOptions, buckets, dumps, id_of, key_of, loads
 
 T = TypeVar("T")
+
+log = logging.getLogger("posecast.cluster.store")
 
 #: Seconds one store call waits for NATS before it fails.
 CALL_TIMEOUT = 10.0
@@ -57,6 +60,29 @@ class NatsStore:
         self._js = self._nc.jetstream(timeout=CALL_TIMEOUT)
         b = await buckets(self._js, self.opts)
         self._dir, self._state, self._blobs = b["directory"], b["state"], b["blobs"]
+        self._shards = b["shards"]
+        self._beating: asyncio.Task[None] | None = None
+
+    def heartbeat(self, payload: Callable[[], bytes], seconds: float) -> None:
+        """Put ``payload()`` as this shard's heartbeat now and every ``seconds``, from the
+        store's thread, until :meth:`close`."""
+        first = payload()
+        self._call(self._shards.put(self.shard, first))
+
+        async def beat() -> None:
+            while True:
+                await asyncio.sleep(seconds)
+                try:
+                    await self._shards.put(self.shard, payload())
+                except asyncio.CancelledError:
+                    raise
+                except Exception as e:  # NATS reconnecting: the next one
+                    log.warning("shard %s: heartbeat failed: %s", self.shard, e)
+
+        def start() -> None:
+            self._beating = self._loop.create_task(beat())
+
+        self._loop.call_soon_threadsafe(start)
 
     def _call(self, coro: Coroutine[Any, Any, T]) -> T:
         fut = asyncio.run_coroutine_threadsafe(coro, self._loop)
@@ -157,6 +183,8 @@ class NatsStore:
             pass
 
     def close(self) -> None:
+        if self._beating is not None:
+            self._loop.call_soon_threadsafe(self._beating.cancel)
         try:
             self._call(self._nc.drain())
         except Exception:
