@@ -497,3 +497,58 @@ def test_nats_restart_keeps_the_store(cluster: Cluster) -> None:
         r = h.put(f"{g1}/v1/characters/after-nats/emotion",
                   json={"evaluation": 0.1, "activation": 0.1})  # fmt: skip
         assert r.status_code == 200
+
+
+def test_shard_restarts_as_itself_from_its_snapshot(cluster: Cluster) -> None:
+    """The last shard stops (SIGTERM: nobody to hand over to) and starts again under its
+    id: its characters (directory) and its engine snapshot (object store) bring the crowd
+    back where it was: the first frame after the restart is one tick on from the last one
+    before the stop."""
+    import nats
+
+    g1 = cluster.urls[0]
+    before = _directory(cluster)
+    assert set(before.values()) == {"s3"}
+
+    async def snapshot_blob() -> int:
+        nc = await nats.connect(cluster.nats.url)
+        try:
+            obs = await nc.jetstream().object_store("posecast-blobs")
+            return len((await obs.get("s3/engine/snapshot.npz")).data or b"")
+        finally:
+            await nc.close()
+
+    async def run() -> list[Any]:
+        client = await connect(g1, STREAM)
+        await client.subscribe("all", encoding="f32")
+        frames: list[Any] = []
+
+        async def consume() -> None:
+            async for f in client.frames(timeout=300.0):
+                if f.ids:
+                    frames.append((f.frame_number, list(f.ids), f.rotations.copy()))
+
+        task = asyncio.create_task(consume())
+        await asyncio.sleep(1.0)
+        assert await asyncio.to_thread(cluster.shards["s3"].stop) == 0
+        n_stop = len(frames)
+        assert _directory(cluster) == before  # still placed on s3: nobody took them
+        assert await snapshot_blob() > 1000
+        assert (await asyncio.to_thread(_health, g1))["status"] == "degraded"
+        await asyncio.to_thread(lambda: cluster.add_shard("s3").ready())
+        t0 = time.monotonic()
+        while len(frames) < n_stop + 5 and time.monotonic() - t0 < 60:
+            await asyncio.sleep(0.1)
+        task.cancel()
+        await client.close()
+        return [frames[n_stop - 1], *frames[n_stop : n_stop + 5]]
+
+    last, *after = asyncio.run(run())
+    assert after, "no frames after the restart"
+    first = after[0]
+    assert set(first[1]) == set(before) and first[0] > last[0]
+    rot_last = dict(zip(last[1], last[2], strict=True))
+    rot_first = dict(zip(first[1], first[2], strict=True))
+    # quaternions (x, y, z, w) of every joint (the same sign: no flip within one tick)
+    step = np.array([float(np.abs(rot_first[c] - rot_last[c]).max()) for c in before])
+    assert float(np.median(step)) < 0.02, np.sort(step)

@@ -182,24 +182,24 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
         procs.append(gw)
         http = gw.wait_for(r"posecast: listening on (http://\S+)")
         t0 = time.monotonic()
-        while (
-            len([s for s in httpx.get(f"{http}/v1/health").json()["shards"] if s["alive"]]) < shards
-        ):
+        while True:
+            health = httpx.get(f"{http}/v1/health", timeout=60).json()
+            if sum(1 for s in health["shards"] if s["alive"]) >= shards:
+                break
             if time.monotonic() - t0 > 60:
                 raise RuntimeError("the shards never showed alive")
             time.sleep(0.2)
         t0 = time.perf_counter()
-        asyncio.run(_create(http, args.characters * shards, 0))
+        made = asyncio.run(_create(http, args.characters * shards, 0))
         create_s = time.perf_counter() - t0
         time.sleep(3.0)  # the steps settle (every character entered, caches warm)
-        m0 = httpx.get(f"{http}/metrics").text
+        m0 = httpx.get(f"{http}/metrics", timeout=60).text
         hb0 = asyncio.run(_heartbeats(url))
-        listed = httpx.get(f"{http}/v1/characters").json()["characters"]
-        d = {c["id"] for c in listed}
-        sel = sorted(d)[:: max(1, len(d) // 8)][:8]
+        d = set(made)
+        sel = made[:: max(1, len(made) // 8)][:8]
         lat = np.asarray(asyncio.run(_latency(http, sel, args.seconds)))
         hb = asyncio.run(_heartbeats(url))
-        m1 = httpx.get(f"{http}/metrics").text
+        m1 = httpx.get(f"{http}/metrics", timeout=60).text
         period = 1.0 / 30.0
         steps = {k: v["step_p50"] for k, v in hb.items()}
         budget = sum(
