@@ -436,6 +436,9 @@ class Gateway:
             log.warning("gateway %s: %s", self.id, e)
             return
         self.m_parts.inc(1.0, part.shard)
+        sv = self._shard(part.shard)
+        if sv.seen > -math.inf:  # its parts say it lives as well as its heartbeats do (and
+            sv.seen = max(sv.seen, time.monotonic())  # reach this loop sooner when busy)
         if self.last_merged is not None and part.tick <= self.last_merged:
             self.m_late_parts.inc(1.0, part.shard)
             return
