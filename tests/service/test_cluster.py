@@ -532,7 +532,7 @@ def test_shard_restarts_as_itself_from_its_snapshot(cluster: Cluster) -> None:
         await asyncio.sleep(1.0)
         assert await asyncio.to_thread(cluster.shards["s3"].stop) == 0
         n_stop = len(frames)
-        assert _directory(cluster) == before  # still placed on s3: nobody took them
+        assert await asyncio.to_thread(_directory, cluster) == before  # nobody took them
         assert await snapshot_blob() > 1000
         assert (await asyncio.to_thread(_health, g1))["status"] == "degraded"
         await asyncio.to_thread(lambda: cluster.add_shard("s3").ready())
