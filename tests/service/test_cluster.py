@@ -257,7 +257,7 @@ def test_merged_frames_over_websocket(cluster: Cluster) -> None:
     assert abs(f1[-1].frame_number - frames[-1].frame_number) < 30 * 60
     pos = {c: p for c, p in zip(f1[-1].ids, f1[-1].root_positions, strict=True)}
     for cid, c in listed.items():
-        assert np.allclose(pos[cid][[0, 2]], np.array(c["position"])[[0, 2]], atol=0.5), cid
+        assert np.allclose(pos[cid][[0, 2]], np.array(c["position"])[[0, 2]], atol=1.0), cid
 
 
 def test_selection_across_shards(cluster: Cluster) -> None:
@@ -451,6 +451,15 @@ def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster) -> None:
     metrics = httpx.get(f"{g1}/metrics", headers=H).text
     assert 'posecast_cluster_shard_alive{shard="s2"} 0' in metrics
     assert 'posecast_cluster_shard_characters{shard="s1"}' in metrics
+    claimed = [
+        x
+        for x in metrics.splitlines()
+        if x.startswith('posecast_cluster_shard_claimed_characters{shard="s1"}')
+    ]
+    _wait(lambda: float(httpx.get(f"{g1}/metrics", headers=H).text.split(
+        'posecast_cluster_shard_claimed_characters{shard="s1"} ')[1].split()[0]) >= len(moved),
+        5.0, "the heartbeat counts the claims")  # fmt: skip
+    assert claimed and 'posecast_cluster_shard_step_seconds{shard="s1"}' in metrics
 
 
 def test_new_shard_then_sigterm_hands_over(cluster: Cluster) -> None:

@@ -193,6 +193,25 @@ class Gateway:
             "Characters per shard (as the directory places them).",
             lambda: {s.id: float(self.counts().get(s.id, 0)) for s in self.shards.values()},
         )
+        self.m_step = ShardGauge(
+            "posecast_cluster_shard_step_seconds",
+            "The shard's median engine step over its last 90 ticks (its heartbeat).",
+            lambda: {
+                s.id: float(s.info["step_p50"])
+                for s in self.shards.values()
+                if s.info.get("step_p50") is not None
+            },
+        )
+        self.m_skipped = ShardGauge(
+            "posecast_cluster_shard_skipped_ticks",
+            "Ticks the shard skipped since it started, being late (its heartbeat).",
+            lambda: {s.id: float(s.info.get("skipped", 0)) for s in self.shards.values()},
+        )
+        self.m_claimed = ShardGauge(
+            "posecast_cluster_shard_claimed_characters",
+            "Characters the shard took over from stopped shards since it started.",
+            lambda: {s.id: float(s.info.get("claimed", 0)) for s in self.shards.values()},
+        )
         self.m_alive = ShardGauge(
             "posecast_cluster_shard_alive",
             "1 if the shard's heartbeat is recent.",
@@ -237,6 +256,9 @@ class Gateway:
                 self.m_merge,
                 self.m_chars,
                 self.m_alive,
+                self.m_step,
+                self.m_skipped,
+                self.m_claimed,
             ]
         )
         m.characters.fn = lambda: float(len(self.directory))
