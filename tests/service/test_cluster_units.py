@@ -163,4 +163,38 @@ def test_merge_one_table_fencing_and_late_shards() -> None:
         assert asked == ["s2"] and len(out[-1].indices) == 0
         assert [o.tick for o in out] == [10, 11, 12, 13]
 
+
+def test_a_late_part_still_brings_its_table_change() -> None:
+    """Under load, the part carrying a shard's table change may come after its tick was
+    merged (or its tick be incomplete): the change still counts, so the shard's later rows
+    map (a gateway once stayed without a shard's characters for good that way)."""
+
+    async def run() -> None:
+        gw, out = _gateway()
+        asked: list[str] = []
+
+        async def resync(sv: Any) -> None:
+            asked.append(sv.id)
+
+        gw._resync = resync  # type: ignore[method-assign]
+        gw._dir_update(key_of("a"), {"shard": "s1", "spec": {}}, 1)
+        await _feed(gw, "s2", 20, 0, None, _arrays(0))
+        gw._merge(20)
+        # tick 20's part of s1, with "a" added, arrives after tick 20 was merged
+        await _feed(gw, "s1", 20, 1, {"version": 1, "added": [[0, "a", "A"]], "removed": []},
+                    _arrays(1, 7.0))  # fmt: skip
+        assert gw.m_late_parts.get("s1") == 1.0
+        await _feed(gw, "s1", 21, 1, None, _arrays(1, 7.0))
+        await _feed(gw, "s2", 21, 0, None, _arrays(0))
+        gw._merge(21)
+        assert len(out[-1].indices) == 1 and float(out[-1].root_pos[0, 0]) == 7.0
+        # a version jump with no delta at all: the whole table is fetched
+        await _feed(gw, "s1", 22, 3, None, _arrays(1, 7.0))
+        await _feed(gw, "s2", 22, 0, None, _arrays(0))
+        gw._merge(22)
+        await asyncio.sleep(0)
+        assert asked == ["s1"] and len(out[-1].indices) == 0
+
+    asyncio.run(run())
+
     asyncio.run(run())

@@ -463,6 +463,8 @@ class Gateway:
             sv.seen = max(sv.seen, time.monotonic())  # reach this loop sooner when busy)
         if self.last_merged is not None and part.tick <= self.last_merged:
             self.m_late_parts.inc(1.0, part.shard)
+            if part.part == 0 and part.delta is not None:
+                self._follow(self._shard(part.shard), part)  # its rows are late, not its delta
             return
         slots = self.pending.setdefault(part.tick, {})
         have = slots.get(part.shard)
@@ -523,9 +525,11 @@ class Gateway:
         n_rows = 0
         for sid in sorted(slots):
             parts = slots[sid]
-            if any(p is None for p in parts):
-                continue  # incomplete: counted late above (when alive)
             sv = self._shard(sid)
+            if any(p is None for p in parts):  # incomplete: counted late above (when alive)
+                if parts[0] is not None:
+                    self._follow(sv, parts[0])  # its table change still counts
+                continue
             p0 = parts[0]
             assert p0 is not None
             if not self._follow(sv, p0):
@@ -585,7 +589,14 @@ class Gateway:
                 sv.resyncing = True
                 self._spawn(self._resync(sv))
                 return False
-        return p0.table_version == sv.version
+        tv = p0.table_version
+        if tv != sv.version and 0 < (tv - sv.version) % 2**32 < 2**31:
+            # ahead of us with no delta to take us there (the part that had it came too
+            # late or incomplete and its delta was missed): fetch the whole table
+            sv.resyncing = True
+            self._spawn(self._resync(sv))
+            return False
+        return tv == sv.version
 
     # ------------------------------------------------------------------ REST routing
     async def forward(self, request: Request, char_id: str, timeout: float = 0.0) -> Response:
