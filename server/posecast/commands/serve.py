@@ -280,8 +280,10 @@ def cluster_options(args: argparse.Namespace) -> Any:
             raise ValueError("--shard-id is for --role engine")
         check_shard_id(args.shard_id)
     for f in (args.nats_creds, args.nats_tls_ca):
-        if f is not None and not open(f, "rb").read(1):
-            raise ValueError(f"{f} is empty")
+        if f is not None:
+            with open(f, "rb") as fh:  # OSError (missing, unreadable) names the file
+                if not fh.read(1):
+                    raise ValueError(f"{f} is empty")
     return BusOptions(args.nats, args.nats_creds, check_prefix(args.nats_prefix), args.nats_tls_ca)
 
 

@@ -40,6 +40,8 @@ from numpy.typing import NDArray
 PART_FRACTION = 0.9
 #: Seconds without a heartbeat after which a shard is taken for dead.
 DEAD_AFTER = 1.5
+#: Seconds a process tries to reach NATS at its start before it gives up.
+CONNECT_SECONDS = 15.0
 #: Seconds between two heartbeats of a shard.
 HEARTBEAT_SECONDS = 0.3
 
@@ -101,7 +103,12 @@ class BusOptions:
         if self.tls_ca or any(u.strip().startswith("tls://") for u in self.url.split(",")):
             ctx = ssl.create_default_context(cafile=self.tls_ca)
             kw["tls"] = ctx
-        return await nats.connect(**kw)
+        try:  # (nats-py retries the first connection for ever, as every later one)
+            return await asyncio.wait_for(nats.connect(**kw), CONNECT_SECONDS)
+        except TimeoutError:
+            raise ConnectionError(
+                f"NATS at {self.url} cannot be reached (tried for {CONNECT_SECONDS:g} s)"
+            ) from None
 
 
 async def buckets(js: Any, opts: BusOptions) -> dict[str, Any]:

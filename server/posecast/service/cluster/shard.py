@@ -31,6 +31,7 @@ import hashlib
 import json
 import logging
 import signal
+import sys
 import time
 import uuid
 from collections import deque
@@ -551,5 +552,9 @@ def run_shard(settings: Settings, opts: BusOptions, shard_id: str | None) -> int
         uvloop.install()
     except ImportError:
         pass
-    asyncio.run(Shard(settings, opts, shard_id).run())
+    try:
+        asyncio.run(Shard(settings, opts, shard_id).run())
+    except ConnectionError as e:
+        print(f"posecast serve: error: {e}", file=sys.stderr)
+        return 2
     return 0
