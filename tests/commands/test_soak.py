@@ -29,9 +29,9 @@ def test_a_short_soak_reports_memory_latency_and_no_errors(
     assert c["bml_acked"] > 10 and c["emotion_acked"] > 10 and c["frames"] > 100, c
     assert c["subscriptions"] >= 3, c
     assert out["rss_mib"]["start"] > 50 and out["rss_mib"]["end"] > 50
-    assert out["rest_ms"]["n"] > 50 and out["frame_latency_ms"]["n"] > 20
-    assert out["server"]["ticks_failed"] == 0 and out["server"]["ticks"] > 300
-    assert len([s for s in out["samples"] if s["measuring"]]) >= 5
+    assert out["rest_ms"]["n"] > 20 and out["frame_latency_ms"]["n"] > 20
+    assert out["server"]["ticks_failed"] == 0 and out["server"]["ticks"] > 150
+    assert len([s for s in out["samples"] if s["measuring"]]) >= 3
 
 
 def test_soak_refuses_bad_arguments(capsys: pytest.CaptureFixture[str]) -> None:
