@@ -258,6 +258,12 @@ def test_merged_frames_over_websocket(cluster: Cluster) -> None:
     pos = {c: p for c, p in zip(f1[-1].ids, f1[-1].root_positions, strict=True)}
     for cid, c in listed.items():
         assert np.allclose(pos[cid][[0, 2]], np.array(c["position"])[[0, 2]], atol=1.0), cid
+    # the shards put the face on the bus only once a gateway has a face subscriber: its
+    # first frames may come without it (body only), then every frame has it
+    ff = asyncio.run(_frames(g1, 45, characters="all", channels=("body", "face")))
+    with_face = [f.face_weights is not None for f in ff]
+    assert with_face[-1] and all(with_face[with_face.index(True) :]), with_face
+    assert ff[-1].face_weights.shape == (len(ff[-1].ids), 52)
 
 
 def test_selection_across_shards(cluster: Cluster) -> None:

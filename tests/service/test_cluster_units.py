@@ -5,6 +5,7 @@ one sequence), fencing of a shard that lost a character, late and incomplete sha
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from types import SimpleNamespace
 from typing import Any
@@ -24,19 +25,25 @@ from posecast.service.cluster.gateway import Gateway
 from posecast.service.cluster.shard import rendezvous
 from posecast.service.cluster.ticker import tick_of
 from posecast.service.settings import Settings
+from posecast_protocol.quaternions import pack_wxyz
 
 J = 25
 
 
+def _rotations(n: int) -> np.ndarray:
+    """``(n, J, 4)`` float32 unit quaternions w, x, y, z (seeded by n)."""
+    rot = np.random.default_rng(n).normal(size=(n, J, 4))
+    return (rot / np.linalg.norm(rot, axis=-1, keepdims=True)).astype(np.float32)
+
+
 def _arrays(n: int, x0: float = 0.0, idx0: int = 0) -> dict[str, Any]:
-    rng = np.random.default_rng(n)
-    rot = rng.normal(size=(n, J, 4)).astype(np.float32)
+    rot = _rotations(n)
     return {
         "indices": np.arange(idx0, idx0 + n, dtype=np.int64),
         "root_pos": np.column_stack([x0 + np.arange(n), np.zeros(n), np.zeros(n)]).astype(
             np.float32
         ),
-        "rotations": rot,
+        "rotations_q16": pack_wxyz(rot).reshape(n, J, 3),
         "face_weights": None,
         "eyes": None,
         "valid": None,
@@ -52,8 +59,11 @@ def test_parts_split_below_the_limit_and_round_trip() -> None:
     parts = [decode_part(m) for m in msgs]
     assert [p.part for p in parts] == list(range(len(msgs)))
     assert parts[0].delta is not None and all(p.delta is None for p in parts[1:])
-    rot = np.concatenate([p.arrays["rotations"] for p in parts])
-    assert np.array_equal(rot, a["rotations"])  # exact float32
+    words = np.concatenate([p.arrays["rotations_q16"] for p in parts])
+    assert words.dtype == np.uint16 and np.array_equal(words, a["rotations_q16"])
+    # 8 + 12 + 150 + (valid) bytes a character: what a shard sends without faces
+    row = sum(v[:1].nbytes for v in parts[0].arrays.values())
+    assert row == 8 + 12 + 25 * 6, row
     assert np.array_equal(np.concatenate([p.arrays["indices"] for p in parts]), a["indices"])
     empty = encode_parts("s1", "g", 8, 1.3, 3, None, _arrays(0), 0.0, limit)
     assert len(empty) == 1 and decode_part(empty[0]).arrays["indices"].shape == (0,)
@@ -84,16 +94,25 @@ class _Msg:
         self.data = data
 
 
-def _gateway() -> tuple[Gateway, list[Any]]:
+def _gateway(groups: Any = ()) -> tuple[Gateway, list[Any]]:
+    """A gateway without NATS; ``groups``: the fan-out's subscription specs. What it
+    publishes (its wishes) is in ``gw.sent``."""
     gw = Gateway(Settings(), BusOptions("nats://127.0.0.1:1"), "gwtest")
     gw.clock = ClusterClock(time.time() - 100.0, 30.0)
+    told: list[Any] = []
+
+    async def publish(subject: str, data: bytes) -> None:
+        told.append((subject, json.loads(data)))
+
+    gw.nc = SimpleNamespace(publish=publish)
+    gw.sent = told  # type: ignore[attr-defined]
     published: list[Any] = []
     counter = SimpleNamespace(inc=lambda *a: None)
     gw.st = SimpleNamespace(  # type: ignore[assignment]
         host=SimpleNamespace(table_entries=[], table_version=0, tick=0),
         metrics=SimpleNamespace(ticks=counter),
         control=SimpleNamespace(last_tick=(0, 0.0)),
-        fanout=SimpleNamespace(publish=published.append),
+        fanout=SimpleNamespace(publish=published.append, groups={g: None for g in groups}),
     )
     for s in ("s1", "s2"):
         sv = gw._shard(s)
@@ -142,7 +161,7 @@ def test_merge_one_table_fencing_and_late_shards() -> None:
         assert gw.m_late_parts.get("s1") == 1.0
         # s2 sends only one of its two parts: the tick merges without it (late)
         await _feed(gw, "s1", 12, 1, None, _arrays(1, 0.0))
-        msgs = encode_parts("s2", "g", 12, 0.0, 2, None, both, 0.0, 4096 + 2 * 500)
+        msgs = encode_parts("s2", "g", 12, 0.0, 2, None, both, 0.0, 4800)
         assert len(msgs) == 2
         await gw._on_part(_Msg(msgs[0]))
         assert not gw._complete(12)
@@ -198,3 +217,70 @@ def test_a_late_part_still_brings_its_table_change() -> None:
     asyncio.run(run())
 
     asyncio.run(run())
+
+
+def test_q16_on_the_bus_and_the_rest_only_when_wanted() -> None:
+    """The bus carries q16 words; a gateway says which of face and float rotations its
+    subscriptions need, the shards add them while some gateway wants them; until they
+    come, float rotations (f32 and pca frames, world positions) are decoded from the
+    words within the q16 bound of the engine's."""
+    from posecast.service.cluster.shard import Shard
+    from posecast.service.fanout import StreamSpec
+    from posecast_protocol.frames import Encoding
+
+    q16 = StreamSpec("all", Encoding.Q16, 0, False, 1)
+    f32 = StreamSpec("all", Encoding.F32, 0, False, 1)
+    world = StreamSpec("all", Encoding.Q16, 0, True, 1)
+    face = StreamSpec("all", Encoding.Q16, 0, False, 1, ("body", "face"))
+    n = 300
+    ref = _rotations(n)
+    add = {"version": 1, "added": [[i, f"c{i}", ""] for i in range(n)], "removed": []}
+    cases = [
+        ((q16,), False, False),
+        ((f32,), False, True),
+        ((world,), False, True),
+        ((f32,), True, True),
+        ((q16, face), False, False),
+    ]
+    for groups, floats_sent, decoded in cases:
+        a = _arrays(n)
+        if floats_sent:
+            a["rotations"] = ref
+
+        async def run(groups: Any = groups, a: Any = a) -> Any:
+            gw, out = _gateway(groups)
+            for i in range(n):
+                gw._dir_update(key_of(f"c{i}"), {"shard": "s1", "spec": {}}, i + 1)
+            gw.shards.pop("s2")
+            await _feed(gw, "s1", 5, 1, add, a)
+            gw._merge(5)
+            await asyncio.sleep(0)
+            return gw, out[-1]
+
+        gw, o = asyncio.run(run())
+        assert np.array_equal(o.rotations_q16, a["rotations_q16"])  # the words, as sent
+        want = {"face": any("face" in g.channels for g in groups), "f32": decoded}
+        assert gw.sent[-1] == ("posecast.want", {"gw": "gwtest", **want})
+        if floats_sent:
+            assert np.array_equal(o.rotations, ref)  # the engine's own floats
+        elif decoded:
+            got = o.rotations.astype(np.float64)
+            sign = np.sign(np.sum(ref * got, axis=-1, keepdims=True))
+            err = np.abs(got * sign - ref).max()
+            # three components rounded (half a step each), the largest recomputed from them
+            assert 0.0 < err <= 1.5 / (16383 * np.sqrt(2.0)) + 1e-6, err
+        else:  # no subscription reads float rotations: none decoded
+            assert o.rotations.shape == (n, J, 4) and o.rotations.strides[0] == 0
+    # a shard adds what some gateway wants, and stops when it says it does not or falls
+    # silent for DEAD_AFTER seconds
+    sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")
+    assert sh.wants() == (False, False)
+    for m in (b'{"gw": "g1", "face": true, "f32": false}',
+              b'{"gw": "g2", "face": false, "f32": true}',
+              b'{"gw": "g3", "face": false, "f32": false}', b"not json", b'{"gw": 1}'):  # fmt: skip
+        asyncio.run(sh._on_want(_Msg(m)))
+    assert sh.wants() == (True, True)
+    asyncio.run(sh._on_want(_Msg(b'{"gw": "g1", "face": false, "f32": false}')))
+    assert sh.wants() == (False, True)
+    sh.wishes["g2"] = (sh.wishes["g2"][0] - 10.0, False, True)
+    assert sh.wants() == (False, False) and not sh.wishes

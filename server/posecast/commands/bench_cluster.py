@@ -10,7 +10,9 @@ per shard are created through the gateway, then for ``--seconds``:
 * **merge latency**: a subscriber on the gateway (``q16``, a selection of 8 characters
   from every shard: the gateway merges every shard's whole tick before it can send any
   part of it) records each frame's receipt minus the tick's scheduled time: p50, p99;
-  ticks skipped by the shards, late shards and late parts (the gateway's counters).
+  ticks skipped by the shards, late shards and late parts (the gateway's counters);
+* **bus bytes**: the tick parts' payload bytes the gateway received over the measured
+  seconds, per frame and character, and per second; the 1-minute load at the end.
 """
 
 from __future__ import annotations
@@ -205,8 +207,15 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
         budget = sum(
             v["characters"] / v["step_p50"] * period for v in hb.values() if v.get("step_p50")
         )
+        ticks = max(1, lat.size)
+        part_bytes = _metric(m1, "posecast_cluster_part_bytes_total") - _metric(
+            m0, "posecast_cluster_part_bytes_total"
+        )
         return {
             "shards": shards,
+            "load_1min": round(os.getloadavg()[0], 2),
+            "bus_bytes_per_character_tick": round(part_bytes / ticks / max(1, len(d)), 1),
+            "bus_mb_per_second": round(part_bytes / args.seconds / 1e6, 2),
             "characters": len(d),
             "create_seconds": round(create_s, 2),
             "step_p50_ms": {k: round(1e3 * v, 2) for k, v in steps.items() if v},

@@ -10,7 +10,22 @@ Subjects (``P`` is the prefix, default ``posecast``):
 ``P.shard.<shard>.socket``      a control-socket message (BML, emotion) for the shard
 ``P.shard.<shard>.table``       request-reply: the shard's whole character table
 ``P.gw.<gateway>.s.<session>``  a shard's answers and feedback for one gateway session
+``P.want``                      each gateway's wishes, every ``HEARTBEAT_SECONDS``: whether
+                                one of its subscriptions takes the face channel, or needs
+                                float rotations
 ==============================  ===========================================================
+
+What a tick part carries per character: its shard table index (int64, 8 bytes), root
+position (3 float32, 12), rotations as the protocol's q16 smallest-three words (25 joints x
+3 uint16, 150; ``posecast_protocol.quaternions.pack_wxyz``, the codec of q16 frames) and
+the valid flag (1): 171 bytes. Only while some gateway wants them (``P.want``; a shard
+drops a gateway's wish ``DEAD_AFTER`` seconds after its last one): the face (52 float32
+weights, 208 bytes) and eyes (2 x 2 float32, 16), and the engine's float32 rotations (25 x
+4 float32, 400) for f32 and pca frames and world positions, which are then exactly the
+single process's. Until every shard's part of a tick has them (the first few ticks of
+such a subscription), a gateway decodes its float rotations from the q16 words (each
+component within 1.5 / (16383 * sqrt 2) = 6.5e-5 of the engine's, up to the sign of the
+whole quaternion: three are rounded to half a step, the largest is recomputed).
 
 JetStream buckets: ``P-directory`` (KV: character -> owning shard and durable spec),
 ``P-shards`` (KV: each shard's heartbeat), ``P-cluster`` (KV: the clock's epoch and
@@ -188,10 +203,11 @@ async def cluster_clock(kv: Any, rate: float) -> ClusterClock:
 
 
 # ---------------------------------------------------------------------- tick parts
-_ARRAYS = ("indices", "root_pos", "rotations", "face_weights", "eyes", "valid")
+_ARRAYS = ("indices", "root_pos", "rotations_q16", "rotations", "face_weights", "eyes", "valid")
 _DTYPES = {
     "indices": np.int64,
     "root_pos": np.float32,
+    "rotations_q16": np.uint16,
     "rotations": np.float32,
     "face_weights": np.float32,
     "eyes": np.float32,
@@ -212,8 +228,9 @@ class Part:
         delta: the shard's table change of this tick (``version``, ``added`` as
             ``[index, id, name]`` rows, ``removed`` indices), on part 0 only, or None.
         arrays: ``indices`` (n,) int64 shard table indices, ``root_pos`` (n, 3) float32
-            metres, ``rotations`` (n, J, 4) float32 w, x, y, z, and when the shard has
-            them ``face_weights`` (n, 52) float32, ``eyes`` (n, 2, 2) float32 radians,
+            metres, ``rotations_q16`` (n, J, 3) uint16 q16 words of the rotations, and
+            when the shard sends them ``rotations`` (n, J, 4) float32 w, x, y, z,
+            ``face_weights`` (n, 52) float32, ``eyes`` (n, 2, 2) float32 radians,
             ``valid`` (n,) bool.
         step_seconds: the shard's engine step, seconds.
     """

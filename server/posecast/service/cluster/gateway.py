@@ -46,6 +46,8 @@ from numpy.typing import NDArray
 from posecast.engine.core.skeleton import CANONICAL
 from posecast_protocol.client_messages import Bml, Emotion
 from posecast_protocol.errors import ErrorCode
+from posecast_protocol.frames import Encoding
+from posecast_protocol.quaternions import unpack_smallest_three, wxyz_from_xyzw
 
 from ..control import Listener
 from ..errors import ApiError
@@ -55,6 +57,7 @@ from ..settings import Settings
 from ..ticker import Ticker
 from .bus import (
     DEAD_AFTER,
+    HEARTBEAT_SECONDS,
     BusOptions,
     ClusterClock,
     Part,
@@ -156,11 +159,19 @@ class Gateway:
         self.st: ServiceState | None = None
         self.sessions: dict[str, SessionBase] = {}
         self._placing: dict[str, int] = {}
+        #: What this gateway last told the shards it wants (``P.want``: face, float
+        #: rotations), or None.
+        self.told: tuple[bool, bool] | None = None
         self._metrics()
 
     def _metrics(self) -> None:
         self.m_parts = Counter(
             "posecast_cluster_parts_total", "Tick parts received, by shard.", ("shard",)
+        )
+        self.m_part_bytes = Counter(
+            "posecast_cluster_part_bytes_total",
+            "Bytes of tick parts received (message payloads), by shard.",
+            ("shard",),
         )
         self.m_late_parts = Counter(
             "posecast_cluster_late_parts_total",
@@ -249,6 +260,7 @@ class Gateway:
         m.all.extend(
             [
                 self.m_parts,
+                self.m_part_bytes,
                 self.m_late_parts,
                 self.m_late,
                 self.m_fenced,
@@ -286,6 +298,31 @@ class Gateway:
         await self.nc.subscribe(self.opts.subject("gw", self.id, "s", "*"), cb=self._on_reply)
         self._spawn(self._watch_shards())
         self._spawn(self._watch_directory())
+        self._spawn(self._tell_wants())
+
+    # ------------------------------------------------------------------ wishes
+    def wants(self) -> tuple[bool, bool]:
+        """(face, float): whether one of this gateway's subscriptions takes the face
+        channel, and whether one needs float rotations (f32 or pca frames, world
+        positions) that the gateway decodes from the bus's q16 words."""
+        face = f32 = False
+        if self.st is not None:
+            for spec in self.st.fanout.groups:
+                face = face or "face" in spec.channels
+                f32 = f32 or spec.encoding is not Encoding.Q16 or spec.world_positions
+        return face, f32
+
+    def _tell(self, wants: tuple[bool, bool]) -> None:
+        self.told = wants
+        msg = dumps({"gw": self.id, "face": wants[0], "f32": wants[1]})
+        self._spawn(self.nc.publish(self.opts.subject("want"), msg))
+
+    async def _tell_wants(self) -> None:
+        """Say what this gateway wants every ``HEARTBEAT_SECONDS`` (``_merge`` also says
+        it at once when it changes)."""
+        while True:
+            self._tell(self.wants())
+            await asyncio.sleep(HEARTBEAT_SECONDS)
 
     async def close(self) -> None:
         for t in list(self._tasks):
@@ -458,6 +495,7 @@ class Gateway:
             log.warning("gateway %s: %s", self.id, e)
             return
         self.m_parts.inc(1.0, part.shard)
+        self.m_part_bytes.inc(float(len(msg.data)), part.shard)
         sv = self._shard(part.shard)
         if sv.seen > -math.inf:  # its parts say it lives as well as its heartbeats do (and
             sv.seen = max(sv.seen, time.monotonic())  # reach this loop sooner when busy)
@@ -517,12 +555,9 @@ class Gateway:
         for sid in self.alive():
             if sid not in slots or any(p is None for p in slots[sid]):
                 self.m_late.inc(1.0, sid)
-        cols: dict[str, list[NDArray[Any]]] = {
-            k: [] for k in ("g", "root_pos", "rotations", "face_weights", "eyes", "valid")
-        }
         stamp = self.clock.time_of(tick)
         step = 0.0
-        n_rows = 0
+        taken: list[tuple[Part, NDArray[np.int64], NDArray[np.bool_] | None]] = []
         for sid in sorted(slots):
             parts = slots[sid]
             sv = self._shard(sid)
@@ -539,25 +574,25 @@ class Gateway:
                 continue
             sv.last_tick = tick
             step = max(step, p0.step_seconds)
+            gl = sv.g_of_local
             for p in parts:
                 assert p is not None
-                a = p.arrays
-                local = a["indices"]
+                local = p.arrays["indices"]
                 if local.size == 0:
                     continue
-                gl = sv.g_of_local
                 g = np.where(local < gl.size, gl[np.minimum(local, gl.size - 1)], -1)
-                keep = g >= 0
-                dropped = int(keep.size - np.count_nonzero(keep))
+                mask = g >= 0
+                dropped = int(g.size - np.count_nonzero(mask))
                 if dropped:
                     self.m_fenced.inc(float(dropped), sid)
-                cols["g"].append(g[keep])
-                for k in ("root_pos", "rotations", "face_weights", "eyes", "valid"):
-                    if k in a:
-                        cols[k].append(a[k][keep])
-                n_rows += int(np.count_nonzero(keep))
+                    taken.append((p, g[mask], mask))
+                else:  # every row: copied without a mask
+                    taken.append((p, g, None))
+        wants = self.wants()
+        if wants != self.told:
+            self._tell(wants)
         delta = self.table.take_delta()
-        out = _merged(tick, stamp, self.table.version, delta, cols, n_rows, step)
+        out = _merged(tick, stamp, self.table.version, delta, taken, step, wants[1])
         if delta is not None:
             st.host.table_entries = self.table.entries()
         st.host.table_version = self.table.version
@@ -869,38 +904,65 @@ def _merged(
     stamp: float,
     version: int,
     delta: Any,
-    cols: dict[str, list[NDArray[Any]]],
-    n: int,
+    taken: list[tuple[Part, NDArray[np.int64], NDArray[np.bool_] | None]],
     step: float,
+    f32: bool,
 ) -> TickOutput:
-    """The ``TickOutput`` of the merged rows (``ids`` is not filled: the fan-out does not
-    read it)."""
-
-    def cat(k: str, shape: tuple[int, ...], dtype: Any) -> NDArray[Any]:
-        return np.concatenate(cols[k]) if cols[k] else np.zeros((0, *shape), dtype)
-
+    """The ``TickOutput`` of the merged rows: each part's kept rows (``keep`` None: all)
+    with their gateway indices ``g``, copied once into arrays allocated for the tick (one
+    slice assignment per part and array, no loop over characters). ``rotations``: the
+    shards' float32 rotations when every part has them; else, when ``f32`` (a
+    subscription needs float rotations) or some row is invalid (the encoder then packs
+    from floats), decoded from the q16 words; otherwise a read-only broadcast identity
+    that a q16 frame never reads (its words are used). ``ids`` is not filled: the
+    fan-out does not read it."""
     nj = len(CANONICAL.names)
-    face = cols["face_weights"]
-    full = bool(face) and sum(a.shape[0] for a in face) == n
-    valid = (
-        cat("valid", (), np.bool_)
-        if cols["valid"] and sum(a.shape[0] for a in cols["valid"]) == n
-        else None
-    )
+    n = sum(int(g.shape[0]) for _, g, _ in taken)
+    optional = ("rotations", "face_weights", "eyes", "valid")
+    has = {k: all(k in p.arrays for p, _, _ in taken) for k in optional}
+    shapes: dict[str, tuple[tuple[int, ...], Any]] = {
+        "root_pos": ((3,), np.float32),
+        "rotations_q16": ((nj, 3), np.uint16),
+        "rotations": ((nj, 4), np.float32),
+        "face_weights": ((52,), np.float32),
+        "eyes": ((2, 2), np.float32),
+        "valid": ((), np.bool_),
+    }
+    names = [k for k in shapes if k in ("root_pos", "rotations_q16") or (taken and has[k])]
+    arr = {k: np.empty((n, *shapes[k][0]), shapes[k][1]) for k in names}
+    indices = np.empty(n, np.int64)
+    at = 0
+    for p, g, keep in taken:
+        m = int(g.shape[0])
+        indices[at : at + m] = g
+        for k in names:
+            src = p.arrays[k]
+            arr[k][at : at + m] = src if keep is None else src[keep]
+        at += m
+    words = arr["rotations_q16"]
+    valid = arr.get("valid")
+    if valid is not None and bool(valid.all()):
+        valid = None
+    if "rotations" in arr:
+        rotations = arr["rotations"]
+    elif f32 or valid is not None:
+        rotations = wxyz_from_xyzw(unpack_smallest_three(words)).astype(np.float32)
+    else:
+        rotations = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (n, nj, 4))
     return TickOutput(
         tick=tick,
         timestamp=stamp,
         table_version=version,
-        indices=cat("g", (), np.int64),
+        indices=indices,
         ids=np.empty(n, dtype=object),
-        root_pos=cat("root_pos", (3,), np.float32),
-        rotations=cat("rotations", (nj, 4), np.float32),
-        rotations_q16=None,
+        root_pos=arr["root_pos"],
+        rotations=rotations,
+        rotations_q16=words,
         events=[],
         table_delta=delta,
         step_seconds=step,
-        face_weights=cat("face_weights", (52,), np.float32) if full else None,
-        eyes=cat("eyes", (2, 2), np.float32) if full and cols["eyes"] else None,
+        face_weights=arr.get("face_weights"),
+        eyes=arr.get("eyes"),
         valid=valid,
     )
 

@@ -44,6 +44,7 @@ import numpy as np
 
 from posecast_protocol.client_messages import parse_client_message
 from posecast_protocol.errors import ErrorCode, ProtocolError
+from posecast_protocol.quaternions import pack_wxyz
 from posecast_protocol.wire import Format
 
 from ..app import create_app
@@ -64,6 +65,7 @@ from .bus import (
     encode_parts,
     id_of,
     key_of,
+    loads,
     watch_kv,
 )
 from .store import NatsStore
@@ -203,6 +205,9 @@ class Shard:
         self._claiming: set[str] = set()
         #: The engine step of the last 90 ticks, seconds (the heartbeat reports the median).
         self.steps: deque[float] = deque(maxlen=90)
+        #: What the gateways want beyond q16 bodies: gateway id -> (monotonic time of
+        #: the wish, face channel, float rotations).
+        self.wishes: dict[str, tuple[float, bool, bool]] = {}
 
     # ------------------------------------------------------------------ wiring
     def publish(self, subject: str, data: bytes) -> None:
@@ -224,6 +229,30 @@ class Shard:
         st.ticker = ClusterTicker(self.clock, st._tick, st.metrics)
         st.tick_sinks.append(self._publish_tick)
 
+    def wants(self) -> tuple[bool, bool]:
+        """(face, float): whether some gateway said, less than ``DEAD_AFTER`` s ago, that
+        one of its subscriptions takes the face channel, or needs float rotations."""
+        now = time.monotonic()
+        face = f32 = False
+        for gw, (t, fa, fl) in list(self.wishes.items()):
+            if now - t > DEAD_AFTER:
+                del self.wishes[gw]
+            else:
+                face, f32 = face or fa, f32 or fl
+        return face, f32
+
+    async def _on_want(self, msg: Any) -> None:
+        try:
+            d = loads(msg.data)
+            gw, face, f32 = str(d["gw"]), bool(d["face"]), bool(d["f32"])
+        except (ValueError, KeyError, TypeError) as e:
+            log.warning("shard %s: a wish that is not one: %s", self.id, e)
+            return
+        if face or f32:
+            self.wishes[gw] = (time.monotonic(), face, f32)
+        else:
+            self.wishes.pop(gw, None)
+
     def _publish_tick(self, out: TickOutput) -> None:
         self.steps.append(out.step_seconds)
         tick = tick_of(self.clock, out.timestamp)
@@ -235,6 +264,10 @@ class Shard:
                 "added": [[e.index, e.id, e.name] for e in d.added],
                 "removed": list(d.removed),
             }
+        words = out.rotations_q16
+        if words is None:  # (the engine's backend did not pack them)
+            words = pack_wxyz(out.rotations).reshape(*out.rotations.shape[:2], 3)
+        face, f32 = self.wants()
         parts = encode_parts(
             self.id,
             self.gen,
@@ -245,9 +278,10 @@ class Shard:
             {
                 "indices": out.indices,
                 "root_pos": out.root_pos,
-                "rotations": out.rotations,
-                "face_weights": out.face_weights,
-                "eyes": out.eyes,
+                "rotations_q16": words,
+                "rotations": out.rotations if f32 else None,
+                "face_weights": out.face_weights if face else None,
+                "eyes": out.eyes if face else None,
                 "valid": out.valid,
             },
             out.step_seconds,
@@ -306,6 +340,7 @@ class Shard:
             await self.nc.subscribe(
                 self.opts.subject("shard", self.id, "table"), cb=self._on_table
             ),
+            await self.nc.subscribe(self.opts.subject("want"), cb=self._on_want),
         ]
         # heartbeats from the store's thread: a tick or a burst of requests that holds
         # this loop for a while is no death (the gateways count late ticks instead)
