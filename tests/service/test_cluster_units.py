@@ -284,3 +284,33 @@ def test_q16_on_the_bus_and_the_rest_only_when_wanted() -> None:
     assert sh.wants() == (False, True)
     sh.wishes["g2"] = (sh.wishes["g2"][0] - 10.0, False, True)
     assert sh.wants() == (False, False) and not sh.wishes
+
+
+def test_a_blanked_row_of_one_shard_keeps_the_others_valid() -> None:
+    """One shard's tick has a row blanked by fault isolation (it sends ``valid`` and its
+    float rotations), the other's has none (no ``valid``, q16 only): the merged tick marks
+    only that row invalid, with each shard's rows' own floats or decoded words."""
+
+    async def run() -> Any:
+        gw, out = _gateway()
+        gw._dir_update(key_of("a"), {"shard": "s1", "spec": {}}, 1)
+        gw._dir_update(key_of("b"), {"shard": "s1", "spec": {}}, 2)
+        gw._dir_update(key_of("c"), {"shard": "s2", "spec": {}}, 3)
+        one = _arrays(2)
+        one["valid"] = np.array([True, False])
+        one["rotations"] = _rotations(2)
+        two = _arrays(1, 10.0)
+        await _feed(gw, "s1", 3, 1, {"version": 1, "added": [[0, "a", ""], [1, "b", ""]],
+                                     "removed": []}, one)  # fmt: skip
+        await _feed(gw, "s2", 3, 1, {"version": 1, "added": [[0, "c", ""]], "removed": []}, two)
+        gw._merge(3)
+        return gw, out[-1]
+
+    gw, o = asyncio.run(run())
+    ids = [gw.table.entries()[int(i)].id for i in o.indices]
+    assert dict(zip(ids, o.valid.tolist(), strict=True)) == {"a": True, "b": False, "c": True}
+    rows = {c: k for k, c in enumerate(ids)}
+    assert np.array_equal(o.rotations[rows["a"]], _rotations(2)[0])  # the shard's floats
+    got, ref = o.rotations[rows["c"]].astype(np.float64), _rotations(1)[0].astype(np.float64)
+    sign = np.sign(np.sum(got * ref, axis=-1, keepdims=True))
+    assert np.abs(got * sign - ref).max() <= 1.5 / (16383 * np.sqrt(2.0)) + 1e-6  # decoded

@@ -910,27 +910,29 @@ def _merged(
 ) -> TickOutput:
     """The ``TickOutput`` of the merged rows: each part's kept rows (``keep`` None: all)
     with their gateway indices ``g``, copied once into arrays allocated for the tick (one
-    slice assignment per part and array, no loop over characters). ``rotations``: the
-    shards' float32 rotations when every part has them; else, when ``f32`` (a
-    subscription needs float rotations) or some row is invalid (the encoder then packs
-    from floats), decoded from the q16 words; otherwise a read-only broadcast identity
-    that a q16 frame never reads (its words are used). ``ids`` is not filled: the
-    fan-out does not read it."""
+    slice assignment per part and array, no loop over characters). ``rotations``, when
+    ``f32`` (a subscription needs float rotations) or some row is invalid (the encoder
+    then packs from floats): each part's float32 rotations when the shard sent them, else
+    decoded from its q16 words; otherwise a read-only broadcast identity that a q16
+    frame never reads (its words are used). ``valid``: None when every row is valid (a
+    part without it: all its rows). ``ids`` is not filled: the fan-out does not read
+    it."""
     nj = len(CANONICAL.names)
     n = sum(int(g.shape[0]) for _, g, _ in taken)
-    optional = ("rotations", "face_weights", "eyes", "valid")
-    has = {k: all(k in p.arrays for p, _, _ in taken) for k in optional}
+    has = {k: all(k in p.arrays for p, _, _ in taken) for k in ("face_weights", "eyes")}
     shapes: dict[str, tuple[tuple[int, ...], Any]] = {
         "root_pos": ((3,), np.float32),
         "rotations_q16": ((nj, 3), np.uint16),
-        "rotations": ((nj, 4), np.float32),
         "face_weights": ((52,), np.float32),
         "eyes": ((2, 2), np.float32),
-        "valid": ((), np.bool_),
     }
     names = [k for k in shapes if k in ("root_pos", "rotations_q16") or (taken and has[k])]
     arr = {k: np.empty((n, *shapes[k][0]), shapes[k][1]) for k in names}
     indices = np.empty(n, np.int64)
+    valid: NDArray[np.bool_] | None = None
+    if any("valid" in p.arrays for p, _, _ in taken):  # a shard's rows without: all valid
+        valid = np.ones(n, np.bool_)
+    spans = []
     at = 0
     for p, g, keep in taken:
         m = int(g.shape[0])
@@ -938,15 +940,22 @@ def _merged(
         for k in names:
             src = p.arrays[k]
             arr[k][at : at + m] = src if keep is None else src[keep]
+        if valid is not None and "valid" in p.arrays:
+            valid[at : at + m] = p.arrays["valid"] if keep is None else p.arrays["valid"][keep]
+        spans.append((p, keep, at, at + m))
         at += m
     words = arr["rotations_q16"]
-    valid = arr.get("valid")
     if valid is not None and bool(valid.all()):
         valid = None
-    if "rotations" in arr:
-        rotations = arr["rotations"]
-    elif f32 or valid is not None:
-        rotations = wxyz_from_xyzw(unpack_smallest_three(words)).astype(np.float32)
+    rotations: NDArray[np.float32]
+    if f32 or valid is not None:  # float rotations read: the shards' own, else decoded
+        rotations = np.empty((n, nj, 4), np.float32)
+        for p, keep, lo, hi in spans:
+            fl = p.arrays.get("rotations")
+            if fl is None:
+                rotations[lo:hi] = wxyz_from_xyzw(unpack_smallest_three(words[lo:hi]))
+            else:
+                rotations[lo:hi] = fl if keep is None else fl[keep]
     else:
         rotations = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (n, nj, 4))
     return TickOutput(

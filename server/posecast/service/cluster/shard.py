@@ -268,6 +268,8 @@ class Shard:
         if words is None:  # (the engine's backend did not pack them)
             words = pack_wxyz(out.rotations).reshape(*out.rotations.shape[:2], 3)
         face, f32 = self.wants()
+        # rows blanked by fault isolation: q16 frames are then packed from the floats
+        f32 = f32 or (out.valid is not None and not bool(out.valid.all()))
         parts = encode_parts(
             self.id,
             self.gen,
