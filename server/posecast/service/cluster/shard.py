@@ -12,7 +12,9 @@ realizer, durability) without an HTTP listener; NATS is its only way in and out:
   errors and BML feedback go to ``P.gw.<gateway>.s.<session>``;
 * ``P.shard.<id>.table`` (request-reply): the shard's whole character table;
 * ``P.tick.<id>``: each tick's output (:func:`.bus.encode_parts`), labelled with the
-  cluster tick (:class:`.ticker.ClusterTicker`).
+  cluster tick (:class:`.ticker.ClusterTicker`): q16 rotation words always, the face,
+  eyes and float32 rotations while some gateway wants them (``P.want``, :meth:`wants`) or,
+  for the floats, on a tick with rows blanked by fault isolation.
 
 Its state store is :class:`.store.NatsStore`: the characters it owns in the directory
 (compare-and-swap), its snapshot in the object store. It heartbeats in ``P-shards``
