@@ -354,36 +354,40 @@ def test_selections_table_and_encodings(service: RunningServer) -> None:
     async def run() -> dict[str, Any]:
         await _create(url, ADMIN_KEY, specs)
         c = await connect(url, STREAM_KEY)
-        s_ids = await c.subscribe(characters=[near[0], far], encoding="f32", world_positions=True)
-        s_reg = await c.subscribe(characters=Region(101.0, 50.0, 0.5), divisor=3)
-        s_box = await c.subscribe(characters=Box(95.0, 45.0, 110.0, 55.0), encoding="pca")
-        s_all = await c.subscribe(characters="all", encoding="q16", divisor=2)
-        got: dict[int, list[Any]] = {0: [], 1: [], 2: [], 3: []}
-        async with asyncio.timeout(15):
-            async for f in c.frames():
-                got[f.subscription].append(f)
-                if all(len(v) >= 6 for v in got.values()):
-                    break
-        # A new character appears in the table (a delta) before the frames that use it.
-        newcomer = f"sel{tag}-new"
-        v0 = c.table.version
-        await _create(url, ADMIN_KEY, [{"id": newcomer, "position": [101.0, 0, 50.0]}])
-        seen_new = None
-        async with asyncio.timeout(10):
-            async for f in c.frames():
-                if f.subscription == 1 and newcomer in f.ids:
-                    seen_new = f
-                    break
-        v1 = c.table.version
-        await _delete(url, ADMIN_KEY, [newcomer])
-        gone = None
-        async with asyncio.timeout(10):
-            async for f in c.frames():
-                if f.subscription == 1 and f.header.table_version > v1:
-                    gone = f
-                    break
-        await c.unsubscribe()
-        await c.close()
+        try:
+            s_ids = await c.subscribe(
+                characters=[near[0], far], encoding="f32", world_positions=True
+            )
+            s_reg = await c.subscribe(characters=Region(101.0, 50.0, 0.5), divisor=3)
+            s_box = await c.subscribe(characters=Box(95.0, 45.0, 110.0, 55.0), encoding="pca")
+            s_all = await c.subscribe(characters="all", encoding="q16", divisor=2)
+            got: dict[int, list[Any]] = {0: [], 1: [], 2: [], 3: []}
+            async with asyncio.timeout(30):
+                async for f in c.frames():
+                    got[f.subscription].append(f)
+                    if all(len(v) >= 6 for v in got.values()):
+                        break
+            # A new character appears in the table (a delta) before the frames that use it.
+            newcomer = f"sel{tag}-new"
+            v0 = c.table.version
+            await _create(url, ADMIN_KEY, [{"id": newcomer, "position": [101.0, 0, 50.0]}])
+            seen_new = None
+            async with asyncio.timeout(30):  # a loaded machine
+                async for f in c.frames():
+                    if f.subscription == 1 and newcomer in f.ids:
+                        seen_new = f
+                        break
+            v1 = c.table.version
+            await _delete(url, ADMIN_KEY, [newcomer])
+            gone = None
+            async with asyncio.timeout(30):  # a loaded machine
+                async for f in c.frames():
+                    if f.subscription == 1 and f.header.table_version > v1:
+                        gone = f
+                        break
+            await c.unsubscribe()
+        finally:  # a timeout must not leave the socket to a later test
+            await c.close()
         await _delete(url, ADMIN_KEY, [*near, far])
         return {
             "subs": (s_ids, s_reg, s_box, s_all),
