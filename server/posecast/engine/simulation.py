@@ -174,16 +174,19 @@ class Simulation:
         if self.face is not None:
             self.face.add(slot, s, self.tick, face)
         info = CharacterInfo(char_id, slot, s, prof, name or char_id, self.tick)
-        self.characters[char_id] = info
-        self._slot_ids[slot] = char_id
+        self._enter(info)
+        return info
+
+    def _enter(self, info: CharacterInfo) -> None:
+        self.characters[info.id] = info
+        self._slot_ids[info.slot] = info.id
         if self._ids_by_slot.size < self.crowd.capacity:
             grown = np.empty(self.crowd.capacity, dtype=object)
             grown[: self._ids_by_slot.size] = self._ids_by_slot
             self._ids_by_slot = grown
-        self._ids_by_slot[slot] = char_id
+        self._ids_by_slot[info.slot] = info.id
         self._ids = None
         self.roster_version += 1
-        return info
 
     def get(self, char_id: str) -> CharacterInfo:
         try:
@@ -351,6 +354,98 @@ class Simulation:
             part = {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
             if callable(fn) and part:
                 fn(part)
+
+    # ------------------------------------------------------------------ moving one
+    def movable(self, char_id: str) -> bool:
+        """True if the character's whole state is in :meth:`export_character`: no face
+        layer (a BML face behaviour) plays on it. (Gesture layers are the realizer's:
+        the service asks it too.)"""
+        slot = self.get(char_id).slot
+        return self.face is None or self.face.layers.rows_of(slot).size == 0
+
+    def export_character(self, char_id: str) -> dict[str, NDArray[Any]]:
+        """One character's whole state as arrays, between two steps: its motion program,
+        generators, caches and last pose (``crowd.*``, ``Crowd.export_slot``), its face
+        (``face.*``), its id, name, seed, creation tick and serial, and this
+        simulation's tick (``sim.tick``). :meth:`import_character` into a simulation of
+        the same database and tick rate continues it from the next step on."""
+        info = self.get(char_id)
+        out = {f"crowd.{k}": v for k, v in self.crowd.export_slot(info.slot).items()}
+        if self.face is not None:
+            out.update({f"face.{k}": v for k, v in self.face.export_slot(info.slot).items()})
+        out.update({
+            "sim.tick": np.array(self.tick, np.int64),
+            "sim.id": np.array(info.id),
+            "sim.name": np.array(info.name),
+            "sim.seed": np.array(info.seed, np.int64),
+            "sim.created": np.array(info.created_tick, np.int64),
+            "sim.serial": np.array(str(info.meta.get("serial", ""))),
+        })  # fmt: skip
+        return out
+
+    def import_character(self, arrays: dict[str, NDArray[Any]], advance: int = 0) -> CharacterInfo:
+        """Add the character of an :meth:`export_character` (taken from another process's
+        simulation, say): its next step here is the one that would have followed the
+        export ``advance`` steps later (``advance >= 0``: it steps alone that many times
+        first, on a scratch simulation), whatever this simulation's tick.
+
+        Raises:
+            ValueError: the id exists here, ``advance < 0``;
+            engine.idle.persist.SnapshotError: another database, tick rate or format.
+        """
+        from posecast.engine.idle.persist import SnapshotError
+
+        try:
+            cid = str(np.asarray(arrays["sim.id"]))
+            name = str(np.asarray(arrays["sim.name"]))
+            seed = int(np.asarray(arrays["sim.seed"]))
+            created = int(np.asarray(arrays["sim.created"]))
+            serial = str(np.asarray(arrays["sim.serial"]))
+            int(np.asarray(arrays["sim.tick"]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise SnapshotError(f"not a character's state: {e}") from None
+        if cid in self.characters:
+            raise ValueError(f"character {cid!r} already exists")
+        if advance < 0:
+            raise ValueError(f"advance must be >= 0, got {advance}")
+        if advance:
+            arrays = self._advance(arrays, advance)
+        crowd = {k[6:]: v for k, v in arrays.items() if k.startswith("crowd.")}
+        slot = self.crowd.import_slot(crowd, self.tick)
+        if self.face is not None:
+            face = {k[5:]: v for k, v in arrays.items() if k.startswith("face.")}
+            shift = self.tick - int(np.asarray(arrays["sim.tick"]))
+            try:
+                self.face.import_slot(slot, face, shift)
+            except (KeyError, ValueError):  # exported without a face: a new one
+                self.face.add(slot, seed, self.tick)
+        prof = self.crowd.profiles[slot]
+        assert prof is not None
+        info = CharacterInfo(cid, slot, seed, prof, name, created)
+        if serial:
+            info.meta["serial"] = serial
+        self._enter(info)
+        return info
+
+    def _advance(self, arrays: dict[str, NDArray[Any]], n: int) -> dict[str, NDArray[Any]]:
+        """The character of ``arrays`` stepped alone ``n`` times (on a scratch simulation
+        kept for the next time), exported again."""
+        scratch = getattr(self, "_scratch", None)
+        if scratch is None:
+            backend, wide = self._face_args
+            scratch = Simulation(self.db, self.tick_rate, self.seed, self.library,
+                                 backend=backend, wide_vectors=wide, capacity=1,
+                                 faces=self.face is not None)  # fmt: skip
+            self._scratch = scratch
+        scratch.tick = int(np.asarray(arrays["sim.tick"]))
+        scratch.crowd.last_poses = None
+        info = scratch.import_character(arrays)
+        try:
+            for _ in range(n):
+                scratch.step()
+            return scratch.export_character(info.id)
+        finally:
+            scratch.remove_character(info.id)
 
     # ------------------------------------------------------------------ ticking
     def step(self) -> TickResult:

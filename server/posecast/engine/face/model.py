@@ -36,6 +36,7 @@ tick is the clock. Python runs per character only when it is added.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -270,6 +271,55 @@ class Face:
 
     def remove(self, slot: int) -> None:
         self.active[slot] = False
+        self.layers.remove_slot(slot)
+
+    #: Per-slot arrays of a face (``base`` has the slot on its second axis).
+    SLOT_ARRAYS = ("expressiveness", "asymmetry", "blink_scale", "base", "noise_phase",
+                   "noise_amp", "blink_start", "blink_len", "next_blink", "next_saccade",
+                   "saccade", "speaking")  # fmt: skip
+
+    def export_slot(self, slot: int) -> dict[str, NDArray[Any]]:
+        """The face of ``slot`` as arrays (its rows, its generator), for
+        :meth:`import_slot`; the face layers (BML) are not included."""
+        out = {k: np.array(getattr(self, k)[:, slot] if k == "base" else getattr(self, k)[slot],
+                           copy=True) for k in self.SLOT_ARRAYS}  # fmt: skip
+        for f in self.streams.__dataclass_fields__:
+            out[f"streams.{f}"] = np.array(getattr(self.streams, f)[slot], copy=True)
+        return out
+
+    def import_slot(self, slot: int, arrays: dict[str, NDArray[Any]], shift: int) -> None:
+        """Give ``slot`` the face of an :meth:`export_slot`, ``shift`` ticks later on this
+        face's clock than on the exporter's (its blink and saccade times and noise phases
+        move with it).
+
+        Raises:
+            KeyError: an array is missing; ValueError: one has another shape.
+        """
+        if slot >= self.capacity:
+            self._grow(slot)
+        rows = {k: np.asarray(arrays[k]) for k in self.SLOT_ARRAYS}
+        rows.update({f"streams.{f}": np.asarray(arrays[f"streams.{f}"])
+                     for f in self.streams.__dataclass_fields__})  # fmt: skip
+        for k, v in rows.items():
+            cur = getattr(self.streams, k[8:]) if k.startswith("streams.") else getattr(self, k)
+            want = cur.shape[:1] if k == "base" else cur.shape[1:]
+            if v.shape != want:
+                raise ValueError(f"face {k}: shape {v.shape}, expected {want}")
+        for k in self.SLOT_ARRAYS:
+            if k == "base":
+                self.base[:, slot] = rows[k]
+            else:
+                getattr(self, k)[slot] = rows[k]
+        for f in self.streams.__dataclass_fields__:
+            getattr(self.streams, f)[slot] = rows[f"streams.{f}"]
+        self.blink_start[slot] += shift
+        self.next_blink[slot] += shift
+        self.next_saccade[slot] += shift
+        self.noise_phase[slot] -= (
+            shift / self.tick_rate * np.asarray(_NOISE_FREQ, np.float32).astype(np.float64)
+        )
+        self.active[slot] = True
+        self.seen[slot] = np.nan
         self.layers.remove_slot(slot)
 
     # ------------------------------------------------------------------ the tick

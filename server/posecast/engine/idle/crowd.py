@@ -526,6 +526,37 @@ class Crowd:
         poses = persist.restore(self, arrays)
         self.last_poses = None if poses is None else Poses(**poses)
 
+    def export_slot(self, slot: int) -> dict[str, NDArray[Any]]:
+        """One character's whole state (``persist.export_slot``), for :meth:`import_slot`
+        into a crowd on the same database (another process's: a cluster moving it)."""
+        from posecast.engine.idle import persist
+
+        return persist.export_slot(self, slot)
+
+    def import_slot(self, arrays: dict[str, NDArray[Any]], tick: int | None = None) -> int:
+        """Add the character of an :meth:`export_slot`; returns its slot. Its next step
+        here continues its motion from the step after the exported one, whatever this
+        crowd's tick: tick numbers and the phases of its posture noise and feet's wander
+        (functions of time) are shifted to this crowd's clock (``tick``, the tick of its
+        last step; default ``last_tick``).
+
+        Raises:
+            persist.SnapshotError: another database, tick rate or format.
+        """
+        from posecast.engine.idle import persist
+
+        if tick is None:
+            tick = -1 if self.last_tick is None else self.last_tick
+        s, shift, poses = persist.import_slot(self, arrays, tick)
+        if poses is not None:
+            self.last_poses = Poses(**poses)
+        if shift:
+            dt = shift / self.tick_rate
+            freq = np.asarray(self.lib.noise_freq, np.float32).astype(np.float64)
+            self.noise_phase[s] -= dt * freq * self.params.noise_speed[s]
+            self.foot_phase[s] -= dt * FOOT_FREQ.astype(np.float64)
+        return s
+
     # ------------------------------------------------------------------ decisions
     def generator(self, slot: int) -> np.random.Generator:
         """A copy of the character's generator in its current state (``streams``)."""

@@ -216,3 +216,148 @@ def restore(crowd: Crowd, arrays: dict[str, NDArray[Any]]) -> dict[str, Any] | N
     parts["slots"].setflags(write=False)
     parts.setdefault("q16", None)
     return {"tick": int(get("poses.tick")), **parts}
+
+
+# --------------------------------------------------------------------------- one character
+#: Per-slot arrays that hold tick numbers (shifted when a character moves to a crowd
+#: whose clock reads another tick, :func:`import_slot`).
+TICK_ARRAYS = ("blend_start", "next_event")
+#: The same in the per-slot tables.
+TICK_FIELDS = (("cur", "t0"), ("prev", "t0"))
+
+
+def export_slot(crowd: Crowd, s: int) -> dict[str, NDArray[Any]]:
+    """The state of the one character in slot ``s`` as new arrays: row ``s`` of every
+    per-slot array and table (``SLOT_ARRAYS``, ``SLOT_TABLES``; each array without the
+    capacity axis), its profile (the ``profile.*`` arrays of one slot), its last output
+    pose (``pose.*``, when the last step had it) and ``tick``, the crowd's last step, for
+    :func:`import_slot` into another crowd on the same database.
+
+    Raises:
+        KeyError: no character in slot ``s``.
+    """
+    if not (0 <= s < crowd.capacity and crowd.active[s]):
+        raise KeyError(f"no character in slot {s}")
+    out: dict[str, NDArray[Any]] = {
+        "version": np.array(VERSION),
+        "num_clips": np.array(crowd.frames.clip_start.shape[0]),
+        "num_frames": np.array(crowd.frames.expmap.shape[0]),
+        "tick_rate": np.array(crowd.tick_rate),
+        "tick": np.array(-1 if crowd.last_tick is None else crowd.last_tick, np.int64),
+    }
+    for name in SLOT_ARRAYS:
+        out[name] = np.array(getattr(crowd, name)[s], copy=True)
+    for table in SLOT_TABLES:
+        t = getattr(crowd, table)
+        for f in t.__dataclass_fields__:
+            out[f"{table}.{f}"] = np.array(getattr(t, f)[s], copy=True)
+    out.update(_profile_arrays([crowd.profiles[s]]))
+    p = crowd.last_poses
+    if p is not None and s not in crowd._fresh:
+        at = int(np.searchsorted(p.slots, s))
+        if at < p.slots.size and int(p.slots[at]) == s:
+            for f in _POSES[1:]:
+                v = getattr(p, f)
+                if v is not None:
+                    out[f"pose.{f}"] = np.array(v[at], copy=True)
+    return out
+
+
+def import_slot(
+    crowd: Crowd, arrays: dict[str, NDArray[Any]], tick: int
+) -> tuple[int, int, dict[str, Any] | None]:
+    """Put the character of :func:`export_slot` into a free slot of ``crowd``, whose last
+    step was ``tick``: its next step continues the character's motion from the step after
+    the exported one. Returns ``(slot, shift, poses)``: ``shift`` the ticks its tick
+    numbers moved by (``tick`` minus the exported crowd's; the caller shifts what is a
+    function of time, ``Crowd.import_slot``: the noise phases), ``poses`` the fields of
+    the ``crowd.Poses`` that should now be ``last_poses`` (the last step's with the
+    character's last pose in), or None to keep them.
+
+    Raises:
+        SnapshotError: another format, database or tick rate, or a malformed row.
+    """
+
+    def get(name: str) -> NDArray[Any]:
+        if name not in arrays:
+            raise SnapshotError(f"the character's state has no array {name!r}")
+        return np.asarray(arrays[name])
+
+    if int(get("version")) != VERSION:
+        raise SnapshotError(f"state format {int(get('version'))}, this engine reads {VERSION}")
+    if (
+        int(get("num_clips")) != crowd.frames.clip_start.shape[0]
+        or int(get("num_frames")) != crowd.frames.expmap.shape[0]
+    ):
+        raise SnapshotError("the character's state is of another motion database")
+    if float(get("tick_rate")) != crowd.tick_rate:
+        raise SnapshotError(f"the character ran at {float(get('tick_rate')):g} Hz, this crowd "
+                            f"at {crowd.tick_rate:g} Hz")  # fmt: skip
+    profiles = _profiles_of(arrays, 1)
+    if len(profiles) != 1 or profiles[0] is None:
+        raise SnapshotError("the character's state has no profile")
+    rows: dict[str, NDArray[Any]] = {}
+    for name in SLOT_ARRAYS:
+        a, cur = get(name), getattr(crowd, name)
+        if a.shape != cur.shape[1:]:
+            raise SnapshotError(f"{name}: shape {a.shape}, expected {cur.shape[1:]}")
+        rows[name] = a
+    for table in SLOT_TABLES:
+        t = getattr(crowd, table)
+        for f in t.__dataclass_fields__:
+            a, cur = get(f"{table}.{f}"), getattr(t, f)
+            if a.shape != cur.shape[1:]:
+                raise SnapshotError(f"{table}.{f}: shape {a.shape}, expected {cur.shape[1:]}")
+            rows[f"{table}.{f}"] = a
+    if not bool(rows["active"]):
+        raise SnapshotError("the character's state is of an empty slot")
+    free = np.flatnonzero(~crowd.active)
+    if free.size == 0:
+        crowd._grow()
+        free = np.flatnonzero(~crowd.active)
+    s = int(free[0])
+    shift = int(tick) - int(get("tick"))
+    for name in SLOT_ARRAYS:
+        getattr(crowd, name)[s] = rows[name]
+    for table in SLOT_TABLES:
+        t = getattr(crowd, table)
+        for f in t.__dataclass_fields__:
+            getattr(t, f)[s] = rows[f"{table}.{f}"]
+    for name in TICK_ARRAYS:
+        getattr(crowd, name)[s] += shift
+    for table, f in TICK_FIELDS:
+        getattr(getattr(crowd, table), f)[s] += shift
+    prof = profiles[0]
+    crowd.profiles[s] = prof
+    crowd.clip_masks[s] = None
+    crowd.mask_row[s] = 0
+    if prof.performers:
+        mask = np.isin(np.asarray(crowd.db.clip_performers), list(prof.performers))
+        crowd.clip_masks[s] = mask
+        crowd.mask_row[s] = crowd._pools.row_of(mask[crowd.lib.decisions.clips])
+    elif prof.one_performer and crowd.home[s] >= 0:
+        mask = crowd.lib.decisions.clip_performer == crowd.home[s]
+        crowd.clip_masks[s] = mask
+        crowd.mask_row[s] = crowd._pools.row_of(mask[crowd.lib.decisions.clips])
+    crowd.settled[s] = False
+    crowd._all_settled = False
+    crowd._fresh.discard(s)
+    crowd._relayout()
+    p = crowd.last_poses
+    if all(f"pose.{f}" in arrays for f in ("root_pos", "rotations", "expmap", "feet")):
+        # its last pose joins the last step's (what the next step's decisions compare with)
+        parts: dict[str, Any] = {}
+        if p is None:
+            parts = {"tick": int(tick), "slots": np.array([s], np.int64)}
+            for f in _POSES[1:]:
+                row = arrays.get(f"pose.{f}")
+                parts[f] = None if row is None else np.asarray(row)[None].copy()
+        else:
+            at = int(np.searchsorted(p.slots, s))
+            parts = {"tick": p.tick, "slots": np.insert(np.asarray(p.slots), at, s)}
+            for f in _POSES[1:]:
+                v, row = getattr(p, f), arrays.get(f"pose.{f}")
+                parts[f] = None if v is None or row is None else np.insert(v, at, row, axis=0)
+        parts["slots"].setflags(write=False)
+        return s, shift, parts
+    return s, shift, None
