@@ -11,6 +11,7 @@ The tests of this module share one cluster and run in order (the failures come l
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import time
 from collections.abc import Iterator
@@ -468,22 +469,140 @@ def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster) -> None:
     assert claimed and 'posecast_cluster_shard_step_seconds{shard="s1"}' in metrics
 
 
-def test_new_shard_then_sigterm_hands_over(cluster: Cluster) -> None:
-    g1 = cluster.urls[0]
-    cluster.add_shard("s3").ready()
-    _wait(lambda: any(s["id"] == "s3" and s["alive"] for s in _health(g1)["shards"]), 30.0,
-          "shard s3 alive")  # fmt: skip
+def _angles(q0: Any, q1: Any) -> Any:
+    """``(..., J)`` radians between unit quaternions ``q0, q1 (..., J, 4)``."""
+    d = np.abs(np.sum(np.asarray(q0, np.float64) * np.asarray(q1, np.float64), axis=-1))
+    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+
+
+def test_a_new_shard_fills_up_without_a_jump_then_sigterm_hands_over(
+    cluster: Cluster,
+) -> None:
+    """A shard joins: characters move to it gradually (rebalancing), each keeps its table
+    index and its motion goes on without a jump (its whole state moves); then the old
+    shard stops (SIGTERM) and hands the rest over."""
+    g1 = cluster.urls[0]  # (g2 was killed)
+    with httpx.Client(headers=H, timeout=30) as h:
+        for i in range(14):
+            assert h.post(f"{g1}/v1/characters", json={"id": f"rb{i:02d}"}).status_code == 201
+        # a finished block's feedback moves with its character
+        r = h.post(f"{g1}/v1/characters/rb00/bml", content=XML.format(b="before-move"),
+                   headers={"content-type": "application/xml"})  # fmt: skip
+        assert r.status_code == 202, r.text
+        r = h.get(f"{g1}/v1/characters/rb00/bml/before-move", params={"wait": 15})
+        assert r.json()["done"], r.text
+        feedback_before = r.json()["feedback"]
+    before = _directory(cluster)
+    assert set(before.values()) == {"s1"}, before  # (s2 was killed)
+    n = len(before)
+
+    async def watch(seconds: float) -> list[Any]:
+        client = await connect(g1, STREAM)
+        frames: list[Any] = []
+        try:
+            await client.subscribe("all", encoding="f32")
+            t_end = time.monotonic() + seconds
+            async for f in client.frames(timeout=10.0):
+                frames.append((f.ids, f.indices.copy(), f.rotations.copy(),
+                               f.root_positions.copy(), f.frame_number))  # fmt: skip
+                if time.monotonic() > t_end:
+                    break
+        finally:
+            await client.close()
+        return frames
+
+    order: list[str] = []  # the characters as the directory names s3 their owner
+
+    async def follow(seconds: float) -> None:
+        import nats
+
+        nc = await nats.connect(cluster.nats.url)
+        try:
+            kv = await nc.jetstream().key_value("posecast-directory")
+            w = await kv.watch(">", include_history=False)
+            t_end = time.monotonic() + seconds
+            while time.monotonic() < t_end:
+                try:
+                    e = await w.updates(timeout=0.5)
+                except Exception:
+                    continue
+                if e is not None and e.value and json.loads(e.value)["shard"] == "s3":
+                    cid = e.key.replace("=2E", ".").replace("=3A", ":")
+                    if cid not in order:
+                        order.append(cid)
+            await w.stop()
+        finally:
+            await nc.close()
+
+    async def run() -> list[Any]:
+        task = asyncio.create_task(watch(16.0))
+        dir_task = asyncio.create_task(follow(16.0))
+        await asyncio.sleep(1.0)
+        await asyncio.to_thread(lambda: cluster.add_shard("s3").ready())
+        await dir_task
+        return await task
+
+    frames = asyncio.run(run())
+    after = _directory(cluster)
+    moved = sorted(c for c in after if after[c] == "s3" and before.get(c) == "s1")
+    assert len(moved) >= n // 2 - 1, (len(moved), n, after)  # about half, gradually
+    assert sum(1 for v in after.values() if v == "s1") >= n // 2 - 1
+    assert order[: len(moved)] and set(order) >= set(moved), (order, moved)
+    stayed = sorted(c for c in after if after[c] == "s1" and before.get(c) == "s1")
+    # no frame without a character but for a shard late for that tick (its characters
+    # all absent): where s1's are all in, the absent ones are those on s3 then, which
+    # are the first k to move, for some k
+    prefixes = [set(order[:k]) for k in range(len(order) + 1)]
+    for ids, _idx, _r, _p, fn in frames[5:]:
+        absent = set(before) - set(ids)
+        if absent & set(stayed):
+            continue  # s1 late for this tick (a new process starting shares 2 cores)
+        assert absent in prefixes, (fn, sorted(absent), order)
+    # every character at one index throughout: no table change for the clients
+    index = {c: {int(i) for ids, idx, *_ in frames for c2, i in zip(ids, idx, strict=True)
+                 if c2 == c} for c in moved}  # fmt: skip
+    assert all(len(v) == 1 for v in index.values()), index
+
+    # no jump: the largest joint turn from one frame to the next of a moved character is
+    # no larger than those of the characters that stayed
+    def steps(cids: list[str]) -> Any:
+        out = []
+        for (ia, _x, ra, pa, fa), (ib, _y, rb, pb, fb) in itertools.pairwise(frames):
+            if fb != fa + 1:
+                continue
+            for c in cids:
+                if c in ia and c in ib:
+                    a, b = ia.index(c), ib.index(c)
+                    out.append((float(_angles(ra[a], rb[b]).max()),
+                                float(np.abs(pa[a] - pb[b]).max())))  # fmt: skip
+        return np.asarray(out)
+
+    sm, ss = steps(moved), steps(stayed)
+    assert sm.size and ss.size
+    assert sm[:, 0].max() <= max(0.05, 1.5 * ss[:, 0].max()), (sm[:, 0].max(), ss[:, 0].max())
+    assert sm[:, 1].max() <= max(0.01, 1.5 * ss[:, 1].max()), (sm[:, 1].max(), ss[:, 1].max())
+    with httpx.Client(headers=H, timeout=30) as h:
+        if "rb00" in moved:  # its feedback came along
+            r = h.get(f"{g1}/v1/characters/rb00/bml/before-move")
+            assert r.status_code == 200 and r.json()["feedback"] == feedback_before
+        c = moved[0]
+        r = h.post(f"{g1}/v1/characters/{c}/bml", content=XML.format(b="after-move"),
+                   headers={"content-type": "application/xml"})  # fmt: skip
+        assert r.status_code == 202, r.text
+        r = h.get(f"{g1}/v1/characters/{c}/bml/after-move", params={"wait": 15})
+        assert r.json()["done"], r.text
+        r = h.put(f"{g1}/v1/characters/{c}/emotion", json={"evaluation": 0.3, "activation": 0})
+        assert r.status_code == 200, r.text
+    hb = {s["id"]: s for s in _health(g1)["shards"]}
+    assert hb["s3"]["alive"] and hb["s3"]["characters"] == len(moved) + 0
     with httpx.Client(headers=H, timeout=30) as h:  # new characters go to the emptiest shard
         assert h.post(f"{g1}/v1/characters", json={"id": "on-s3"}).status_code == 201
-    assert _directory(cluster)["on-s3"] == "s3"
     before = _directory(cluster)
-    on_s1 = sorted(c for c, s in before.items() if s == "s1")
-    assert on_s1
     t0 = time.monotonic()
     assert cluster.shards["s1"].stop() == 0  # SIGTERM: a clean stop
     took = _wait(lambda: set(_directory(cluster).values()) == {"s3"}, 10.0, "s1 handed over")
-    frames = asyncio.run(_frames(g1, 3, characters="all"))
-    assert set(frames[-1].ids) == set(before)
+    frames2 = asyncio.run(_frames(g1, 3, characters="all"))
+    assert set(frames2[-1].ids) == set(before)
     assert time.monotonic() - t0 < 30.0 and took < 3.0, took
 
 
@@ -493,7 +612,8 @@ def test_nats_restart_keeps_the_store(cluster: Cluster) -> None:
     cluster.nats.stop()
     time.sleep(1.0)
     cluster.nats.start()  # same port, same store directory
-    assert _directory(cluster) == before
+    # (JetStream recovers its streams from the store a moment after the port opens)
+    _wait(lambda: _directory(cluster) == before, 15.0, "the directory read back whole")
     # the processes reconnect: frames flow again with every character, and writes work
     _wait(lambda: all(s["alive"] for s in _health(g1)["shards"] if s["id"] == "s3"),
           20.0, "shard s3 alive again")  # fmt: skip

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from typing import Any
 
@@ -180,6 +181,15 @@ def register(sub: Any) -> None:
         help="an engine shard's id (default: random; "
         "give a fixed one to restart a shard as itself)",
     )
+    c.add_argument(
+        "--rebalance-rate",
+        type=float,
+        default=None,
+        metavar="N",
+        help="an engine shard holding more than its share of the cluster's characters "
+        "hands at most N a second to the emptiest shard, whole state and all "
+        "(default 20; 0: never)",
+    )
     c.add_argument("--nats-creds", metavar="FILE", help="NATS credentials file (JWT + NKey)")
     c.add_argument("--nats-tls-ca", metavar="FILE", help="CA file to verify a tls:// server")
     c.add_argument(
@@ -270,8 +280,16 @@ def cluster_options(args: argparse.Namespace) -> Any:
     from ..service.cluster.bus import BusOptions, check_prefix, check_shard_id
 
     if args.nats is None:
-        if args.role or args.shard_id or args.nats_creds or args.nats_tls_ca:
-            raise ValueError("--role, --shard-id, --nats-creds and --nats-tls-ca need --nats")
+        if (
+            args.role
+            or args.shard_id
+            or args.nats_creds
+            or args.nats_tls_ca
+            or (args.rebalance_rate is not None)
+        ):
+            raise ValueError(
+                "--role, --shard-id, --rebalance-rate, --nats-creds and --nats-tls-ca need --nats"
+            )
         return None
     if args.role is None:
         raise ValueError("--nats needs --role engine or --role gateway")
@@ -279,6 +297,11 @@ def cluster_options(args: argparse.Namespace) -> Any:
         if args.role != "engine":
             raise ValueError("--shard-id is for --role engine")
         check_shard_id(args.shard_id)
+    if args.rebalance_rate is not None:
+        if args.role != "engine":
+            raise ValueError("--rebalance-rate is for --role engine")
+        if not (math.isfinite(args.rebalance_rate) and 0 <= args.rebalance_rate <= 10_000):
+            raise ValueError(f"--rebalance-rate must be in [0, 10000], got {args.rebalance_rate}")
     for f in (args.nats_creds, args.nats_tls_ca):
         if f is not None:
             with open(f, "rb") as fh:  # OSError (missing, unreadable) names the file
@@ -294,9 +317,10 @@ def run(args: argparse.Namespace) -> int:
         settings = load_settings(args.config, **overrides_from(args))
         cluster = cluster_options(args)
         if cluster is not None and args.role == "engine":
-            from ..service.cluster.shard import run_shard
+            from ..service.cluster.shard import REBALANCE_RATE, run_shard
 
-            return run_shard(settings, cluster, args.shard_id)
+            rate = REBALANCE_RATE if args.rebalance_rate is None else args.rebalance_rate
+            return run_shard(settings, cluster, args.shard_id, rate)
         return serve(settings, cluster)
     except ValidationError as e:
         print(f"posecast serve: error: {describe_validation(e.errors())}", file=sys.stderr)

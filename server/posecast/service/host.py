@@ -228,6 +228,19 @@ class EngineHost:
         """Add a character at the next tick; the future gets its table index."""
         return self.call(lambda sim: self._add(sim, spec))
 
+    def import_character(
+        self, arrays: dict[str, Any], advance: Callable[[], int] = lambda: 0
+    ) -> asyncio.Future[int]:
+        """Add the character of a ``Simulation.export_character`` at the next tick (its
+        motion continues, ``advance()`` steps on: called then, in the tick's thread);
+        the future gets its table index."""
+
+        def run(sim: Simulation) -> int:
+            info = sim.import_character(arrays, advance=advance())
+            return self._enter(info.id, info.name, info.slot)
+
+        return self.call(run)
+
     def remove_character(self, char_id: str) -> asyncio.Future[int]:
         """Remove a character at the next tick; the future gets its former table index."""
         return self.call(lambda sim: self._remove(sim, char_id))

@@ -418,16 +418,15 @@ class Gateway:
         the owner's copy in if this gateway has seen it."""
         held = self.owner_in_table.get(cid)
         if held is not None and held != shard:
+            # fence the old shard's copy; the character keeps its index (no table change
+            # for the clients) and has no row until the new owner's copy is seen
             sv = self.shards[held]
             local = sv.local_of.get(cid)
             if local is not None:
                 sv.set_global(local, -1)
-            self.table.remove(cid)
-            del self.owner_in_table[cid]
-        if cid not in self.owner_in_table:
-            sv2 = self.shards.get(shard)
-            if sv2 is not None and cid in sv2.local_of and not sv2.resyncing:
-                self._admit(sv2, sv2.local_of[cid], cid, sv2.ids[sv2.local_of[cid]][1])
+        sv2 = self.shards.get(shard)
+        if held != shard and sv2 is not None and cid in sv2.local_of and not sv2.resyncing:
+            self._admit(sv2, sv2.local_of[cid], cid, sv2.ids[sv2.local_of[cid]][1])
 
     def _admit(self, sv: ShardView, local: int, cid: str, name: str) -> None:
         owner = self.owner(cid)
@@ -435,15 +434,21 @@ class Gateway:
             sv.set_global(local, -1)  # fenced: the directory names another shard
             return
         held = self.owner_in_table.get(cid)
-        if held is not None and held != sv.id:  # (directory not seen yet): the newest wins
+        g = self.table.index_of.get(cid)
+        if held is not None and held != sv.id:
+            # moved here (rebalancing, failover), or the directory is not seen yet (the
+            # newest copy wins): the old copy is fenced, the index stays
             other = self.shards[held]
             if cid in other.local_of:
                 other.set_global(other.local_of[cid], -1)
+            if g is not None and self.table.names.get(cid) != name:
+                self.table.remove(cid)
+                g = None
+        elif held == sv.id:  # the same shard again (a new creation of the id)
             self.table.remove(cid)
-            del self.owner_in_table[cid]
-        elif held == sv.id:
-            self.table.remove(cid)
-        g = self.table.add(cid, name)
+            g = None
+        if g is None:
+            g = self.table.add(cid, name)
         self.owner_in_table[cid] = sv.id
         sv.set_global(local, g)
 
@@ -859,7 +864,7 @@ class Gateway:
                     session.send(fb)
             raise unknown
         self.sessions[session.id] = session
-        data = {"gw": self.id, "sid": session.id, "fmt": session.fmt, "d": raw}
+        data = {"gw": self.id, "sid": session.id, "fmt": session.fmt, "d": raw, "c": char}
         self._spawn(
             self.nc.publish(
                 self.opts.subject("shard", shard, "socket"), msgpack.packb(data, use_bin_type=True)

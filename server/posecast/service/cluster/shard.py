@@ -24,6 +24,16 @@ survivor per character; the claim is a compare-and-swap of the directory entry, 
 survivors never both win) and adds them from their durable spec (profile, emotion,
 position, heading, level of detail, seed, name). A character whose entry names another
 shard (it was claimed while this shard was unreachable) is removed here at once.
+
+**Rebalancing** (README "Running a cluster"): a shard above its share of the cluster's
+characters hands some, at most ``rebalance_rate`` a second, to the emptiest shard, each
+whole: its engine state (``Simulation.export_character``, between two ticks) goes to
+``P.shard.<id>.adopt``; the receiver steps it on alone for the cluster ticks the transfer
+took (``import_character(advance=...)``), adds it, publishes one tick with it, then takes
+the directory entry by compare-and-swap on the revision the sender read (undone if that
+fails). The sender refuses changes to it meanwhile (503, retry) and keeps stepping it for
+``MOVE_GRACE`` s after the entry moved, so that every gateway reads the new owner (and
+moves the character's table index to the new owner's row) before the old table drops it.
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ import asyncio
 import hashlib
 import json
 import logging
+import math
 import signal
 import sys
 import time
@@ -51,6 +62,9 @@ from posecast_protocol.wire import Format
 
 from ..app import create_app
 from ..auth import AuthError, Principal
+from ..characters import CharacterRecord
+from ..control import BlockRecord
+from ..durable import decode_snapshot, encode_snapshot, spec_of
 from ..errors import ApiError
 from ..host import TickOutput
 from ..settings import Scope, Settings
@@ -79,6 +93,15 @@ log = logging.getLogger("posecast.cluster.shard")
 GATEWAY_PRINCIPAL = Principal("gateway", frozenset(Scope))
 #: Seconds between two passes of the claim loop.
 CLAIM_SECONDS = 0.25
+#: Seconds between two passes of the rebalancing loop.
+REBALANCE_SECONDS = 1.0
+#: Default characters a shard hands over per second while it holds more than its share.
+REBALANCE_RATE = 20.0
+#: Seconds a shard keeps stepping (unseen: the gateways fence it) a character it handed
+#: over, so that every gateway reads the directory's new owner before its table drops it.
+MOVE_GRACE = 0.5
+#: Seconds a handover may take, from the export to the new owner's answer.
+MOVE_TIMEOUT = 5.0
 
 
 class Lifespan:
@@ -138,9 +161,10 @@ class RemoteSession(SessionBase):
     def close(self, code: ErrorCode, reason: str, ws_code: int) -> asyncio.Task[None]:
         return asyncio.get_running_loop().create_task(asyncio.sleep(0))
 
-    def run(self, data: str | bytes) -> None:
+    def run(self, data: str | bytes, busy: str | None = None) -> None:
         """Handle one client message (parsed again here: the gateway only read its
-        character), answering every failure as the single process does."""
+        character), answering every failure as the single process does; ``busy``: refuse
+        it with that message (its character is being handed to another shard)."""
         lim = self.state.settings.limits
         try:
             parsed = parse_client_message(data, max_bytes=lim.max_ws_message_bytes)
@@ -148,6 +172,9 @@ class RemoteSession(SessionBase):
             self.error(e.code, e.message, e.request_id)
             return
         rid = getattr(parsed, "request_id", None)
+        if busy is not None:
+            self.error(ErrorCode.ENGINE_UNAVAILABLE, busy, rid)
+            return
         try:
             self.handle(parsed)
         except ProtocolError as e:
@@ -190,7 +217,11 @@ class Shard:
         opts: BusOptions,
         shard_id: str | None = None,
         database: Any = None,
+        rebalance_rate: float = REBALANCE_RATE,
     ) -> None:
+        if not (math.isfinite(rebalance_rate) and rebalance_rate >= 0):
+            raise ValueError(f"rebalance_rate must be >= 0, got {rebalance_rate}")
+        self.rebalance_rate = rebalance_rate
         self.settings = settings
         self.opts = opts
         self.id = shard_id or uuid.uuid4().hex[:8]
@@ -210,6 +241,15 @@ class Shard:
         #: What the gateways want beyond q16 bodies: gateway id -> (monotonic time of
         #: the wish, face channel, float rotations).
         self.wishes: dict[str, tuple[float, bool, bool]] = {}
+        #: Characters being handed over (inputs refused meanwhile), and those handed
+        #: over whose directory entry names the new owner: id -> that shard.
+        self.moving: set[str] = set()
+        self.moved_out: dict[str, str] = {}
+        self.moved = 0  # characters handed to other shards
+        self.adopted = 0  # characters taken from other shards (rebalancing)
+        #: The cluster tick of the last step and a wake-up for each one.
+        self.last_tick: int | None = None
+        self._stepped = asyncio.Event()
 
     # ------------------------------------------------------------------ wiring
     def publish(self, subject: str, data: bytes) -> None:
@@ -258,6 +298,8 @@ class Shard:
     def _publish_tick(self, out: TickOutput) -> None:
         self.steps.append(out.step_seconds)
         tick = tick_of(self.clock, out.timestamp)
+        self.last_tick = tick
+        self._stepped.set()
         d = out.table_delta
         delta = None
         if d is not None:
@@ -344,6 +386,9 @@ class Shard:
             await self.nc.subscribe(
                 self.opts.subject("shard", self.id, "table"), cb=self._on_table
             ),
+            await self.nc.subscribe(
+                self.opts.subject("shard", self.id, "adopt"), cb=self._on_adopt
+            ),
             await self.nc.subscribe(self.opts.subject("want"), cb=self._on_want),
         ]
         # heartbeats from the store's thread: a tick or a burst of requests that holds
@@ -353,6 +398,7 @@ class Shard:
             self._spawn(self._watch_shards()),
             self._spawn(self._watch_directory()),
             self._spawn(self._claims()),
+            self._spawn(self._rebalance()),
         ]
         print(
             f"posecast: engine shard {self.id} on {self.opts.url} "
@@ -383,9 +429,28 @@ class Shard:
     async def _on_http(self, msg: Any) -> None:
         self._spawn(self._http(msg))
 
+    def _busy(self, cid: str | None) -> str | None:
+        """Why a change to ``cid`` is refused now (None: it is not)."""
+        if cid is None or (cid not in self.moving and cid not in self.moved_out):
+            return None
+        return (f"character {cid!r} is being moved to another engine shard; send the "
+                "request again")  # fmt: skip
+
     async def _http(self, msg: Any) -> None:
         try:
             req = msgpack.unpackb(msg.data, raw=False)
+            path = str(req["p"])
+            busy = None
+            if str(req["m"]) != "GET" and path.startswith("/v1/characters/"):
+                busy = self._busy(path.split("?")[0].split("/")[3])
+            if busy is not None:
+                body = json.dumps(
+                    {"error": {"code": ErrorCode.ENGINE_UNAVAILABLE.value, "message": busy}}
+                ).encode()
+                out = {"s": 503, "h": [["content-type", "application/json"],
+                                       ["retry-after", "1"]], "b": body}  # fmt: skip
+                await msg.respond(msgpack.packb(out, use_bin_type=True))
+                return
             headers = [(str(k), str(v)) for k, v in req.get("h", [])]
             r = await self.http.request(
                 str(req["m"]), str(req["p"]), headers=headers, content=bytes(req.get("b") or b"")
@@ -406,10 +471,11 @@ class Shard:
             fmt: Format = "msgpack" if m["fmt"] == "msgpack" else "json"
             data = m["d"]
             sess = RemoteSession(self, self.st, str(m["gw"]), str(m["sid"]), fmt)
+            char = m.get("c")
         except Exception as e:
             log.warning("shard %s: a malformed socket message: %s", self.id, e)
             return
-        sess.run(data)
+        sess.run(data, self._busy(None if char is None else str(char)))
 
     async def _on_table(self, msg: Any) -> None:
         assert self.st is not None
@@ -436,6 +502,8 @@ class Shard:
                 "lost": self.lost,
                 "step_p50": float(np.median(steps)) if steps else None,
                 "skipped": st.ticker.skipped,
+                "moved": self.moved,
+                "adopted": self.adopted,
             }
         )
 
@@ -472,6 +540,11 @@ class Shard:
         self._restart_dir.set()
         log.warning("shard %s: reconnected to NATS", self.id)
 
+    def owner_of(self, cid: str) -> str | None:
+        """The shard the directory (as last watched) names for ``cid``."""
+        d = self.directory.get(cid)
+        return None if d is None else d[1].get("shard")
+
     def alive(self) -> list[str]:
         now = time.monotonic()
         return sorted({p.id for p in self.peers.values() if now - p.seen < DEAD_AFTER} | {self.id})
@@ -491,21 +564,38 @@ class Shard:
             self.directory.pop(cid, None)
             return
         self.directory[cid] = (rev, value)
-        if value.get("shard") != self.id:
-            self._fence(cid)
+        owner = value.get("shard")
+        if owner != self.id:
+            if self.moved_out.get(cid) == owner:  # handed over: the gateways read it first
+                asyncio.get_running_loop().call_later(MOVE_GRACE, self._handed_over, cid)
+            else:
+                self._fence(cid)
+
+    def _handed_over(self, cid: str) -> None:
+        if self.moved_out.pop(cid, None) is not None:
+            self._drop(cid)
 
     def _fence(self, cid: str) -> None:
         """Another shard owns ``cid`` now: remove it here without touching the store."""
+        self.moved_out.pop(cid, None)
+        if self._drop(cid):
+            self.lost += 1
+            log.warning(
+                "shard %s: character %r is placed on another shard now; removed here",
+                self.id,
+                cid,
+            )
+
+    def _drop(self, cid: str) -> bool:
+        """Remove ``cid`` from this shard's roster and engine, not from the store (the
+        directory entry is another shard's); False if it was not here."""
         st = self.st
         if st is None or cid not in st.roster.records:
-            return
+            return False
         rec = st.roster.records.pop(cid)
         rec.on_change = None
         st.host.remove_character(cid)
-        self.lost += 1
-        log.warning(
-            "shard %s: character %r is placed on another shard now; removed here", self.id, cid
-        )
+        return True
 
     # ------------------------------------------------------------------ failover
     async def _claims(self) -> None:
@@ -574,6 +664,164 @@ class Shard:
         self.claimed += 1
         log.info("shard %s: took over character %r from shard %r", self.id, cid, value.get("shard"))
 
+    # ------------------------------------------------------------------ rebalancing
+    async def _rebalance(self) -> None:
+        """Every ``REBALANCE_SECONDS``: while this shard holds more than its share of the
+        cluster's characters (the directory's count over the alive shards, rounded up), hand
+        some, at most ``rebalance_rate`` a second, to the shard that holds the fewest (below
+        its share): a new shard fills up gradually, and nothing moves back and forth."""
+        while True:
+            await asyncio.sleep(REBALANCE_SECONDS)
+            if self.rebalance_rate <= 0 or time.monotonic() - self.started < 2 * DEAD_AFTER:
+                continue
+            try:
+                await self._rebalance_pass()
+            except Exception:
+                log.exception("shard %s: rebalancing failed", self.id)
+
+    async def _rebalance_pass(self) -> None:
+        alive = self.alive()
+        if len(alive) < 2 or self.st is None:
+            return
+        counts = dict.fromkeys(alive, 0)
+        mine: list[str] = []
+        for cid, (_rev, v) in self.directory.items():
+            owner = v.get("shard")
+            if v.get("spec") is None or owner not in counts:
+                continue
+            counts[owner] += 1
+            if owner == self.id and cid in self.st.roster.records:
+                mine.append(cid)
+        share = math.ceil(sum(counts.values()) / len(alive))
+        per_pass = max(1, round(self.rebalance_rate * REBALANCE_SECONDS))
+        budget = min(counts[self.id] - share, per_pass)
+        if budget <= 0:
+            return
+        busy = self.moving | set(self.moved_out) | self._claiming
+        t0 = time.monotonic()
+        for cid in sorted(mine):
+            if budget <= 0 or time.monotonic() - t0 > REBALANCE_SECONDS:
+                break
+            target = min((s for s in alive if s != self.id), key=lambda s: (counts[s], s))
+            if counts[target] >= share:
+                break
+            if cid in busy:
+                continue
+            if await self._move(cid, target):
+                counts[target] += 1
+                counts[self.id] -= 1
+                budget -= 1
+
+    async def _move(self, cid: str, target: str) -> bool:
+        """Hand ``cid`` to shard ``target`` (see the module docstring); False if it could
+        not move now (a gesture plays on it, it changed meanwhile, the target refused)."""
+        st = self.st
+        assert st is not None
+        got = self.directory.get(cid)
+        if got is None or got[1].get("spec") is None or got[1].get("shard") != self.id:
+            return False
+        rev, value = got
+        realizer = st.realizer
+
+        def export(sim: Any) -> tuple[dict[str, Any], int] | None:
+            if cid not in sim.characters or not sim.movable(cid):
+                return None
+            if realizer is not None:
+                lay = realizer.layers.a
+                if realizer.active_blocks(cid) or bool(
+                    (lay["used"] & (lay["slot"] == sim.get(cid).slot)).any()
+                ):
+                    return None  # a gesture plays: later
+            return sim.export_character(cid), -1 if self.last_tick is None else self.last_tick
+
+        self.moving.add(cid)
+        try:
+            out = await st.host.call(export)
+            if out is None:
+                return False
+            arrays, tick = out
+            blocks = [[r.block_id, r.tick, r.feedback] for (c, _b), r in st.control.blocks.items()
+                      if c == cid and r.done]  # fmt: skip
+            payload = msgpack.packb(
+                {"id": cid, "rev": rev, "spec": value["spec"], "from": self.id, "tick": tick,
+                 "state": encode_snapshot(arrays), "blocks": blocks},
+                use_bin_type=True,
+            )  # fmt: skip
+            self.moved_out[cid] = target  # (the directory may name it before the answer comes)
+            try:
+                r = await self.nc.request(
+                    self.opts.subject("shard", target, "adopt"), payload, timeout=MOVE_TIMEOUT
+                )
+                ans = loads(r.data)
+            except Exception as e:
+                ans = {"ok": False, "why": f"{type(e).__name__}: {e}"}
+            if ans.get("ok"):
+                self.moved += 1
+                log.info("shard %s: handed character %r to shard %s", self.id, cid, target)
+                return True
+            if self.owner_of(cid) != target:
+                self.moved_out.pop(cid, None)
+            log.info("shard %s: character %r stays (shard %s: %s)", self.id, cid, target,
+                     ans.get("why"))  # fmt: skip
+            return False
+        finally:
+            self.moving.discard(cid)
+
+    async def _on_adopt(self, msg: Any) -> None:
+        self._spawn(self._adopt(msg))
+
+    async def _adopt(self, msg: Any) -> None:
+        try:
+            ok, why = await self._take(msgpack.unpackb(msg.data, raw=False))
+        except Exception as e:
+            log.exception("shard %s: a character handed over could not be taken", self.id)
+            ok, why = False, f"{type(e).__name__}: {e}"
+        await msg.respond(dumps({"ok": ok, "why": why}))
+
+    async def _take(self, m: dict[str, Any]) -> tuple[bool, str]:
+        """Take a character another shard hands over: its state into the engine, then the
+        directory entry (compare-and-swap on the revision the sender read) once a tick with
+        it has been published; on a lost swap it is removed again."""
+        import nats.js.errors as jse
+
+        st = self.st
+        assert st is not None
+        cid, rev, spec_d, tick = str(m["id"]), int(m["rev"]), dict(m["spec"]), int(m["tick"])
+        if cid in st.roster.records:
+            return False, "the character is here already"
+        if len(st.roster.records) >= st.roster.max_characters:
+            return False, "this shard holds its maximum of characters"
+        spec = spec_of(spec_d)
+        arrays = decode_snapshot(bytes(m["state"]))
+
+        def advance() -> int:  # (in the tick's thread: the cluster ticks since the export)
+            return 0 if self.last_tick is None or tick < 0 else max(0, self.last_tick - tick)
+
+        index = await st.host.import_character(arrays, advance)
+        rec = CharacterRecord(spec, int(spec_d.get("created_tick", 0)), index)
+        st.roster.adopt(rec)
+        for bid, t, feedback in m.get("blocks") or []:
+            b = BlockRecord(cid, str(bid), int(t))
+            b.feedback = list(feedback)
+            b.done = True
+            st.control.keep(b)
+        self._stepped.clear()
+        try:  # a tick with it out first: the gateways then have its row when the entry moves
+            await asyncio.wait_for(self._stepped.wait(), MOVE_TIMEOUT / 2)
+        except TimeoutError:
+            pass
+        try:
+            await self.kv_dir.update(
+                key_of(cid), dumps({"shard": self.id, "spec": spec_d}), last=rev
+            )
+        except jse.KeyWrongLastSequenceError:
+            self._drop(cid)
+            st.control.forget_character(cid)
+            return False, "the character changed while it was handed over"
+        self.adopted += 1
+        log.info("shard %s: took character %r from shard %s", self.id, cid, m.get("from"))
+        return True, ""
+
 
 def _signal_event() -> asyncio.Event:
     ev = asyncio.Event()
@@ -583,7 +831,12 @@ def _signal_event() -> asyncio.Event:
     return ev
 
 
-def run_shard(settings: Settings, opts: BusOptions, shard_id: str | None) -> int:
+def run_shard(
+    settings: Settings,
+    opts: BusOptions,
+    shard_id: str | None,
+    rebalance_rate: float = REBALANCE_RATE,
+) -> int:
     """``posecast serve --role engine``: run a shard until SIGINT/SIGTERM."""
     try:
         import uvloop
@@ -592,7 +845,7 @@ def run_shard(settings: Settings, opts: BusOptions, shard_id: str | None) -> int
     except ImportError:
         pass
     try:
-        asyncio.run(Shard(settings, opts, shard_id).run())
+        asyncio.run(Shard(settings, opts, shard_id, rebalance_rate=rebalance_rate).run())
     except ConnectionError as e:
         print(f"posecast serve: error: {e}", file=sys.stderr)
         return 2
