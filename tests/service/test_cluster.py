@@ -225,16 +225,67 @@ def test_routing_of_every_operation(cluster: Cluster) -> None:
         r = httpx.post(f"{g1}/v1/characters", json={}, headers={"X-API-Key": STREAM})
         assert r.status_code == 403 and r.json()["error"]["code"] == "forbidden"
         assert httpx.get(f"{g1}/v1/characters/{a}").status_code == 401
-        # what lives on one process only is refused plainly, not answered wrongly
-        for path in ("/v1/recordings", "/v1/vmc", "/v1/scene/points"):
-            r = h.get(f"{g1}{path}")
-            assert r.status_code == 503 and "cluster gateway" in r.json()["error"]["message"]
         # delete, on the owner, through either gateway
         r = h.post(f"{g1}/v1/characters", json={"id": "gone"})
         assert r.status_code == 201
         assert h.delete(f"{g2}/v1/characters/gone").status_code == 204
         assert h.get(f"{g1}/v1/characters/gone").status_code == 404
         assert "gone" not in _directory(cluster)
+
+
+def test_scene_points_vmc_and_recordings_on_a_gateway(cluster: Cluster) -> None:
+    """Scene points are the cluster's (every shard's realizer knows them); VMC senders and
+    recordings are a gateway's own, fed by its merged frames, across shards."""
+    import socket
+
+    g1, g2 = cluster.urls
+    d = _directory(cluster)
+    a = next(c for c in sorted(d) if d[c] == "s1")
+    b = next(c for c in sorted(d) if d[c] == "s2")
+    with httpx.Client(headers=H, timeout=30) as h:
+        r = h.put(f"{g1}/v1/scene/points/stage", json={"position": [1.0, 1.6, 2.5]})
+        assert r.status_code == 200 and r.json()["position"] == [1.0, 1.6, 2.5], r.text
+        assert h.get(f"{g2}/v1/scene/points").json() == {"points": {"stage": [1.0, 1.6, 2.5]}}
+        for cid in (a, b):  # both shards' realizers know the target at once
+            r = h.post(f"{g2}/v1/characters/{cid}/bml", json={"id": f"look-{cid}", "behaviors": [
+                {"type": "gaze", "id": "g", "target": "stage"}]})  # fmt: skip
+            assert r.status_code == 202 and not r.json()["warnings"], r.text
+        r = h.put(f"{g1}/v1/scene/points/stage", json={"position": [1.0, "x", 2.5]})
+        assert r.status_code == 422
+        assert h.delete(f"{g2}/v1/scene/points/stage").status_code == 204
+        assert h.delete(f"{g2}/v1/scene/points/stage").status_code == 404
+        assert h.get(f"{g1}/v1/scene/points").json() == {"points": {}}
+        r = h.post(f"{g1}/v1/characters/{b}/bml", json={"id": "look-gone", "behaviors": [
+            {"type": "gaze", "id": "g", "target": "stage"}]})  # fmt: skip
+        assert r.status_code == 422 or r.json()["warnings"], r.text  # the target is gone
+
+        # a VMC sender on a gateway streams a character of either shard
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
+            udp.bind(("127.0.0.1", 0))
+            udp.settimeout(10.0)
+            port = udp.getsockname()[1]
+            r = h.post(f"{g1}/v1/vmc", json={"host": "127.0.0.1", "port": port, "character": b})
+            assert r.status_code == 201, r.text
+            sender = r.json()["id"]
+            packet = udp.recv(65536)
+            assert b"/VMC/Ext/Bone/Pos" in packet or b"#bundle" in packet, packet[:64]
+            assert h.delete(f"{g1}/v1/vmc/{sender}").status_code == 204
+        r = h.post(f"{g1}/v1/vmc", json={"host": "127.0.0.1", "port": 9, "character": "nobody"})
+        assert r.status_code == 404 and r.json()["error"]["code"] == "unknown_character"
+
+        # a recording on a gateway holds characters of both shards, frame for frame
+        r = h.post(f"{g2}/v1/recordings", json={"characters": [a, b], "seconds": 1.0})
+        assert r.status_code == 202, r.text
+        rec = r.json()
+        done = h.get(f"{g2}/v1/recordings/{rec['id']}", params={"wait": 15}).json()
+        assert done["status"] == "done" and done["frames"] == 30, done
+        assert done["characters"] == [a, b]
+        r = h.get(f"{g2}/v1/recordings/{rec['id']}/export", params={"format": "bvh",
+                                                                   "character": b})  # fmt: skip
+        assert r.status_code == 200 and r.text.startswith("HIERARCHY"), r.text[:200]
+        assert "Frames: 30" in r.text
+        r = h.post(f"{g2}/v1/recordings", json={"characters": ["nobody"], "seconds": 1.0})
+        assert r.status_code == 404
 
 
 # ---------------------------------------------------------------------- frames

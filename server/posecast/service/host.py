@@ -17,6 +17,7 @@ future completes only once the tick it took effect in has been computed.
 from __future__ import annotations
 
 import asyncio
+import bisect
 import heapq
 import time
 import uuid
@@ -131,6 +132,28 @@ class _Op(Generic[T]):
 
 class EngineStopped(RuntimeError):
     """The engine no longer ticks (the server is shutting down)."""
+
+
+def entries_after(entries: list[CharacterEntry], delta: TableDelta) -> list[CharacterEntry]:
+    """``entries`` (sorted by index) with ``delta`` applied, as a new list: a copy and a
+    binary search per change, not a sort of the whole table (a table of 10,000 changes
+    every tick while a crowd is created)."""
+    out = list(entries)
+    for idx in delta.removed:
+        i = bisect.bisect_left(out, idx, key=_index)
+        if i < len(out) and out[i].index == idx:
+            del out[i]
+    for e in delta.added:
+        i = bisect.bisect_left(out, e.index, key=_index)
+        if i < len(out) and out[i].index == e.index:
+            out[i] = e
+        else:
+            out.insert(i, e)
+    return out
+
+
+def _index(e: CharacterEntry) -> int:
+    return e.index
 
 
 @dataclass
@@ -301,6 +324,7 @@ class EngineHost:
         """Enter every character the simulation holds into a new table (after a restore,
         before the ticker starts): indices in slot order, from 0."""
         self._table = _Table()
+        self.table_entries = []
         self._index_of_slot = np.full(max(16, self.sim.crowd.capacity), -1, np.int64)
         for info in sorted(self.sim.characters.values(), key=lambda c: c.slot):
             self._enter(info.id, info.name, info.slot)
@@ -359,7 +383,7 @@ class EngineHost:
             emotions=emotions,
         )
         if delta is not None:
-            self.table_entries = self._table.entries()
+            self.table_entries = entries_after(self.table_entries, delta)
         self.table_version = self._table.version
         self.tick = res.tick
         return out

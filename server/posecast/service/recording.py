@@ -224,14 +224,14 @@ class Recordings:
             )
         if req.characters == "all":
             selection: Any = "all"
-            count = max(1, len(st.roster))
+            count = max(1, st.num_characters())
         else:
             if not 1 <= len(req.characters) <= 1000:
                 raise ApiError(
                     422, ErrorCode.INVALID_FIELD, "characters: give 1..1000 ids or 'all'"
                 )
             for c in req.characters:
-                st.roster.get(c)  # 404 unknown_character
+                st.require_character(c)  # 404 unknown_character
             selection = tuple(dict.fromkeys(req.characters))
             count = len(selection)
         fps = st.settings.tick_rate / req.rate_divisor

@@ -219,6 +219,18 @@ class ServiceState:
         #: None: a single process, the routes run on the local engine).
         self.cluster: Any = None
 
+    def require_character(self, char_id: str) -> None:
+        """404 ``unknown_character`` unless ``char_id`` exists (in the roster, or on a
+        cluster's gateway in the directory)."""
+        if self.cluster is not None:
+            self.cluster.require(char_id)
+        else:
+            self.roster.get(char_id)
+
+    def num_characters(self) -> int:
+        """Characters this server serves (a gateway: the cluster's)."""
+        return len(self.roster) if self.cluster is None else self.cluster.num_characters()
+
     # ------------------------------------------------------------------ the tick
     async def _tick(self, stamp: float) -> None:
         try:

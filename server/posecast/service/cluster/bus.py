@@ -131,7 +131,8 @@ async def buckets(js: Any, opts: BusOptions) -> dict[str, Any]:
     from nats.js.api import KeyValueConfig, ObjectStoreConfig, StorageType
 
     out: dict[str, Any] = {}
-    for name, history in (("directory", 1), ("shards", 1), ("cluster", 1), ("state", 1)):
+    names = ("directory", "shards", "cluster", "state", "points")
+    for name, history in ((n, 1) for n in names):
         bucket = opts.bucket(name)
         try:
             out[name] = await js.key_value(bucket)

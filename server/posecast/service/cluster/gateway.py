@@ -51,7 +51,7 @@ from posecast_protocol.quaternions import unpack_smallest_three, wxyz_from_xyzw
 
 from ..control import Listener
 from ..errors import ApiError
-from ..host import TickOutput, _Table
+from ..host import TickOutput, _Table, entries_after
 from ..metrics import Counter, Histogram, Metrics, _fmt, _labels, _Metric
 from ..settings import Settings
 from ..ticker import Ticker
@@ -81,6 +81,12 @@ log = logging.getLogger("posecast.cluster.gateway")
 REQUEST_TIMEOUT = 15.0
 #: Headers of a shard's answer passed on (the rest are the gateway's own).
 PASSED_HEADERS = ("content-type", "location", "retry-after", "www-authenticate")
+
+
+def _store_error(e: Exception) -> ApiError:
+    return ApiError(
+        503, ErrorCode.ENGINE_UNAVAILABLE, f"the cluster's store did not answer: {type(e).__name__}"
+    )
 
 
 class ShardGauge(_Metric):
@@ -162,6 +168,8 @@ class Gateway:
         #: What this gateway last told the shards it wants (``P.want``: face, float
         #: rotations), or None.
         self.told: tuple[bool, bool] | None = None
+        #: The scene's named points (bucket ``P-points``, watched): name -> (x, y, z).
+        self.points: dict[str, tuple[float, float, float]] = {}
         self._metrics()
 
     def _metrics(self) -> None:
@@ -243,6 +251,7 @@ class Gateway:
         js = self.nc.jetstream(timeout=10.0)
         b = await buckets(js, self.opts)
         self.kv_dir, self.kv_shards, self.kv_cluster = b["directory"], b["shards"], b["cluster"]
+        self.kv_points = b["points"]
         self.clock: ClusterClock = await cluster_clock(self.kv_cluster, self.settings.tick_rate)
 
     async def configure(self, st: ServiceState) -> None:
@@ -298,6 +307,12 @@ class Gateway:
         await self.nc.subscribe(self.opts.subject("gw", self.id, "s", "*"), cb=self._on_reply)
         self._spawn(self._watch_shards())
         self._spawn(self._watch_directory())
+        self._restart_points = asyncio.Event()
+        self._spawn(
+            watch_kv(
+                self.kv_points, self._points_snapshot, self._point_update, self._restart_points
+            )
+        )
         self._spawn(self._tell_wants())
 
     # ------------------------------------------------------------------ wishes
@@ -368,6 +383,7 @@ class Gateway:
                 sv.seen = now
         self._restart_shards.set()
         self._restart_dir.set()
+        self._restart_points.set()
         log.warning("gateway %s: reconnected to NATS", self.id)
 
     def _shard(self, sid: str) -> ShardView:
@@ -407,6 +423,59 @@ class Gateway:
             s = str(v.get("shard"))
             out[s] = out.get(s, 0) + 1
         return out
+
+    # ------------------------------------------------------------------ scene points
+    def _points_snapshot(self, snap: dict[str, Any]) -> None:
+        self.points = {}
+        for k, (v, _rev) in snap.items():
+            self._point_update(k, v, 0)
+
+    def _point_update(self, key: str, value: Any, rev: int) -> None:
+        name = id_of(key)
+        if value is None:
+            self.points.pop(name, None)
+        else:
+            p = value["position"]
+            self.points[name] = (float(p[0]), float(p[1]), float(p[2]))
+
+    async def put_point(self, name: str, pos: tuple[float, float, float]) -> None:
+        """Name or move a scene point: in ``P-points`` (for shards that start later), then
+        on every alive shard (request-reply), so that a block sent after the answer may
+        target it."""
+        try:
+            await self.kv_points.put(key_of(name), dumps({"position": list(pos)}))
+        except Exception as e:
+            raise _store_error(e) from None
+        self.points[name] = pos
+        await self._tell_point({"name": name, "position": list(pos)})
+
+    async def delete_point(self, name: str) -> None:
+        try:
+            await self.kv_points.delete(key_of(name))
+        except Exception as e:
+            raise _store_error(e) from None
+        self.points.pop(name, None)
+        await self._tell_point({"name": name, "position": None})
+
+    async def _tell_point(self, msg: dict[str, Any]) -> None:
+        data = dumps(msg)
+
+        async def one(sid: str) -> None:
+            try:
+                await self.nc.request(self.opts.subject("shard", sid, "point"), data, timeout=5.0)
+            except Exception as e:  # (it reads the bucket when it is back)
+                log.warning("gateway %s: scene point to shard %s: %s", self.id, sid, e)
+
+        await asyncio.gather(*(one(s) for s in self.alive()))
+
+    def require(self, cid: str) -> None:
+        """404 ``unknown_character`` unless the directory has ``cid`` (created)."""
+        d = self.directory.get(cid)
+        if d is None or d[1].get("spec") is None:
+            raise ApiError(404, ErrorCode.UNKNOWN_CHARACTER, f"no character {cid!r}")
+
+    def num_characters(self) -> int:
+        return sum(1 for _rev, v in self.directory.values() if v.get("spec") is not None)
 
     def owner(self, cid: str) -> str | None:
         d = self.directory.get(cid)
@@ -599,7 +668,7 @@ class Gateway:
         delta = self.table.take_delta()
         out = _merged(tick, stamp, self.table.version, delta, taken, step, wants[1])
         if delta is not None:
-            st.host.table_entries = self.table.entries()
+            st.host.table_entries = entries_after(st.host.table_entries, delta)
         st.host.table_version = self.table.version
         st.host.tick = tick
         self.m_merge.observe(max(0.0, time.time() - stamp))
@@ -806,20 +875,24 @@ class Gateway:
                 return cid
 
     async def list(self) -> Response:
-        """``GET /v1/characters``: every alive shard's list, merged."""
-        answers = await asyncio.gather(
-            *(self._request(s, "GET", "/v1/characters", None, b"") for s in self.alive()),
-            return_exceptions=True,
-        )
-        chars: list[Any] = []
-        for a in answers:
-            if isinstance(a, BaseException):
+        """``GET /v1/characters``: from the directory, whose entries hold each character's
+        durable spec as its shard last wrote it (no shard is asked: a list of thousands
+        would not fit one NATS message)."""
+        from ..characters import CharacterRecord
+        from ..durable import spec_of
+
+        chars: list[dict[str, Any]] = []
+        for _rev, v in list(self.directory.values()):
+            d = v.get("spec")
+            if d is None:
                 continue
-            status, _h, content = a
-            if status == 200:
-                chars.extend(json.loads(content)["characters"])
-        for c in chars:
-            c["index"] = self.table.index_of.get(str(c["id"]))
+            try:
+                rec = CharacterRecord(spec_of(d), int(d.get("created_tick", 0)))
+            except (KeyError, TypeError, ValueError) as e:
+                log.warning("gateway %s: a directory entry that is not a character: %s", self.id, e)
+                continue
+            rec.index = self.table.index_of.get(rec.id)
+            chars.append(rec.public().model_dump(mode="json"))
         chars.sort(key=lambda c: (c["index"] is None, c["index"] or 0, c["id"]))
         return Response(
             json.dumps({"characters": chars, "count": len(chars)}).encode(),

@@ -351,7 +351,8 @@ class Shard:
         )
         js = self.nc.jetstream(timeout=10.0)
         b = await buckets(js, self.opts)
-        self.kv_dir, self.kv_shards = b["directory"], b["shards"]
+        self.kv_dir, self.kv_shards, self.kv_points = b["directory"], b["shards"], b["points"]
+        self._restart_points = asyncio.Event()
         self.clock: ClusterClock = await cluster_clock(b["cluster"], self.settings.tick_rate)
         settings = self.settings.model_copy(
             update={
@@ -389,6 +390,9 @@ class Shard:
             await self.nc.subscribe(
                 self.opts.subject("shard", self.id, "adopt"), cb=self._on_adopt
             ),
+            await self.nc.subscribe(
+                self.opts.subject("shard", self.id, "point"), cb=self._on_point
+            ),
             await self.nc.subscribe(self.opts.subject("want"), cb=self._on_want),
         ]
         # heartbeats from the store's thread: a tick or a burst of requests that holds
@@ -399,7 +403,11 @@ class Shard:
             self._spawn(self._watch_directory()),
             self._spawn(self._claims()),
             self._spawn(self._rebalance()),
-        ]
+            self._spawn(
+                watch_kv(self.kv_points, self._points_snapshot, self._point_update,
+                         self._restart_points)
+            ),
+        ]  # fmt: skip
         print(
             f"posecast: engine shard {self.id} on {self.opts.url} "
             f"(prefix {self.opts.prefix}, {self.clock.rate:g} Hz)",
@@ -485,6 +493,42 @@ class Shard:
             msgpack.packb({"v": host.table_version, "e": entries, "g": self.gen}, use_bin_type=True)
         )
 
+    # ------------------------------------------------------------------ scene points
+    def _set_point(self, name: str, pos: Any) -> asyncio.Future[Any] | None:
+        """Name, move (``pos`` [x, y, z]) or remove (None) a scene point in this shard's
+        realizer, at the next tick (the gateways keep them in ``P-points``)."""
+        st = self.st
+        realizer = None if st is None else st.realizer
+        if st is None or realizer is None:
+            return None
+        if pos is None:
+            return st.host.call(
+                lambda sim: realizer.remove_point(name) if name in realizer.points else None
+            )
+        p = (float(pos[0]), float(pos[1]), float(pos[2]))
+        return st.host.call(lambda sim: realizer.set_point(name, p))
+
+    def _points_snapshot(self, snap: dict[str, Any]) -> None:
+        st = self.st
+        if st is not None and st.realizer is not None:
+            for name in set(st.realizer.points) - {id_of(k) for k in snap}:
+                self._set_point(name, None)
+        for k, (v, _rev) in snap.items():
+            self._set_point(id_of(k), v["position"])
+
+    def _point_update(self, key: str, value: Any, rev: int) -> None:
+        self._set_point(id_of(key), None if value is None else value["position"])
+
+    async def _on_point(self, msg: Any) -> None:
+        try:
+            d = loads(msg.data)
+            fut = self._set_point(str(d["name"]), d["position"])
+            if fut is not None:
+                await fut
+        except Exception as e:
+            log.warning("shard %s: a scene point that is not one: %s", self.id, e)
+        await msg.respond(b"")
+
     # ------------------------------------------------------------------ liveness
     def _beat(self) -> bytes:
         """This shard's heartbeat (called in the store's thread: reads plain values)."""
@@ -538,6 +582,7 @@ class Shard:
                 p.seen = now
         self._restart_shards.set()
         self._restart_dir.set()
+        self._restart_points.set()
         log.warning("shard %s: reconnected to NATS", self.id)
 
     def owner_of(self, cid: str) -> str | None:
@@ -613,12 +658,44 @@ class Shard:
             except Exception:
                 log.exception("shard %s: claiming failed", self.id)
 
+    async def _confirm_dead(self, shards: set[str]) -> set[str]:
+        """Of ``shards``, whose heartbeats this shard has not read for ``DEAD_AFTER`` s,
+        those whose heartbeat entry, read afresh, is gone or older than that: a busy loop
+        that read its watch late judges nobody dead."""
+        import nats.js.errors as jse
+
+        dead = set()
+        now = time.time()
+        for sid in shards:
+            try:
+                e = await self.kv_shards.get(sid)
+                info = loads(e.value) if e.value else {}
+            except jse.KeyNotFoundError:
+                dead.add(sid)
+                continue
+            except Exception:
+                continue  # cannot tell now: the next pass
+            if not info or now - float(info.get("t", 0.0)) > DEAD_AFTER:
+                dead.add(sid)
+            else:
+                self.peers[sid] = Peer(sid, time.monotonic(), info)
+        return dead
+
     async def _claim_pass(self) -> None:
+        alive = self.alive()
+        silent = {
+            str(v.get("shard"))
+            for v in (x[1] for x in list(self.directory.values()))
+            if v.get("shard") not in alive
+        }
+        if not silent:
+            return
+        dead = await self._confirm_dead(silent)
         alive = self.alive()
         mine = []
         for cid, (rev, value) in list(self.directory.items()):
             owner = value.get("shard")
-            if owner == self.id or owner in alive or cid in self._claiming:
+            if owner == self.id or owner not in dead or owner in alive or cid in self._claiming:
                 continue
             if rendezvous(cid, alive) == self.id:
                 mine.append((cid, rev, value))

@@ -80,21 +80,6 @@ async def engine(fut: Awaitable[T]) -> T:
         raise engine_error(e) from None
 
 
-def single_process(what: str) -> Any:
-    """A router dependency: 503 ``engine_unavailable`` on a cluster's gateway, which does
-    not offer ``what`` (yet: its state lives on one process)."""
-
-    def dep(request: Request) -> None:
-        if state_of(request).cluster is not None:
-            raise ApiError(
-                503,
-                ErrorCode.ENGINE_UNAVAILABLE,
-                f"{what} are not available on a cluster gateway (README: Running a cluster)",
-            )
-
-    return Depends(dep)
-
-
 def media_type(request: Request) -> str:
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
 

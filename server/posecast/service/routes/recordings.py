@@ -13,9 +13,9 @@ from posecast_protocol.errors import ErrorCode
 from ...formats.take import MEDIA_TYPES, TakeError, export_bytes
 from ..errors import ApiError, error_responses
 from ..recording import MAX_SECONDS, RecordingCreate, RecordingPublic, Recordings
-from .deps import ControlDep, State, StreamDep, single_process
+from .deps import ControlDep, State, StreamDep
 
-router = APIRouter(tags=["recordings"], dependencies=[single_process("recordings")])
+router = APIRouter(tags=["recordings"])
 errs = error_responses
 
 

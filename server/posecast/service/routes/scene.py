@@ -12,9 +12,9 @@ from posecast_protocol.errors import ErrorCode
 
 from ..errors import ApiError, error_responses
 from ..models import Vec3
-from .deps import ControlDep, State, StreamDep, engine, single_process
+from .deps import ControlDep, State, StreamDep, engine
 
-router = APIRouter(dependencies=[single_process("scene points")])
+router = APIRouter()
 errs = error_responses
 
 #: Points a server holds.
@@ -41,7 +41,10 @@ class PointPublic(BaseModel):
             responses=errs(401, 403, 429))  # fmt: skip
 def list_points(st: State) -> dict[str, Any]:
     """The named points, name -> [x, y, z] metres."""
-    points = dict(st.realizer.points) if st.realizer is not None else {}
+    if st.cluster is not None:
+        points = dict(st.cluster.points)
+    else:
+        points = dict(st.realizer.points) if st.realizer is not None else {}
     return {"points": {k: list(v) for k, v in sorted(points.items())}}
 
 
@@ -49,12 +52,17 @@ def list_points(st: State) -> dict[str, Any]:
             dependencies=[ControlDep], responses=errs(401, 403, 409, 422, 429, 503))  # fmt: skip
 async def put_point(name: PointName, body: PointIn, st: State) -> Any:
     """Name (or move) a point; BML blocks submitted from the next tick may target it."""
+    pos = (float(body.position[0]), float(body.position[1]), float(body.position[2]))
+    if st.cluster is not None:  # in the cluster's store, then on every shard
+        if name not in st.cluster.points and len(st.cluster.points) >= MAX_POINTS:
+            raise ApiError(409, ErrorCode.LIMIT_EXCEEDED, f"the scene holds {MAX_POINTS} points")
+        await st.cluster.put_point(name, pos)
+        return PointPublic(name=name, position=pos)
     realizer = st.realizer
     if realizer is None:
         raise ApiError(503, ErrorCode.BML_UNAVAILABLE, "this server has no BML realizer")
     if name not in realizer.points and len(realizer.points) >= MAX_POINTS:
         raise ApiError(409, ErrorCode.LIMIT_EXCEEDED, f"the scene holds {MAX_POINTS} points")
-    pos = (float(body.position[0]), float(body.position[1]), float(body.position[2]))
     st.durable.put("point", name, {"position": list(pos)})  # before it is acknowledged
     await engine(st.host.call(lambda sim: realizer.set_point(name, pos)))
     return PointPublic(name=name, position=pos)
@@ -63,6 +71,11 @@ async def put_point(name: PointName, body: PointIn, st: State) -> Any:
 @router.delete("/v1/scene/points/{name}", status_code=204, tags=["behaviour"],
                dependencies=[ControlDep], responses=errs(401, 403, 404, 429))  # fmt: skip
 async def delete_point(name: PointName, st: State) -> Response:
+    if st.cluster is not None:
+        if name not in st.cluster.points:
+            raise ApiError(404, ErrorCode.NOT_FOUND, f"no scene point {name!r}")
+        await st.cluster.delete_point(name)
+        return Response(status_code=204)
     realizer = st.realizer
     if realizer is None or name not in realizer.points:
         raise ApiError(404, ErrorCode.NOT_FOUND, f"no scene point {name!r}")

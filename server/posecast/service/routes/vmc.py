@@ -9,9 +9,9 @@ from fastapi import APIRouter, Depends, Request, Response
 
 from ..errors import error_responses
 from ..vmc_sender import VmcSenders, VmcTarget, VmcTargetIn
-from .deps import AdminDep, State, single_process
+from .deps import AdminDep, State
 
-router = APIRouter(tags=["vmc"], dependencies=[single_process("VMC senders")])
+router = APIRouter(tags=["vmc"])
 
 
 def senders_of(request: Request) -> VmcSenders:
@@ -38,7 +38,7 @@ def list_senders(vmc: Senders) -> list[dict[str, Any]]:
 )
 async def add_sender(body: VmcTargetIn, st: State, vmc: Senders) -> dict[str, Any]:
     """Send a character's pose as VMC (OSC over UDP) to ``host:port``."""
-    st.roster.get(body.character)  # 404 unknown_character
+    st.require_character(body.character)  # 404 unknown_character
     sender = await vmc.add(st, VmcTarget(body.host, body.port, body.character), save=True)
     return sender.public()
 
