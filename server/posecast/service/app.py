@@ -28,6 +28,7 @@ from ..formats.database import open_database
 from .broadcast import PATH, BroadcastServer, bind_stream_socket, event_loop_name
 from .demo import start_demo
 from .errors import ApiError, error_body, install_error_handlers
+from .memory import keep_collections_short
 from .metrics import Metrics
 from .origins import OriginPolicy
 from .recording import Recordings
@@ -200,6 +201,7 @@ def create_app(
         state.durable.restore(state)  # what the last run left (before the first tick)
         state.start()
         state.durable.start(state)
+        state.spawn(keep_collections_short(state.num_characters, settings.gc_freeze_every))
         sock = stream_socket if stream_socket is not None else bind_stream_socket(settings)
         stream = BroadcastServer(state, sock, origins) if sock is not None else None
         if stream is not None:

@@ -216,6 +216,15 @@ class Settings(BaseSettings):
         description="run the engine step in a worker thread instead of on the event loop "
         "(measured: lower latency on the loop while the step holds the GIL for a few ms)",
     )
+    gc_freeze_every: int = Field(
+        default=1000,
+        ge=0,
+        le=1_000_000,
+        description="move the objects alive after the warm-up, and again after every this "
+        "many characters came or went, out of the garbage collector's full collections "
+        "(service.memory: those took 130-260 ms with 5,000 characters, several ticks); "
+        "0: never",
+    )
     log_level: str = Field(default="info", description="uvicorn log level")
     server_name: str = Field(default="posecast", description="name sent in hello messages")
     vmc: list[str] = Field(
