@@ -42,7 +42,7 @@ import random
 import re
 import struct
 import time
-from collections.abc import Coroutine
+from collections.abc import Callable, Coroutine
 from dataclasses import asdict, dataclass, field
 from typing import Any, TypeVar, cast
 from urllib.parse import quote, urlsplit
@@ -672,6 +672,8 @@ class LoadResult:
     #: that gave up (their errors are in ``errors``).
     clients_ready: int = 0
     clients_gave_up: int = 0
+    #: The measured window: its start and end, Unix seconds.
+    window: tuple[float, float] = (0.0, 0.0)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -742,8 +744,15 @@ def _sum(series: dict[str, float], name: str) -> float | None:
     return float(sum(vals)) if vals else None
 
 
-def run_load(cfg: LoadConfig) -> LoadResult:
-    """Run the load for ``cfg.seconds`` (plus set-up) and return what was measured."""
+def run_load(cfg: LoadConfig, open_window: Callable[[], float] | None = None) -> LoadResult:
+    """Run the load for ``cfg.seconds`` (plus set-up) and return what was measured.
+
+    ``open_window``, when given, is called once every client is set up (or gave up) and returns
+    the Unix time at which the measured window starts (default: now + ``LEAD`` s); several
+    runs against several servers open one common window this way (each one waits
+    for the others). An exception it raises stops the clients and becomes a
+    ``SetupError``.
+    """
     import httpx
 
     cfg.check()
@@ -794,13 +803,16 @@ def run_load(cfg: LoadConfig) -> LoadResult:
     reports: dict[str, list[dict[str, Any]]] = {"subscribers": [], "managers": []}
     try:
         ready, gave_up, ended = _await_setup(cfg, queue, reports)
+        try:
+            t_start = open_window() if open_window is not None else time.time() + LEAD
+        except Exception as e:
+            raise SetupError(f"the window did not open: {type(e).__name__}: {e}") from e
     except SetupError:
         for p in procs:
             p.terminate()
         if cfg.create:
             asyncio.run(_create(cfg, ids, delete=True))
         raise
-    t_start = time.time() + LEAD
     t_end = t_start + cfg.seconds
     bounds[0], bounds[1] = t_start, t_end
     go.set()
@@ -916,6 +928,7 @@ def run_load(cfg: LoadConfig) -> LoadResult:
         setup_s=setup_s,
         clients_ready=ready,
         clients_gave_up=gave_up,
+        window=(t_start, t_end),
     )
 
 

@@ -13,6 +13,36 @@ per shard are created through the gateway, then for ``--seconds``:
   ticks skipped by the shards, late shards and late parts (the gateway's counters);
 * **bus bytes**: the tick parts' payload bytes the gateway received over the measured
   seconds, per frame and character, and per second; the 1-minute load at the end.
+
+With ``--gateways 1,2`` it measures subscribers at 60 Hz through 1 and then 2 gateways
+instead (BENCHMARKS.md, "Subscribers at 60 Hz, 1 vs 2 gateways"). For each gateway count
+G: a fresh nats-server, ONE engine shard and G gateways, all at ``--tick-rate 60``
+(gateways: ``--port 0 --stream-port -1``); ``--characters`` characters (default 20) are
+created through the first gateway under the load generator's names (``load-00000`` ...),
+and once every gateway's table holds them all, ``--subscribers`` subscribers (default 400)
+are split evenly over the G gateways, each share run by ``posecast_client.loadgen`` as
+``posecast loadtest --no-create -D 0`` would (``--processes`` subscriber processes per
+gateway; q16, every character, HTTP ``/v1/stream``). The G loads open **one** measured
+window of ``--seconds`` (every client of every gateway set up first). Over that window:
+
+* per gateway: the tick rate it merged (ticks/s), frames/s per subscriber (mean, min),
+  frames delivered (frames the subscribers counted, per second), frame latency p50/p99
+  (receipt minus the tick's time), frames it sent and skipped (``/metrics``:
+  ``posecast_frames_sent_total``, ``posecast_frames_dropped_total``), its **CPU seconds**
+  (user + system, psutil, read at the window's start and end) and so its share of a core,
+  and **frames sent per CPU-second** (1e6 / that = the per-frame fan-out cost in us, the
+  gateway's whole work included: merging the shard's parts, encoding, writing);
+* per setup: the sums, the shard's and nats-server's CPU seconds, the shard's skipped
+  ticks, the client processes' CPU seconds (set-up included), the 1-minute load at the
+  end; and the **capacity** in frames/s: the sum over the gateways of frames per
+  CPU-second x min(1, ``--cores-per-gateway``), the analogue of the engine's budget (what
+  each gateway process, one asyncio loop that can use at most one core, would carry with
+  ``--cores-per-gateway`` cores of its own, default 1: its own core or machine), assuming
+  its cost per frame stays what it was here;
+* across setups (each over the first): **delivered scaling**, frames delivered per second
+  (what this machine gave: here the gateways share 2 cores with the shard, nats-server and
+  the client processes), and **capacity scaling**, the capacities' ratio (what separate
+  cores would give).
 """
 
 from __future__ import annotations
@@ -28,6 +58,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -36,10 +67,28 @@ import numpy as np
 
 
 def register(bs: Any) -> None:
-    q = bs.add_parser("cluster", help="a NATS cluster on this machine: 1 vs 2 engine shards")
-    q.add_argument("--characters", type=int, default=5000, help="characters per shard")
+    q = bs.add_parser(
+        "cluster",
+        help="a NATS cluster on this machine: 1 vs 2 engine shards, or (--gateways) "
+        "subscribers at 60 Hz through 1 vs 2 gateways",
+    )
+    q.add_argument("--characters", type=int, default=None,
+                   help="characters per shard (default 5000); with --gateways: characters "
+                   "of the one shard (default 20)")  # fmt: skip
     q.add_argument("--seconds", type=float, default=15.0, help="measured seconds per setup")
-    q.add_argument("--shards", default="1,2", help="shard counts to measure (default 1,2)")
+    q.add_argument("--shards", default=None, help="shard counts to measure (default 1,2)")
+    q.add_argument("--gateways", default=None,
+                   help="gateway counts to measure instead (e.g. 1,2): one shard at 60 Hz, "
+                   "subscribers split over the gateways")  # fmt: skip
+    q.add_argument("--subscribers", type=int, default=400,
+                   help="with --gateways: subscribers in all, split evenly over the gateways "
+                   "(default 400)")  # fmt: skip
+    q.add_argument("--processes", type=int, default=None,
+                   help="with --gateways: subscriber processes per gateway (default: as "
+                   "posecast loadtest, the CPU count, at most 8)")  # fmt: skip
+    q.add_argument("--cores-per-gateway", type=float, default=1.0,
+                   help="with --gateways: cores each gateway would have for the capacity "
+                   "figure (default 1)")  # fmt: skip
     q.add_argument("--database", default=None, help="database file (default: built-in)")
     q.add_argument("--nats-server", default=None, help="nats-server binary (default: PATH)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
@@ -94,10 +143,9 @@ async def _heartbeats(url: str) -> dict[str, dict[str, Any]]:
         await nc.close()
 
 
-async def _create(url: str, n: int, offset: int) -> list[str]:
+async def _create(url: str, ids: list[str]) -> list[str]:
     import httpx
 
-    ids = [f"b{offset + i}" for i in range(n)]
     sem = asyncio.Semaphore(32)
     async with httpx.AsyncClient(timeout=60) as h:
 
@@ -133,31 +181,40 @@ def _metric(text: str, name: str) -> float:
     return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines() if line.startswith(name))
 
 
+def _nats(binary: str, root: Path, tag: str, procs: list[_Proc]) -> str:
+    """Start nats-server (JetStream, its store under ``root``, loopback, a free port),
+    append it to ``procs``; returns its URL once it accepts connections."""
+    port = _free_port()
+    store = root / f"js-{tag}"
+    nats = _Proc(
+        [binary, "-js", "-sd", str(store), "-a", "127.0.0.1", "-p", str(port)],
+        root / f"nats-{tag}.log",
+    )
+    procs.append(nats)
+    t_end = time.monotonic() + 20.0
+    while True:
+        try:
+            with socket.create_connection(("127.0.0.1", port), 0.5):
+                return f"nats://127.0.0.1:{port}"
+        except OSError as e:
+            if nats.p.poll() is not None or time.monotonic() > t_end:
+                log = nats.log.read_text()[-3000:]
+                raise RuntimeError(f"nats-server did not start:\n{log}") from e
+            time.sleep(0.05)
+
+
+def _serve(args: argparse.Namespace, url: str) -> list[str]:
+    db = ["--database", args.database] if args.database else []
+    return [sys.executable, "-m", "posecast.cli", "serve", *db, "--nats", url]
+
+
 def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> dict[str, Any]:
     import httpx
 
-    port = _free_port()
-    url = f"nats://127.0.0.1:{port}"
     procs: list[_Proc] = []
-    db = ["--database", args.database] if args.database else []
     try:
-        procs.append(
-            _Proc(
-                [
-                    binary,
-                    "-js",
-                    "-sd",
-                    str(root / f"js{shards}"),
-                    "-a",
-                    "127.0.0.1",
-                    "-p",
-                    str(port),
-                ],
-                root / f"nats{shards}.log",
-            )
-        )
-        time.sleep(0.5)
-        cmd = [sys.executable, "-m", "posecast.cli", "serve", *db, "--nats", url]
+        url = _nats(binary, root, f"s{shards}", procs)
+        cmd = _serve(args, url)
         for i in range(shards):
             procs.append(
                 _Proc(
@@ -192,7 +249,7 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
                 raise RuntimeError("the shards never showed alive")
             time.sleep(0.2)
         t0 = time.perf_counter()
-        made = asyncio.run(_create(http, args.characters * shards, 0))
+        made = asyncio.run(_create(http, [f"b{i}" for i in range(args.characters * shards)]))
         create_s = time.perf_counter() - t0
         time.sleep(3.0)  # the steps settle (every character entered, caches warm)
         m0 = httpx.get(f"{http}/metrics", timeout=60).text
@@ -242,17 +299,276 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
             p.stop()
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (psutil)."""
+    import psutil
+
+    t = psutil.Process(pid).cpu_times()
+    return float(t.user + t.system)
+
+
+def _wait_ready(urls: list[str], characters: int, seconds: float = 120.0) -> None:
+    """Wait until every gateway of ``urls`` sees an alive shard and ``characters``
+    characters in its directory."""
+    import httpx
+
+    t_end = time.monotonic() + seconds
+    for u in urls:
+        while True:
+            h = httpx.get(f"{u}/v1/health", timeout=60).json()
+            if any(s["alive"] for s in h["shards"]) and h["characters"] >= characters:
+                break
+            if time.monotonic() > t_end:
+                raise RuntimeError(f"gateway {u}: no alive shard or not every character: {h}")
+            time.sleep(0.2)
+
+
+def _loads(cfgs: list[Any], seconds: float, pids: dict[str, int], url: str) -> dict[str, Any]:
+    """Run ``run_load(cfg)`` for every config at once (threads) with one common measured
+    window; returns the results and, read at the window's start and end, the CPU seconds
+    of the processes ``pids`` (name -> pid) and the shards' heartbeats (NATS ``url``)."""
+    from posecast_client.loadgen import LEAD, run_load
+
+    opened = threading.Event()
+    at: list[float] = []
+
+    def action() -> None:
+        at.append(time.time() + LEAD)
+        opened.set()
+
+    barrier = threading.Barrier(len(cfgs), action=action)
+
+    def start() -> float:
+        barrier.wait(timeout=max(c.setup_timeout for c in cfgs))
+        return at[0]
+
+    results: list[Any] = [None] * len(cfgs)
+    failures: list[BaseException] = []
+
+    def one(i: int) -> None:
+        try:
+            results[i] = run_load(cfgs[i], start)
+        except BaseException as e:  # (reported below, after the other threads ended)
+            failures.append(e)
+            barrier.abort()
+
+    threads = [threading.Thread(target=one, args=(i,), daemon=True) for i in range(len(cfgs))]
+    for t in threads:
+        t.start()
+    while not opened.wait(0.2):
+        if not any(t.is_alive() for t in threads):
+            break
+    cpu0: dict[str, float] = {}
+    cpu1: dict[str, float] = {}
+    hb0: dict[str, dict[str, Any]] = {}
+    hb1: dict[str, dict[str, Any]] = {}
+    if opened.is_set():
+        time.sleep(max(0.0, at[0] - time.time()))
+        cpu0 = {k: _cpu_seconds(v) for k, v in pids.items()}
+        hb0 = asyncio.run(_heartbeats(url))
+        time.sleep(max(0.0, at[0] + seconds - time.time()))
+        cpu1 = {k: _cpu_seconds(v) for k, v in pids.items()}
+        hb1 = asyncio.run(_heartbeats(url))
+    for t in threads:
+        t.join()
+    if failures:
+        raise RuntimeError(f"a load did not run: {failures[0]}") from failures[0]
+    return {
+        "results": results,
+        "cpu_seconds": {k: cpu1[k] - cpu0[k] for k in cpu0},
+        "skipped_ticks": {k: v["skipped"] - hb0.get(k, v)["skipped"] for k, v in hb1.items()},
+        "load_1min": os.getloadavg()[0],
+    }
+
+
+def _r(x: float | None, nd: int = 2) -> float | None:
+    return None if x is None else round(float(x), nd)
+
+
+def _gateway_setup(
+    gateways: int, args: argparse.Namespace, binary: str, root: Path
+) -> dict[str, Any]:
+    """One shard at 60 Hz, ``gateways`` gateways, the subscribers split over them (see
+    the module docstring); returns the setup's figures."""
+    from posecast_client.loadgen import LoadConfig, character_ids, default_processes
+
+    procs: list[_Proc] = []
+    try:
+        url = _nats(binary, root, f"g{gateways}", procs)
+        cmd = [*_serve(args, url), "--tick-rate", "60"]
+        shard = _Proc([*cmd, "--role", "engine", "--shard-id", "s1"], root / f"g{gateways}-s1.log")
+        procs.append(shard)
+        shard.wait_for(r"posecast: engine shard")
+        gws = [
+            _Proc(
+                [
+                    *cmd,
+                    "--role",
+                    "gateway",
+                    "--port",
+                    "0",
+                    "--stream-port",
+                    "-1",
+                    "--log-level",
+                    "warning",
+                ],
+                root / f"g{gateways}-gw{i + 1}.log",
+            )
+            for i in range(gateways)
+        ]
+        procs.extend(gws)
+        urls = [g.wait_for(r"posecast: listening on (http://\S+)") for g in gws]
+        _wait_ready(urls[:1], 0)
+        asyncio.run(_create(urls[0], character_ids(args.characters)))
+        _wait_ready(urls, args.characters)
+        per = [
+            args.subscribers // gateways + (1 if i < args.subscribers % gateways else 0)
+            for i in range(gateways)
+        ]
+        cfgs = [
+            LoadConfig(
+                url=u,
+                characters=args.characters,
+                subscribers=n,
+                dialogue_managers=0,
+                seconds=args.seconds,
+                processes=args.processes or default_processes(),
+                encoding="q16",
+                create=False,
+                seed=i,
+            )
+            for i, (u, n) in enumerate(zip(urls, per, strict=True))
+        ]
+        for c in cfgs:
+            c.check()
+        pids = {f"gw{i + 1}": g.p.pid for i, g in enumerate(gws)}
+        pids |= {"shard": shard.p.pid, "nats": procs[0].p.pid}
+        run = _loads(cfgs, args.seconds, pids, url)
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    cores = min(1.0, args.cores_per_gateway)
+    out_g = []
+    for i, r in enumerate(run["results"]):
+        cpu = run["cpu_seconds"][f"gw{i + 1}"]
+        sent = float(r.server.get("frames_sent_total", 0.0))
+        frames = int(r.latency_ms.get("count", 0))
+        out_g.append(
+            {
+                "gateway": f"gw{i + 1}",
+                "subscribers": per[i],
+                "subscribers_connected": r.subscribers_connected,
+                "tick_rate": _r(r.tick_rate_achieved),
+                "frames_delivered": frames,
+                "frames_delivered_per_second": _r(frames / args.seconds, 1),
+                "frames_per_second_per_subscriber": {
+                    k: _r(r.frames_per_second_per_subscriber[k]) for k in ("mean", "min")
+                },
+                "latency_p50_ms": _r(r.latency_ms.get("p50"), 1),
+                "latency_p99_ms": _r(r.latency_ms.get("p99"), 1),
+                "frames_sent": int(sent),
+                "frames_skipped": int(r.server.get("frames_dropped_total", 0.0)),
+                "cpu_seconds": _r(cpu, 3),
+                "cpu_share": _r(cpu / args.seconds, 3),
+                "frames_per_cpu_second": _r(sent / cpu, 1) if cpu > 0 else None,
+                "cpu_us_per_frame": _r(1e6 * cpu / sent, 2) if sent > 0 else None,
+                "errors": len(r.errors),
+                "first_errors": r.errors[:3],
+            }
+        )
+    delivered = sum(g["frames_delivered"] for g in out_g) / args.seconds
+    connected = sum(g["subscribers_connected"] for g in out_g)
+    rates = [g["tick_rate"] for g in out_g if g["tick_rate"] is not None]
+    return {
+        "gateways": gateways,
+        "characters": args.characters,
+        "subscribers": args.subscribers,
+        "seconds": args.seconds,
+        "tick_rate": _r(sum(rates) / len(rates)) if rates else None,
+        "frames_delivered_per_second": _r(delivered, 1),
+        "frames_per_second_per_subscriber": _r(delivered / connected) if connected else None,
+        "latency_p50_ms": [g["latency_p50_ms"] for g in out_g],
+        "latency_p99_ms": [g["latency_p99_ms"] for g in out_g],
+        "capacity_frames_per_second": _r(
+            sum(cores * (g["frames_per_cpu_second"] or 0.0) for g in out_g), 1
+        ),
+        "cores_per_gateway": cores,
+        "per_gateway": out_g,
+        "shard_cpu_seconds": _r(run["cpu_seconds"]["shard"], 3),
+        "shard_skipped_ticks": run["skipped_ticks"],
+        "nats_cpu_seconds": _r(run["cpu_seconds"]["nats"], 3),
+        "clients_cpu_seconds": _r(sum(r.clients_cpu_seconds for r in run["results"])),
+        "load_1min": _r(run["load_1min"]),
+    }
+
+
+def _counts(text: str, what: str) -> list[int]:
+    try:
+        out = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--{what} takes counts like 1,2, not {text!r}") from None
+    if not out or min(out) < 1:
+        raise ValueError(f"--{what}: every count must be >= 1, got {text!r}")
+    return out
+
+
+def _run_gateways(args: argparse.Namespace, binary: str) -> int:
+    try:
+        counts = _counts(args.gateways, "gateways")
+        if args.shards is not None:
+            raise ValueError("--shards and --gateways are two benchmarks: give one")
+        args.characters = 20 if args.characters is None else args.characters
+        if not 1 <= args.characters <= 100_000:
+            raise ValueError(f"--characters must be in 1..100000, got {args.characters}")
+        if args.subscribers < max(counts):
+            raise ValueError(f"--subscribers must be >= the gateways ({max(counts)})")
+        if not 0 < args.seconds <= 3600:
+            raise ValueError(f"--seconds must be in (0, 3600], got {args.seconds}")
+        if args.processes is not None and not 1 <= args.processes <= 64:
+            raise ValueError(f"--processes must be in 1..64, got {args.processes}")
+        if not (np.isfinite(args.cores_per_gateway) and args.cores_per_gateway > 0):
+            raise ValueError(f"--cores-per-gateway must be > 0, got {args.cores_per_gateway}")
+    except ValueError as e:
+        print(f"posecast bench cluster: error: {e}", file=sys.stderr)
+        return 2
+    out: dict[str, Any] = {
+        "benchmark": "gateways",
+        "machine": {"cpus": os.cpu_count(), "load": os.getloadavg()},
+        "setups": [],
+    }
+    with tempfile.TemporaryDirectory(prefix="posecast-bench-gateways-") as tmp:
+        for g in counts:
+            r = _gateway_setup(g, args, binary, Path(tmp))
+            out["setups"].append(r)
+            if not args.json:
+                print(json.dumps(r), flush=True)
+    s = out["setups"]
+    for r in s[1:]:
+        for key, name in (("frames_delivered_per_second", "delivered_scaling"),
+                          ("capacity_frames_per_second", "capacity_scaling")):  # fmt: skip
+            r[name] = _r(r[key] / s[0][key]) if s[0][key] else None
+    if len(s) >= 2:
+        out["delivered_scaling"] = s[-1]["delivered_scaling"]
+        out["capacity_scaling"] = s[-1]["capacity_scaling"]
+    out["machine"]["load_after"] = os.getloadavg()
+    print(json.dumps(out))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     binary = args.nats_server or shutil.which("nats-server") or "/usr/sbin/nats-server"
     if not os.path.exists(binary):
         print("posecast bench cluster: nats-server not found (--nats-server)", file=sys.stderr)
         return 2
+    if args.gateways is not None:
+        return _run_gateways(args, binary)
+    args.characters = 5000 if args.characters is None else args.characters
     out: dict[str, Any] = {
         "machine": {"cpus": os.cpu_count(), "load": os.getloadavg()},
         "setups": [],
     }
     with tempfile.TemporaryDirectory(prefix="posecast-bench-cluster-") as tmp:
-        for n in (int(x) for x in args.shards.split(",")):
+        for n in (int(x) for x in (args.shards or "1,2").split(",")):
             r = _setup(n, args, binary, Path(tmp))
             out["setups"].append(r)
             if not args.json:
