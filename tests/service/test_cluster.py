@@ -372,6 +372,20 @@ def test_stalled_subscriber_slows_nobody(cluster: Cluster) -> None:
     assert np.all(np.diff(n) >= 1)
 
 
+def test_gateway_stops_at_once_on_sigterm(cluster: Cluster) -> None:
+    # A gateway has no engine: its shutdown must not wait for one to drain gestures
+    # (it once hung there until SIGKILL)
+    gw = ClusterProcess([*cluster.common, "--role", "gateway", "--port", "0",
+                         "--stream-port", "-1"], cluster.root / "g-term.log")  # fmt: skip
+    try:
+        assert "shards" in _health(gw.url)
+        t0 = time.monotonic()
+        assert gw.stop(timeout=30.0) == 0, gw.log()
+        assert time.monotonic() - t0 < 10.0, gw.log()
+    finally:
+        gw.kill()
+
+
 # ---------------------------------------------------------------------- failures
 def test_gateway_loss_costs_only_its_connections(cluster: Cluster) -> None:
     g1, g2 = cluster.urls

@@ -512,7 +512,7 @@ def _counts(text: str, what: str) -> list[int]:
     return out
 
 
-def _run_gateways(args: argparse.Namespace, binary: str) -> int:
+def _run_gateways(args: argparse.Namespace) -> int:
     try:
         counts = _counts(args.gateways, "gateways")
         if args.shards is not None:
@@ -530,6 +530,9 @@ def _run_gateways(args: argparse.Namespace, binary: str) -> int:
             raise ValueError(f"--cores-per-gateway must be > 0, got {args.cores_per_gateway}")
     except ValueError as e:
         print(f"posecast bench cluster: error: {e}", file=sys.stderr)
+        return 2
+    binary = _binary(args)
+    if binary is None:
         return 2
     out: dict[str, Any] = {
         "benchmark": "gateways",
@@ -555,13 +558,21 @@ def _run_gateways(args: argparse.Namespace, binary: str) -> int:
     return 0
 
 
-def run(args: argparse.Namespace) -> int:
+def _binary(args: argparse.Namespace) -> str | None:
+    """The nats-server binary (``--nats-server``, else PATH), or None (said on stderr)."""
     binary = args.nats_server or shutil.which("nats-server") or "/usr/sbin/nats-server"
     if not os.path.exists(binary):
         print("posecast bench cluster: nats-server not found (--nats-server)", file=sys.stderr)
-        return 2
+        return None
+    return str(binary)
+
+
+def run(args: argparse.Namespace) -> int:
     if args.gateways is not None:
-        return _run_gateways(args, binary)
+        return _run_gateways(args)
+    binary = _binary(args)
+    if binary is None:
+        return 2
     args.characters = 5000 if args.characters is None else args.characters
     out: dict[str, Any] = {
         "machine": {"cpus": os.cpu_count(), "load": os.getloadavg()},

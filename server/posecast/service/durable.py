@@ -59,6 +59,8 @@ class ServiceState(Protocol):
     that this module does not import ``state``, which owns it)."""
 
     clock: ServerClock
+    #: The cluster this process is a gateway of, or None (``service.cluster.gateway``).
+    cluster: Any
     control: Control
     host: EngineHost
     realizer: Realizer | None
@@ -333,7 +335,9 @@ class Durability:
         self.draining = True
         if self._task is not None:
             self._task.cancel()
-        realizer = st.realizer
+        # a cluster gateway has no engine of its own (its host never ticks, so a call to
+        # it would wait for good): its gestures fade out on the shards
+        realizer = st.realizer if st.cluster is None else None
         t_end = self.clock() + DRAIN_SECONDS
         try:
             while realizer is not None and self.clock() < t_end:

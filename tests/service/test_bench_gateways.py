@@ -1,0 +1,92 @@
+"""``posecast bench cluster --gateways 1,2`` on a real nats-server, tiny: the JSON has its
+fields, frames went out through every gateway, every figure is finite. It checks no
+speed (the lead measures on a quiet machine, BENCHMARKS.md)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+from cluster_support import nats_server_binary
+
+from posecast.cli import main
+
+SETUP_FIELDS = {
+    "gateways", "characters", "subscribers", "seconds", "tick_rate",
+    "frames_delivered_per_second", "frames_per_second_per_subscriber", "latency_p50_ms",
+    "latency_p99_ms", "capacity_frames_per_second", "cores_per_gateway", "per_gateway",
+    "shard_cpu_seconds", "shard_skipped_ticks", "nats_cpu_seconds", "clients_cpu_seconds",
+    "load_1min",
+}  # fmt: skip
+GATEWAY_FIELDS = {
+    "gateway", "subscribers", "subscribers_connected", "tick_rate", "frames_delivered",
+    "frames_delivered_per_second", "frames_per_second_per_subscriber", "latency_p50_ms",
+    "latency_p99_ms", "frames_sent", "frames_skipped", "cpu_seconds", "cpu_share",
+    "frames_per_cpu_second", "cpu_us_per_frame", "errors", "first_errors",
+}  # fmt: skip
+
+
+def _numbers(x: Any) -> list[float]:
+    if isinstance(x, bool) or x is None or isinstance(x, str):
+        return []
+    if isinstance(x, int | float):
+        return [float(x)]
+    if isinstance(x, dict):
+        return [v for y in x.values() for v in _numbers(y)]
+    return [v for y in x for v in _numbers(y)]
+
+
+@pytest.mark.server
+def test_gateways_json(starter_db_file: Path) -> None:
+    binary = nats_server_binary()
+    r = subprocess.run(
+        [sys.executable, "-m", "posecast.cli", "bench", "cluster", "--gateways", "1,2",
+         "--characters", "4", "--subscribers", "6", "--seconds", "2", "--processes", "1",
+         "--database", str(starter_db_file), "--nats-server", binary, "--json"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-4000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["benchmark"] == "gateways"
+    assert [s["gateways"] for s in out["setups"]] == [1, 2]
+    for s in out["setups"]:
+        assert SETUP_FIELDS <= set(s), SETUP_FIELDS - set(s)
+        assert s["characters"] == 4 and s["subscribers"] == 6
+        assert len(s["per_gateway"]) == s["gateways"]
+        assert sum(g["subscribers"] for g in s["per_gateway"]) == 6
+        assert s["tick_rate"] > 0 and s["frames_delivered_per_second"] > 0
+        assert s["capacity_frames_per_second"] > 0
+        for g in s["per_gateway"]:
+            assert GATEWAY_FIELDS <= set(g), GATEWAY_FIELDS - set(g)
+            assert g["errors"] == 0, g["first_errors"]
+            # frames went out through this gateway, to every one of its subscribers
+            assert g["subscribers_connected"] == g["subscribers"]
+            assert g["frames_delivered"] > 0 and g["frames_sent"] > 0
+            assert g["cpu_seconds"] > 0 and g["frames_per_cpu_second"] > 0
+            assert g["latency_p50_ms"] is not None and g["latency_p99_ms"] >= 0
+    assert "delivered_scaling" in out and "capacity_scaling" in out
+    assert out["delivered_scaling"] > 0 and out["capacity_scaling"] > 0
+    nums = _numbers(out)
+    assert nums and all(math.isfinite(v) for v in nums)
+
+
+@pytest.mark.parametrize(
+    ("argv", "said"),
+    [
+        (["--gateways", "0"], "every count must be >= 1"),
+        (["--gateways", "1,x"], "takes counts like 1,2"),
+        (["--gateways", "1,2", "--shards", "1"], "give one"),
+        (["--gateways", "1,2", "--subscribers", "1"], "--subscribers must be >="),
+        (["--gateways", "1", "--seconds", "nan"], "--seconds must be in"),
+        (["--gateways", "1", "--cores-per-gateway", "inf"], "--cores-per-gateway"),
+        (["--gateways", "1", "--characters", "0"], "--characters must be in"),
+    ],
+)
+def test_bad_arguments(argv: list[str], said: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "cluster", *argv]) == 2
+    assert said in capsys.readouterr().err
