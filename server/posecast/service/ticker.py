@@ -97,26 +97,44 @@ class Ticker:
             return None
         return self.last_failure[1]
 
+    async def wait_until(self, deadline: float, clock: Callable[[], float]) -> bool:
+        """Wait until ``deadline`` (seconds on ``clock``) or :meth:`stop`, whichever comes
+        first; returns True when stopped. Late (the deadline passed), it still lets the
+        loop run once (accept connections, read sockets, answer HTTP) before the tick, or
+        a ticker that stays behind would hold the loop for good (the tick itself does not
+        suspend)."""
+        delay = deadline - clock()
+        if delay > 0:
+            try:
+                await asyncio.wait_for(self._stop.wait(), delay)
+                return True
+            except TimeoutError:
+                return False
+        await asyncio.sleep(0)
+        return self._stop.is_set()
+
+    async def run_tick(self, n: int, late: float, stamp: float) -> None:
+        """Run tick ``n``, ``late`` seconds after its deadline, as ``tick_fn(stamp)``
+        (``stamp``: its scheduled Unix time), counting its lateness, duration and failure;
+        :attr:`deadline_index` becomes ``n + 1``."""
+        self.metrics.tick_lateness.observe(max(0.0, late))
+        t0 = time.perf_counter()
+        try:
+            await self.tick_fn(stamp)
+        except Exception as e:
+            self._failed(n, e)
+        self.metrics.tick_duration.observe(time.perf_counter() - t0)
+        self.metrics.ticks.inc()
+        self.deadline_index = n + 1
+
     async def run(self) -> None:
         period = self.period
         start = self.clock()
         n = 0
         while not self._stop.is_set():
             deadline = start + n * period
-            delay = deadline - self.clock()
-            if delay > 0:
-                try:
-                    await asyncio.wait_for(self._stop.wait(), delay)
-                    break
-                except TimeoutError:
-                    pass
-            else:
-                # Late: still let the loop run once (accept connections, read sockets,
-                # answer HTTP) before this tick, or a ticker that stays behind would hold
-                # the loop for good (the tick itself does not suspend).
-                await asyncio.sleep(0)
-                if self._stop.is_set():
-                    break
+            if await self.wait_until(deadline, self.clock):
+                break
             now = self.clock()
             behind = math.floor((now - deadline) / period)
             if behind >= 1:
@@ -124,13 +142,6 @@ class Ticker:
                 deadline += behind * period
                 self.skipped += behind
                 self.metrics.ticks_skipped.inc(behind)
-            self.metrics.tick_lateness.observe(max(0.0, now - deadline))
-            t0 = time.perf_counter()
-            try:
-                await self.tick_fn(self.stamp(deadline))  # the tick's time: its deadline
-            except Exception as e:
-                self._failed(n, e)
-            self.metrics.tick_duration.observe(time.perf_counter() - t0)
-            self.metrics.ticks.inc()
+            # the tick's time: its deadline
+            await self.run_tick(n, now - deadline, self.stamp(deadline))
             n += 1
-            self.deadline_index = n

@@ -42,7 +42,7 @@ import math
 import re
 import ssl
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -200,6 +200,23 @@ async def cluster_clock(kv: Any, rate: float) -> ClusterClock:
     if not (math.isfinite(epoch) and math.isfinite(r) and 1.0 <= r <= 120.0):
         raise ValueError(f"the cluster clock in NATS is not valid: {d!r}")
     return ClusterClock(epoch, r)
+
+
+async def join(
+    opts: BusOptions,
+    name: str,
+    rate: float,
+    reconnected_cb: Callable[[], Awaitable[None]],
+    disconnected_cb: Callable[[], Awaitable[None]],
+) -> tuple[Any, dict[str, Any], ClusterClock]:
+    """What a shard or gateway does first: connect to NATS as ``name`` (the callbacks run
+    after each reconnection and disconnection), open the buckets (:func:`buckets`) and
+    read the clock (:func:`cluster_clock`, ``rate`` if this process is the first).
+    Returns ``(client, buckets, clock)``."""
+    nc = await opts.connect(name, reconnected_cb=reconnected_cb, disconnected_cb=disconnected_cb)
+    js = nc.jetstream(timeout=10.0)
+    b = await buckets(js, opts)
+    return nc, b, await cluster_clock(b["cluster"], rate)
 
 
 # ---------------------------------------------------------------------- tick parts

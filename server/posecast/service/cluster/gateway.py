@@ -59,13 +59,11 @@ from .bus import (
     DEAD_AFTER,
     HEARTBEAT_SECONDS,
     BusOptions,
-    ClusterClock,
     Part,
-    buckets,
-    cluster_clock,
     decode_part,
     dumps,
     id_of,
+    join,
     key_of,
     loads,
     watch_kv,
@@ -235,15 +233,14 @@ class Gateway:
         self._restart_shards = asyncio.Event()
         self._restart_dir = asyncio.Event()
         self._lost_at = time.monotonic()
-        self.nc = await self.opts.connect(
+        self.nc, b, self.clock = await join(
+            self.opts,
             f"posecast-gateway-{self.id}",
-            reconnected_cb=self._reconnected,
-            disconnected_cb=self._disconnected,
+            self.settings.tick_rate,
+            self._reconnected,
+            self._disconnected,
         )
-        js = self.nc.jetstream(timeout=10.0)
-        b = await buckets(js, self.opts)
         self.kv_dir, self.kv_shards, self.kv_cluster = b["directory"], b["shards"], b["cluster"]
-        self.clock: ClusterClock = await cluster_clock(self.kv_cluster, self.settings.tick_rate)
 
     async def configure(self, st: ServiceState) -> None:
         """``create_app``'s hook: this gateway becomes the state's engine."""

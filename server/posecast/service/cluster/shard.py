@@ -60,12 +60,10 @@ from .bus import (
     DEAD_AFTER,
     HEARTBEAT_SECONDS,
     BusOptions,
-    ClusterClock,
-    buckets,
-    cluster_clock,
     dumps,
     encode_parts,
     id_of,
+    join,
     key_of,
     loads,
     watch_kv,
@@ -302,15 +300,14 @@ class Shard:
         self._restart_shards = asyncio.Event()
         self._restart_dir = asyncio.Event()
         self._lost_at = time.monotonic()
-        self.nc = await self.opts.connect(
+        self.nc, b, self.clock = await join(
+            self.opts,
             f"posecast-shard-{self.id}",
-            reconnected_cb=self._reconnected,
-            disconnected_cb=self._disconnected,
+            self.settings.tick_rate,
+            self._reconnected,
+            self._disconnected,
         )
-        js = self.nc.jetstream(timeout=10.0)
-        b = await buckets(js, self.opts)
         self.kv_dir, self.kv_shards = b["directory"], b["shards"]
-        self.clock: ClusterClock = await cluster_clock(b["cluster"], self.settings.tick_rate)
         settings = self.settings.model_copy(
             update={
                 "tick_rate": self.clock.rate,

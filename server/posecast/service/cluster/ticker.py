@@ -7,7 +7,6 @@ single process does; its engine then advances one step for several cluster ticks
 
 from __future__ import annotations
 
-import asyncio
 import math
 import time
 
@@ -30,17 +29,8 @@ class ClusterTicker(Ticker):
         n = cc.tick_at(time.time()) + 1
         while not self._stop.is_set():
             deadline = cc.time_of(n)
-            delay = deadline - time.time()
-            if delay > 0:
-                try:
-                    await asyncio.wait_for(self._stop.wait(), delay)
-                    break
-                except TimeoutError:
-                    pass
-            else:
-                await asyncio.sleep(0)
-                if self._stop.is_set():
-                    break
+            if await self.wait_until(deadline, time.time):
+                break
             now = time.time()
             due = cc.tick_at(now)
             if due > n:  # late by a whole tick or more: run the newest due one
@@ -48,17 +38,9 @@ class ClusterTicker(Ticker):
                 self.metrics.ticks_skipped.inc(due - n)
                 n = due
                 deadline = cc.time_of(n)
-            self.metrics.tick_lateness.observe(max(0.0, now - deadline))
-            t0 = time.perf_counter()
             self.tick = n
-            try:
-                await self.tick_fn(deadline)
-            except Exception as e:
-                self._failed(n, e)
-            self.metrics.tick_duration.observe(time.perf_counter() - t0)
-            self.metrics.ticks.inc()
+            await self.run_tick(n, now - deadline, deadline)
             n += 1
-            self.deadline_index = n
 
 
 def tick_of(clock: ClusterClock, stamp: float) -> int:
