@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import pytest
+from serve_process import ServeProcess
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 #: The real motion-capture sets (never copied into the repository).
@@ -76,8 +77,10 @@ def mocap_db(mocap_db_build: tuple[Path, float]) -> Path:
 # the process's own event loop and tick thread, and compete for the CPU like real clients.
 
 
-class RunningServer:
-    """A ``posecast serve`` subprocess: ``url``, its log file, ``stop()``."""
+class RunningServer(ServeProcess):
+    """A ``posecast serve --port 0 ARGS`` subprocess (``serve_process.ServeProcess``):
+    ``url`` (waits up to 120 s, fails with its log), its log file, ``stop()``, ``kill()``;
+    ``nofile``: its open-file limit (soft and hard)."""
 
     def __init__(
         self,
@@ -86,74 +89,15 @@ class RunningServer:
         env: dict[str, str] | None = None,
         nofile: int | None = None,
     ):
-        import subprocess
-        import sys
-
-        self.args = args
-        self.log_path = log_path
-        self._log = open(log_path, "wb")
-        cmd = [sys.executable, "-m", "posecast.cli", "serve", "--port", "0", *args]
-
         def limit_files() -> None:  # in the child: its open-file limit (soft and hard)
             import resource
 
             assert nofile is not None
             resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile))
 
-        self.proc = subprocess.Popen(
-            cmd,
-            stdout=self._log,
-            stderr=subprocess.STDOUT,
-            env={**os.environ, **(env or {})},
-            preexec_fn=limit_files if nofile is not None else None,
+        super().__init__(
+            ["--port", "0", *args], log_path, env, limit_files if nofile is not None else None
         )
-        self._url: str | None = None
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace")
-
-    @property
-    def url(self) -> str:
-        """The server's base URL, once it listens (waits up to 120 s, fails with its log)."""
-        import re
-        import time
-
-        t_end = time.monotonic() + 120.0
-        while self._url is None:
-            m = re.search(r"posecast: listening on (http://\S+)", self.log())
-            if m:
-                self._url = m.group(1)
-                break
-            if self.proc.poll() is not None:
-                pytest.fail(f"posecast serve exited with {self.proc.returncode}:\n{self.log()}")
-            if time.monotonic() > t_end:
-                self.stop()
-                pytest.fail(f"posecast serve did not start in time:\n{self.log()}")
-            time.sleep(0.05)
-        return self._url
-
-    def kill(self) -> int:
-        """SIGKILL (``kill -9``: no shutdown at all); returns the exit code (-9)."""
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-        self._log.close()
-        return int(self.proc.returncode)
-
-    def stop(self, timeout: float = 15.0) -> int:
-        """SIGTERM, then wait (SIGKILL after ``timeout``); returns the exit code."""
-        import signal
-        import subprocess
-
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-        return int(self.proc.returncode)
 
 
 @pytest.fixture(scope="session")

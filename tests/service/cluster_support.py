@@ -4,16 +4,14 @@ cluster processes (engine shards, gateways) for the cluster tests."""
 from __future__ import annotations
 
 import os
-import re
 import shutil
-import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from serve_process import ServeProcess, terminate
 
 #: Seconds a process of the cluster may take to start (the test machine is shared).
 START_SECONDS = 300.0
@@ -69,68 +67,20 @@ class NatsServer:
         pytest.fail(f"nats-server did not start:\n{self.log_path.read_text(errors='replace')}")
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(15.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        if self.proc is not None:
+            terminate(self.proc, 15.0)
         self._log.close()
 
 
-class ClusterProcess:
-    """One ``posecast serve --nats ... --role ...`` subprocess."""
+class ClusterProcess(ServeProcess):
+    """One ``posecast serve --nats ... --role ...`` subprocess (``wait_for`` and ``url``
+    wait up to ``START_SECONDS``)."""
 
     def __init__(self, args: list[str], log: Path) -> None:
-        self.args = args
-        self.log_path = log
-        self._log = open(log, "wb")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "posecast.cli", "serve", *args],
-            stdout=self._log,
-            stderr=subprocess.STDOUT,
-        )
-        self._url: str | None = None
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace")
-
-    def wait_for(self, pattern: str) -> re.Match[str]:
-        t_end = time.monotonic() + START_SECONDS
-        while True:
-            m = re.search(pattern, self.log())
-            if m:
-                return m
-            if self.proc.poll() is not None:
-                pytest.fail(f"{self.args} exited with {self.proc.returncode}:\n{self.log()}")
-            if time.monotonic() > t_end:
-                self.kill()
-                pytest.fail(f"{self.args} did not start in time:\n{self.log()}")
-            time.sleep(0.1)
-
-    @property
-    def url(self) -> str:
-        if self._url is None:
-            self._url = self.wait_for(r"posecast: listening on (http://\S+)").group(1)
-        return self._url
+        super().__init__(args, log, start_seconds=START_SECONDS)
 
     def ready(self) -> None:
         self.wait_for(r"posecast: engine shard \S+ on")
 
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-        self._log.close()
-
     def stop(self, timeout: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-        return int(self.proc.returncode)
+        return super().stop(timeout)

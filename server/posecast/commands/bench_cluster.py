@@ -38,7 +38,9 @@ window of ``--seconds`` (every client of every gateway set up first). Over that 
   CPU-second x min(1, ``--cores-per-gateway``), the analogue of the engine's budget (what
   each gateway process, one asyncio loop that can use at most one core, would carry with
   ``--cores-per-gateway`` cores of its own, default 1: its own core or machine), assuming
-  its cost per frame stays what it was here;
+  its cost per frame stays what it was here (part of a gateway's work is per tick, not
+  per frame: merging the shards' parts; with few subscribers per gateway that share
+  makes the figure low, so it is a lower bound where the gateways are not busy);
 * across setups (each over the first): **delivered scaling**, frames delivered per second
   (what this machine gave: here the gateways share 2 cores with the shard, nats-server and
   the client processes), and **capacity scaling**, the capacities' ratio (what separate
@@ -64,6 +66,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+#: The flags of a gateway (after ``serve --nats URL``): any free HTTP port, no broadcast port.
+GATEWAY = ["--role", "gateway", "--port", "0", "--stream-port", "-1", "--log-level", "warning"]
 
 
 def register(bs: Any) -> None:
@@ -224,20 +229,7 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
             )
         for p in procs[1:]:
             p.wait_for(r"posecast: engine shard")
-        gw = _Proc(
-            [
-                *cmd,
-                "--role",
-                "gateway",
-                "--port",
-                "0",
-                "--stream-port",
-                "-1",
-                "--log-level",
-                "warning",
-            ],
-            root / f"g{shards}.log",
-        )
+        gw = _Proc([*cmd, *GATEWAY], root / f"g{shards}.log")
         procs.append(gw)
         http = gw.wait_for(r"posecast: listening on (http://\S+)")
         t0 = time.monotonic()
@@ -400,21 +392,7 @@ def _gateway_setup(
         procs.append(shard)
         shard.wait_for(r"posecast: engine shard")
         gws = [
-            _Proc(
-                [
-                    *cmd,
-                    "--role",
-                    "gateway",
-                    "--port",
-                    "0",
-                    "--stream-port",
-                    "-1",
-                    "--log-level",
-                    "warning",
-                ],
-                root / f"g{gateways}-gw{i + 1}.log",
-            )
-            for i in range(gateways)
+            _Proc([*cmd, *GATEWAY], root / f"g{gateways}-gw{i + 1}.log") for i in range(gateways)
         ]
         procs.extend(gws)
         urls = [g.wait_for(r"posecast: listening on (http://\S+)") for g in gws]
