@@ -76,8 +76,8 @@ class ClusterProcess(ServeProcess):
     """One ``posecast serve --nats ... --role ...`` subprocess (``wait_for`` and ``url``
     wait up to ``START_SECONDS``)."""
 
-    def __init__(self, args: list[str], log: Path) -> None:
-        super().__init__(args, log, start_seconds=START_SECONDS)
+    def __init__(self, args: list[str], log: Path, env: dict[str, str] | None = None) -> None:
+        super().__init__(args, log, env, start_seconds=START_SECONDS)
 
     def ready(self) -> None:
         self.wait_for(r"posecast: engine shard \S+ on")
