@@ -106,16 +106,24 @@ def _owners(url: str) -> dict[str, str]:
 def _directory(c: Cluster) -> dict[str, str]:
     """The directory as NATS holds it: character id -> shard."""
     import nats
+    import nats.js.errors
 
     async def read() -> dict[str, str]:
         nc = await nats.connect(c.nats.url)
         try:
             kv = await nc.jetstream().key_value("posecast-directory")
             out = {}
-            try:
-                keys = await kv.keys()
-            except Exception:
-                keys = []
+            for attempt in range(5):  # (JetStream may be busy a moment after a restart)
+                try:
+                    keys = await kv.keys()
+                    break
+                except nats.js.errors.NoKeysError:
+                    keys = []
+                    break
+                except Exception:
+                    if attempt == 4:
+                        raise
+                    await asyncio.sleep(0.5)
             for k in keys:
                 out[k.replace("=2E", ".").replace("=3A", ":")] = json.loads(
                     (await kv.get(k)).value)["shard"]  # fmt: skip
@@ -422,6 +430,20 @@ def test_stalled_subscriber_slows_nobody(cluster: Cluster) -> None:
     # the healthy subscriber kept getting (nearly) every tick while the other stalled
     assert len(n) >= 0.8 * 30 * r["elapsed"], (len(n), r["elapsed"])
     assert np.all(np.diff(n) >= 1)
+
+
+def test_gateway_stops_at_once_on_sigterm(cluster: Cluster) -> None:
+    # A gateway has no engine: its shutdown must not wait for one to drain gestures
+    # (it once hung there until SIGKILL)
+    gw = ClusterProcess([*cluster.common, "--role", "gateway", "--port", "0",
+                         "--stream-port", "-1"], cluster.root / "g-term.log")  # fmt: skip
+    try:
+        assert "shards" in _health(gw.url)
+        t0 = time.monotonic()
+        assert gw.stop(timeout=30.0) == 0, gw.log()
+        assert time.monotonic() - t0 < 10.0, gw.log()
+    finally:
+        gw.kill()
 
 
 # ---------------------------------------------------------------------- failures

@@ -314,3 +314,58 @@ def test_a_blanked_row_of_one_shard_keeps_the_others_valid() -> None:
     got, ref = o.rotations[rows["c"]].astype(np.float64), _rotations(1)[0].astype(np.float64)
     sign = np.sign(np.sum(got * ref, axis=-1, keepdims=True))
     assert np.abs(got * sign - ref).max() <= 1.5 / (16383 * np.sqrt(2.0)) + 1e-6  # decoded
+
+
+def test_a_handed_over_character_cross_fades_and_keeps_its_index() -> None:
+    """Rebalancing: "a" moves from s1 to s2 (the entry says ``moved_from``): its table
+    index stays, and its rows ease from s1's copy to s2's over ``CROSS_FADE_SECONDS``;
+    a failover's fenced copy (no ``moved_from``) is never blended."""
+    from posecast.service.cluster.gateway import CROSS_FADE_SECONDS
+
+    async def run() -> None:
+        gw, out = _gateway()
+        gw._dir_update(key_of("a"), {"shard": "s1", "spec": {}}, 1)
+        await _feed(gw, "s1", 10, 1, {"version": 1, "added": [[0, "a", "A"]], "removed": []},
+                    _arrays(1, 0.0))  # fmt: skip
+        await _feed(gw, "s2", 10, 0, None, _arrays(0))
+        gw._merge(10)
+        index = gw.table.index_of["a"]
+        # s2 adopts "a" (its copy at x = 10) before the directory names it: fenced
+        await _feed(gw, "s1", 11, 1, None, _arrays(1, 0.0))
+        await _feed(gw, "s2", 11, 1, {"version": 1, "added": [[0, "a", "A"]], "removed": []},
+                    _arrays(1, 10.0))  # fmt: skip
+        gw._merge(11)
+        assert float(out[-1].root_pos[0][0]) == 0.0  # s1's row only
+        gw._dir_update(key_of("a"), {"shard": "s2", "spec": {}, "moved_from": "s1"}, 2)
+        xs = []
+        frames = round(CROSS_FADE_SECONDS * 30.0)
+        for t in range(12, 12 + frames + 3):
+            await _feed(gw, "s1", t, 1, None, _arrays(1, 0.0))
+            await _feed(gw, "s2", t, 1, None, _arrays(1, 10.0))
+            gw._merge(t)
+            o = out[-1]
+            assert o.indices.tolist() == [index] and o.table_delta is None
+            xs.append(float(o.root_pos[0][0]))
+        assert all(0.0 < x < 10.0 for x in xs[:frames]), xs
+        assert xs == sorted(xs) and xs[-3:] == [10.0, 10.0, 10.0], xs
+        assert gw.table.index_of["a"] == index and "a" not in gw.fading
+        # the rotations end as s2's, bit for bit
+        np.testing.assert_array_equal(out[-1].rotations_q16, _arrays(1, 10.0)["rotations_q16"])
+        # a failover: s1 (cut off) still sends "b"; s2's copy replaces it at once
+        gw._dir_update(key_of("b"), {"shard": "s1", "spec": {}}, 3)
+        t = 12 + frames + 3
+        await _feed(gw, "s1", t, 2, {"version": 2, "added": [[1, "b", "B"]], "removed": []},
+                    _arrays(2, 0.0))  # fmt: skip
+        await _feed(gw, "s2", t, 1, None, _arrays(1, 10.0))
+        gw._merge(t)
+        gw._dir_update(key_of("b"), {"shard": "s2", "spec": {}}, 4)
+        await _feed(gw, "s1", t + 1, 2, None, _arrays(2, 0.0))
+        both = _arrays(2, 10.0)
+        await _feed(gw, "s2", t + 1, 2, {"version": 2, "added": [[1, "b", "B"]], "removed": []},
+                    both)  # fmt: skip
+        gw._merge(t + 1)
+        assert "b" not in gw.fading
+        rows = dict(zip(out[-1].indices.tolist(), out[-1].root_pos[:, 0].tolist(), strict=True))
+        assert rows[gw.table.index_of["b"]] == 11.0  # s2's own row, not a blend
+
+    asyncio.run(run())

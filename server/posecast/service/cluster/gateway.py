@@ -47,7 +47,7 @@ from posecast.engine.core.skeleton import CANONICAL
 from posecast_protocol.client_messages import Bml, Emotion
 from posecast_protocol.errors import ErrorCode
 from posecast_protocol.frames import Encoding
-from posecast_protocol.quaternions import unpack_smallest_three, wxyz_from_xyzw
+from posecast_protocol.quaternions import pack_wxyz, unpack_smallest_three, wxyz_from_xyzw
 
 from ..control import Listener
 from ..errors import ApiError
@@ -59,13 +59,11 @@ from .bus import (
     DEAD_AFTER,
     HEARTBEAT_SECONDS,
     BusOptions,
-    ClusterClock,
     Part,
-    buckets,
-    cluster_clock,
     decode_part,
     dumps,
     id_of,
+    join,
     key_of,
     loads,
     watch_kv,
@@ -77,6 +75,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("posecast.cluster.gateway")
 
+#: Seconds over which a character moved between shards cross-fades from its old copy.
+CROSS_FADE_SECONDS = 0.3
 #: Seconds a forwarded request waits for the shard (beyond a long poll's own wait).
 REQUEST_TIMEOUT = 15.0
 #: Headers of a shard's answer passed on (the rest are the gateway's own).
@@ -168,6 +168,9 @@ class Gateway:
         #: What this gateway last told the shards it wants (``P.want``: face, float
         #: rotations), or None.
         self.told: tuple[bool, bool] | None = None
+        #: Characters whose frames cross-fade from the shard they left (rebalancing):
+        #: id -> [that shard, its table index there, frames faded so far].
+        self.fading: dict[str, list[Any]] = {}
         #: The scene's named points (bucket ``P-points``, watched): name -> (x, y, z).
         self.points: dict[str, tuple[float, float, float]] = {}
         self._metrics()
@@ -243,16 +246,15 @@ class Gateway:
         self._restart_shards = asyncio.Event()
         self._restart_dir = asyncio.Event()
         self._lost_at = time.monotonic()
-        self.nc = await self.opts.connect(
+        self.nc, b, self.clock = await join(
+            self.opts,
             f"posecast-gateway-{self.id}",
-            reconnected_cb=self._reconnected,
-            disconnected_cb=self._disconnected,
+            self.settings.tick_rate,
+            self._reconnected,
+            self._disconnected,
         )
-        js = self.nc.jetstream(timeout=10.0)
-        b = await buckets(js, self.opts)
         self.kv_dir, self.kv_shards, self.kv_cluster = b["directory"], b["shards"], b["cluster"]
         self.kv_points = b["points"]
-        self.clock: ClusterClock = await cluster_clock(self.kv_cluster, self.settings.tick_rate)
 
     async def configure(self, st: ServiceState) -> None:
         """``create_app``'s hook: this gateway becomes the state's engine."""
@@ -506,10 +508,14 @@ class Gateway:
         g = self.table.index_of.get(cid)
         if held is not None and held != sv.id:
             # moved here (rebalancing, failover), or the directory is not seen yet (the
-            # newest copy wins): the old copy is fenced, the index stays
+            # newest copy wins): the old copy is fenced, the index stays, and while the
+            # old shard still sends its copy the frames cross-fade from it (_cross_fade)
             other = self.shards[held]
             if cid in other.local_of:
                 other.set_global(other.local_of[cid], -1)
+                d = self.directory.get(cid)
+                if d is not None and d[1].get("moved_from") == held:  # handed over: fade
+                    self.fading[cid] = [held, other.local_of[cid], 0]
             if g is not None and self.table.names.get(cid) != name:
                 self.table.remove(cid)
                 g = None
@@ -667,6 +673,8 @@ class Gateway:
             self._tell(wants)
         delta = self.table.take_delta()
         out = _merged(tick, stamp, self.table.version, delta, taken, step, wants[1])
+        if self.fading:
+            self._cross_fade(out, slots)
         if delta is not None:
             st.host.table_entries = entries_after(st.host.table_entries, delta)
         st.host.table_version = self.table.version
@@ -675,6 +683,51 @@ class Gateway:
         st.metrics.ticks.inc()
         st.control.last_tick = (tick, stamp)
         st.fanout.publish(out)
+
+    def _cross_fade(self, out: TickOutput, parts: dict[str, list[Part | None]]) -> None:
+        """Blend the rows of characters that just moved between shards by rebalancing (the
+        directory entry says ``moved_from``; a failover's fenced copy is never used) with
+        the old shard's copy (which it keeps stepping for ``MOVE_GRACE`` s), over
+        ``CROSS_FADE_SECONDS``: normally the copies agree (the state moved whole) and this
+        changes nothing; when a shard skipped ticks during the move they are a step or two
+        apart, and the blend hides that. Ends early when the old copy stops coming."""
+        frames = max(1, round(CROSS_FADE_SECONDS * self.clock.rate))
+        words = out.rotations_q16
+        assert words is not None  # (a merged tick always has them)
+        for cid, state in list(self.fading.items()):
+            old, local, k = state
+            g = self.table.index_of.get(cid)
+            if g is None or k >= frames:
+                del self.fading[cid]
+                continue
+            row = np.flatnonzero(out.indices == g)
+            src = None
+            for p in parts.get(old) or []:
+                if p is None:
+                    continue
+                hit = np.flatnonzero(p.arrays["indices"] == local)
+                if hit.size:
+                    src = (p, int(hit[0]))
+                    break
+            if src is None or row.size == 0:
+                if src is None:
+                    del self.fading[cid]
+                continue
+            state[2] = k + 1
+            w = (k + 1) / (frames + 1)
+            w = w * w * (3.0 - 2.0 * w)  # weight of the new copy, easing in and out
+            p, i = src
+            r = int(row[0])
+            qa = wxyz_from_xyzw(unpack_smallest_three(p.arrays["rotations_q16"][i : i + 1]))
+            qb = wxyz_from_xyzw(unpack_smallest_three(words[r : r + 1]))
+            qa = np.where(np.sum(qa * qb, axis=-1, keepdims=True) < 0.0, -qa, qa)
+            q = (1.0 - w) * qa + w * qb
+            q /= np.linalg.norm(q, axis=-1, keepdims=True)
+            words[r] = pack_wxyz(q[0].astype(np.float32))
+            if out.rotations.flags.writeable:
+                out.rotations[r] = q[0]
+            pa = p.arrays["root_pos"][i]
+            out.root_pos[r] = (1.0 - w) * pa + w * out.root_pos[r]
 
     def _follow(self, sv: ShardView, p0: Part) -> bool:
         """Bring the shard's view up to its part 0 (table delta); False: its rows cannot

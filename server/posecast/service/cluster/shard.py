@@ -74,12 +74,10 @@ from .bus import (
     DEAD_AFTER,
     HEARTBEAT_SECONDS,
     BusOptions,
-    ClusterClock,
-    buckets,
-    cluster_clock,
     dumps,
     encode_parts,
     id_of,
+    join,
     key_of,
     loads,
     watch_kv,
@@ -344,16 +342,15 @@ class Shard:
         self._restart_shards = asyncio.Event()
         self._restart_dir = asyncio.Event()
         self._lost_at = time.monotonic()
-        self.nc = await self.opts.connect(
+        self.nc, b, self.clock = await join(
+            self.opts,
             f"posecast-shard-{self.id}",
-            reconnected_cb=self._reconnected,
-            disconnected_cb=self._disconnected,
+            self.settings.tick_rate,
+            self._reconnected,
+            self._disconnected,
         )
-        js = self.nc.jetstream(timeout=10.0)
-        b = await buckets(js, self.opts)
         self.kv_dir, self.kv_shards, self.kv_points = b["directory"], b["shards"], b["points"]
         self._restart_points = asyncio.Event()
-        self.clock: ClusterClock = await cluster_clock(b["cluster"], self.settings.tick_rate)
         settings = self.settings.model_copy(
             update={
                 "tick_rate": self.clock.rate,
@@ -888,9 +885,8 @@ class Shard:
         except TimeoutError:
             pass
         try:
-            await self.kv_dir.update(
-                key_of(cid), dumps({"shard": self.id, "spec": spec_d}), last=rev
-            )
+            entry = {"shard": self.id, "spec": spec_d, "moved_from": m.get("from")}
+            await self.kv_dir.update(key_of(cid), dumps(entry), last=rev)
         except jse.KeyWrongLastSequenceError:
             self._drop(cid)
             st.control.forget_character(cid)
