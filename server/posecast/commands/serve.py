@@ -90,6 +90,14 @@ def register(sub: Any) -> None:
         help="seconds between engine snapshots (default 5; 0 = only at shutdown)",
     )
     p.add_argument(
+        "--gc-freeze-every",
+        type=int,
+        metavar="N",
+        help="after the warm-up and after every N characters that came or went, move the "
+        "objects alive out of the garbage collector's full collections (default 1000; 0: "
+        "never)",
+    )
+    p.add_argument(
         "--allowed-origin",
         action="append",
         metavar="ORIGIN",
@@ -249,6 +257,7 @@ def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
         "state_dir",
         "state",
         "snapshot_seconds",
+        "gc_freeze_every",
     ):
         v = getattr(args, name, None)
         if v is not None:
