@@ -369,3 +369,35 @@ def test_a_handed_over_character_cross_fades_and_keeps_its_index() -> None:
         assert rows[gw.table.index_of["b"]] == 11.0  # s2's own row, not a blend
 
     asyncio.run(run())
+
+
+def test_a_character_being_handed_over_refuses_changes() -> None:
+    """While a character moves (and for the grace after), its shard answers changes with
+    503 and Retry-After, reads as usual; the others are not touched."""
+    import msgpack
+
+    from posecast.service.cluster.shard import Shard
+
+    sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")
+    sh.moving.add("m1")
+    sh.moved_out["m2"] = "s2"
+    assert sh._busy("m1") and sh._busy("m2") and sh._busy("other") is None
+    assert sh._busy(None) is None
+    answers: list[Any] = []
+
+    class Req:
+        def __init__(self, method: str, path: str) -> None:
+            self.data = msgpack.packb({"m": method, "p": path, "b": b"", "h": []})
+
+        async def respond(self, data: bytes) -> None:
+            answers.append(msgpack.unpackb(data, raw=False))
+
+    asyncio.run(sh._http(Req("PUT", "/v1/characters/m1/emotion")))
+    a = answers[-1]
+    assert a["s"] == 503 and ["retry-after", "1"] in a["h"]
+    body = json.loads(a["b"])
+    assert body["error"]["code"] == "engine_unavailable" and "'m1'" in body["error"]["message"]
+    asyncio.run(sh._http(Req("POST", "/v1/characters/m2/bml?x=1")))
+    assert answers[-1]["s"] == 503
+    with pytest.raises(ValueError, match="rebalance_rate"):
+        Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1", rebalance_rate=float("nan"))

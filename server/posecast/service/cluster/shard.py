@@ -415,20 +415,21 @@ class Shard:
         finally:
             for t in loops:
                 t.cancel()
+            # every step that needs NATS is bounded: a shard stopped while NATS is away
+            # still exits (what it could not save is what a kill -9 would have lost)
             for s in subs:
-                await s.unsubscribe()
+                await _bounded(s.unsubscribe(), 1.0)
             st = self.st
             try:
-                await st.durable.shutdown(st)
+                await asyncio.wait_for(st.durable.shutdown(st), 15.0)
             except Exception:
                 log.exception("the state could not be saved at shutdown")
             await self.life.stop()
             await self.http.aclose()
-            try:  # a clean stop hands the characters over at once
-                await self.kv_shards.delete(self.id)
-            except Exception:
-                pass
-            await self.nc.drain()
+            # a clean stop hands the characters over at once
+            await _bounded(self.kv_shards.delete(self.id), 2.0)
+            if not await _bounded(self.nc.drain(), 5.0):
+                await _bounded(self.nc.close(), 2.0)
 
     # ------------------------------------------------------------------ requests
     async def _on_http(self, msg: Any) -> None:
@@ -894,6 +895,15 @@ class Shard:
         self.adopted += 1
         log.info("shard %s: took character %r from shard %s", self.id, cid, m.get("from"))
         return True, ""
+
+
+async def _bounded(aw: Any, seconds: float) -> bool:
+    """Await ``aw`` for at most ``seconds``; False if it failed or took longer."""
+    try:
+        await asyncio.wait_for(aw, seconds)
+        return True
+    except Exception:
+        return False
 
 
 def _signal_event() -> asyncio.Event:
