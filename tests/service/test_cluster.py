@@ -435,10 +435,18 @@ def test_stalled_subscriber_slows_nobody(cluster: Cluster) -> None:
 def test_gateway_stops_at_once_on_sigterm(cluster: Cluster) -> None:
     # A gateway has no engine: its shutdown must not wait for one to drain gestures
     # (it once hung there until SIGKILL)
+    # (and its character limit is the cluster's: here, the characters there are now)
+    full = len(_directory(cluster))
     gw = ClusterProcess([*cluster.common, "--role", "gateway", "--port", "0",
-                         "--stream-port", "-1"], cluster.root / "g-term.log")  # fmt: skip
+                         "--stream-port", "-1", "--max-characters", str(full)],
+                        cluster.root / "g-term.log")  # fmt: skip
     try:
         assert "shards" in _health(gw.url)
+        _wait(lambda: _health(gw.url)["characters"] == full, 10.0, "the directory read")
+        r = httpx.post(f"{gw.url}/v1/characters", json={"id": "one-too-many"}, headers=H)
+        assert r.status_code == 409 and r.json()["error"]["code"] == "limit_exceeded", r.text
+        assert f"maximum of {full} characters" in r.json()["error"]["message"]
+        assert "one-too-many" not in _directory(cluster)
         t0 = time.monotonic()
         assert gw.stop(timeout=30.0) == 0, gw.log()
         assert time.monotonic() - t0 < 10.0, gw.log()

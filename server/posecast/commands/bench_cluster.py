@@ -248,7 +248,11 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
         hb0 = asyncio.run(_heartbeats(url))
         d = set(made)
         sel = made[:: max(1, len(made) // 8)][:8]
+        names = ["nats", *(f"s{i + 1}" for i in range(shards)), "gateway"]
+        pids = dict(zip(names, (p.p.pid for p in procs), strict=True))
+        cpu0, mach0 = {k: _cpu_seconds(v) for k, v in pids.items()}, _machine()
         lat = np.asarray(asyncio.run(_latency(http, sel, args.seconds)))
+        cpu1, mach1 = {k: _cpu_seconds(v) for k, v in pids.items()}, _machine()
         hb = asyncio.run(_heartbeats(url))
         m1 = httpx.get(f"{http}/metrics", timeout=60).text
         period = 1.0 / 30.0
@@ -263,6 +267,8 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
         return {
             "shards": shards,
             "load_1min": round(os.getloadavg()[0], 2),
+            "machine_cpu": _machine_shares(mach0, mach1),
+            "cpu_cores": {k: round((cpu1[k] - cpu0[k]) / args.seconds, 3) for k in cpu0},
             "bus_bytes_per_character_tick": round(part_bytes / ticks / max(1, len(d)), 1),
             "bus_mb_per_second": round(part_bytes / args.seconds / 1e6, 2),
             "characters": len(d),
@@ -289,6 +295,29 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
     finally:
         for p in reversed(procs):
             p.stop()
+
+
+def _machine() -> list[int]:
+    """The machine's CPU time so far, jiffies: user, nice, system, idle, iowait, irq,
+    softirq, steal (``/proc/stat``; empty where there is none)."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(x) for x in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return []
+
+
+def _machine_shares(a: list[int], b: list[int]) -> dict[str, float] | None:
+    """Shares of the machine's CPU time between two :func:`_machine` readings: busy
+    (user, nice, system, irq, softirq), idle (idle, iowait) and steal (taken by the
+    hypervisor for other guests: a shared host)."""
+    if len(a) < 8 or len(b) < 8:
+        return None
+    d = [y - x for x, y in zip(a, b, strict=True)]
+    total = max(1, sum(d))
+    busy = d[0] + d[1] + d[2] + d[5] + d[6]
+    return {"busy": round(busy / total, 3), "idle": round((d[3] + d[4]) / total, 3),
+            "steal": round(d[7] / total, 3)}  # fmt: skip
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -354,12 +383,16 @@ def _loads(cfgs: list[Any], seconds: float, pids: dict[str, int], url: str) -> d
     cpu1: dict[str, float] = {}
     hb0: dict[str, dict[str, Any]] = {}
     hb1: dict[str, dict[str, Any]] = {}
+    mach0: list[int] = []
+    mach1: list[int] = []
     if opened.is_set():
         time.sleep(max(0.0, at[0] - time.time()))
         cpu0 = {k: _cpu_seconds(v) for k, v in pids.items()}
+        mach0 = _machine()
         hb0 = asyncio.run(_heartbeats(url))
         time.sleep(max(0.0, at[0] + seconds - time.time()))
         cpu1 = {k: _cpu_seconds(v) for k, v in pids.items()}
+        mach1 = _machine()
         hb1 = asyncio.run(_heartbeats(url))
     for t in threads:
         t.join()
@@ -370,6 +403,7 @@ def _loads(cfgs: list[Any], seconds: float, pids: dict[str, int], url: str) -> d
         "cpu_seconds": {k: cpu1[k] - cpu0[k] for k in cpu0},
         "skipped_ticks": {k: v["skipped"] - hb0.get(k, v)["skipped"] for k, v in hb1.items()},
         "load_1min": os.getloadavg()[0],
+        "machine_cpu": _machine_shares(mach0, mach1),
     }
 
 
@@ -477,6 +511,7 @@ def _gateway_setup(
         "nats_cpu_seconds": _r(run["cpu_seconds"]["nats"], 3),
         "clients_cpu_seconds": _r(sum(r.clients_cpu_seconds for r in run["results"])),
         "load_1min": _r(run["load_1min"]),
+        "machine_cpu": run["machine_cpu"],
     }
 
 

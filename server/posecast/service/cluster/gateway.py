@@ -843,6 +843,14 @@ class Gateway:
         alive = self.alive()
         if not alive:
             raise ApiError(503, ErrorCode.ENGINE_UNAVAILABLE, "no engine shard is alive")
+        limit = self.settings.limits.max_characters
+        if len(self.directory) + sum(self._placing.values()) >= limit:
+            raise ApiError(
+                409,
+                ErrorCode.LIMIT_EXCEEDED,
+                f"the cluster holds its maximum of {limit} characters (the gateways' "
+                "max_characters limit); delete one first",
+            )
         cid = char_id or await self._new_id()
         body["id"] = cid
         counts = self.counts()
