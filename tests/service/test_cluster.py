@@ -644,24 +644,30 @@ def test_a_new_shard_fills_up_without_a_jump_then_sigterm_hands_over(
                  if c2 == c} for c in moved}  # fmt: skip
     assert all(len(v) == 1 for v in index.values()), index
 
-    # no jump: the largest joint turn from one frame to the next of a moved character is
-    # no larger than those of the characters that stayed
-    def steps(cids: list[str]) -> Any:
-        out = []
+    # no jump: a jump is a step (the largest joint turn, or root move, from one frame to
+    # the next) far above the character's steps just before and after it; a move restarted
+    # from its spec would make one, a move a few ticks out of step is spread by the
+    # cross-fade. (A shard skipping a tick doubles its characters' steps: no spike.)
+    def spikes(c: str) -> list[tuple[int, float, float]]:
+        seq = []
         for (ia, _x, ra, pa, fa), (ib, _y, rb, pb, fb) in itertools.pairwise(frames):
-            if fb != fa + 1:
+            if fb == fa + 1 and c in ia and c in ib:
+                i, j = ia.index(c), ib.index(c)
+                seq.append((fb, float(_angles(ra[i], rb[j]).max()),
+                            float(np.abs(pa[i] - pb[j]).max())))  # fmt: skip
+        out = []
+        for k in range(2, len(seq) - 2):
+            near = seq[k - 2 : k] + seq[k + 1 : k + 3]
+            if not all(near[n + 1][0] == near[n][0] + 1 for n in (0, 2)):
                 continue
-            for c in cids:
-                if c in ia and c in ib:
-                    a, b = ia.index(c), ib.index(c)
-                    out.append((float(_angles(ra[a], rb[b]).max()),
-                                float(np.abs(pa[a] - pb[b]).max())))  # fmt: skip
-        return np.asarray(out)
+            for col, floor in ((1, 0.03), (2, 0.005)):
+                ref = max(x[col] for x in near)
+                if seq[k][col] > floor and seq[k][col] > 3.0 * ref:
+                    out.append((seq[k][0], seq[k][1], seq[k][2]))
+        return out
 
-    sm, ss = steps(moved), steps(stayed)
-    assert sm.size and ss.size
-    assert sm[:, 0].max() <= max(0.05, 1.5 * ss[:, 0].max()), (sm[:, 0].max(), ss[:, 0].max())
-    assert sm[:, 1].max() <= max(0.01, 1.5 * ss[:, 1].max()), (sm[:, 1].max(), ss[:, 1].max())
+    jumps = {c: spikes(c) for c in moved}
+    assert not any(jumps.values()), {c: v for c, v in jumps.items() if v}
     with httpx.Client(headers=H, timeout=30) as h:
         if "rb00" in moved:  # its feedback came along
             r = h.get(f"{g1}/v1/characters/rb00/bml/before-move")

@@ -47,7 +47,7 @@ import signal
 import sys
 import time
 import uuid
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -228,6 +228,9 @@ class Shard:
         self.peers: dict[str, Peer] = {}
         #: The directory as last watched: character id -> (revision, value).
         self.directory: dict[str, tuple[int, dict[str, Any]]] = {}
+        #: Its entries per owning shard (kept with it: the loops read it, not the whole
+        #: directory, several times a second).
+        self.owners: Counter[str] = Counter()
         self.claimed = 0
         self.lost = 0
         self.started = time.monotonic()
@@ -597,17 +600,22 @@ class Shard:
 
     def _dir_snapshot(self, snap: dict[str, Any]) -> None:
         self.directory = {id_of(k): (rev, v) for k, (v, rev) in snap.items()}
+        self.owners = Counter(str(v.get("shard")) for _rev, v in self.directory.values())
         for cid, (_rev, v) in list(self.directory.items()):
             if v.get("shard") != self.id:
                 self._fence(cid)
 
     def _dir_update(self, key: str, value: Any, rev: int) -> None:
         cid = id_of(key)
+        old = self.directory.get(cid)
+        if old is not None:
+            self.owners[str(old[1].get("shard"))] -= 1
         if value is None:
             self.directory.pop(cid, None)
             return
         self.directory[cid] = (rev, value)
         owner = value.get("shard")
+        self.owners[str(owner)] += 1
         if owner != self.id:
             if self.moved_out.get(cid) == owner:  # handed over: the gateways read it first
                 asyncio.get_running_loop().call_later(MOVE_GRACE, self._handed_over, cid)
@@ -681,11 +689,7 @@ class Shard:
 
     async def _claim_pass(self) -> None:
         alive = self.alive()
-        silent = {
-            str(v.get("shard"))
-            for v in (x[1] for x in list(self.directory.values()))
-            if v.get("shard") not in alive
-        }
+        silent = {o for o, n in self.owners.items() if n > 0 and o not in alive}
         if not silent:
             return
         dead = await self._confirm_dead(silent)
@@ -758,20 +762,13 @@ class Shard:
         alive = self.alive()
         if len(alive) < 2 or self.st is None:
             return
-        counts = dict.fromkeys(alive, 0)
-        mine: list[str] = []
-        for cid, (_rev, v) in self.directory.items():
-            owner = v.get("shard")
-            if v.get("spec") is None or owner not in counts:
-                continue
-            counts[owner] += 1
-            if owner == self.id and cid in self.st.roster.records:
-                mine.append(cid)
+        counts = {s: max(0, self.owners.get(s, 0)) for s in alive}  # (creates in flight too)
         share = math.ceil(sum(counts.values()) / len(alive))
         per_pass = max(1, round(self.rebalance_rate * REBALANCE_SECONDS))
         budget = min(counts[self.id] - share, per_pass)
         if budget <= 0:
             return
+        mine = [c for c in self.st.roster.records if self.owner_of(c) == self.id]
         busy = self.moving | set(self.moved_out) | self._claiming
         t0 = time.monotonic()
         for cid in sorted(mine):
