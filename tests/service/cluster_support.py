@@ -39,8 +39,11 @@ def free_port() -> int:
 class NatsServer:
     """``nats-server -js`` on 127.0.0.1:``port`` with its store in ``store``."""
 
-    def __init__(self, store: Path, log: Path, port: int | None = None) -> None:
+    def __init__(
+        self, store: Path, log: Path, port: int | None = None, extra: list[str] | None = None
+    ) -> None:
         self.binary = nats_server_binary()
+        self.extra = list(extra or [])
         self.store = store
         self.log_path = log
         self.port = port or free_port()
@@ -51,7 +54,10 @@ class NatsServer:
     def start(self) -> None:
         self._log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
-            [self.binary, "-js", "-sd", str(self.store), "-a", "127.0.0.1", "-p", str(self.port)],
+            [
+                *(self.binary, "-js", "-sd", str(self.store), "-a", "127.0.0.1"),
+                *("-p", str(self.port), *self.extra),
+            ],
             stdout=self._log,
             stderr=subprocess.STDOUT,
         )
