@@ -401,3 +401,30 @@ def test_a_character_being_handed_over_refuses_changes() -> None:
     assert answers[-1]["s"] == 503
     with pytest.raises(ValueError, match="rebalance_rate"):
         Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1", rebalance_rate=float("nan"))
+
+
+def test_a_characters_state_round_trips_on_the_bus(starter_db: Any) -> None:
+    import msgpack
+
+    from posecast.engine.simulation import Simulation
+    from posecast.service.cluster.shard import decode_state, encode_state
+
+    sim = Simulation(starter_db)
+    sim.add_character("x", name="Ex")
+    for _ in range(3):
+        sim.step()
+    state = sim.export_character("x")
+    wire = msgpack.packb(encode_state(state), use_bin_type=True)
+    back = decode_state(msgpack.unpackb(wire, raw=False))
+    assert back.keys() == state.keys()
+    for k, v in state.items():
+        assert back[k].dtype == v.dtype and back[k].shape == v.shape, k
+        np.testing.assert_array_equal(back[k], v, err_msg=k)
+    other = Simulation(starter_db)
+    assert other.import_character(back).name == "Ex"
+    with pytest.raises(ValueError, match="not allowed"):
+        decode_state({"a": ["|O", [1], b"\0" * 8]})
+    with pytest.raises(ValueError):
+        decode_state({"a": ["<f4", [3], b"\0" * 8]})  # 8 bytes are not 3 floats
+    with pytest.raises(ValueError):
+        decode_state([1, 2])
