@@ -96,6 +96,32 @@ def _profiles_of(arrays: dict[str, NDArray[Any]], n: int) -> list[Profile | None
     return out
 
 
+def _checked(
+    crowd: Crowd, arrays: dict[str, NDArray[Any]], what: str
+) -> Callable[[str], NDArray[Any]]:
+    """Check that ``arrays`` (``what``: a snapshot, a character's state) fit ``crowd``:
+    the format, the database and the tick rate; returns their getter (SnapshotError for
+    a missing array)."""
+
+    def get(name: str) -> NDArray[Any]:
+        if name not in arrays:
+            raise SnapshotError(f"{what} has no array {name!r}")
+        return np.asarray(arrays[name])
+
+    if int(get("version")) != VERSION:
+        raise SnapshotError(f"{what}: format {int(get('version'))}, this engine reads {VERSION}")
+    if (
+        int(get("num_clips")) != crowd.frames.clip_start.shape[0]
+        or int(get("num_frames")) != crowd.frames.expmap.shape[0]
+    ):
+        raise SnapshotError(f"{what} was taken on another motion database")
+    if float(get("tick_rate")) != crowd.tick_rate:
+        raise SnapshotError(
+            f"{what} ran at {float(get('tick_rate')):g} Hz, this crowd at {crowd.tick_rate:g} Hz"
+        )
+    return get
+
+
 def snapshot(crowd: Crowd) -> dict[str, NDArray[Any]]:
     """Every part of ``crowd``'s state as a new array (copies), keyed by name."""
     return capture(crowd)()
@@ -148,23 +174,7 @@ def restore(crowd: Crowd, arrays: dict[str, NDArray[Any]]) -> dict[str, Any] | N
         SnapshotError: another format version, database, tick rate, or missing arrays.
     """
 
-    def get(name: str) -> NDArray[Any]:
-        if name not in arrays:
-            raise SnapshotError(f"the snapshot has no array {name!r}")
-        return np.asarray(arrays[name])
-
-    if int(get("version")) != VERSION:
-        raise SnapshotError(f"snapshot format {int(get('version'))}, this engine reads {VERSION}")
-    if (
-        int(get("num_clips")) != crowd.frames.clip_start.shape[0]
-        or int(get("num_frames")) != crowd.frames.expmap.shape[0]
-    ):
-        raise SnapshotError("the snapshot was taken on another motion database")
-    if float(get("tick_rate")) != crowd.tick_rate:
-        raise SnapshotError(
-            f"the snapshot ran at {float(get('tick_rate')):g} Hz, this crowd at "
-            f"{crowd.tick_rate:g} Hz"
-        )
+    get = _checked(crowd, arrays, "the snapshot")
     cap = int(get("capacity"))
     while crowd.capacity < cap:
         crowd._grow()
@@ -278,21 +288,7 @@ def import_slot(
         SnapshotError: another format, database or tick rate, or a malformed row.
     """
 
-    def get(name: str) -> NDArray[Any]:
-        if name not in arrays:
-            raise SnapshotError(f"the character's state has no array {name!r}")
-        return np.asarray(arrays[name])
-
-    if int(get("version")) != VERSION:
-        raise SnapshotError(f"state format {int(get('version'))}, this engine reads {VERSION}")
-    if (
-        int(get("num_clips")) != crowd.frames.clip_start.shape[0]
-        or int(get("num_frames")) != crowd.frames.expmap.shape[0]
-    ):
-        raise SnapshotError("the character's state is of another motion database")
-    if float(get("tick_rate")) != crowd.tick_rate:
-        raise SnapshotError(f"the character ran at {float(get('tick_rate')):g} Hz, this crowd "
-                            f"at {crowd.tick_rate:g} Hz")  # fmt: skip
+    get = _checked(crowd, arrays, "the character's state")
     profiles = _profiles_of(arrays, 1)
     if len(profiles) != 1 or profiles[0] is None:
         raise SnapshotError("the character's state has no profile")
