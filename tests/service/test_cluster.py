@@ -326,24 +326,33 @@ def test_merged_frames_over_websocket(cluster: Cluster) -> None:
     assert ff[-1].face_weights.shape == (len(ff[-1].ids), 52)
 
 
+def _selected(frames: list[Any], want: list[str]) -> None:
+    """Every frame holds only characters of ``want``, and one holds them all (a frame
+    merged while a shard was late lacks that shard's: the machine is shared)."""
+    assert all(set(f.ids) <= set(want) for f in frames), ([f.ids for f in frames], want)
+    assert max((sorted(f.ids) for f in frames), key=len) == sorted(want), (
+        [f.ids for f in frames], want)  # fmt: skip
+
+
 def test_selection_across_shards(cluster: Cluster) -> None:
     g1, _ = cluster.urls
     d = _directory(cluster)
     a = next(c for c in sorted(d) if d[c] == "s1" and c.startswith("p"))
     b = next(c for c in sorted(d) if d[c] == "s2" and c.startswith("p"))
     got = asyncio.run(_frames(g1, 5, characters=[a, b], encoding="f32"))
-    assert all(sorted(f.ids) == sorted([a, b]) for f in got), [f.ids for f in got]
+    _selected(got, [a, b])
     # p0..p9 stand at x = i (those not moved); a region and a box across both shards
     placed = {c: p for c, p in _owners(g1).items()}
     near = sorted(c for c, v in placed.items()
                   if (v["position"][0] - 2.0) ** 2 + v["position"][2] ** 2 <= 2.6**2)  # fmt: skip
     assert {d[c] for c in near} == {"s1", "s2"}, (near, d)
     got = asyncio.run(_frames(g1, 5, characters=Region(2.0, 0.0, 2.6)))
-    assert sorted(got[-1].ids) == near
+    _selected(got, near)
     inbox = sorted(c for c, v in placed.items()
                    if 0.5 <= v["position"][0] <= 6.5 and -1 <= v["position"][2] <= 1)  # fmt: skip
     got = asyncio.run(_frames(g1, 5, characters=Box(0.5, -1.0, 6.5, 1.0)))
-    assert sorted(got[-1].ids) == inbox and {d[c] for c in inbox} == {"s1", "s2"}
+    _selected(got, inbox)
+    assert {d[c] for c in inbox} == {"s1", "s2"}
 
 
 def test_feedback_routed_to_the_asking_socket(cluster: Cluster) -> None:

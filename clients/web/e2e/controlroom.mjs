@@ -317,20 +317,25 @@ async function crowdScenario(page) {
   }, opts.seconds);
   report.perf = perf;
   report.layout = await layout(page);
-  // pick a character drawn as lines (far): a click on it selects it. One with no other
-  // character within 40 px on screen, so that a neighbour that sways closer between the
-  // look and the click (a render takes a second on a loaded CPU) cannot win the pick
+  // pick a character drawn as lines (far): a click on it selects it. One whose point the
+  // view's own picking gives to it now (a near figure or another far one whose column
+  // covers the point would win the click: on a crowd of 1,000 that depends on the framing)
   const far = await P(page, () => {
     const v = window.__posecast.view;
-    const pts = v.ids.map((x) => [x, window.__posecast.screenOf(x)]);
+    const pickAt = (at) => {
+      let got = null;
+      const keep = v.onPick;
+      v.onPick = (id) => { got = id; };
+      try { v._pick({ clientX: at.x, clientY: at.y }); } finally { v.onPick = keep; }
+      return got;
+    };
     let first = null;
     for (let s = 0; s < v.lod.far; s++) {
       const id = v.farIds[s];
       const at = window.__posecast.screenOf(id);
       if (!(at && at.x > 150 && at.x < 900 && at.y > 150 && at.y < 500)) continue;
       first = first || { id, at };
-      const crowded = pts.some(([o, q]) => o !== id && q && Math.hypot(q.x - at.x, q.y - at.y) < 40);
-      if (!crowded) return { id, at };
+      if (pickAt(at) === id) return { id, at };
     }
     return first;
   });
