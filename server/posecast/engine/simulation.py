@@ -133,6 +133,8 @@ class Simulation:
         # the last tick's ids and slots: reused while no character came or went
         self._ids: tuple[NDArray[np.int64], NDArray[np.object_]] | None = None
         self.layers: list[LayerProvider] = []
+        #: A one-character simulation that steps an imported character on (``_advance``).
+        self._scratch: Simulation | None = None
 
     @property
     def record_decisions(self) -> bool:
@@ -430,7 +432,7 @@ class Simulation:
     def _advance(self, arrays: dict[str, NDArray[Any]], n: int) -> dict[str, NDArray[Any]]:
         """The character of ``arrays`` stepped alone ``n`` times (on a scratch simulation
         kept for the next time), exported again."""
-        scratch = getattr(self, "_scratch", None)
+        scratch = self._scratch
         if scratch is None:
             backend, wide = self._face_args
             scratch = Simulation(self.db, self.tick_rate, self.seed, self.library,

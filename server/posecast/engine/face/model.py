@@ -196,6 +196,11 @@ class Face:
         self.capacity = n
         self._alloc(n)
 
+    #: Per-slot arrays of a face (``base`` has the slot on its second axis).
+    SLOT_ARRAYS = ("expressiveness", "asymmetry", "blink_scale", "base", "noise_phase",
+                   "noise_amp", "blink_start", "blink_len", "next_blink", "next_saccade",
+                   "saccade", "speaking")  # fmt: skip
+
     def _alloc(self, n: int) -> None:
         kn = len(NOISE_CHANNELS)
         self.active = np.zeros(n, bool)
@@ -218,11 +223,7 @@ class Face:
         n = self.capacity
         while n <= need:
             n *= 2
-        old = {k: getattr(self, k) for k in ("active", "expressiveness", "asymmetry",
-                                              "blink_scale", "base", "seen", "noise_phase",
-                                              "noise_amp", "blink_start", "blink_len",
-                                              "next_blink", "next_saccade", "saccade",
-                                              "speaking")}  # fmt: skip
+        old = {k: getattr(self, k) for k in ("active", "seen", *self.SLOT_ARRAYS)}
         streams = self.streams
         self._alloc(n)
         for k, a in old.items():
@@ -272,11 +273,6 @@ class Face:
     def remove(self, slot: int) -> None:
         self.active[slot] = False
         self.layers.remove_slot(slot)
-
-    #: Per-slot arrays of a face (``base`` has the slot on its second axis).
-    SLOT_ARRAYS = ("expressiveness", "asymmetry", "blink_scale", "base", "noise_phase",
-                   "noise_amp", "blink_start", "blink_len", "next_blink", "next_saccade",
-                   "saccade", "speaking")  # fmt: skip
 
     def export_slot(self, slot: int) -> dict[str, NDArray[Any]]:
         """The face of ``slot`` as arrays (its rows, its generator), for

@@ -96,6 +96,19 @@ def _profiles_of(arrays: dict[str, NDArray[Any]], n: int) -> list[Profile | None
     return out
 
 
+def _derive_mask(crowd: Crowd, s: int, prof: Profile) -> None:
+    """Slot ``s``'s clip mask and candidate pool row from its profile (``DERIVED``: this
+    crowd's pools, not the exporter's), as ``Crowd.set_profile`` sets them."""
+    if prof.performers:
+        mask = np.isin(np.asarray(crowd.db.clip_performers), list(prof.performers))
+    elif prof.one_performer and crowd.home[s] >= 0:
+        mask = crowd.lib.decisions.clip_performer == crowd.home[s]
+    else:
+        return
+    crowd.clip_masks[s] = mask
+    crowd.mask_row[s] = crowd._pools.row_of(mask[crowd.lib.decisions.clips])
+
+
 def _checked(
     crowd: Crowd, arrays: dict[str, NDArray[Any]], what: str
 ) -> Callable[[str], NDArray[Any]]:
@@ -204,14 +217,7 @@ def restore(crowd: Crowd, arrays: dict[str, NDArray[Any]]) -> dict[str, Any] | N
         prof = profiles[s]
         if prof is None:
             raise SnapshotError(f"slot {s} is active without a profile")
-        if prof.performers:  # the candidate pool rows of this crowd, not the old one's
-            mask = np.isin(np.asarray(crowd.db.clip_performers), list(prof.performers))
-            crowd.clip_masks[s] = mask
-            crowd.mask_row[s] = crowd._pools.row_of(mask[crowd.lib.decisions.clips])
-        elif prof.one_performer and crowd.home[s] >= 0:  # as Crowd.set_profile does
-            mask = crowd.lib.decisions.clip_performer == crowd.home[s]
-            crowd.clip_masks[s] = mask
-            crowd.mask_row[s] = crowd._pools.row_of(mask[crowd.lib.decisions.clips])
+        _derive_mask(crowd, s, prof)
     last = int(get("last_tick"))
     crowd.last_tick = None if last < 0 else last
     dt = float(get("settled_dt"))
@@ -327,14 +333,7 @@ def import_slot(
     crowd.profiles[s] = prof
     crowd.clip_masks[s] = None
     crowd.mask_row[s] = 0
-    if prof.performers:
-        mask = np.isin(np.asarray(crowd.db.clip_performers), list(prof.performers))
-        crowd.clip_masks[s] = mask
-        crowd.mask_row[s] = crowd._pools.row_of(mask[crowd.lib.decisions.clips])
-    elif prof.one_performer and crowd.home[s] >= 0:
-        mask = crowd.lib.decisions.clip_performer == crowd.home[s]
-        crowd.clip_masks[s] = mask
-        crowd.mask_row[s] = crowd._pools.row_of(mask[crowd.lib.decisions.clips])
+    _derive_mask(crowd, s, prof)
     crowd.settled[s] = False
     crowd._all_settled = False
     crowd._fresh.discard(s)
