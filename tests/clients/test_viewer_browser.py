@@ -490,7 +490,7 @@ def test_a_thousand_characters(serve, built_viewer: Path, record_property: Any) 
     # what the page itself spends per frame (the rest is SwiftShader's rasterizing on a CPU)
     assert perf["jsMedianMs"] < 60, perf
     assert r["layout"]["overlaps"] == [] and r["layout"]["labels"] > 10
-    assert r["farPick"]["selected"] == r["farPick"]["id"]
+    assert r["farPick"]["selected"] == r["farPick"]["id"], r["farPick"]
 
 
 @pytest.mark.browser

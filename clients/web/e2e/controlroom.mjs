@@ -329,15 +329,30 @@ async function crowdScenario(page) {
       try { v._pick({ clientX: at.x, clientY: at.y }); } finally { v.onPick = keep; }
       return got;
     };
-    let first = null;
+    // the crowd keeps moving (and its level of detail with it) between this choice and the
+    // click: take the point whose neighbourhood picks the same character farthest around
+    const margin = (id, at) => {
+      let m = 0;
+      for (const d of [2, 4, 6, 8, 10]) {
+        const e = d * Math.SQRT1_2;
+        const around = [[-d, 0], [d, 0], [0, -d], [0, d], [-e, -e], [e, e], [-e, e], [e, -e]];
+        if (!around.every(([dx, dy]) => pickAt({ x: at.x + dx, y: at.y + dy }) === id)) break;
+        m = d;
+      }
+      return m;
+    };
+    let first = null, best = null;
     for (let s = 0; s < v.lod.far; s++) {
       const id = v.farIds[s];
       const at = window.__posecast.screenOf(id);
       if (!(at && at.x > 150 && at.x < 900 && at.y > 150 && at.y < 500)) continue;
-      first = first || { id, at };
-      if (pickAt(at) === id) return { id, at };
+      first = first || { id, at, margin: -1 };
+      if (pickAt(at) !== id) continue;
+      const m = margin(id, at);
+      if (!best || m > best.margin) best = { id, at, margin: m };
+      if (m >= 10) break;
     }
-    return first;
+    return best || first;
   });
   if (far) {
     await page.mouse.click(far.at.x, far.at.y);
