@@ -1,5 +1,6 @@
-"""``posecast bench cluster --gateways 1,2`` on a real nats-server, tiny: the JSON has its
-fields, frames went out through every gateway, every figure is finite. It checks no
+"""``posecast bench cluster`` (``--shards 1,2`` and ``--gateways 1,2``) on a real
+nats-server, tiny: the JSON has its fields, frames went out through every gateway, every
+figure is finite. It checks no
 speed (the lead measures on a quiet machine, BENCHMARKS.md)."""
 
 from __future__ import annotations
@@ -71,6 +72,43 @@ def test_gateways_json(starter_db_file: Path) -> None:
             assert g["latency_p50_ms"] is not None and g["latency_p99_ms"] >= 0
     assert "delivered_scaling" in out and "capacity_scaling" in out
     assert out["delivered_scaling"] > 0 and out["capacity_scaling"] > 0
+    nums = _numbers(out)
+    assert nums and all(math.isfinite(v) for v in nums)
+
+
+SHARD_FIELDS = {
+    "shards", "characters", "create_seconds", "step_p50_ms", "budget_characters_per_tick",
+    "frames", "latency_p50_ms", "latency_p99_ms", "stages_ms", "skipped_ticks", "late_shards",
+    "late_parts", "parts_per_tick", "bus_bytes_per_character_tick", "cpu_cores",
+}  # fmt: skip
+
+
+@pytest.mark.server
+def test_shards_json(starter_db_file: Path) -> None:
+    """``--shards 1,2``, tiny: every setup has its figures, and the tick's stages come in
+    order (each tick's slowest shard published it before its last part arrived, before
+    its merge)."""
+    binary = nats_server_binary()
+    r = subprocess.run(
+        [sys.executable, "-m", "posecast.cli", "bench", "cluster", "--shards", "1,2",
+         "--characters", "6", "--seconds", "2", "--database", str(starter_db_file),
+         "--nats-server", binary, "--json"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-4000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert [s["shards"] for s in out["setups"]] == [1, 2]
+    for s in out["setups"]:
+        assert SHARD_FIELDS <= set(s), SHARD_FIELDS - set(s)
+        assert s["characters"] == 6 * s["shards"] and s["frames"] > 10
+        assert len(s["step_p50_ms"]) == s["shards"] and s["budget_characters_per_tick"] > 0
+        st = s["stages_ms"]
+        assert set(st) == {"shard_ready", "last_part_arrived", "merged", "bus_added"}
+        for q in ("p50", "p99"):
+            got = [st[k][q] for k in ("shard_ready", "last_part_arrived", "merged")]
+            assert all(v is not None and v > 0 for v in got), st
+            assert got == sorted(got), st
+            assert 0 < st["bus_added"][q] <= st["merged"][q], st
     nums = _numbers(out)
     assert nums and all(math.isfinite(v) for v in nums)
 

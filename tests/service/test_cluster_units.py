@@ -183,6 +183,33 @@ def test_merge_one_table_fencing_and_late_shards() -> None:
         assert [o.tick for o in out] == [10, 11, 12, 13]
 
 
+def test_the_gateway_measures_where_a_ticks_time_goes() -> None:
+    async def run() -> None:
+        gw, out = _gateway()
+        gw._dir_update(key_of("a"), {"shard": "s1", "spec": {}}, 1)
+        gw._dir_update(key_of("b"), {"shard": "s2", "spec": {}}, 2)
+        tick = gw.clock.tick_at(time.time()) - 1  # (its time 33-67 ms ago)
+        stamp = gw.clock.time_of(tick)
+        for sid, cid, late in (("s1", "a", 0.004), ("s2", "b", 0.019)):
+            delta = {"version": 1, "added": [[0, cid, cid]], "removed": []}
+            for m in encode_parts(sid, "g", tick, stamp, 1, delta, _arrays(1), 0.01, 1 << 20,
+                                  published=stamp + late):  # fmt: skip
+                await gw._on_part(_Msg(m))
+        arrived = time.time()
+        gw._merge(tick)
+        merged = time.time()
+        assert len(out[-1].indices) == 2
+        # the slowest shard's publication, its last part's arrival, the merge: one each
+        assert gw.m_ready.count == gw.m_arrival.count == gw.m_bus.count == gw.m_merge.count == 1
+        assert gw.m_ready.sum == pytest.approx(0.019, abs=1e-5)
+        assert 0.0 <= gw.m_arrival.sum <= arrived - stamp + 1e-6
+        assert gw.m_bus.sum == pytest.approx(gw.m_merge.sum - 0.019, abs=1e-3)
+        assert gw.m_bus.sum <= merged - stamp - 0.019 + 1e-6
+        assert "posecast_cluster_bus_delay_seconds_count 1" in "\n".join(gw.m_bus.samples())
+
+    asyncio.run(run())
+
+
 def test_a_late_part_still_brings_its_table_change() -> None:
     """Under load, the part carrying a shard's table change may come after its tick was
     merged (or its tick be incomplete): the change still counts, so the shard's later rows

@@ -11,6 +11,13 @@ per shard are created through the gateway, then for ``--seconds``:
   from every shard: the gateway merges every shard's whole tick before it can send any
   part of it) records each frame's receipt minus the tick's scheduled time: p50, p99;
   ticks skipped by the shards, late shards and late parts (the gateway's counters);
+  and where that time goes, from the gateway's histograms (p50/p99 as the upper bound of
+  their bucket): ``shard_ready``, the scheduled time to the publication of the tick's
+  slowest merged shard (its start lateness, step and hand-over), ``last_part_arrived``,
+  to the arrival of the tick's last part on the gateway (the bus), and ``merged``, to
+  the merge (the wait for late shards, the gateway's loop); ``bus_added``, per tick from
+  the slowest merged shard's publication to the merge (what the bus and the merge add to
+  the engine's own time); the rest is the fan-out and the subscriber;
 * **bus bytes**: the tick parts' payload bytes the gateway received over the measured
   seconds, per frame and character, and per second; the 1-minute load at the end.
 
@@ -186,6 +193,36 @@ def _metric(text: str, name: str) -> float:
     return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines() if line.startswith(name))
 
 
+def _buckets(text: str, name: str) -> list[tuple[float, float]]:
+    """A histogram's cumulative buckets on a ``/metrics`` page: (upper bound, count)."""
+    out = []
+    for m in re.finditer(rf'^{name}_bucket{{le="([^"]+)"}} (\S+)$', text, re.M):
+        out.append((float(m.group(1).replace("+Inf", "inf")), float(m.group(2))))
+    return out
+
+
+def _stage_ms(m0: str, m1: str, name: str) -> dict[str, float | None]:
+    """p50 and p99 (ms, the upper bound of the bucket that holds them) of a gateway
+    histogram's observations between two ``/metrics`` pages."""
+    b0, b1 = dict(_buckets(m0, name)), _buckets(m1, name)
+    counts = [(le, c - b0.get(le, 0.0)) for le, c in b1]
+    total = counts[-1][1] if counts else 0.0
+    out: dict[str, float | None] = {}
+    for q in (50, 99):
+        le = next((le for le, c in counts if total and c >= q / 100 * total), None)
+        out[f"p{q}"] = None if le is None else round(1e3 * le, 1)
+    return out
+
+
+#: The gateway's histograms of a tick's stages, from its scheduled time (``/metrics``).
+STAGES = {
+    "shard_ready": "posecast_cluster_shard_ready_seconds",
+    "last_part_arrived": "posecast_cluster_part_arrival_seconds",
+    "merged": "posecast_cluster_merge_delay_seconds",
+    "bus_added": "posecast_cluster_bus_delay_seconds",
+}
+
+
 def _nats(binary: str, root: Path, tag: str, procs: list[_Proc]) -> str:
     """Start nats-server (JetStream, its store under ``root``, loopback, a free port),
     append it to ``procs``; returns its URL once it accepts connections."""
@@ -278,6 +315,7 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
             "frames": int(lat.size),
             "latency_p50_ms": round(1e3 * float(np.percentile(lat, 50)), 1) if lat.size else None,
             "latency_p99_ms": round(1e3 * float(np.percentile(lat, 99)), 1) if lat.size else None,
+            "stages_ms": {k: _stage_ms(m0, m1, v) for k, v in STAGES.items()},
             "skipped_ticks": {k: v["skipped"] - hb0.get(k, v)["skipped"] for k, v in hb.items()},
             "late_shards": _metric(m1, "posecast_cluster_late_shards_total")
             - _metric(m0, "posecast_cluster_late_shards_total"),

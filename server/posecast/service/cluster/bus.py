@@ -251,6 +251,8 @@ class Part:
             ``face_weights`` (n, 52) float32, ``eyes`` (n, 2, 2) float32 radians,
             ``valid`` (n,) bool.
         step_seconds: the shard's engine step, seconds.
+        published: when the shard encoded the tick's parts, Unix seconds (its lateness,
+            step and hand-over after ``stamp``).
     """
 
     shard: str
@@ -263,6 +265,7 @@ class Part:
     delta: dict[str, Any] | None
     arrays: dict[str, NDArray[Any]]
     step_seconds: float
+    published: float
 
 
 def encode_parts(
@@ -275,9 +278,11 @@ def encode_parts(
     arrays: dict[str, NDArray[Any] | None],
     step_seconds: float,
     max_bytes: int,
+    published: float | None = None,
 ) -> list[bytes]:
     """One shard's tick as messages of at most ``max_bytes`` (rows split evenly; at least
-    one part, even with no rows)."""
+    one part, even with no rows); ``published`` (Unix seconds) defaults to now."""
+    published = time.time() if published is None else published
     present: dict[str, NDArray[Any]] = {
         k: np.ascontiguousarray(v, _DTYPES[k]) for k, v in arrays.items() if v is not None
     }
@@ -298,6 +303,7 @@ def encode_parts(
             "v": table_version,
             "d": delta if p == 0 else None,
             "st": step_seconds,
+            "pt": published,
             "a": {k: [a.shape[1:], a[lo:hi].tobytes()] for k, a in present.items()},
         }
         out.append(msgpack.packb(msg, use_bin_type=True))
@@ -325,6 +331,7 @@ def decode_part(data: bytes) -> Part:
             m["d"],
             arrays,
             float(m["st"]),
+            float(m["pt"]),
         )
     except (KeyError, TypeError, ValueError, msgpack.UnpackException) as e:
         raise ValueError(f"not a tick part: {e}") from None

@@ -79,6 +79,9 @@ log = logging.getLogger("posecast.cluster.gateway")
 CROSS_FADE_SECONDS = 0.3
 #: Seconds a forwarded request waits for the shard (beyond a long poll's own wait).
 REQUEST_TIMEOUT = 15.0
+#: Bucket bounds of the merge's stages, seconds (1 ms .. 1 s; finest around one tick).
+STAGE_BUCKETS = (0.001, 0.002, 0.005, 0.01, 0.015, 0.02, 0.025, 0.033, 0.04, 0.05, 0.065,
+                 0.08, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0)  # fmt: skip
 #: Headers of a shard's answer passed on (the rest are the gateway's own).
 PASSED_HEADERS = ("content-type", "location", "retry-after", "www-authenticate")
 
@@ -159,6 +162,8 @@ class Gateway:
         self.owner_in_table: dict[str, str] = {}
         self.pending: dict[int, dict[str, list[Part | None]]] = {}
         self.first_seen: dict[int, float] = {}
+        #: Per pending tick: the Unix time its last part so far arrived.
+        self.last_seen: dict[int, float] = {}
         self.last_merged: int | None = None
         self._wake = asyncio.Event()
         self._tasks: set[asyncio.Task[Any]] = set()
@@ -208,7 +213,24 @@ class Gateway:
         self.m_merge = Histogram(
             "posecast_cluster_merge_delay_seconds",
             "From a tick's scheduled time to its merge on this gateway.",
-            (0.001, 0.002, 0.005, 0.01, 0.02, 0.033, 0.05, 0.1, 0.2, 0.5),
+            STAGE_BUCKETS,
+        )
+        self.m_ready = Histogram(
+            "posecast_cluster_shard_ready_seconds",
+            "From a tick's scheduled time to the publication of its slowest merged shard's "
+            "parts (that shard's start lateness, engine step and hand-over).",
+            STAGE_BUCKETS,
+        )
+        self.m_bus = Histogram(
+            "posecast_cluster_bus_delay_seconds",
+            "From the publication of a tick's slowest merged shard's parts to the tick's "
+            "merge on this gateway: what the bus and the merge add.",
+            STAGE_BUCKETS,
+        )
+        self.m_arrival = Histogram(
+            "posecast_cluster_part_arrival_seconds",
+            "From a tick's scheduled time to the arrival on this gateway of its last part.",
+            STAGE_BUCKETS,
         )
         self.m_chars = ShardGauge(
             "posecast_cluster_shard_characters",
@@ -277,6 +299,9 @@ class Gateway:
                 self.m_fenced,
                 self.m_forwarded,
                 self.m_merge,
+                self.m_ready,
+                self.m_arrival,
+                self.m_bus,
                 self.m_chars,
                 self.m_alive,
                 self.m_step,
@@ -591,6 +616,7 @@ class Gateway:
         if part.part < len(have):
             have[part.part] = part
         self.first_seen.setdefault(part.tick, time.monotonic())
+        self.last_seen[part.tick] = time.time()
         self._wake.set()
 
     def _complete(self, tick: int) -> bool:
@@ -631,12 +657,14 @@ class Gateway:
         assert st is not None
         slots = self.pending.pop(tick)
         self.first_seen.pop(tick, None)
+        arrived = self.last_seen.pop(tick, math.nan)
         self.last_merged = tick
         for sid in self.alive():
             if sid not in slots or any(p is None for p in slots[sid]):
                 self.m_late.inc(1.0, sid)
         stamp = self.clock.time_of(tick)
         step = 0.0
+        ready = -math.inf
         taken: list[tuple[Part, NDArray[np.int64], NDArray[np.bool_] | None]] = []
         for sid in sorted(slots):
             parts = slots[sid]
@@ -654,6 +682,7 @@ class Gateway:
                 continue
             sv.last_tick = tick
             step = max(step, p0.step_seconds)
+            ready = max(ready, p0.published)
             gl = sv.g_of_local
             for p in parts:
                 assert p is not None
@@ -679,7 +708,12 @@ class Gateway:
             st.host.table_entries = entries_after(st.host.table_entries, delta)
         st.host.table_version = self.table.version
         st.host.tick = tick
-        self.m_merge.observe(max(0.0, time.time() - stamp))
+        now = time.time()
+        self.m_merge.observe(max(0.0, now - stamp))
+        if ready > -math.inf:
+            self.m_ready.observe(max(0.0, ready - stamp))
+            self.m_arrival.observe(max(0.0, arrived - stamp))
+            self.m_bus.observe(max(0.0, now - ready))
         st.metrics.ticks.inc()
         st.control.last_tick = (tick, stamp)
         st.fanout.publish(out)
