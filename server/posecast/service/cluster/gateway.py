@@ -11,8 +11,8 @@ own simulation. Instead:
   character first: ``create`` of its directory key (fails if the key exists, so two
   gateways never place one id twice) on the alive shard with the fewest characters; a
   create the shard refuses removes the entry again. Ids left out are ``c<n>`` from a
-  counter in ``P-cluster`` (compare-and-swap). ``GET /v1/characters`` asks every alive
-  shard and merges the lists.
+  counter in ``P-cluster`` (compare-and-swap). ``GET /v1/characters`` is answered from
+  the directory.
 * **Merging.** Every shard's tick parts (``P.tick.*``) are collected per cluster tick;
   a tick is merged when every alive shard's parts are in, or half a tick after its first
   part arrived (the shards missing are counted late: their characters are absent from

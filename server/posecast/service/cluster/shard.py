@@ -82,7 +82,7 @@ from .bus import (
     loads,
     watch_kv,
 )
-from .store import NatsStore
+from .store import CALL_TIMEOUT, NatsStore
 from .ticker import ClusterTicker, tick_of
 
 log = logging.getLogger("posecast.cluster.shard")
@@ -492,6 +492,8 @@ class Shard:
             r = await self.http.request(
                 str(req["m"]), str(req["p"]), headers=headers, content=bytes(req.get("b") or b"")
             )
+            if str(req["m"]) != "GET":
+                await self._stored()
             out = {"s": r.status_code, "h": [[k, v] for k, v in r.headers.items()], "b": r.content}
         except Exception as e:
             log.exception("shard %s: a forwarded request failed", self.id)
@@ -500,6 +502,15 @@ class Shard:
             ).encode()
             out = {"s": 500, "h": [["content-type", "application/json"]], "b": body}
         await msg.respond(msgpack.packb(out, use_bin_type=True))
+
+    async def _stored(self) -> None:
+        """Wait (at most the store's call timeout) until the record writes queued so far
+        are made: the store writes behind, and an answer means the change is stored."""
+        try:
+            await asyncio.wait_for(asyncio.wrap_future(self.store.barrier()), CALL_TIMEOUT)
+        except TimeoutError:
+            log.warning("shard %s: %d record writes not confirmed in %g s", self.id,
+                        self.store.pending(), CALL_TIMEOUT)  # fmt: skip
 
     async def _on_socket(self, msg: Any) -> None:
         assert self.st is not None

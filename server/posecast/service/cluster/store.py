@@ -7,14 +7,24 @@ the one it replaces), so a shard that lost a character to another (failover) can
 it back. Other kinds go to bucket ``P-state`` under ``<shard>.<kind>.<hex of key>``; blobs
 (the engine snapshot) to the object store ``P-blobs`` as ``<shard>/<name>``.
 
-The interface is synchronous (the service calls it on its event loop, as it calls SQLite):
-the store runs its own NATS connection on a private event loop in a thread and each call
-waits for its round trip (~0.2-1 ms on loopback).
+The store runs its own NATS connection on a private event loop in a thread. Reads and blobs
+are synchronous (each call waits for its round trip, ~0.2-1 ms on loopback; the service
+calls them at start and from its snapshot thread). Record writes (``put``, ``delete``) are
+**written behind**: the call queues the write and returns at once, so a burst of creates
+or emotion changes never holds the shard's event loop for round trips. The writes of one
+key are made in order and coalesce while queued (the newest value wins); writes of
+different keys run concurrently. :meth:`NatsStore.barrier` is a future that is done once
+every write queued before it has been made; a shard awaits it before it answers a request
+(so an answer still means its change is stored), and reads and :meth:`NatsStore.close`
+wait for the queue first. A write that fails for NATS (a timeout, a reconnection) is
+retried until it succeeds or a newer write of its key replaces it; one refused for
+placement (:class:`PlacementLost`: another shard owns the character now) is dropped.
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import logging
 import threading
 from collections.abc import Callable, Coroutine, Mapping
@@ -29,6 +39,15 @@ log = logging.getLogger("posecast.cluster.store")
 
 #: Seconds one store call waits for NATS before it fails.
 CALL_TIMEOUT = 10.0
+#: Record writes in flight at once (different keys).
+WRITES_IN_FLIGHT = 64
+#: Seconds before a write that failed for NATS is tried again (doubling up to 2 s).
+RETRY_SECONDS = 0.05
+
+#: A queued record write: ("put", value) or ("delete", None).
+_Op = tuple[str, dict[str, Any] | None]
+#: A barrier: the generation it waits for per (kind, key), and its future.
+_Barrier = tuple[dict[tuple[str, str], int], concurrent.futures.Future[None]]
 
 
 class PlacementLost(StoreError):
@@ -48,6 +67,18 @@ class NatsStore:
         self._thread = threading.Thread(
             target=self._loop.run_forever, name="posecast-store", daemon=True
         )
+        # the write-behind queue (touched on the store's loop only): per (kind, key) the
+        # newest op not yet started, the keys being written, each key's generation (ops
+        # queued so far), and the barriers waiting (the generation each needs per key)
+        self._queued: dict[tuple[str, str], _Op] = {}
+        self._writing: set[tuple[str, str]] = set()
+        self._gen: dict[tuple[str, str], int] = {}
+        self._barriers: list[
+            tuple[dict[tuple[str, str], int], concurrent.futures.Future[None]]
+        ] = []
+        #: Writes dropped (refused for placement) and retried (NATS), since the start.
+        self.dropped = 0
+        self.retried = 0
         self._thread.start()
         try:
             self._call(self._open())
@@ -93,10 +124,99 @@ class NatsStore:
         return f"{self.shard}.{kind}.{key.encode().hex() or '-'}"
 
     def put(self, kind: str, key: str, value: Mapping[str, Any]) -> None:
-        if kind == "character":
-            self._call(self._put_character(key, dict(value)))
-        else:
-            self._call(self._state.put(self._state_key(kind, key), dumps(dict(value))))
+        """Queue the write of record ``(kind, key)`` (returns at once; see the module)."""
+        self._loop.call_soon_threadsafe(self._enqueue, kind, key, ("put", dict(value)))
+
+    def delete(self, kind: str, key: str) -> None:
+        """Queue the deletion of record ``(kind, key)`` (returns at once)."""
+        self._loop.call_soon_threadsafe(self._enqueue, kind, key, ("delete", None))
+
+    def barrier(self) -> concurrent.futures.Future[None]:
+        """A future done once every write queued before this call has been made (or
+        dropped for placement); await it with :func:`asyncio.wrap_future`."""
+        fut: concurrent.futures.Future[None] = concurrent.futures.Future()
+        self._loop.call_soon_threadsafe(self._add_barrier, fut)
+        return fut
+
+    def flush(self) -> None:
+        """Wait until every write queued so far has been made."""
+        self.barrier().result(CALL_TIMEOUT + 1.0)
+
+    def pending(self) -> int:
+        """Record writes queued or in flight (approximate from another thread)."""
+        return len(self._queued) + len(self._writing)
+
+    # (the store's loop from here on)
+    def _enqueue(self, kind: str, key: str, op: _Op) -> None:
+        k = (kind, key)
+        self._gen[k] = self._gen.get(k, 0) + 1
+        self._queued[k] = op  # (a queued op of the key is replaced: the newest wins)
+        self._start()
+
+    def _add_barrier(self, fut: concurrent.futures.Future[None]) -> None:
+        wait = {k: self._gen[k] for k in (*self._queued, *self._writing)}
+        if wait:
+            self._barriers.append((wait, fut))
+        elif not fut.done():
+            fut.set_result(None)
+
+    def _start(self) -> None:
+        for k in list(self._queued):
+            if len(self._writing) >= WRITES_IN_FLIGHT:
+                return
+            if k in self._writing:
+                continue  # (its write in flight first: one key's writes stay in order)
+            op = self._queued.pop(k)
+            self._writing.add(k)
+            self._loop.create_task(self._write(k, op, self._gen[k]))
+
+    async def _write(self, k: tuple[str, str], op: _Op, gen: int) -> None:
+        kind, key = k
+        delay = RETRY_SECONDS
+        superseded = False
+        while True:
+            try:
+                if kind == "character":
+                    if op[0] == "put":
+                        assert op[1] is not None
+                        await self._put_character(key, op[1])
+                    else:
+                        await self._delete_character(key)
+                elif op[0] == "put":
+                    await self._state.put(self._state_key(kind, key), dumps(op[1]))
+                else:
+                    await self._state.delete(self._state_key(kind, key))
+                break
+            except PlacementLost as e:
+                self.dropped += 1
+                log.info("shard %s: a write dropped: %s", self.shard, e)
+                break
+            except Exception as e:
+                if k in self._queued:  # a newer write of the key replaces this one
+                    superseded = True
+                    break
+                self.retried += 1
+                log.warning("shard %s: writing %s %r failed (%s: %s); again in %.2f s",
+                            self.shard, kind, key, type(e).__name__, e, delay)  # fmt: skip
+                await asyncio.sleep(delay)
+                delay = min(2.0, 2 * delay)
+        self._writing.discard(k)
+        if not superseded:  # (else the newer write settles the barriers waiting on it)
+            if k not in self._queued:  # (no write of it left: forget its counter)
+                self._gen.pop(k, None)
+            self._settle(k, gen)
+        self._start()
+
+    def _settle(self, k: tuple[str, str], gen: int) -> None:
+        keep = []
+        for wait, fut in self._barriers:
+            if wait.get(k, gen + 1) <= gen:
+                del wait[k]
+            if wait:
+                keep.append((wait, fut))
+            elif not fut.done():
+                fut.set_result(None)
+        self._barriers = keep
 
     async def _put_character(self, char_id: str, spec: dict[str, Any]) -> None:
         import nats.js.errors as jse
@@ -117,12 +237,6 @@ class NatsStore:
         except jse.KeyWrongLastSequenceError:
             raise PlacementLost(f"character {char_id!r} changed owner while written") from None
 
-    def delete(self, kind: str, key: str) -> None:
-        if kind == "character":
-            self._call(self._delete_character(key))
-        else:
-            self._call(self._state.delete(self._state_key(kind, key)))
-
     async def _delete_character(self, char_id: str) -> None:
         import nats.js.errors as jse
 
@@ -139,6 +253,7 @@ class NatsStore:
             pass
 
     def records(self, kind: str) -> dict[str, dict[str, Any]]:
+        self.flush()  # (what was written before is read back)
         return self._call(self._records(kind))
 
     async def _records(self, kind: str) -> dict[str, dict[str, Any]]:
@@ -185,6 +300,11 @@ class NatsStore:
     def close(self) -> None:
         if self._beating is not None:
             self._loop.call_soon_threadsafe(self._beating.cancel)
+        try:
+            self.flush()
+        except Exception:
+            log.warning("shard %s: %d record writes not made at close", self.shard,
+                        self.pending())  # fmt: skip
         try:
             self._call(self._nc.drain())
         except Exception:
