@@ -70,6 +70,7 @@ class NatsServer:
                 if self.proc.poll() is not None:
                     break
                 time.sleep(0.05)
+        self._log.close()
         pytest.fail(f"nats-server did not start:\n{self.log_path.read_text(errors='replace')}")
 
     def stop(self) -> None:

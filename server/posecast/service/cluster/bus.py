@@ -105,15 +105,30 @@ class BusOptions:
         monitoring), reconnecting for ever."""
         import nats
 
+        last: list[BaseException] = []
+        passed_cb = options.pop("error_cb", None)
+
+        async def error_cb(e: BaseException) -> None:  # (kept for a failed first connection)
+            last[:] = [e]
+            if passed_cb is not None:
+                await passed_cb(e)
+
         kw: dict[str, Any] = {
             "servers": [u.strip() for u in self.url.split(",") if u.strip()],
             "name": name,
             "max_reconnect_attempts": -1,
             "reconnect_time_wait": 0.5,
             "allow_reconnect": True,
+            "error_cb": error_cb,
             **options,
         }
         if self.creds:
+            try:
+                import nkeys  # noqa: F401  (nats-py signs the server's nonce with it)
+            except ImportError:
+                raise ConnectionError(
+                    "--nats-creds needs the nkeys package: pip install 'posecast[cluster]'"
+                ) from None
             kw["user_credentials"] = self.creds
         if self.tls_ca or any(u.strip().startswith("tls://") for u in self.url.split(",")):
             ctx = ssl.create_default_context(cafile=self.tls_ca)
@@ -121,8 +136,9 @@ class BusOptions:
         try:  # (nats-py retries the first connection for ever, as every later one)
             return await asyncio.wait_for(nats.connect(**kw), CONNECT_SECONDS)
         except TimeoutError:
+            why = f"; last error: {type(last[0]).__name__}: {last[0]}" if last else ""
             raise ConnectionError(
-                f"NATS at {self.url} cannot be reached (tried for {CONNECT_SECONDS:g} s)"
+                f"NATS at {self.url} cannot be reached (tried for {CONNECT_SECONDS:g} s{why})"
             ) from None
 
 
