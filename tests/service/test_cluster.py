@@ -3,7 +3,7 @@ port): two engine shards and two gateways as ``posecast serve`` processes. Place
 routing of every operation, merged frames over real WebSockets, selections across
 shards, BML feedback over a gateway's control socket, a stalled subscriber, then the
 failures: a gateway killed, a shard killed (kill -9: its characters resume on the other
-within 3 s), nats-server restarted on its store.
+within 3 s, from its last snapshot, frame for frame), nats-server restarted on its store.
 
 The tests of this module share one cluster and run in order (the failures come last).
 """
@@ -495,7 +495,41 @@ def test_gateway_loss_costs_only_its_connections(cluster: Cluster) -> None:
         httpx.get(f"{g2}/v1/health", timeout=2)
 
 
-def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster) -> None:
+def _snapshot_of(c: Cluster, shard: str) -> bytes:
+    """A shard's engine snapshot as the object store holds it."""
+    import nats
+
+    async def read() -> bytes:
+        nc = await nats.connect(c.nats.url)
+        try:
+            obs = await nc.jetstream().object_store("posecast-blobs")
+            return bytes((await obs.get(f"{shard}/engine/snapshot.npz")).data or b"")
+        finally:
+            await nc.close()
+
+    return asyncio.run(read())
+
+
+def _continuations(db_file: Path, blob: bytes, ids: list[str], steps: int) -> list[Any]:
+    """What the characters ``ids`` of an engine snapshot do in its next ``steps`` steps:
+    per step, id -> ``(J, 4)`` w, x, y, z rotations (the snapshot restored here)."""
+    from posecast.engine.simulation import Simulation
+    from posecast.formats.database import load_database
+    from posecast.service.durable import decode_snapshot
+
+    arrays = decode_snapshot(blob)
+    sim = Simulation(load_database(db_file), tick_rate=30.0, seed=int(arrays["sim.seed"]),
+                     backend="numpy")  # fmt: skip
+    sim.restore(arrays)
+    out = []
+    for _ in range(steps):
+        res = sim.step()
+        row = {str(c): i for i, c in enumerate(res.ids)}
+        out.append({c: np.asarray(res.poses.rotations[row[c]]) for c in ids})
+    return out
+
+
+def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster, starter_db_file: Path) -> None:
     g1 = cluster.urls[0]
     before = _directory(cluster)
     moved = sorted(c for c in before if before[c] == "s2")
@@ -527,6 +561,7 @@ def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster) -> None:
             if frames and not set(moved) <= set(frames[-1].ids):
                 gap_seen = True
             if gap_seen and resumed is not None:
+                await asyncio.sleep(0.5)  # (frames after the takeover, to compare)
                 break
         task.cancel()
         await client.close()
@@ -534,13 +569,30 @@ def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster) -> None:
         assert resumed is not None, "the killed shard's characters never came back"
         return resumed, frames
 
-    resumed, _frames_seen = asyncio.run(run())
+    resumed, frames_seen = asyncio.run(run())
     assert resumed < 3.0, resumed
+    # each resumed from the dead shard's last snapshot: the first frames with it again are
+    # that snapshot's continuation, step for step (a start from its spec would not be)
+    blob = _snapshot_of(cluster, "s2")
+    assert len(blob) > 1000
+    later = _continuations(starter_db_file, blob, moved, 90)
+    gap = max(i for i, f in enumerate(frames_seen) if not set(moved) <= set(f.ids))
+    back = frames_seen[gap + 1 : gap + 4]
+    assert len(back) == 3, "too few frames after the takeover"
+    firsts = []
+    for f in back:
+        rot = f.rotations_wxyz
+        errs = [max(float(_angles(p[c], rot[f.ids.index(c)]).max()) for c in moved)
+                for p in later]  # fmt: skip
+        k = int(np.argmin(errs))
+        firsts.append(k)
+        assert errs[k] < 2e-3, (k, errs[k], sorted(errs)[:3])
+    assert firsts == sorted(firsts) and len(set(firsts)) == len(firsts), firsts
     after = _directory(cluster)
     assert all(after[c] == "s1" for c in moved)
     now = _owners(g1)
-    for c in moved:  # restored from its durable spec
-        for k in ("name", "position", "heading", "lod", "profile", "emotion"):
+    for c in moved:  # and its spec as it was
+        for k in ("name", "position", "heading", "lod", "profile", "emotion", "created_tick"):
             assert now[c][k] == specs[c][k], (c, k)
     h = _health(g1)
     dead = next(s for s in h["shards"] if s["id"] == "s2")
@@ -556,6 +608,9 @@ def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster) -> None:
     _wait(lambda: float(httpx.get(f"{g1}/metrics", headers=H).text.split(
         'posecast_cluster_shard_claimed_characters{shard="s1"} ')[1].split()[0]) >= len(moved),
         5.0, "the heartbeat counts the claims")  # fmt: skip
+    _wait(lambda: float(httpx.get(f"{g1}/metrics", headers=H).text.split(
+        'posecast_cluster_shard_claimed_from_snapshot{shard="s1"} ')[1].split()[0])
+        >= len(moved), 5.0, "every claim from the snapshot")  # fmt: skip
     assert claimed and 'posecast_cluster_shard_step_seconds{shard="s1"}' in metrics
 
 

@@ -349,6 +349,19 @@ def test_rate_limiter_token_bucket() -> None:
     assert err.status == 429 and err.headers["Retry-After"] == "1"
 
 
+def test_rate_limiter_with_a_clock_read_before_anothers() -> None:
+    """Two threads: one read the clock, another stored a later time, then the first one
+    looks at the bucket. It refills nothing (it once took a negative refill: at a high
+    rate, a millisecond's difference emptied the bucket of a million)."""
+    now = [1.0]
+    rl = RateLimiter(1e9, 1_000_000, clock=lambda: now[0])
+    assert rl.check("k") == 0.0
+    now[0] = 0.999  # (read before the other's 1.0)
+    assert rl.check("k") == 0.0 and rl.wait("k") == 0.0
+    now[0] = 1.0
+    assert all(rl.check("k") == 0.0 for _ in range(100))
+
+
 # --------------------------------------------------------------------------- settings
 def test_settings_sources_and_priority(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = tmp_path / "posecast.toml"

@@ -179,12 +179,17 @@ class RateLimiter:
         self._buckets: dict[str, tuple[float, float]] = {}
 
     def check(self, who: str, cost: float = 1.0) -> float:
-        """Take ``cost`` tokens; returns 0 if allowed, else the seconds until it would be."""
+        """Take ``cost`` tokens; returns 0 if allowed, else the seconds until it would be.
+
+        Safe to call from several threads (FastAPI runs the routes' dependencies in a
+        thread pool): a caller that read the clock before another one stored a later time
+        refills nothing, rather than a negative amount."""
         if self.rate <= 0:
             return 0.0
         now = self.clock()
         tokens, last = self._buckets.get(who, (self.burst, now))
-        tokens = min(self.burst, tokens + (now - last) * self.rate)
+        tokens = min(self.burst, tokens + max(0.0, now - last) * self.rate)
+        now = max(now, last)
         if tokens >= cost:
             self._buckets[who] = (tokens - cost, now)
             return 0.0
@@ -199,7 +204,7 @@ class RateLimiter:
             return 0.0
         now = self.clock()
         tokens, last = self._buckets.get(who, (self.burst, now))
-        tokens = min(self.burst, tokens + (now - last) * self.rate)
+        tokens = min(self.burst, tokens + max(0.0, now - last) * self.rate)
         return 0.0 if tokens >= cost else (cost - tokens) / self.rate
 
     def api_error(self, wait: float) -> ApiError:

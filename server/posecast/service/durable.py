@@ -254,26 +254,13 @@ class Durability:
             if spec is None or info.meta.get("serial") != spec.serial:
                 sim.remove_character(cid)  # deleted (or made anew) after the snapshot
         for cid, spec in specs.items():
-            found = sim.characters.get(cid)
-            if found is None:
+            if cid not in sim.characters:
                 info = sim.add_character(cid, spec.profile, seed=spec.seed, emotion=spec.emotion,
                                          position=spec.position, heading=spec.heading,
                                          lod=spec.lod, name=spec.name)  # fmt: skip
                 info.meta["serial"] = spec.serial
                 continue
-            info = found
-            # changed after the snapshot: the records are newer
-            if info.profile != spec.profile:
-                sim.set_profile(cid, spec.profile)
-            slot = info.slot
-            target = sim.crowd.emotion_target[slot]
-            if (float(target[0]), float(target[1])) != spec.emotion:
-                sim.set_emotion(cid, *spec.emotion)
-            if sim.placement(cid) != (spec.position, spec.heading):
-                sim.set_placement(cid, spec.position, spec.heading)
-            if int(sim.crowd.lod[slot]) != spec.lod:
-                sim.set_lod(cid, spec.lod)
-            info.name = spec.name
+            reconcile_character(sim, spec)
 
     def _end_blocks(self, st: ServiceState) -> None:
         """Blocks that ran when the server stopped: each ends, interrupted, with a
@@ -355,6 +342,25 @@ class Durability:
 
     def close(self) -> None:
         self.store.close()
+
+
+def reconcile_character(sim: Simulation, spec: CharacterSpec) -> None:
+    """Make character ``spec.id`` of ``sim`` (restored from a snapshot) say what its
+    record says: profile, emotion, placement, level of detail and name changed after the
+    snapshot are the record's (the records are newer)."""
+    cid = spec.id
+    info = sim.get(cid)
+    if info.profile != spec.profile:
+        sim.set_profile(cid, spec.profile)
+    slot = info.slot
+    target = sim.crowd.emotion_target[slot]
+    if (float(target[0]), float(target[1])) != spec.emotion:
+        sim.set_emotion(cid, *spec.emotion)
+    if sim.placement(cid) != (spec.position, spec.heading):
+        sim.set_placement(cid, spec.position, spec.heading)
+    if int(sim.crowd.lod[slot]) != spec.lod:
+        sim.set_lod(cid, spec.lod)
+    info.name = spec.name
 
 
 def _interrupt_all(sim: Simulation, realizer: Any) -> int:

@@ -256,6 +256,12 @@ class Gateway:
             "Characters the shard took over from stopped shards since it started.",
             lambda: {s.id: float(s.info.get("claimed", 0)) for s in self.shards.values()},
         )
+        self.m_claimed_saved = ShardGauge(
+            "posecast_cluster_shard_claimed_from_snapshot",
+            "Of the characters the shard took over, those resumed from the stopped shard's "
+            "engine snapshot (the rest started afresh from their spec).",
+            lambda: {s.id: float(s.info.get("claimed_saved", 0)) for s in self.shards.values()},
+        )
         self.m_alive = ShardGauge(
             "posecast_cluster_shard_alive",
             "1 if the shard's heartbeat is recent.",
@@ -307,6 +313,7 @@ class Gateway:
                 self.m_step,
                 self.m_skipped,
                 self.m_claimed,
+                self.m_claimed_saved,
             ]
         )
         m.characters.fn = lambda: float(len(self.directory))

@@ -21,8 +21,11 @@ Its state store is :class:`.store.NatsStore`: the characters it owns in the dire
 every 0.3 s, watches the other shards' heartbeats and the directory, and when a shard has
 been silent for 1.5 s it claims that shard's characters (rendezvous hashing picks one
 survivor per character; the claim is a compare-and-swap of the directory entry, so two
-survivors never both win) and adds them from their durable spec (profile, emotion,
-position, heading, level of detail, seed, name). A character whose entry names another
+survivors never both win) and resumes them from that shard's last engine snapshot (each
+one's whole state, ``Simulation.export_character`` of the snapshot restored on a scratch
+simulation, then the directory's newer spec applied), or adds them from their durable spec
+(profile, emotion, position, heading, level of detail, seed, name) when the snapshot does
+not hold them. A character whose entry names another
 shard (it was claimed while this shard was unreachable) is removed here at once.
 
 **Rebalancing** (README "Running a cluster"): a shard above its share of the cluster's
@@ -39,6 +42,7 @@ moves the character's table index to the new owner's row) before the old table d
 from __future__ import annotations
 
 import asyncio
+import functools
 import hashlib
 import json
 import logging
@@ -64,7 +68,7 @@ from ..app import create_app
 from ..auth import AuthError, Principal
 from ..characters import CharacterRecord
 from ..control import BlockRecord
-from ..durable import spec_of
+from ..durable import SNAPSHOT_BLOB, decode_snapshot, reconcile_character, spec_of
 from ..errors import ApiError
 from ..host import TickOutput
 from ..settings import Scope, Settings
@@ -98,6 +102,8 @@ REBALANCE_RATE = 20.0
 #: Seconds a shard keeps stepping (unseen: the gateways fence it) a character it handed
 #: over, so that every gateway reads the directory's new owner before its table drops it.
 MOVE_GRACE = 0.5
+#: Directory claims (compare-and-swap) and additions from a spec in flight at once.
+CLAIMS_IN_FLIGHT = 64
 #: Seconds a handover may take, from the export to the new owner's answer.
 MOVE_TIMEOUT = 5.0
 
@@ -260,6 +266,7 @@ class Shard:
         #: directory, several times a second).
         self.owners: Counter[str] = Counter()
         self.claimed = 0
+        self.claimed_saved = 0  # (of those: from the stopped shard's snapshot)
         self.lost = 0
         self.started = time.monotonic()
         self.st: ServiceState | None = None
@@ -395,7 +402,7 @@ class Shard:
                 "allowed_hosts": [],
                 "allowed_origins": [],
                 "limits": self.settings.limits.model_copy(
-                    update={"requests_per_second": 1e9, "request_burst": 1_000_000}
+                    update={"requests_per_second": 0.0}  # (the gateways limit)
                 ),
             }
         )
@@ -583,6 +590,7 @@ class Shard:
                 "tick": getattr(st.ticker, "tick", 0),
                 "t": time.time(),
                 "claimed": self.claimed,
+                "claimed_saved": self.claimed_saved,
                 "lost": self.lost,
                 "step_p50": float(np.median(steps)) if steps else None,
                 "skipped": st.ticker.skipped,
@@ -740,14 +748,88 @@ class Shard:
                 continue
             if rendezvous(cid, alive) == self.id:
                 mine.append((cid, rev, value))
+        by_owner: dict[str, list[tuple[str, int, dict[str, Any]]]] = {}
         for cid, rev, value in mine:
+            by_owner.setdefault(str(value.get("shard")), []).append((cid, rev, value))
             self._claiming.add(cid)
-            try:
-                await self._claim(cid, rev, value)
-            finally:
+        try:
+            for owner, items in by_owner.items():
+                await self._claim_from(owner, items)
+        finally:
+            for cid, _rev, _value in mine:
                 self._claiming.discard(cid)
 
-    async def _claim(self, cid: str, rev: int, value: dict[str, Any]) -> None:
+    async def _claim_from(self, owner: str, items: list[tuple[str, int, dict[str, Any]]]) -> None:
+        """Take ``items`` (id, directory revision, entry) of stopped shard ``owner``: each
+        entry by compare-and-swap (``CLAIMS_IN_FLIGHT`` at once), then the characters won,
+        all in one tick, from their states in ``owner``'s snapshot (their motion goes on
+        from there, changes made after the snapshot applied), the rest from their spec."""
+        saved = await self._saved_states(owner, [cid for cid, _r, _v in items])
+        gate = asyncio.Semaphore(CLAIMS_IN_FLIGHT)
+
+        async def claim(cid: str, rev: int, value: dict[str, Any]) -> dict[str, Any] | None:
+            async with gate:
+                return await self._claim(cid, rev, value)
+
+        won = await asyncio.gather(*(claim(*it) for it in items))
+        specs = [spec for spec in won if spec is not None]
+        resumable = []
+        for d in specs:
+            state = saved.get(str(d["id"]))
+            if state is not None and str(state["sim.serial"]) == str(d.get("serial")):
+                resumable.append((d, state))  # (the same character: not deleted and made anew)
+        resumed = await self._resume(resumable)
+        self.claimed_saved += len(resumed)
+        fresh = [d for d in specs if str(d["id"]) not in resumed]
+
+        async def add(d: dict[str, Any]) -> bool:
+            async with gate:
+                return await self._add_from_spec(d)
+
+        added = sum(await asyncio.gather(*(add(d) for d in fresh)))
+        self.claimed += len(resumed) + added
+        if specs:
+            log.info("shard %s: took over %d characters from shard %r (%d from its snapshot, "
+                     "%d from their spec)", self.id, len(resumed) + added, owner, len(resumed),
+                     added)  # fmt: skip
+
+    async def _saved_states(self, owner: str, cids: list[str]) -> dict[str, dict[str, Any]]:
+        """The engine states of ``cids`` in stopped shard ``owner``'s last snapshot (its
+        blob in the object store, restored on a scratch simulation in a worker thread):
+        ``Simulation.export_character`` arrays by id, for those it holds (none when it has
+        no snapshot or the snapshot does not fit)."""
+        st = self.st
+        assert st is not None
+        sim = st.sim
+        try:
+            blob = await asyncio.to_thread(self.store.get_blob, SNAPSHOT_BLOB, owner)
+        except Exception as e:
+            log.warning("shard %s: shard %s's snapshot cannot be read (%s: %s)", self.id, owner,
+                        type(e).__name__, e)  # fmt: skip
+            return {}
+        if blob is None:
+            return {}
+
+        def extract() -> dict[str, dict[str, Any]]:
+            from posecast.engine.simulation import Simulation
+
+            scratch = Simulation(sim.db, tick_rate=sim.tick_rate, seed=sim.seed,
+                                 library=sim.library, backend="numpy")  # fmt: skip
+            scratch.restore(decode_snapshot(blob))
+            return {c: scratch.export_character(c) for c in cids
+                    if c in scratch.characters and scratch.movable(c)}  # fmt: skip
+
+        try:
+            return await asyncio.to_thread(extract)
+        except Exception as e:  # (another database or format, a damaged blob)
+            log.warning("shard %s: shard %s's snapshot cannot be used (%s: %s); its characters "
+                        "start afresh", self.id, owner, type(e).__name__, e)  # fmt: skip
+            return {}
+
+    async def _claim(self, cid: str, rev: int, value: dict[str, Any]) -> dict[str, Any] | None:
+        """The directory entry of ``cid`` (a stopped shard's) by compare-and-swap on
+        revision ``rev``: its spec if this shard won it (None: another survivor or its
+        owner was first, or it was placed but never created and is dropped)."""
         import nats.js.errors as jse
 
         spec = value.get("spec")
@@ -755,10 +837,14 @@ class Shard:
         try:
             if spec is None:  # placed but never created (its shard died first): drop it
                 await self.kv_dir.delete(key, last=rev)
-                return
+                return None
             await self.kv_dir.update(key, dumps({"shard": self.id, "spec": spec}), last=rev)
         except jse.KeyWrongLastSequenceError:
-            return  # another survivor (or its owner) was first
+            return None
+        return dict(spec)
+
+    async def _add_from_spec(self, spec: dict[str, Any]) -> bool:
+        """Add a claimed character afresh from its durable spec (as a create would)."""
         body = {
             "id": spec["id"],
             "name": spec["name"],
@@ -771,16 +857,41 @@ class Shard:
         }
         r = await self.http.post("/v1/characters", json=body)
         if r.status_code != 201:
-            log.error(
-                "shard %s: claimed character %r could not be added: %s %s",
-                self.id,
-                cid,
-                r.status_code,
-                r.text[:300],
-            )
-            return
-        self.claimed += 1
-        log.info("shard %s: took over character %r from shard %r", self.id, cid, value.get("shard"))
+            log.error("shard %s: claimed character %r could not be added: %s %s", self.id,
+                      spec["id"], r.status_code, r.text[:300])  # fmt: skip
+            return False
+        return True
+
+    async def _resume(self, items: list[tuple[dict[str, Any], dict[str, Any]]]) -> set[str]:
+        """Add claimed characters from their snapshot states (``(spec, state)`` pairs), all
+        before one step, each then made to say what its record says; the ids added (the
+        others could not be: they start from their spec)."""
+        st = self.st
+        assert st is not None
+        queued = []
+        for spec_d, state in items:
+            try:
+                spec = spec_of(spec_d)
+            except (KeyError, TypeError, ValueError, IndexError):
+                continue
+            # (queued together: they all run before the same step)
+            fut = st.host.import_character(state)
+            then = st.host.call(functools.partial(reconcile_character, spec=spec))
+            queued.append((spec_d, spec, fut, then))
+        out = set()
+        for spec_d, spec, fut, then in queued:
+            try:
+                index = await fut
+                await then
+            except Exception as e:
+                log.warning("shard %s: character %r cannot resume from its snapshot (%s: %s)",
+                            self.id, spec.id, type(e).__name__, e)  # fmt: skip
+                if spec.id in st.sim.characters:
+                    await st.host.remove_character(spec.id)
+                continue
+            st.roster.adopt(CharacterRecord(spec, int(spec_d.get("created_tick", 0)), index))
+            out.add(spec.id)
+        return out
 
     # ------------------------------------------------------------------ rebalancing
     async def _rebalance(self) -> None:

@@ -273,8 +273,9 @@ class NatsStore:
     def put_blob(self, name: str, data: bytes) -> None:
         self._call(self._blobs.put(f"{self.shard}/{name}", data))
 
-    def get_blob(self, name: str) -> bytes | None:
-        return self._call(self._get_blob(f"{self.shard}/{name}"))
+    def get_blob(self, name: str, shard: str | None = None) -> bytes | None:
+        """Blob ``name`` of this shard, or of shard ``shard`` (a stopped one's snapshot)."""
+        return self._call(self._get_blob(f"{shard or self.shard}/{name}"))
 
     async def _get_blob(self, name: str) -> bytes | None:
         import nats.js.errors as jse
