@@ -80,6 +80,7 @@ SHARD_FIELDS = {
     "shards", "characters", "create_seconds", "step_p50_ms", "budget_characters_per_tick",
     "frames", "latency_p50_ms", "latency_p99_ms", "stages_ms", "skipped_ticks", "late_shards",
     "late_parts", "parts_per_tick", "bus_bytes_per_character_tick", "cpu_cores",
+    "emotion_changes", "emotion_p50_ms", "emotion_p99_ms",
 }  # fmt: skip
 
 
@@ -91,7 +92,8 @@ def test_shards_json(starter_db_file: Path) -> None:
     binary = nats_server_binary()
     r = subprocess.run(
         [sys.executable, "-m", "posecast.cli", "bench", "cluster", "--shards", "1,2",
-         "--characters", "6", "--seconds", "2", "--database", str(starter_db_file),
+         "--characters", "6", "--seconds", "2", "--emotion-rate", "10",
+         "--database", str(starter_db_file),
          "--nats-server", binary, "--json"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
@@ -101,6 +103,8 @@ def test_shards_json(starter_db_file: Path) -> None:
     for s in out["setups"]:
         assert SHARD_FIELDS <= set(s), SHARD_FIELDS - set(s)
         assert s["characters"] == 6 * s["shards"] and s["frames"] > 10
+        # 10 emotion changes a second for 2 s went through the gateway meanwhile
+        assert 15 <= s["emotion_changes"] <= 21 and 0 < s["emotion_p50_ms"] <= s["emotion_p99_ms"]
         assert len(s["step_p50_ms"]) == s["shards"] and s["budget_characters_per_tick"] > 0
         st = s["stages_ms"]
         assert set(st) == {"shard_ready", "last_part_arrived", "merged", "bus_added"}
@@ -123,6 +127,11 @@ def test_shards_json(starter_db_file: Path) -> None:
         (["--gateways", "1", "--seconds", "nan"], "--seconds must be in"),
         (["--gateways", "1", "--cores-per-gateway", "inf"], "--cores-per-gateway"),
         (["--gateways", "1", "--characters", "0"], "--characters must be in"),
+        (["--gateways", "1", "--emotion-rate", "5"], "--emotion-rate goes with --shards"),
+        (["--shards", "0"], "every count must be >= 1"),
+        (["--shards", "1", "--emotion-rate", "nan"], "--emotion-rate must be in"),
+        (["--shards", "1", "--seconds", "-1"], "--seconds must be in"),
+        (["--shards", "1", "--characters", "0"], "--characters must be in"),
     ],
 )
 def test_bad_arguments(argv: list[str], said: str, capsys: pytest.CaptureFixture[str]) -> None:

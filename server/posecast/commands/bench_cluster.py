@@ -101,6 +101,10 @@ def register(bs: Any) -> None:
     q.add_argument("--cores-per-gateway", type=float, default=1.0,
                    help="with --gateways: cores each gateway would have for the capacity "
                    "figure (default 1)")  # fmt: skip
+    q.add_argument("--emotion-rate", type=float, default=0.0,
+                   help="with --shards: emotion changes per second sent through the gateway "
+                   "during the measured window (REST, spread over the characters; default "
+                   "0)")  # fmt: skip
     q.add_argument("--database", default=None, help="database file (default: built-in)")
     q.add_argument("--nats-server", default=None, help="nats-server binary (default: PATH)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
@@ -187,6 +191,44 @@ async def _latency(url: str, ids: list[str], seconds: float) -> list[float]:
     finally:
         await client.close()
     return lat
+
+
+async def _emotions(url: str, ids: list[str], seconds: float, rate: float) -> list[float]:
+    """``rate`` emotion changes a second (``PUT .../emotion``, the characters in turn) for
+    ``seconds``, each on its own request; their latencies, seconds."""
+    import httpx
+
+    took: list[float] = []
+    if rate <= 0:
+        return took
+    async with httpx.AsyncClient(timeout=60) as h:
+
+        async def one(i: int) -> None:
+            t0 = time.perf_counter()
+            body = {"evaluation": 0.3, "activation": (i % 10) / 10 - 0.5}
+            r = await h.put(f"{url}/v1/characters/{ids[i % len(ids)]}/emotion", json=body)
+            if r.status_code != 200:
+                raise RuntimeError(f"emotion: {r.status_code} {r.text[:200]}")
+            took.append(time.perf_counter() - t0)
+
+        tasks: list[asyncio.Task[None]] = []
+        t0 = time.perf_counter()
+        while (now := time.perf_counter() - t0) < seconds:
+            while len(tasks) < now * rate:
+                tasks.append(asyncio.create_task(one(len(tasks))))
+            await asyncio.sleep(0.002)
+        await asyncio.gather(*tasks)
+    return took
+
+
+async def _window(
+    url: str, sel: list[str], ids: list[str], seconds: float, rate: float
+) -> tuple[list[float], list[float]]:
+    """The subscriber's frame latencies and the emotion changes' latencies, at once."""
+    lat, took = await asyncio.gather(
+        _latency(url, sel, seconds), _emotions(url, ids, seconds, rate)
+    )
+    return lat, took
 
 
 def _metric(text: str, name: str) -> float:
@@ -288,7 +330,8 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
         names = ["nats", *(f"s{i + 1}" for i in range(shards)), "gateway"]
         pids = dict(zip(names, (p.p.pid for p in procs), strict=True))
         cpu0, mach0 = {k: _cpu_seconds(v) for k, v in pids.items()}, _machine()
-        lat = np.asarray(asyncio.run(_latency(http, sel, args.seconds)))
+        got, took = asyncio.run(_window(http, sel, made, args.seconds, args.emotion_rate))
+        lat, puts = np.asarray(got), np.asarray(took)
         cpu1, mach1 = {k: _cpu_seconds(v) for k, v in pids.items()}, _machine()
         hb = asyncio.run(_heartbeats(url))
         m1 = httpx.get(f"{http}/metrics", timeout=60).text
@@ -316,6 +359,9 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
             "latency_p50_ms": round(1e3 * float(np.percentile(lat, 50)), 1) if lat.size else None,
             "latency_p99_ms": round(1e3 * float(np.percentile(lat, 99)), 1) if lat.size else None,
             "stages_ms": {k: _stage_ms(m0, m1, v) for k, v in STAGES.items()},
+            "emotion_changes": int(puts.size),
+            "emotion_p50_ms": round(1e3 * float(np.percentile(puts, 50)), 1) if puts.size else None,
+            "emotion_p99_ms": round(1e3 * float(np.percentile(puts, 99)), 1) if puts.size else None,
             "skipped_ticks": {k: v["skipped"] - hb0.get(k, v)["skipped"] for k, v in hb.items()},
             "late_shards": _metric(m1, "posecast_cluster_late_shards_total")
             - _metric(m0, "posecast_cluster_late_shards_total"),
@@ -568,6 +614,8 @@ def _run_gateways(args: argparse.Namespace) -> int:
         counts = _counts(args.gateways, "gateways")
         if args.shards is not None:
             raise ValueError("--shards and --gateways are two benchmarks: give one")
+        if args.emotion_rate:
+            raise ValueError("--emotion-rate goes with --shards, not --gateways")
         args.characters = 20 if args.characters is None else args.characters
         if not 1 <= args.characters <= 100_000:
             raise ValueError(f"--characters must be in 1..100000, got {args.characters}")
@@ -621,16 +669,27 @@ def _binary(args: argparse.Namespace) -> str | None:
 def run(args: argparse.Namespace) -> int:
     if args.gateways is not None:
         return _run_gateways(args)
+    try:
+        counts = _counts(args.shards or "1,2", "shards")
+        args.characters = 5000 if args.characters is None else args.characters
+        if not 1 <= args.characters <= 100_000:
+            raise ValueError(f"--characters must be in 1..100000, got {args.characters}")
+        if not 0 < args.seconds <= 3600:
+            raise ValueError(f"--seconds must be in (0, 3600], got {args.seconds}")
+        if not 0 <= args.emotion_rate <= 10_000:  # (NaN fails too)
+            raise ValueError(f"--emotion-rate must be in [0, 10000], got {args.emotion_rate}")
+    except ValueError as e:
+        print(f"posecast bench cluster: error: {e}", file=sys.stderr)
+        return 2
     binary = _binary(args)
     if binary is None:
         return 2
-    args.characters = 5000 if args.characters is None else args.characters
     out: dict[str, Any] = {
         "machine": {"cpus": os.cpu_count(), "load": os.getloadavg()},
         "setups": [],
     }
     with tempfile.TemporaryDirectory(prefix="posecast-bench-cluster-") as tmp:
-        for n in (int(x) for x in (args.shards or "1,2").split(",")):
+        for n in counts:
             r = _setup(n, args, binary, Path(tmp))
             out["setups"].append(r)
             if not args.json:
