@@ -455,3 +455,42 @@ def test_a_characters_state_round_trips_on_the_bus(starter_db: Any) -> None:
         decode_state({"a": ["<f4", [3], b"\0" * 8]})  # 8 bytes are not 3 floats
     with pytest.raises(ValueError):
         decode_state([1, 2])
+
+
+def test_a_forwarded_request_reaches_the_shards_app_as_a_clients_would() -> None:
+    """``shard.asgi_request``: method, decoded path, query, headers and body reach the
+    app; its status, headers and body come back; an exception of the app propagates."""
+    from starlette.applications import Starlette
+    from starlette.responses import JSONResponse
+    from starlette.routing import Route
+
+    from posecast.service.cluster.shard import asgi_request
+
+    async def thing(request: Any) -> JSONResponse:
+        body = await request.body()
+        return JSONResponse({"name": request.path_params["name"], "q": dict(request.query_params),
+                             "body": body.decode(), "type": request.headers.get("content-type"),
+                             "host": request.headers.get("host"), "method": request.method},
+                            status_code=207, headers={"x-echo": "1"})  # fmt: skip
+
+    async def boom(request: Any) -> None:
+        raise RuntimeError("the app failed")
+
+    app = Starlette(routes=[Route("/v1/things/{name}", thing, methods=["GET", "PUT"]),
+                            Route("/boom", boom)])  # fmt: skip
+
+    async def run() -> None:
+        status, headers, body = await asgi_request(
+            app, "put", "/v1/things/a%20b?wait=15&x=%C3%A9", [("Content-Type", "text/plain")],
+            b"hello",
+        )  # fmt: skip
+        assert status == 207 and ("x-echo", "1") in headers
+        want = {"name": "a b", "q": {"wait": "15", "x": "é"}, "body": "hello",
+                "type": "text/plain", "host": "127.0.0.1", "method": "PUT"}  # fmt: skip
+        assert json.loads(body) == want
+        status, _h, body = await asgi_request(app, "GET", "/nowhere", [], b"")
+        assert status == 404 and b"Not Found" in body
+        with pytest.raises(RuntimeError, match="the app failed"):
+            await asgi_request(app, "GET", "/boom", [], b"")
+
+    asyncio.run(run())

@@ -54,8 +54,8 @@ import uuid
 from collections import Counter, deque
 from dataclasses import dataclass
 from typing import Any
+from urllib.parse import unquote
 
-import httpx
 import msgpack
 import numpy as np
 
@@ -143,6 +143,68 @@ class Lifespan:
         await self._in.put({"type": "lifespan.shutdown"})
         await self._wait("shutdown")
         await self._task
+
+
+async def asgi_request(
+    app: Any, method: str, target: str, headers: list[tuple[str, str]], body: bytes
+) -> tuple[int, list[tuple[str, str]], bytes]:
+    """One HTTP request to an ASGI ``app`` in this process, as a loopback client's:
+    ``target`` is the path with its query; returns status, headers and body. An exception
+    of the app propagates. (What httpx's ``ASGITransport`` does, without a client's
+    cookies, URL merging and per-request library probing: a forwarded request is on every
+    shard's hot path.)"""
+    path, _, query = target.partition("?")
+    raw = [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in headers]
+    names = {k for k, _v in raw}
+    if b"host" not in names:
+        raw.append((b"host", b"127.0.0.1"))
+    if body and b"content-length" not in names:
+        raw.append((b"content-length", str(len(body)).encode()))
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": method.upper(),
+        "headers": raw,
+        "scheme": "http",
+        "path": unquote(path),
+        "raw_path": path.encode("latin-1", "replace"),
+        "query_string": query.encode("latin-1", "replace"),
+        "server": ("127.0.0.1", 80),
+        "client": ("127.0.0.1", 0),
+        "root_path": "",
+    }
+    sent = False
+    done = asyncio.Event()
+    status = 500
+    out_headers: list[tuple[str, str]] = []
+    chunks: list[bytes] = []
+
+    async def receive() -> dict[str, Any]:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        await done.wait()
+        return {"type": "http.disconnect"}
+
+    async def send(message: dict[str, Any]) -> None:
+        nonlocal status, out_headers
+        if message["type"] == "http.response.start":
+            status = int(message["status"])
+            out_headers = [(k.decode("latin-1"), v.decode("latin-1"))
+                           for k, v in message.get("headers", [])]  # fmt: skip
+        elif message["type"] == "http.response.body":
+            if message.get("body") and method.upper() != "HEAD":
+                chunks.append(bytes(message["body"]))
+            if not message.get("more_body", False):
+                done.set()
+
+    try:
+        await app(scope, receive, send)
+    finally:
+        done.set()
+    return status, out_headers, b"".join(chunks)
 
 
 class RemoteSession(SessionBase):
@@ -411,9 +473,6 @@ class Shard:
         self.life = Lifespan(self.app)
         await self.life.start()
         assert self.st is not None
-        self.http = httpx.AsyncClient(
-            transport=httpx.ASGITransport(app=self.app), base_url="http://127.0.0.1", timeout=120.0
-        )
         subs = [
             await self.nc.subscribe(self.opts.subject("shard", self.id, "http"), cb=self._on_http),
             await self.nc.subscribe(
@@ -463,7 +522,6 @@ class Shard:
             except Exception:
                 log.exception("the state could not be saved at shutdown")
             await self.life.stop()
-            await self.http.aclose()
             # a clean stop hands the characters over at once
             await _bounded(self.kv_shards.delete(self.id), 2.0)
             if not await _bounded(self.nc.drain(), 5.0):
@@ -496,12 +554,12 @@ class Shard:
                 await msg.respond(msgpack.packb(out, use_bin_type=True))
                 return
             headers = [(str(k), str(v)) for k, v in req.get("h", [])]
-            r = await self.http.request(
-                str(req["m"]), str(req["p"]), headers=headers, content=bytes(req.get("b") or b"")
+            status, rh, content = await asgi_request(
+                self.app, str(req["m"]), path, headers, bytes(req.get("b") or b"")
             )
             if str(req["m"]) != "GET":
                 await self._stored()
-            out = {"s": r.status_code, "h": [[k, v] for k, v in r.headers.items()], "b": r.content}
+            out = {"s": status, "h": [[k, v] for k, v in rh], "b": content}
         except Exception as e:
             log.exception("shard %s: a forwarded request failed", self.id)
             body = json.dumps(
@@ -855,10 +913,13 @@ class Shard:
             "lod": spec["lod"],
             "seed": spec.get("seed"),
         }
-        r = await self.http.post("/v1/characters", json=body)
-        if r.status_code != 201:
+        status, _h, content = await asgi_request(
+            self.app, "POST", "/v1/characters", [("content-type", "application/json")],
+            json.dumps(body).encode(),
+        )  # fmt: skip
+        if status != 201:
             log.error("shard %s: claimed character %r could not be added: %s %s", self.id,
-                      spec["id"], r.status_code, r.text[:300])  # fmt: skip
+                      spec["id"], status, content[:300])  # fmt: skip
             return False
         return True
 

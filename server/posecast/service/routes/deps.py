@@ -33,14 +33,21 @@ def state_of(request: Request) -> ServiceState:
     return st
 
 
+async def _state(request: Request) -> ServiceState:
+    # (a coroutine: FastAPI runs a plain function dependency in its thread pool, a thread
+    # hop on every request for nothing)
+    return state_of(request)
+
+
 #: A route parameter that receives the app's state.
-State = Annotated[ServiceState, Depends(state_of)]
+State = Annotated[ServiceState, Depends(_state)]
 
 
-def need(scope: Scope | None) -> Callable[[Request], Principal]:
-    """A dependency: the request's principal, checked for ``scope`` and rate limited."""
+def need(scope: Scope | None) -> Callable[[Request], Awaitable[Principal]]:
+    """A dependency: the request's principal, checked for ``scope`` and rate limited (a
+    coroutine that never suspends: it runs on the event loop, not in a worker thread)."""
 
-    def dep(request: Request) -> Principal:
+    async def dep(request: Request) -> Principal:
         st = state_of(request)
         client = request.client.host if request.client else None
         port = request.client.port if request.client else None

@@ -19,7 +19,7 @@ router = APIRouter(tags=["recordings"])
 errs = error_responses
 
 
-def recordings_of(request: Request) -> Recordings:
+async def recordings_of(request: Request) -> Recordings:
     """The app's :class:`Recordings` (``app.state.recordings``, set by ``create_app``)."""
     recs: Recordings = request.app.state.recordings
     return recs

@@ -14,7 +14,7 @@ from .deps import AdminDep, State
 router = APIRouter(tags=["vmc"])
 
 
-def senders_of(request: Request) -> VmcSenders:
+async def senders_of(request: Request) -> VmcSenders:
     """The app's :class:`VmcSenders` (``app.state.vmc``, set by ``create_app``)."""
     s: VmcSenders = request.app.state.vmc
     return s
