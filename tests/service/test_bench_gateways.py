@@ -137,3 +137,23 @@ def test_shards_json(starter_db_file: Path) -> None:
 def test_bad_arguments(argv: list[str], said: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "cluster", *argv]) == 2
     assert said in capsys.readouterr().err
+
+
+@pytest.mark.server
+def test_bus_json() -> None:
+    """``bench bus``, tiny: both read buffers measured, every message counted, in order."""
+    binary = nats_server_binary()
+    r = subprocess.run(
+        [sys.executable, "-m", "posecast.cli", "bench", "bus", "--seconds", "2", "--rate", "20",
+         "--bytes", "200000", "--nats-server", binary, "--json"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-4000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["benchmark"] == "bus" and out["message_bytes"] == 200000
+    assert [v["read_buffer_bytes"] for v in out["variants"]] == [32768, 1 << 20]
+    for v in out["variants"]:
+        assert 15 <= v["messages"] <= 41, v  # (2 s at 20/s, the first second left out)
+        assert 0 < v["p50_ms"] <= v["p90_ms"] <= v["p99_ms"], v
+    nums = _numbers(out)
+    assert all(math.isfinite(x) for x in nums)

@@ -133,8 +133,10 @@ def register(sub: Any) -> None:
 
     register_soak(bs)
     from .bench_cluster import register as register_cluster
+    from .bench_cluster import register_bus
 
     register_cluster(bs)
+    register_bus(bs)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 

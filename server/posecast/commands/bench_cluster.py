@@ -111,6 +111,129 @@ def register(bs: Any) -> None:
     q.set_defaults(func=run)
 
 
+def register_bus(bs: Any) -> None:
+    q = bs.add_parser(
+        "bus",
+        help="NATS transit of tick-sized messages to a busy subscriber: nats-py's default "
+        "read buffer against posecast's",
+    )
+    q.add_argument("--seconds", type=float, default=12.0, help="measured seconds per variant")
+    q.add_argument("--bytes", type=int, default=850_000, help="message size (a tick part)")
+    q.add_argument("--rate", type=float, default=30.0, help="messages per second")
+    q.add_argument("--nats-server", default=None, help="nats-server binary (default: PATH)")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=run_bus)
+
+
+#: The subscriber's other work in ``bench bus``: busy this many ms of every ``BUSY_EVERY``
+#: (a gateway's loop also encodes and sends frames, answers HTTP, reads heartbeats).
+BUSY_MS, BUSY_EVERY_MS = 2.0, 5.0
+
+
+def _bus_publish(url: str, seconds: float, size: int, rate: float) -> None:
+    async def run() -> None:
+        import nats
+
+        nc = await nats.connect(url)
+        payload = os.urandom(size)
+        t_end = time.time() + seconds
+        while time.time() < t_end:
+            await nc.publish(
+                "bench.bus", json.dumps({"t": time.time()}).encode().ljust(64) + payload
+            )
+            await asyncio.sleep(1.0 / rate)
+        await nc.flush()
+        await nc.close()
+
+    asyncio.run(run())
+
+
+def _bus_subscribe(url: str, seconds: float, buffer: int, out: Any) -> None:
+    async def run() -> list[float]:
+        import nats
+        import nats.aio.client
+
+        nats.aio.client.DEFAULT_BUFFER_SIZE = buffer
+        nc = await nats.connect(url)
+        got: list[float] = []
+
+        async def cb(msg: Any) -> None:
+            got.append(time.time() - float(json.loads(msg.data[:64])["t"]))
+
+        await nc.subscribe("bench.bus", cb=cb)
+        await nc.flush()
+        out.put(("ready", None))
+        t_end = time.monotonic() + seconds + 1.0
+        while time.monotonic() < t_end:  # the loop's other work
+            t0 = time.perf_counter()
+            while time.perf_counter() - t0 < BUSY_MS / 1e3:
+                pass
+            await asyncio.sleep((BUSY_EVERY_MS - BUSY_MS) / 1e3)
+        await nc.close()
+        return got
+
+    out.put(("done", asyncio.run(run())))
+
+
+def run_bus(args: argparse.Namespace) -> int:
+    """For nats-py's default read buffer and then posecast's (``bus.READ_BUFFER_BYTES``):
+    a subscriber process whose event loop is busy ``BUSY_MS`` of every ``BUSY_EVERY_MS``
+    receives ``--rate`` messages a second of ``--bytes`` from a publisher process through
+    a fresh nats-server on loopback, for ``--seconds``; each message's transit (receipt
+    minus the publisher's clock in it, same host) p50/p90/p99, the first second left out."""
+    import multiprocessing
+
+    from ..service.cluster.bus import READ_BUFFER_BYTES
+
+    if not (0 < args.seconds <= 3600 and 1 <= args.bytes <= 8_000_000 and 0 < args.rate <= 1000):
+        print("posecast bench bus: error: --seconds in (0, 3600], --bytes in 1..8000000, "
+              "--rate in (0, 1000]", file=sys.stderr)  # fmt: skip
+        return 2
+    binary = _binary(args)
+    if binary is None:
+        return 2
+    ctx = multiprocessing.get_context("spawn")
+    variants = []
+    procs: list[_Proc] = []
+    with tempfile.TemporaryDirectory(prefix="posecast-bench-bus-") as tmp:
+        try:
+            url = _nats(binary, Path(tmp), "bus", procs)
+            for buffer in (32768, READ_BUFFER_BYTES):
+                q = ctx.Queue()
+                sub = ctx.Process(target=_bus_subscribe, args=(url, args.seconds, buffer, q))
+                sub.start()
+                assert q.get(timeout=60)[0] == "ready"
+                pub = ctx.Process(target=_bus_publish,
+                                  args=(url, args.seconds, args.bytes, args.rate))  # fmt: skip
+                pub.start()
+                pub.join(args.seconds + 60)
+                _done, got = q.get(timeout=args.seconds + 60)
+                sub.join(30)
+                ms = 1e3 * np.asarray(got[int(args.rate) :], np.float64)
+                row: dict[str, Any] = {"read_buffer_bytes": buffer, "messages": int(ms.size)}
+                for p in (50, 90, 99):
+                    row[f"p{p}_ms"] = round(float(np.percentile(ms, p)), 2) if ms.size else None
+                variants.append(row)
+                if not args.json:
+                    print(json.dumps(row), flush=True)
+        finally:
+            for pr in procs:
+                pr.stop()
+    out: dict[str, Any] = {
+        "benchmark": "bus",
+        "machine": {"cpus": os.cpu_count(), "load": os.getloadavg()},
+        "message_bytes": args.bytes,
+        "rate": args.rate,
+        "subscriber_busy": f"{BUSY_MS:g} ms of every {BUSY_EVERY_MS:g} ms",
+        "variants": variants,
+    }
+    a, b = variants[0].get("p99_ms"), variants[1].get("p99_ms")
+    if a and b:
+        out["p99_default_over_posecast"] = round(a / b, 2)
+    print(json.dumps(out))
+    return 0
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -206,7 +329,14 @@ async def _emotions(url: str, ids: list[str], seconds: float, rate: float) -> li
         async def one(i: int) -> None:
             t0 = time.perf_counter()
             body = {"evaluation": 0.3, "activation": (i % 10) / 10 - 0.5}
-            r = await h.put(f"{url}/v1/characters/{ids[i % len(ids)]}/emotion", json=body)
+            target = f"{url}/v1/characters/{ids[i % len(ids)]}/emotion"
+            for attempt in range(3):  # (a kept-alive connection the server just closed)
+                try:
+                    r = await h.put(target, json=body)
+                    break
+                except (httpx.ReadError, httpx.RemoteProtocolError):
+                    if attempt == 2:
+                        raise
             if r.status_code != 200:
                 raise RuntimeError(f"emotion: {r.status_code} {r.text[:200]}")
             took.append(time.perf_counter() - t0)

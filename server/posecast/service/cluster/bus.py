@@ -55,6 +55,10 @@ from numpy.typing import NDArray
 PART_FRACTION = 0.9
 #: Seconds without a heartbeat after which a shard is taken for dead.
 DEAD_AFTER = 1.5
+#: Bytes nats-py reads from its socket at once and buffers before it pauses reading (its
+#: default is 32 KiB): a tick part of up to ~0.9 MB then comes in a few reads rather than
+#: some 27 turns of a busy event loop (``posecast bench bus`` measures both).
+READ_BUFFER_BYTES = 1 << 20
 #: Seconds a process tries to reach NATS at its start before it gives up.
 CONNECT_SECONDS = 15.0
 #: Seconds between two heartbeats of a shard.
@@ -104,7 +108,13 @@ class BusOptions:
         """A nats-py client connected with these options (``name`` shows in the server's
         monitoring), reconnecting for ever."""
         import nats
+        import nats.aio.client
 
+        # (a module constant of nats-py, read at each connection and each read)
+        nats.aio.client.DEFAULT_BUFFER_SIZE = max(
+            nats.aio.client.DEFAULT_BUFFER_SIZE,
+            READ_BUFFER_BYTES,
+        )
         last: list[BaseException] = []
         passed_cb = options.pop("error_cb", None)
 
