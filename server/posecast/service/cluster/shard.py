@@ -104,6 +104,8 @@ REBALANCE_RATE = 20.0
 MOVE_GRACE = 0.5
 #: Directory claims (compare-and-swap) and additions from a spec in flight at once.
 CLAIMS_IN_FLIGHT = 64
+#: Claimed characters resumed from a snapshot before one step (each costs it ~0.5 ms).
+RESUME_PER_TICK = 50
 #: Seconds a handover may take, from the export to the new owner's answer.
 MOVE_TIMEOUT = 5.0
 
@@ -819,9 +821,10 @@ class Shard:
 
     async def _claim_from(self, owner: str, items: list[tuple[str, int, dict[str, Any]]]) -> None:
         """Take ``items`` (id, directory revision, entry) of stopped shard ``owner``: each
-        entry by compare-and-swap (``CLAIMS_IN_FLIGHT`` at once), then the characters won,
-        all in one tick, from their states in ``owner``'s snapshot (their motion goes on
-        from there, changes made after the snapshot applied), the rest from their spec."""
+        entry by compare-and-swap (``CLAIMS_IN_FLIGHT`` at once), then the characters won
+        from their states in ``owner``'s snapshot (``RESUME_PER_TICK`` a tick; their motion
+        goes on from there, changes made after the snapshot applied), the rest from their
+        spec."""
         saved = await self._saved_states(owner, [cid for cid, _r, _v in items])
         gate = asyncio.Semaphore(CLAIMS_IN_FLIGHT)
 
@@ -924,9 +927,17 @@ class Shard:
         return True
 
     async def _resume(self, items: list[tuple[dict[str, Any], dict[str, Any]]]) -> set[str]:
-        """Add claimed characters from their snapshot states (``(spec, state)`` pairs), all
-        before one step, each then made to say what its record says; the ids added (the
-        others could not be: they start from their spec)."""
+        """Add claimed characters from their snapshot states (``(spec, state)`` pairs),
+        ``RESUME_PER_TICK`` before each step (an import costs the tick 0.4-0.6 ms: a
+        thousand in one tick would hold this shard's other characters for half a second),
+        each then made to say what its record says; the ids added (the others could not be:
+        they start from their spec)."""
+        out: set[str] = set()
+        for i in range(0, len(items), RESUME_PER_TICK):
+            out |= await self._resume_some(items[i : i + RESUME_PER_TICK])
+        return out
+
+    async def _resume_some(self, items: list[tuple[dict[str, Any], dict[str, Any]]]) -> set[str]:
         st = self.st
         assert st is not None
         queued = []
