@@ -143,14 +143,16 @@ STREAM_KEY = "test-stream-key-0001"
 @pytest.fixture(scope="session")
 def service(serve, strict_service) -> RunningServer:  # type: ignore[no-untyped-def]
     """The shared service-test server: API keys for each scope, 30 Hz, default limits
-    except a 64 KiB body/message limit, 4 subscriptions per connection, 400 characters.
-    (It starts the strict server too, so that both boot in parallel.)"""
+    except a 64 KiB body/message limit, 4 subscriptions per connection, 400 characters,
+    and 2,000 requests a second per key (burst 4,000: the suite's walkers send hundreds
+    back to back; rate limiting is the strict server's test). (It starts the strict
+    server too, so that both boot in parallel.)"""
     return serve(  # type: ignore[no-any-return]
         "--api-key", f"{ADMIN_KEY}=admin", "--api-key", f"{CONTROL_KEY}=control",
         "--api-key", f"{STREAM_KEY}=stream",
         "--max-body-bytes", "65536", "--max-ws-message-bytes", "65536",
         "--max-subscriptions-per-connection", "4", "--max-characters", "400",
-        "--requests-per-second", "200", "--request-burst", "400",
+        "--requests-per-second", "2000", "--request-burst", "4000",
     )  # fmt: skip
 
 

@@ -131,3 +131,42 @@ def test_every_per_slot_array_of_a_face_moves() -> None:
     per_slot = {n for n, v in vars(face).items() if isinstance(v, np.ndarray)
                 and (v.shape[:1] == (37,) or (v.ndim == 2 and v.shape[1] == 37))}  # fmt: skip
     assert per_slot - {"active", "seen"} == set(Face.SLOT_ARRAYS), per_slot
+
+
+def test_several_move_at_once_as_each_alone(starter_db: MotionDB, lib: IdleLibrary) -> None:
+    """``import_characters`` (a failover resuming a stopped shard's characters) gives, frame
+    for frame, what importing them one by one gives; all or none are added."""
+    ids = [f"m{i}" for i in range(6)]
+    a = _crowd(starter_db, lib, ids, seed=3)
+    for _ in range(70):
+        a.step()
+    states = [_through_bytes(a.export_character(c)) for c in ids]
+    one = _crowd(starter_db, lib, ["b0", "b1", "b2"], seed=4)
+    many = _crowd(starter_db, lib, ["b0", "b1", "b2"], seed=4)
+    for _ in range(11):
+        one.step()
+        many.step()
+    for sim in (one, many):  # a slot freed since the last step (its last pose row stale)
+        sim.remove_character("b1")
+    for s in states:
+        one.import_character(s)
+    infos = many.import_characters(states)
+    assert [i.id for i in infos] == ids
+    assert [i.slot for i in infos] == [one.characters[c].slot for c in ids]
+    for _ in range(150):
+        x, y = one.step(), many.step()
+        assert list(x.ids) == list(y.ids)
+        np.testing.assert_array_equal(x.poses.rotations, y.poses.rotations)
+        np.testing.assert_array_equal(x.poses.root_pos, y.poses.root_pos)
+        assert x.face is not None and y.face is not None
+        np.testing.assert_array_equal(x.face.planes, y.face.planes)
+    # all or none: one state that does not fit, or an id twice, adds nothing
+    fresh = _crowd(starter_db, lib, ["c0"], seed=5)
+    fresh.step()
+    broken = {k: v for k, v in states[2].items() if k != "crowd.phase"}
+    with pytest.raises(SnapshotError, match="phase"):
+        fresh.import_characters([states[0], states[1], broken])
+    with pytest.raises(ValueError, match="twice"):
+        fresh.import_characters([states[0], states[0]])
+    assert list(fresh.characters) == ["c0"] and int(fresh.crowd.active.sum()) == 1
+    assert fresh.step().ids.tolist() == ["c0"]

@@ -93,6 +93,24 @@ class MotionState:
 LayerProvider = Callable[["Simulation", int], tuple[Overlay | None, list[FeedbackEvent]]]
 
 
+def _header(arrays: dict[str, NDArray[Any]]) -> tuple[str, str, int, int, str, int]:
+    """``(id, name, seed, creation tick, serial, tick)`` of an ``export_character``
+    (SnapshotError if it is not one)."""
+    from posecast.engine.idle.persist import SnapshotError
+
+    try:
+        return (
+            str(np.asarray(arrays["sim.id"])),
+            str(np.asarray(arrays["sim.name"])),
+            int(np.asarray(arrays["sim.seed"])),
+            int(np.asarray(arrays["sim.created"])),
+            str(np.asarray(arrays["sim.serial"])),
+            int(np.asarray(arrays["sim.tick"])),
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise SnapshotError(f"not a character's state: {e}") from None
+
+
 class Simulation:
     """Characters by id, stepped together.
 
@@ -395,39 +413,52 @@ class Simulation:
             ValueError: the id exists here, ``advance < 0``;
             engine.idle.persist.SnapshotError: another database, tick rate or format.
         """
-        from posecast.engine.idle.persist import SnapshotError
-
-        try:
-            cid = str(np.asarray(arrays["sim.id"]))
-            name = str(np.asarray(arrays["sim.name"]))
-            seed = int(np.asarray(arrays["sim.seed"]))
-            created = int(np.asarray(arrays["sim.created"]))
-            serial = str(np.asarray(arrays["sim.serial"]))
-            int(np.asarray(arrays["sim.tick"]))
-        except (KeyError, TypeError, ValueError) as e:
-            raise SnapshotError(f"not a character's state: {e}") from None
-        if cid in self.characters:
-            raise ValueError(f"character {cid!r} already exists")
         if advance < 0:
             raise ValueError(f"advance must be >= 0, got {advance}")
         if advance:
+            _header(arrays)  # (a state that is not one fails before it steps)
             arrays = self._advance(arrays, advance)
-        crowd = {k[6:]: v for k, v in arrays.items() if k.startswith("crowd.")}
-        slot = self.crowd.import_slot(crowd, self.tick)
-        if self.face is not None:
-            face = {k[5:]: v for k, v in arrays.items() if k.startswith("face.")}
-            shift = self.tick - int(np.asarray(arrays["sim.tick"]))
-            try:
-                self.face.import_slot(slot, face, shift)
-            except (KeyError, ValueError):  # exported without a face: a new one
-                self.face.add(slot, seed, self.tick)
-        prof = self.crowd.profiles[slot]
-        assert prof is not None
-        info = CharacterInfo(cid, slot, seed, prof, name, created)
-        if serial:
-            info.meta["serial"] = serial
-        self._enter(info)
-        return info
+        return self.import_characters([arrays])[0]
+
+    def import_characters(self, states: list[dict[str, NDArray[Any]]]) -> list[CharacterInfo]:
+        """:meth:`import_character` of several characters (``advance`` 0), at the cost of
+        about one: every state is checked before any is added (one that does not fit, or
+        an id that exists here or twice, raises and adds none), and their last poses join
+        the crowd's in one insertion. A failover resumes a stopped shard's characters so.
+
+        Raises:
+            ValueError: an id exists here or comes twice;
+            engine.idle.persist.SnapshotError: another database, tick rate or format.
+        """
+        heads = [_header(a) for a in states]
+        ids = [h[0] for h in heads]
+        for cid in ids:
+            if cid in self.characters:
+                raise ValueError(f"character {cid!r} already exists")
+        if len(set(ids)) != len(ids):
+            raise ValueError("a character comes twice")
+        slots = self.crowd.import_slots(
+            [{k[6:]: v for k, v in a.items() if k.startswith("crowd.")} for a in states],
+            self.tick,
+        )
+        out = []
+        for arrays, (cid, name, seed, created, serial, tick), slot in zip(
+            states, heads, slots, strict=True
+        ):
+            if self.face is not None:
+                face = {k[5:]: v for k, v in arrays.items() if k.startswith("face.")}
+                try:
+                    self.face.import_slot(slot, face, self.tick - tick)
+                except (KeyError, ValueError):  # exported without a face: a new one
+                    self.face.add(slot, seed, self.tick)
+            prof = self.crowd.profiles[slot]
+            assert prof is not None
+            info = CharacterInfo(cid, slot, seed, prof, name, created)
+            if serial:
+                info.meta["serial"] = serial
+            self._enter(info)
+            out.append(info)
+        return out
 
     def _advance(self, arrays: dict[str, NDArray[Any]], n: int) -> dict[str, NDArray[Any]]:
         """The character of ``arrays`` stepped alone ``n`` times (on a scratch simulation

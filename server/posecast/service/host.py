@@ -264,6 +264,15 @@ class EngineHost:
 
         return self.call(run)
 
+    def import_characters(self, states: list[dict[str, Any]]) -> asyncio.Future[list[int]]:
+        """Add the characters of several ``export_character`` states at the next tick, all
+        or none (``Simulation.import_characters``); the future gets their table indices."""
+
+        def run(sim: Simulation) -> list[int]:
+            return [self._enter(i.id, i.name, i.slot) for i in sim.import_characters(states)]
+
+        return self.call(run)
+
     def remove_character(self, char_id: str) -> asyncio.Future[int]:
         """Remove a character at the next tick; the future gets its former table index."""
         return self.call(lambda sim: self._remove(sim, char_id))

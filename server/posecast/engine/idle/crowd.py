@@ -543,19 +543,27 @@ class Crowd:
         Raises:
             persist.SnapshotError: another database, tick rate or format.
         """
+        return self.import_slots([arrays], tick)[0]
+
+    def import_slots(
+        self, states: list[dict[str, NDArray[Any]]], tick: int | None = None
+    ) -> list[int]:
+        """:meth:`import_slot` of several characters at once (all checked before any is
+        placed; their last poses join in one insertion); returns their slots."""
         from posecast.engine.idle import persist
 
         if tick is None:
             tick = -1 if self.last_tick is None else self.last_tick
-        s, shift, poses = persist.import_slot(self, arrays, tick)
+        slots, shifts, poses = persist.import_slots(self, states, tick)
         if poses is not None:
             self.last_poses = Poses(**poses)
-        if shift:
-            dt = shift / self.tick_rate
-            freq = np.asarray(self.lib.noise_freq, np.float32).astype(np.float64)
-            self.noise_phase[s] -= dt * freq * self.params.noise_speed[s]
-            self.foot_phase[s] -= dt * FOOT_FREQ.astype(np.float64)
-        return s
+        freq = np.asarray(self.lib.noise_freq, np.float32).astype(np.float64)
+        for s, shift in zip(slots, shifts, strict=True):
+            if shift:
+                dt = shift / self.tick_rate
+                self.noise_phase[s] -= dt * freq * self.params.noise_speed[s]
+                self.foot_phase[s] -= dt * FOOT_FREQ.astype(np.float64)
+        return slots
 
     # ------------------------------------------------------------------ decisions
     def generator(self, slot: int) -> np.random.Generator:

@@ -293,66 +293,95 @@ def import_slot(
     Raises:
         SnapshotError: another format, database or tick rate, or a malformed row.
     """
+    slots, shifts, poses = import_slots(crowd, [arrays], tick)
+    return slots[0], shifts[0], poses
 
-    get = _checked(crowd, arrays, "the character's state")
-    profiles = _profiles_of(arrays, 1)
-    if len(profiles) != 1 or profiles[0] is None:
-        raise SnapshotError("the character's state has no profile")
-    rows: dict[str, NDArray[Any]] = {}
-    for name in SLOT_ARRAYS:
-        a, cur = get(name), getattr(crowd, name)
-        if a.shape != cur.shape[1:]:
-            raise SnapshotError(f"{name}: shape {a.shape}, expected {cur.shape[1:]}")
-        rows[name] = a
-    for table in SLOT_TABLES:
-        t = getattr(crowd, table)
-        for f in t.__dataclass_fields__:
-            a, cur = get(f"{table}.{f}"), getattr(t, f)
+
+def import_slots(
+    crowd: Crowd, states: list[dict[str, NDArray[Any]]], tick: int
+) -> tuple[list[int], list[int], dict[str, Any] | None]:
+    """:func:`import_slot` of several characters at once: every state is checked before
+    any is placed (one that does not fit raises and places none), and their last poses
+    join ``last_poses`` in one insertion (one at a time, each import copied the whole
+    crowd's last poses: a thousand imports into a crowd of thousands took a second).
+    Returns their ``(slots, shifts, poses)``."""
+    checked = []
+    for arrays in states:
+        get = _checked(crowd, arrays, "the character's state")
+        profiles = _profiles_of(arrays, 1)
+        if len(profiles) != 1 or profiles[0] is None:
+            raise SnapshotError("the character's state has no profile")
+        rows: dict[str, NDArray[Any]] = {}
+        for name in SLOT_ARRAYS:
+            a, cur = get(name), getattr(crowd, name)
             if a.shape != cur.shape[1:]:
-                raise SnapshotError(f"{table}.{f}: shape {a.shape}, expected {cur.shape[1:]}")
-            rows[f"{table}.{f}"] = a
-    if not bool(rows["active"]):
-        raise SnapshotError("the character's state is of an empty slot")
-    free = np.flatnonzero(~crowd.active)
-    if free.size == 0:
-        crowd._grow()
+                raise SnapshotError(f"{name}: shape {a.shape}, expected {cur.shape[1:]}")
+            rows[name] = a
+        for table in SLOT_TABLES:
+            t = getattr(crowd, table)
+            for f in t.__dataclass_fields__:
+                a, cur = get(f"{table}.{f}"), getattr(t, f)
+                if a.shape != cur.shape[1:]:
+                    raise SnapshotError(f"{table}.{f}: shape {a.shape}, expected {cur.shape[1:]}")
+                rows[f"{table}.{f}"] = a
+        if not bool(rows["active"]):
+            raise SnapshotError("the character's state is of an empty slot")
+        checked.append((rows, profiles[0], int(get("tick"))))
+    slots: list[int] = []
+    shifts: list[int] = []
+    for rows, prof, their_tick in checked:
         free = np.flatnonzero(~crowd.active)
-    s = int(free[0])
-    shift = int(tick) - int(get("tick"))
-    for name in SLOT_ARRAYS:
-        getattr(crowd, name)[s] = rows[name]
-    for table in SLOT_TABLES:
-        t = getattr(crowd, table)
-        for f in t.__dataclass_fields__:
-            getattr(t, f)[s] = rows[f"{table}.{f}"]
-    for name in TICK_ARRAYS:
-        getattr(crowd, name)[s] += shift
-    for table, f in TICK_FIELDS:
-        getattr(getattr(crowd, table), f)[s] += shift
-    prof = profiles[0]
-    crowd.profiles[s] = prof
-    crowd.clip_masks[s] = None
-    crowd.mask_row[s] = 0
-    _derive_mask(crowd, s, prof)
-    crowd.settled[s] = False
+        if free.size == 0:
+            crowd._grow()
+            free = np.flatnonzero(~crowd.active)
+        s = int(free[0])
+        shift = int(tick) - their_tick
+        for name in SLOT_ARRAYS:
+            getattr(crowd, name)[s] = rows[name]
+        for table in SLOT_TABLES:
+            t = getattr(crowd, table)
+            for f in t.__dataclass_fields__:
+                getattr(t, f)[s] = rows[f"{table}.{f}"]
+        for name in TICK_ARRAYS:
+            getattr(crowd, name)[s] += shift
+        for table, f in TICK_FIELDS:
+            getattr(getattr(crowd, table), f)[s] += shift
+        crowd.profiles[s] = prof
+        crowd.clip_masks[s] = None
+        crowd.mask_row[s] = 0
+        _derive_mask(crowd, s, prof)
+        crowd.settled[s] = False
+        crowd._fresh.discard(s)
+        slots.append(s)
+        shifts.append(shift)
     crowd._all_settled = False
-    crowd._fresh.discard(s)
     crowd._relayout()
+    # their last poses join the last step's (what the next step's decisions compare with)
+    keys = [f"pose.{f}" for f in ("root_pos", "rotations", "expmap", "feet")]
+    posed = sorted((s, a) for s, a in zip(slots, states, strict=True) if all(k in a for k in keys))
+    if not posed:
+        return slots, shifts, None
+    new = np.array([s for s, _a in posed], np.int64)
     p = crowd.last_poses
-    if all(f"pose.{f}" in arrays for f in ("root_pos", "rotations", "expmap", "feet")):
-        # its last pose joins the last step's (what the next step's decisions compare with)
-        parts: dict[str, Any] = {}
-        if p is None:
-            parts = {"tick": int(tick), "slots": np.array([s], np.int64)}
-            for f in _POSES[1:]:
-                row = arrays.get(f"pose.{f}")
-                parts[f] = None if row is None else np.asarray(row)[None].copy()
-        else:
-            at = int(np.searchsorted(p.slots, s))
-            parts = {"tick": p.tick, "slots": np.insert(np.asarray(p.slots), at, s)}
-            for f in _POSES[1:]:
-                v, row = getattr(p, f), arrays.get(f"pose.{f}")
-                parts[f] = None if v is None or row is None else np.insert(v, at, row, axis=0)
-        parts["slots"].setflags(write=False)
-        return s, shift, parts
-    return s, shift, None
+    parts: dict[str, Any] = {}
+    if p is None:
+        parts = {"tick": int(tick), "slots": new}
+        for f in _POSES[1:]:
+            got = [a.get(f"pose.{f}") for _s, a in posed]
+            parts[f] = (None if any(r is None for r in got)
+                        else np.stack([np.asarray(r) for r in got]))  # fmt: skip
+    else:
+        # (a slot freed since that step keeps its old row there: the import's replaces it)
+        keep = ~np.isin(np.asarray(p.slots), new)
+        old = np.asarray(p.slots)[keep]
+        at = np.searchsorted(old, new)  # (positions in the old rows; new is ascending)
+        parts = {"tick": p.tick, "slots": np.insert(old, at, new)}
+        for f in _POSES[1:]:
+            v, got = getattr(p, f), [a.get(f"pose.{f}") for _s, a in posed]
+            if v is None or any(r is None for r in got):
+                parts[f] = None
+            else:
+                stacked = np.stack([np.asarray(r) for r in got])
+                parts[f] = np.insert(np.asarray(v)[keep], at, stacked, axis=0)
+    parts["slots"].setflags(write=False)
+    return slots, shifts, parts

@@ -104,8 +104,9 @@ REBALANCE_RATE = 20.0
 MOVE_GRACE = 0.5
 #: Directory claims (compare-and-swap) and additions from a spec in flight at once.
 CLAIMS_IN_FLIGHT = 64
-#: Claimed characters resumed from a snapshot before one step (each costs it ~0.5 ms).
-RESUME_PER_TICK = 50
+#: Claimed characters resumed from a snapshot at once, before one step (0.17-0.26 ms
+#: each in a batch, 1.1 ms each alone, into a 2,500-character crowd: BENCHMARKS.md).
+RESUME_PER_TICK = 100
 #: Seconds a handover may take, from the export to the new owner's answer.
 MOVE_TIMEOUT = 5.0
 
@@ -928,10 +929,9 @@ class Shard:
 
     async def _resume(self, items: list[tuple[dict[str, Any], dict[str, Any]]]) -> set[str]:
         """Add claimed characters from their snapshot states (``(spec, state)`` pairs),
-        ``RESUME_PER_TICK`` before each step (an import costs the tick 0.4-0.6 ms: a
-        thousand in one tick would hold this shard's other characters for half a second),
-        each then made to say what its record says; the ids added (the others could not be:
-        they start from their spec)."""
+        ``RESUME_PER_TICK`` at once before a step (``Simulation.import_characters``), each
+        then made to say what its record says; the ids added (the others could not be: they
+        start from their spec)."""
         out: set[str] = set()
         for i in range(0, len(items), RESUME_PER_TICK):
             out |= await self._resume_some(items[i : i + RESUME_PER_TICK])
@@ -940,30 +940,40 @@ class Shard:
     async def _resume_some(self, items: list[tuple[dict[str, Any], dict[str, Any]]]) -> set[str]:
         st = self.st
         assert st is not None
-        queued = []
+        ok = []
         for spec_d, state in items:
             try:
-                spec = spec_of(spec_d)
+                ok.append((spec_d, spec_of(spec_d), state))
             except (KeyError, TypeError, ValueError, IndexError):
                 continue
-            # (queued together: they all run before the same step)
-            fut = st.host.import_character(state)
-            then = st.host.call(functools.partial(reconcile_character, spec=spec))
-            queued.append((spec_d, spec, fut, then))
-        out = set()
-        for spec_d, spec, fut, then in queued:
-            try:
-                index = await fut
-                await then
-            except Exception as e:
+        if not ok:
+            return set()
+        # (queued together: the import and the reconciliations run before the same step)
+        fut = st.host.import_characters([state for _d, _s, state in ok])
+        thens = [st.host.call(functools.partial(reconcile_character, spec=spec))
+                 for _d, spec, _st in ok]  # fmt: skip
+        try:
+            indices = await fut
+        except Exception as e:  # one that does not fit: each alone, the rest still resume
+            for t in thens:
+                t.cancel()
+            if len(ok) == 1:
                 log.warning("shard %s: character %r cannot resume from its snapshot (%s: %s)",
-                            self.id, spec.id, type(e).__name__, e)  # fmt: skip
-                if spec.id in st.sim.characters:
-                    await st.host.remove_character(spec.id)
-                continue
+                            self.id, ok[0][1].id, type(e).__name__, e)  # fmt: skip
+                return set()
+            out: set[str] = set()
+            for one in ok:
+                out |= await self._resume_some([(one[0], one[2])])
+            return out
+        for t in thens:
+            try:
+                await t
+            except Exception as e:
+                log.warning("shard %s: a resumed character kept its snapshot's state (%s: %s)",
+                            self.id, type(e).__name__, e)  # fmt: skip
+        for (spec_d, spec, _state), index in zip(ok, indices, strict=True):
             st.roster.adopt(CharacterRecord(spec, int(spec_d.get("created_tick", 0)), index))
-            out.add(spec.id)
-        return out
+        return {spec.id for _d, spec, _s in ok}
 
     # ------------------------------------------------------------------ rebalancing
     async def _rebalance(self) -> None:

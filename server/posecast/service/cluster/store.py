@@ -319,15 +319,35 @@ class NatsStore:
             self._loop.close()
 
 
+#: Seconds ``scan`` waits for entries after the watcher's "nothing stored" marker.
+MARKER_GRACE = 0.25
+
+
 async def scan(kv: Any, keys: str = ">") -> list[tuple[str, Any, int]]:
-    """Every live entry of a KV bucket matching ``keys``: ``(key, JSON value, revision)``."""
+    """Every live entry of a KV bucket matching ``keys``: ``(key, JSON value, revision)``.
+
+    The watcher's marker for "no stored entries" is not trusted alone: nats-py sends it
+    when the consumer reports nothing pending and its callback has taken nothing yet,
+    which is also the case when every entry has been pushed to the client but not yet
+    handed over (seen on a loaded machine: a read of 200 records gave none). After the
+    marker, entries that still come within ``MARKER_GRACE`` s are read on to the last
+    (its ``delta`` is 0)."""
+    import nats.errors
+
     w = await kv.watch(keys, ignore_deletes=True)
     out = []
+    marker = False
     try:
         while True:
-            e = await w.updates(timeout=CALL_TIMEOUT)
-            if e is None:  # the watcher's marker: no more stored entries
-                break
+            try:
+                e = await w.updates(timeout=MARKER_GRACE if marker else CALL_TIMEOUT)
+            except (TimeoutError, nats.errors.TimeoutError):
+                if marker:
+                    break
+                raise
+            if e is None:
+                marker = True
+                continue
             if e.value:
                 out.append((e.key, loads(e.value), e.revision))
             if e.delta == 0:
