@@ -91,3 +91,47 @@ class ClusterProcess(ServeProcess):
 
     def stop(self, timeout: float = 20.0) -> int:
         return super().stop(timeout)
+
+
+def frame_ids_with(url: str, char_id: str, seconds: float = 20.0) -> list[str | None]:
+    """The ids of the first frame of ``url``'s stream (every character) that holds
+    ``char_id`` (empty if none came within ``seconds``)."""
+    import asyncio
+
+    from posecast_client import connect
+
+    async def run() -> list[str | None]:
+        client = await connect(url)
+        try:
+            await client.subscribe(characters="all")
+            async for f in client.frames(timeout=seconds):
+                if char_id in f.ids:
+                    return f.ids
+        finally:
+            await client.close()
+        return []
+
+    return asyncio.run(run())
+
+
+def shard_and_gateway(
+    common: list[str], shard_id: str, root: Path, procs: list[ClusterProcess]
+) -> ClusterProcess:
+    """Start an engine shard ``shard_id`` and a gateway (``common``: the flags of both),
+    appended to ``procs``; returns the gateway once its health lists the shard alive."""
+    import httpx
+
+    shard = ClusterProcess([*common, "--role", "engine", "--shard-id", shard_id],
+                           root / "shard.log")  # fmt: skip
+    procs.append(shard)
+    shard.ready()
+    gw = ClusterProcess([*common, "--role", "gateway", "--port", "0", "--stream-port", "-1"],
+                        root / "gw.log")  # fmt: skip
+    procs.append(gw)
+    shards: list[dict[str, object]] = []
+    for _ in range(300):
+        shards = httpx.get(f"{gw.url}/v1/health", timeout=30).json()["shards"]
+        if any(s["id"] == shard_id and s["alive"] for s in shards):
+            return gw
+        time.sleep(0.1)
+    pytest.fail(f"shard {shard_id} never showed alive: {shards}")

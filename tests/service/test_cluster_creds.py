@@ -5,18 +5,20 @@ credentials, or with a missing file, stops at its start with an error that says 
 
 from __future__ import annotations
 
-import asyncio
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 import pytest
-from cluster_support import ClusterProcess, NatsServer, free_port
+from cluster_support import (
+    ClusterProcess,
+    NatsServer,
+    frame_ids_with,
+    free_port,
+    shard_and_gateway,
+)
 from nats_jwt import operator_setup
-
-from posecast_client import connect
 
 pytestmark = pytest.mark.server
 
@@ -29,36 +31,12 @@ def test_a_cluster_with_a_credentials_file(tmp_path: Path, starter_db_file: Path
     with_creds = [*common, "--nats-creds", str(creds)]
     procs: list[ClusterProcess] = []
     try:
-        shard = ClusterProcess([*with_creds, "--role", "engine", "--shard-id", "j1"],
-                               tmp_path / "shard.log")  # fmt: skip
-        procs.append(shard)
-        shard.ready()
-        gw = ClusterProcess([*with_creds, "--role", "gateway", "--port", "0",
-                             "--stream-port", "-1"], tmp_path / "gw.log")  # fmt: skip
-        procs.append(gw)
+        gw = shard_and_gateway(with_creds, "j1", tmp_path, procs)
         with httpx.Client(timeout=30) as h:
-            for _ in range(200):
-                shards = h.get(f"{gw.url}/v1/health").json()["shards"]
-                if any(s["id"] == "j1" and s["alive"] for s in shards):
-                    break
-                time.sleep(0.1)
-            else:
-                pytest.fail(f"the shard never showed alive: {shards}")
             r = h.post(f"{gw.url}/v1/characters", json={"id": "with-creds"})
             assert r.status_code == 201, r.text
 
-        async def frames() -> list[str | None]:
-            client = await connect(gw.url)
-            try:
-                await client.subscribe(characters="all")
-                async for f in client.frames(timeout=20.0):
-                    if "with-creds" in f.ids:
-                        return f.ids
-            finally:
-                await client.close()
-            return []
-
-        assert "with-creds" in asyncio.run(frames())
+        assert "with-creds" in frame_ids_with(gw.url, "with-creds")
 
         # without credentials, and with a file that is not there: a clear error at start
         for extra, said in (([], "uthoriz"), (["--nats-creds", str(tmp_path / "none.creds")],

@@ -11,9 +11,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from cluster_support import ClusterProcess, NatsServer
-
-from posecast_client import connect
+from cluster_support import ClusterProcess, NatsServer, frame_ids_with, shard_and_gateway
 
 pytestmark = pytest.mark.server
 
@@ -47,35 +45,11 @@ def test_a_cluster_over_tls_with_a_password(tmp_path: Path, starter_db_file: Pat
               "--log-level", "warning"]  # fmt: skip
     procs: list[ClusterProcess] = []
     try:
-        shard = ClusterProcess([*common, "--role", "engine", "--shard-id", "t1"],
-                               tmp_path / "shard.log")  # fmt: skip
-        procs.append(shard)
-        shard.ready()
-        gw = ClusterProcess([*common, "--role", "gateway", "--port", "0", "--stream-port", "-1"],
-                            tmp_path / "gw.log")  # fmt: skip
-        procs.append(gw)
+        gw = shard_and_gateway(common, "t1", tmp_path, procs)
         with httpx.Client(timeout=30) as h:
-            for _ in range(200):
-                shards = h.get(f"{gw.url}/v1/health").json()["shards"]
-                if any(s["id"] == "t1" and s["alive"] for s in shards):
-                    break
-                asyncio.run(asyncio.sleep(0.1))
-            else:
-                pytest.fail(f"the shard never showed alive over TLS: {shards}")
             assert h.post(f"{gw.url}/v1/characters", json={"id": "over-tls"}).status_code == 201
 
-        async def frames() -> list[str | None]:
-            client = await connect(gw.url)
-            try:
-                await client.subscribe(characters="all")
-                async for f in client.frames(timeout=20.0):
-                    if "over-tls" in f.ids:
-                        return f.ids
-            finally:
-                await client.close()
-            return []
-
-        assert "over-tls" in asyncio.run(frames())
+        assert "over-tls" in frame_ids_with(gw.url, "over-tls")
 
         async def without_password() -> str:
             import ssl
