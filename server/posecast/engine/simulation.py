@@ -460,6 +460,12 @@ class Simulation:
             out.append(info)
         return out
 
+    def blank(self) -> Simulation:
+        """An empty simulation on this one's database, tick rate, seed and idle library
+        (numpy backend: for trying or reading a snapshot, not for ticking a crowd)."""
+        return Simulation(self.db, tick_rate=self.tick_rate, seed=self.seed,
+                          library=self.library, backend="numpy")  # fmt: skip
+
     def _advance(self, arrays: dict[str, NDArray[Any]], n: int) -> dict[str, NDArray[Any]]:
         """The character of ``arrays`` stepped alone ``n`` times (on a scratch simulation
         kept for the next time), exported again."""

@@ -216,9 +216,7 @@ class Durability:
                 arrays = decode_snapshot(blob)
                 # tried on a scratch simulation first: a snapshot that does not fit (another
                 # database, tick rate or format; a damaged file) leaves the engine as it is
-                probe = Simulation(sim.db, tick_rate=sim.tick_rate, seed=sim.seed,
-                                   library=sim.library, backend="numpy")  # fmt: skip
-                probe.restore(arrays)
+                sim.blank().restore(arrays)
                 sim.restore(arrays)
                 self.snapshot_tick = sim.tick
             except Exception as e:  # (SnapshotError, a bad zip, a missing array, ...)

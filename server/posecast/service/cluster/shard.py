@@ -42,7 +42,6 @@ moves the character's table index to the new owner's row) before the old table d
 from __future__ import annotations
 
 import asyncio
-import functools
 import hashlib
 import json
 import logging
@@ -873,10 +872,7 @@ class Shard:
             return {}
 
         def extract() -> dict[str, dict[str, Any]]:
-            from posecast.engine.simulation import Simulation
-
-            scratch = Simulation(sim.db, tick_rate=sim.tick_rate, seed=sim.seed,
-                                 library=sim.library, backend="numpy")  # fmt: skip
+            scratch = sim.blank()
             scratch.restore(decode_snapshot(blob))
             return {c: scratch.export_character(c) for c in cids
                     if c in scratch.characters and scratch.movable(c)}  # fmt: skip
@@ -948,15 +944,23 @@ class Shard:
                 continue
         if not ok:
             return set()
-        # (queued together: the import and the reconciliations run before the same step)
+        specs = [spec for _d, spec, _st in ok]
+
+        def reconcile(sim: Any) -> None:
+            for spec in specs:
+                try:
+                    reconcile_character(sim, spec)
+                except Exception as e:
+                    log.warning("shard %s: resumed character %r kept its snapshot's state "
+                                "(%s: %s)", self.id, spec.id, type(e).__name__, e)  # fmt: skip
+
+        # (queued together: the import and the reconciliation run before the same step)
         fut = st.host.import_characters([state for _d, _s, state in ok])
-        thens = [st.host.call(functools.partial(reconcile_character, spec=spec))
-                 for _d, spec, _st in ok]  # fmt: skip
+        then = st.host.call(reconcile)
         try:
             indices = await fut
         except Exception as e:  # one that does not fit: each alone, the rest still resume
-            for t in thens:
-                t.cancel()
+            then.cancel()
             if len(ok) == 1:
                 log.warning("shard %s: character %r cannot resume from its snapshot (%s: %s)",
                             self.id, ok[0][1].id, type(e).__name__, e)  # fmt: skip
@@ -965,12 +969,7 @@ class Shard:
             for one in ok:
                 out |= await self._resume_some([(one[0], one[2])])
             return out
-        for t in thens:
-            try:
-                await t
-            except Exception as e:
-                log.warning("shard %s: a resumed character kept its snapshot's state (%s: %s)",
-                            self.id, type(e).__name__, e)  # fmt: skip
+        await then
         for (spec_d, spec, _state), index in zip(ok, indices, strict=True):
             st.roster.adopt(CharacterRecord(spec, int(spec_d.get("created_tick", 0)), index))
         return {spec.id for _d, spec, _s in ok}
