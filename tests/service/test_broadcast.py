@@ -146,7 +146,9 @@ def test_frames_identical_to_the_http_ports(service: RunningServer) -> None:
     assert np.all(np.diff(fast_nums) == 1)  # every tick, in order
     f = fast_frames[by_sub[1][-1]]
     assert f.header.subscription == 1 and len(f.ids) == 2
-    np.testing.assert_allclose(f.fk_positions, f.world_positions, atol=2e-5)
+    # (float32 forward kinematics against float32 world positions: a few units in the last
+    # place, 1.5e-5 m each at 200 m from the origin)
+    np.testing.assert_allclose(f.fk_positions, f.world_positions, rtol=1e-6, atol=2e-5)
 
 
 async def _exchange(ws_url: str, sends: list[Any], n_answers: int) -> list[Any]:

@@ -407,8 +407,8 @@ def test_selections_table_and_encodings(service: RunningServer) -> None:
     got = r["got"]
     for f in got[0]:
         assert set(f.ids) == {near[0], far} and f.header.encoding.value == "f32"
-        # The client's forward kinematics equals the server's (f32: exact rotations).
-        np.testing.assert_allclose(f.fk_positions, f.world_positions, atol=2e-5)
+        # The client's forward kinematics equals the server's (f32 rotations; a few ulps).
+        np.testing.assert_allclose(f.fk_positions, f.world_positions, rtol=1e-6, atol=2e-5)
     for f in got[1]:
         assert f.frame_number % 3 == 0 and f.ids == [near[1]]
         x, z = f.root_positions[:, 0], f.root_positions[:, 2]

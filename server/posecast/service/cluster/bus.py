@@ -36,6 +36,7 @@ store: each shard's engine snapshot).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import math
@@ -116,10 +117,14 @@ class BusOptions:
             READ_BUFFER_BYTES,
         )
         last: list[BaseException] = []
+        refused = asyncio.Event()  # the server said no to our credentials: do not retry
         passed_cb = options.pop("error_cb", None)
 
         async def error_cb(e: BaseException) -> None:  # (kept for a failed first connection)
-            last[:] = [e]
+            if not refused.is_set():  # (a refusal outranks the resets that follow it)
+                last[:] = [e]
+            if _is_refusal(e):
+                refused.set()
             if passed_cb is not None:
                 await passed_cb(e)
 
@@ -143,13 +148,32 @@ class BusOptions:
         if self.tls_ca or any(u.strip().startswith("tls://") for u in self.url.split(",")):
             ctx = ssl.create_default_context(cafile=self.tls_ca)
             kw["tls"] = ctx
-        try:  # (nats-py retries the first connection for ever, as every later one)
-            return await asyncio.wait_for(nats.connect(**kw), CONNECT_SECONDS)
-        except TimeoutError:
-            why = f"; last error: {type(last[0]).__name__}: {last[0]}" if last else ""
-            raise ConnectionError(
-                f"NATS at {self.url} cannot be reached (tried for {CONNECT_SECONDS:g} s{why})"
-            ) from None
+        # nats-py retries the first connection for ever, as every later one: stop after
+        # CONNECT_SECONDS, or at once when the server refuses the credentials
+        connecting = asyncio.ensure_future(nats.connect(**kw))
+        told = asyncio.ensure_future(refused.wait())
+        await asyncio.wait((connecting, told), timeout=CONNECT_SECONDS,
+                           return_when=asyncio.FIRST_COMPLETED)  # fmt: skip
+        told.cancel()
+        if connecting.done():
+            return connecting.result()
+        connecting.cancel()
+        with contextlib.suppress(BaseException):
+            await connecting
+        why = f"; last error: {type(last[0]).__name__}: {last[0]}" if last else ""
+        if refused.is_set():
+            raise ConnectionError(f"NATS at {self.url} refused the connection{why}")
+        raise ConnectionError(
+            f"NATS at {self.url} cannot be reached (tried for {CONNECT_SECONDS:g} s{why})"
+        )
+
+
+def _is_refusal(e: BaseException) -> bool:
+    """Whether a connection error is the server refusing who we are (no retry mends it)."""
+    import nats.errors
+
+    text = str(e).lower()
+    return isinstance(e, nats.errors.AuthorizationError) or "authorization" in text
 
 
 async def buckets(js: Any, opts: BusOptions) -> dict[str, Any]:
