@@ -140,6 +140,38 @@ def test_bad_arguments(argv: list[str], said: str, capsys: pytest.CaptureFixture
 
 
 @pytest.mark.server
+def test_failover_json(starter_db_file: Path) -> None:
+    """``bench failover``, tiny, with its baseline: the killed shard's characters leave
+    the frames and all come back, from the snapshot in one run and from their specs in
+    the other, and the survivor's stages come in order."""
+    binary = nats_server_binary()
+    r = subprocess.run(
+        [sys.executable, "-m", "posecast.cli", "bench", "failover", "--characters", "5",
+         "--snapshot-seconds", "1", "--baseline", "--database", str(starter_db_file),
+         "--nats-server", binary, "--json"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-4000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["benchmark"] == "failover" and [x["snapshots"] for x in out["runs"]] == [True, False]
+    for run in out["runs"]:
+        held = run["killed_shard_characters"]
+        assert held > 0 and run["characters"] == 10 and run["fewest_rows"] <= 10 - held, run
+        assert 0 < run["gap_after_s"] <= run["all_back_after_s"] < 10, run
+        took = run["takeovers"]["s1"]
+        assert took["from"] == "s2" and took["won"] == held, took
+        assert (took["from_snapshot"], took["from_spec"]) == ((held, 0) if run["snapshots"]
+                                                              else (0, held)), took  # fmt: skip
+        order = ["confirmed", "snapshot_read", "snapshot_restored", "claimed", "resumed",
+                 "added"]  # fmt: skip
+        sec = [took["seconds"][k] for k in order if k in took["seconds"]]
+        assert sec == sorted(sec) and sec[0] >= 1.5 and len(sec) >= 5, took
+    assert {"all_back_after_s_from_snapshot", "all_back_after_s_from_spec"} <= set(out)
+    nums = _numbers(out)
+    assert nums and all(math.isfinite(v) for v in nums)
+
+
+@pytest.mark.server
 def test_bus_json() -> None:
     """``bench bus``, tiny: both read buffers measured, every message counted, in order."""
     binary = nats_server_binary()

@@ -24,6 +24,8 @@ import pytest
 from cluster_support import ClusterProcess, NatsServer
 from websockets.asyncio.client import connect as ws_connect
 
+from posecast.service.cluster.bus import id_of
+from posecast.service.cluster.store import scan
 from posecast_client import Box, Region, connect
 
 pytestmark = pytest.mark.server
@@ -105,29 +107,31 @@ def _owners(url: str) -> dict[str, str]:
 
 def _directory(c: Cluster) -> dict[str, str]:
     """The directory as NATS holds it: character id -> shard."""
-    import nats
-    import nats.js.errors
+    return {id_of(k): v["shard"] for k, v in _bucket(c, "posecast-directory").items()}
 
-    async def read() -> dict[str, str]:
+
+def _heartbeats(c: Cluster) -> dict[str, dict[str, Any]]:
+    """Each shard's heartbeat as NATS holds it."""
+    return _bucket(c, "posecast-shards")
+
+
+def _bucket(c: Cluster, name: str) -> dict[str, Any]:
+    """Every live entry of KV bucket ``name``: key -> JSON value (read as the cluster reads
+    it, ``store.scan``: nats-py's ``keys()`` may miss entries under load)."""
+    import nats
+
+    async def read() -> dict[str, Any]:
         nc = await nats.connect(c.nats.url)
         try:
-            kv = await nc.jetstream().key_value("posecast-directory")
-            out = {}
             for attempt in range(5):  # (JetStream may be busy a moment after a restart)
                 try:
-                    keys = await kv.keys()
-                    break
-                except nats.js.errors.NoKeysError:
-                    keys = []
-                    break
+                    kv = await nc.jetstream().key_value(name)
+                    return {k: v for k, v, _rev in await scan(kv)}
                 except Exception:
                     if attempt == 4:
                         raise
                     await asyncio.sleep(0.5)
-            for k in keys:
-                out[k.replace("=2E", ".").replace("=3A", ":")] = json.loads(
-                    (await kv.get(k)).value)["shard"]  # fmt: skip
-            return out
+            raise AssertionError("unreachable")
         finally:
             await nc.close()
 
@@ -535,8 +539,23 @@ def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster, starter_db_fil
     moved = sorted(c for c in before if before[c] == "s2")
     assert moved
     specs = _owners(g1)
+    # a BML block runs on one of them, sent over a control socket (its gesture 20 s
+    # later: the motion until then is the snapshot's own)
+    long_xml = '<bml id="lost"><gesture id="g1" lexeme="beat" start="20"/></bml>'
+    told: list[dict[str, Any]] = []
 
     async def run() -> tuple[float, list[Any]]:
+        ws = await ws_connect(g1.replace("http://", "ws://") + f"/v1/control?key={ADMIN}")
+        await ws.send(json.dumps({"type": "bml", "character": moved[0], "request_id": "L",
+                                  "xml": long_xml}))  # fmt: skip
+        while not any(m.get("id") == "lost:start" for m in told):
+            told.append(json.loads(await asyncio.wait_for(ws.recv(), 20)))
+
+        async def listen() -> None:
+            while not any(m.get("id") == "lost:end" for m in told):
+                told.append(json.loads(await ws.recv()))
+
+        listening = asyncio.create_task(listen())
         client = await connect(g1, STREAM)
         await client.subscribe("all", encoding="f32")
         frames: list[Any] = []
@@ -565,12 +584,33 @@ def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster, starter_db_fil
                 break
         task.cancel()
         await client.close()
+        try:
+            await asyncio.wait_for(listening, 10)
+        finally:
+            await ws.close()
         assert gap_seen, "the killed shard's characters never left the frames"
         assert resumed is not None, "the killed shard's characters never came back"
         return resumed, frames
 
     resumed, frames_seen = asyncio.run(run())
     assert resumed < 3.0, resumed
+    # the block that ran on the dead shard ends, interrupted, told to the socket that sent
+    # it (a warning that says why, then the end) and kept for GET on the new owner
+    fb = [m for m in told if m["type"] == "feedback" and m["request_id"] == "L"]
+    kinds = [(m["kind"], m["id"]) for m in fb]
+    assert kinds[-2:] == [("warningFeedback", "lost"), ("blockProgress", "lost:end")], kinds
+    assert fb[-1]["interrupted"] is True and "engine shard s2 stopped" in fb[-2]["message"]
+    got = httpx.get(f"{g1}/v1/characters/{moved[0]}/bml/lost", headers=H, timeout=10).json()
+    assert got["done"] is True and got["feedback"][-1]["id"] == "lost:end", got
+    _wait(lambda: _heartbeats(cluster)["s1"].get("takeover") is not None, 5.0, "the takeover")
+    beats = _heartbeats(cluster)
+    assert beats["s1"]["interrupted_blocks"] == 1
+    took = beats["s1"]["takeover"]  # its stages, in order, after s2's last heartbeat
+    assert took["from"] == "s2" and took["from_snapshot"] == len(moved), took
+    sec = took["seconds"]
+    order = ["confirmed", "snapshot_read", "snapshot_restored", "claimed", "resumed", "added"]
+    assert set(sec) == set(order) and [sec[k] for k in order] == sorted(sec.values()), sec
+    assert 1.5 <= sec["confirmed"] < sec["added"] < 3.0, sec
     # each resumed from the dead shard's last snapshot: the first frames with it again are
     # that snapshot's continuation, step for step (a start from its spec would not be)
     blob = _snapshot_of(cluster, "s2")

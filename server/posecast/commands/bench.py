@@ -133,10 +133,11 @@ def register(sub: Any) -> None:
 
     register_soak(bs)
     from .bench_cluster import register as register_cluster
-    from .bench_cluster import register_bus
+    from .bench_cluster import register_bus, register_failover
 
     register_cluster(bs)
     register_bus(bs)
+    register_failover(bs)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 

@@ -125,6 +125,26 @@ def register_bus(bs: Any) -> None:
     q.set_defaults(func=run_bus)
 
 
+def register_failover(bs: Any) -> None:
+    q = bs.add_parser(
+        "failover",
+        help="kill -9 of an engine shard: seconds until its characters are back, stage by "
+        "stage; from its snapshot, against (--baseline) from their specs",
+    )
+    q.add_argument("--characters", type=int, default=2500, help="characters per shard")
+    q.add_argument("--shards", type=int, default=2, help="engine shards (the last is killed)")
+    q.add_argument("--snapshot-seconds", type=float, default=2.0,
+                   help="the shards' snapshot interval (default 2)")  # fmt: skip
+    q.add_argument("--runs", type=int, default=1, help="kills measured (a fresh cluster each)")
+    q.add_argument("--baseline", action="store_true",
+                   help="also each run without snapshots (the survivors add the killed "
+                   "shard's characters from their specs)")  # fmt: skip
+    q.add_argument("--database", default=None, help="database file (default: built-in)")
+    q.add_argument("--nats-server", default=None, help="nats-server binary (default: PATH)")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(func=run_failover)
+
+
 #: The subscriber's other work in ``bench bus``: busy this many ms of every ``BUSY_EVERY``
 #: (a gateway's loop also encodes and sends frames, answers HTTP, reads heartbeats).
 BUSY_MS, BUSY_EVERY_MS = 2.0, 5.0
@@ -271,13 +291,12 @@ class _Proc:
 async def _heartbeats(url: str) -> dict[str, dict[str, Any]]:
     import nats
 
+    from ..service.cluster.store import scan
+
     nc = await nats.connect(url)
     try:
         kv = await nc.jetstream().key_value("posecast-shards")
-        out = {}
-        for k in await kv.keys():
-            out[k] = json.loads((await kv.get(k)).value or b"{}")
-        return out
+        return {k: v for k, v, _rev in await scan(kv)}  # (keys() may miss some under load)
     finally:
         await nc.close()
 
@@ -829,6 +848,142 @@ def run(args: argparse.Namespace) -> int:
         out["scaling"] = round(
             s[1]["budget_characters_per_tick"] / s[0]["budget_characters_per_tick"], 2
         )
+    out["machine"]["load_after"] = os.getloadavg()
+    print(json.dumps(out))
+    return 0
+
+
+async def _kill_and_watch(url: str, kill: Any, seconds: float) -> dict[str, Any]:
+    """Subscribe to every character on gateway ``url`` (q16), call ``kill()`` at the first
+    frame, and follow the frames: when the first one lacks characters, when all are back
+    (seconds after the kill), the fewest rows seen."""
+    from posecast_client import connect
+
+    client = await connect(url)
+    out: dict[str, Any] = {"gap_after_s": None, "all_back_after_s": None}
+    try:
+        await client.subscribe(characters="all", encoding="q16")
+        t_kill: float | None = None
+        full = fewest = 10**9
+        async for f in client.frames(timeout=30.0):
+            n = sum(1 for i in f.ids if i is not None)
+            if t_kill is None:
+                kill()
+                t_kill, full = time.monotonic(), n
+                continue
+            fewest = min(fewest, n)
+            if n < full and out["gap_after_s"] is None:
+                out["gap_after_s"] = round(time.monotonic() - t_kill, 3)
+            if fewest < full and n >= full:
+                out["all_back_after_s"] = round(time.monotonic() - t_kill, 3)
+                break
+            if time.monotonic() - t_kill > seconds:
+                break
+        out.update(characters=full, fewest_rows=fewest)
+    finally:
+        await client.close()
+    return out
+
+
+def _failover_once(
+    args: argparse.Namespace, binary: str, root: Path, tag: str, snapshots: bool
+) -> dict[str, Any]:
+    import httpx
+
+    procs: list[_Proc] = []
+    try:
+        url = _nats(binary, root, tag, procs)
+        cmd = _serve(args, url)
+        every = str(args.snapshot_seconds if snapshots else 0)
+        shards = [f"s{i + 1}" for i in range(args.shards)]
+        for sid in shards:
+            engine = [*cmd, "--role", "engine", "--shard-id", sid, "--snapshot-seconds", every]
+            procs.append(_Proc(engine, root / f"{tag}-{sid}.log"))
+        for p in procs[1:]:
+            p.wait_for(r"posecast: engine shard")
+        gw = _Proc([*cmd, *GATEWAY], root / f"{tag}-g.log")
+        procs.append(gw)
+        http = gw.wait_for(r"posecast: listening on (http://\S+)")
+        t0 = time.monotonic()
+        while sum(1 for s in httpx.get(f"{http}/v1/health", timeout=60).json()["shards"]
+                  if s["alive"]) < args.shards:  # fmt: skip
+            if time.monotonic() - t0 > 60:
+                raise RuntimeError("the shards never showed alive")
+            time.sleep(0.2)
+        n = args.characters * args.shards
+        asyncio.run(_create(http, [f"b{i}" for i in range(n)]))
+        _wait_ready([http], n)
+        # at least one snapshot with every character, and the steps settled
+        time.sleep((args.snapshot_seconds if snapshots else 0.0) + 3.0)
+        hb0 = asyncio.run(_heartbeats(url))
+        victim = procs[args.shards]  # (after nats-server: the last shard)
+        held = int(hb0[shards[-1]]["characters"])
+        watched = asyncio.run(_kill_and_watch(http, victim.p.kill, 120.0))
+        t_end = time.monotonic() + 30.0
+        took: dict[str, Any] = {}
+        while time.monotonic() < t_end:  # the survivors' heartbeats report their takeovers
+            hb = asyncio.run(_heartbeats(url))
+            took = {k: hb[k].get("takeover") for k in shards[:-1] if hb[k].get("takeover")}
+            if sum(t["won"] for t in took.values()) >= held:
+                break
+            time.sleep(0.3)
+        return {
+            "snapshots": snapshots,
+            "killed_shard_characters": held,
+            **watched,
+            "takeovers": took,
+            "skipped_ticks": {k: hb[k]["skipped"] - hb0[k]["skipped"] for k in shards[:-1]},
+            "load_1min": round(os.getloadavg()[0], 2),
+        }
+    finally:
+        for p in reversed(procs):
+            p.stop()
+
+
+def run_failover(args: argparse.Namespace) -> int:
+    """``posecast bench failover``: a cluster of ``--shards`` shards with ``--characters``
+    each and one gateway (a fresh nats-server each run); a subscriber of every character
+    on the gateway; the last shard killed (SIGKILL) at its first frame. Per run: when the
+    first frame lacks the killed shard's characters and when every one is back (seconds
+    after the kill), and each survivor's own account of its takeover (its heartbeat:
+    seconds after the killed shard's last heartbeat until it was confirmed dead, its
+    snapshot read and restored, the directory entries claimed, the characters resumed
+    and added), ticks the survivors skipped. ``--baseline``: the same without snapshots
+    (each character from its spec, as before snapshots were used)."""
+    try:
+        if not 1 <= args.characters <= 100_000:
+            raise ValueError(f"--characters must be in 1..100000, got {args.characters}")
+        if not 2 <= args.shards <= 8:
+            raise ValueError(f"--shards must be in 2..8, got {args.shards}")
+        if not 0.5 <= args.snapshot_seconds <= 60:  # (NaN fails too)
+            raise ValueError(f"--snapshot-seconds must be in [0.5, 60], got "
+                             f"{args.snapshot_seconds}")  # fmt: skip
+        if not 1 <= args.runs <= 50:
+            raise ValueError(f"--runs must be in 1..50, got {args.runs}")
+    except ValueError as e:
+        print(f"posecast bench failover: error: {e}", file=sys.stderr)
+        return 2
+    binary = _binary(args)
+    if binary is None:
+        return 2
+    out: dict[str, Any] = {"benchmark": "failover", "characters_per_shard": args.characters,
+                           "shards": args.shards, "snapshot_seconds": args.snapshot_seconds,
+                           "machine": {"cpus": os.cpu_count(), "load": os.getloadavg()},
+                           "runs": []}  # fmt: skip
+    with tempfile.TemporaryDirectory(prefix="posecast-bench-failover-") as tmp:
+        for i in range(args.runs):
+            for snapshots in (True, False) if args.baseline else (True,):
+                tag = f"r{i}{'s' if snapshots else 'f'}"
+                r = _failover_once(args, binary, Path(tmp), tag, snapshots)
+                out["runs"].append(r)
+                if not args.json:
+                    print(json.dumps(r), flush=True)
+    for snapshots in (True, False):
+        back = [r["all_back_after_s"] for r in out["runs"] if r["snapshots"] == snapshots]
+        if back and None not in back:
+            key = "from_snapshot" if snapshots else "from_spec"
+            out[f"all_back_after_s_{key}"] = {"min": min(back), "median": float(np.median(back)),
+                                              "max": max(back)}  # fmt: skip
     out["machine"]["load_after"] = os.getloadavg()
     print(json.dumps(out))
     return 0

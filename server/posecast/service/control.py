@@ -63,6 +63,14 @@ class Listener:
     fmt: str  # feedback as "json" or also "xml"
     request_id: str | int | None
     wire: Format = "json"  # the connection's control message format
+    #: Where the socket lives when not in this process (a cluster shard: the NATS subject
+    #: of a gateway's session), kept with a running block so that whoever ends the block
+    #: after this process stopped can still tell it (:meth:`Control.interrupted`).
+    address: str | None = None
+
+    def route(self) -> list[Any]:
+        """The stored form of a remote listener: ``[address, fmt, request id, wire]``."""
+        return [self.address, self.fmt, self.request_id, self.wire]
 
 
 @dataclass
@@ -117,11 +125,15 @@ class Control:
         self._blocks_of: dict[str, set[str]] = {}
         #: Called when a block is accepted on a character, and when it ends there
         #: (``durable``: the blocks running at a crash end as interrupted at the restart).
-        self.on_block_open: Callable[[str, str, int], None] | None = None
+        #: (``on_block_open`` also gets the block's listeners, for their addresses.)
+        self.on_block_open: Callable[[str, str, int, list[Listener]], None] | None = None
         self.on_block_end: Callable[[str, str], None] | None = None
         #: Called on the loop with ``(block id, characters, block)`` for every block the
         #: realizer accepted (the timeline shows what its behaviours do).
         self.on_accepted: list[Callable[[str, list[str], BMLBlock], None]] = []
+        #: Sends an encoded message to a listener's address (a cluster shard sets it:
+        #: a publication to the gateway session), for :meth:`interrupted`.
+        self.send_to: Callable[[str, str | bytes], None] | None = None
         #: Server-clock time of the last tick and its number (feedback times of events
         #: that carry another tick are extrapolated from it).
         self.last_tick = (0, time.time())
@@ -242,7 +254,7 @@ class Control:
             rec.listeners.append(listener)
         self.keep(rec)
         if self.on_block_open is not None:
-            self.on_block_open(char, block_id, tick)
+            self.on_block_open(char, block_id, tick, rec.listeners)
 
     def keep(self, rec: BlockRecord) -> None:
         """Keep ``rec`` for ``GET .../bml/{block}`` (replacing one of the same block; the
@@ -304,6 +316,41 @@ class Control:
             rec.changed = asyncio.Event()
             for ls in rec.listeners:
                 ls.send(self._message(ev, js, rec, ls))
+
+    def interrupted(
+        self, running: Sequence[Mapping[str, Any]], why: str, tick: int, now: float
+    ) -> int:
+        """End blocks that ran in a process that stopped (``durable``'s block records:
+        ``{"character", "block", "tick", "to"}``, ``to`` the routes of its remote
+        listeners, :meth:`Listener.route`) as interrupted: each gets a warning saying
+        ``why`` and an interrupted end at ``tick`` (server-clock ``now``), kept for
+        ``GET .../bml/{block}`` and sent to the listeners that still can be reached
+        (:attr:`send_to`). Returns the number of blocks ended."""
+        n = 0
+        for d in running:
+            char, bid = str(d["character"]), str(d["block"])
+            t0 = int(d.get("tick", tick))
+            rec = BlockRecord(char, bid, t0)
+            warn = WarningEvent(bid, "CANNOT_CREATE_BEHAVIOR", why, char)
+            end = BlockEvent(bid, "end", char, max(0.0, (tick - t0) / self.tick_rate),
+                             tick / self.tick_rate, tick, now, interrupted=True)  # fmt: skip
+            rec.feedback = [feedback_to_json(warn), feedback_to_json(end)]
+            rec.done = True
+            self.keep(rec)
+            n += 1
+            send_to = self.send_to
+            if send_to is None:
+                continue
+            for route in d.get("to") or []:
+                try:
+                    address, fmt, rid, wire = route
+                    ls = Listener(lambda m: None, str(fmt), rid, "msgpack" if wire ==
+                                  "msgpack" else "json", str(address))  # fmt: skip
+                except (TypeError, ValueError):
+                    continue
+                send_to(str(address), self._message(warn, rec.feedback[0], rec, ls))
+                send_to(str(address), self._message(end, rec.feedback[1], rec, ls))
+        return n
 
     def _record_of(self, ev: FeedbackEvent) -> BlockRecord | None:
         block_id = ev.block_id if not isinstance(ev, WarningEvent) else ev.id.split(":")[0]

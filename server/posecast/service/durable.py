@@ -31,16 +31,14 @@ import io
 import logging
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from posecast.engine.core.feedback import BlockEvent, WarningEvent
 from posecast.engine.idle.profile import Profile
 from posecast.engine.simulation import Simulation
 
-from ..formats.bml import feedback_to_json
 from .host import CharacterSpec, EngineHost
 from .store import StateStore
 
@@ -49,7 +47,7 @@ if TYPE_CHECKING:
 
     from .characters import CharacterRecord, Roster
     from .clock import ServerClock
-    from .control import Control
+    from .control import Control, Listener
     from .settings import Settings
     from .ticker import Ticker
 
@@ -173,9 +171,17 @@ class Durability:
         for key in self._blocks.pop(char_id, ()):  # its blocks end with it
             self.store.delete("block", key)
 
-    def block_started(self, char: str, block_id: str, tick: int) -> None:
+    def block_started(
+        self, char: str, block_id: str, tick: int, listeners: Sequence[Listener] = ()
+    ) -> None:
+        """Record a running block, with the routes of its listeners outside this process
+        (a gateway's sessions: told of its interrupted end if this process stops)."""
         key = f"{char}\x1f{block_id}"
-        self.store.put("block", key, {"character": char, "block": block_id, "tick": tick})
+        to = [ls.route() for ls in listeners if ls.address is not None]
+        d: dict[str, Any] = {"character": char, "block": block_id, "tick": tick}
+        if to:
+            d["to"] = to
+        self.store.put("block", key, d)
         self._blocks.setdefault(char, set()).add(key)
 
     def block_ended(self, char: str, block_id: str) -> None:
@@ -262,24 +268,15 @@ class Durability:
 
     def _end_blocks(self, st: ServiceState) -> None:
         """Blocks that ran when the server stopped: each ends, interrupted, with a
-        warning saying why (``GET .../bml/{block}`` shows it)."""
-        from .control import BlockRecord
-
-        now = st.clock.now()
-        tick = st.sim.tick
-        rate = st.settings.tick_rate
-        for key, d in self.store.records("block").items():
+        warning saying why (``GET .../bml/{block}`` shows it; a gateway's session that
+        sent it is told)."""
+        running = self.store.records("block")
+        for key in running:
             self.store.delete("block", key)
-            char, bid, t0 = str(d["character"]), str(d["block"]), int(d.get("tick", tick))
-            rec = BlockRecord(char, bid, t0)
-            warn = WarningEvent(bid, "CANNOT_CREATE_BEHAVIOR", "the server restarted while "
-                                "this block ran; it was interrupted", char)  # fmt: skip
-            end = BlockEvent(bid, "end", char, max(0.0, (tick - t0) / rate), tick / rate,
-                             tick, now, interrupted=True)  # fmt: skip
-            rec.feedback = [feedback_to_json(warn), feedback_to_json(end)]
-            rec.done = True
-            st.control.keep(rec)
-            self.interrupted_blocks += 1
+        self.interrupted_blocks += st.control.interrupted(
+            list(running.values()), "the server restarted while this block ran; it was "
+            "interrupted", st.sim.tick, st.clock.now(),
+        )  # fmt: skip
         if self.interrupted_blocks:
             log.info("state: %d BML blocks were running at the stop: ended as interrupted",
                      self.interrupted_blocks)  # fmt: skip

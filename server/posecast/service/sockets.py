@@ -99,6 +99,8 @@ class SessionBase:
     """
 
     conn: StreamConnection | BroadcastConnection | None
+    #: Where this session is reached from another process (``Listener.address``), if so.
+    address: str | None = None
 
     def __init__(
         self, state: ServiceState, principal: Principal, kind: SessionKind, fmt: Format
@@ -210,7 +212,7 @@ class SessionBase:
 
     def _bml(self, m: Bml) -> None:
         ctl = self.state.control
-        listener = Listener(self.send, m.feedback_format, m.request_id, self.fmt)
+        listener = Listener(self.send, m.feedback_format, m.request_id, self.fmt, self.address)
         block_id = None
         try:  # a refused block is answered with BML warningFeedback, then the error
             if m.xml is not None:

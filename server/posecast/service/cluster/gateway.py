@@ -262,6 +262,14 @@ class Gateway:
             "engine snapshot (the rest started afresh from their spec).",
             lambda: {s.id: float(s.info.get("claimed_saved", 0)) for s in self.shards.values()},
         )
+        self.m_interrupted = ShardGauge(
+            "posecast_cluster_shard_interrupted_blocks",
+            "BML blocks that ran on a stopped shard, ended by this shard as interrupted when "
+            "it took their characters over (their senders told).",
+            lambda: {
+                s.id: float(s.info.get("interrupted_blocks", 0)) for s in self.shards.values()
+            },
+        )
         self.m_alive = ShardGauge(
             "posecast_cluster_shard_alive",
             "1 if the shard's heartbeat is recent.",
@@ -314,6 +322,7 @@ class Gateway:
                 self.m_skipped,
                 self.m_claimed,
                 self.m_claimed_saved,
+                self.m_interrupted,
             ]
         )
         m.characters.fn = lambda: float(len(self.directory))

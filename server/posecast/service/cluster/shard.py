@@ -220,7 +220,7 @@ class RemoteSession(SessionBase):
     ) -> None:
         super().__init__(st, GATEWAY_PRINCIPAL, "control", fmt)
         self.shard = shard
-        self.subject = shard.opts.subject("gw", gateway, "s", session)
+        self.subject = self.address = shard.opts.subject("gw", gateway, "s", session)
 
     def send(self, msg: str | bytes) -> None:
         data = msg.encode() if isinstance(msg, str) else msg
@@ -331,6 +331,11 @@ class Shard:
         self.owners: Counter[str] = Counter()
         self.claimed = 0
         self.claimed_saved = 0  # (of those: from the stopped shard's snapshot)
+        self.interrupted_blocks = 0  # BML blocks of claimed characters ended as interrupted
+        #: The last takeover of a stopped shard's characters, stage by stage (seconds
+        #: from the stopped shard's last heartbeat; the heartbeat reports it).
+        self.takeover: dict[str, Any] | None = None
+        self._last_beat: dict[str, float] = {}  # stopped shard -> wall time of its last beat
         self.lost = 0
         self.started = time.monotonic()
         self.st: ServiceState | None = None
@@ -370,6 +375,9 @@ class Shard:
         self.st = st
         st.ticker = ClusterTicker(self.clock, st._tick, st.metrics)
         st.tick_sinks.append(self._publish_tick)
+        st.control.send_to = lambda address, m: self.publish(
+            address, m.encode() if isinstance(m, str) else m
+        )
 
     def wants(self) -> tuple[bool, bool]:
         """(face, float): whether some gateway said, less than ``DEAD_AFTER`` s ago, that
@@ -656,6 +664,8 @@ class Shard:
                 "skipped": st.ticker.skipped,
                 "moved": self.moved,
                 "adopted": self.adopted,
+                "interrupted_blocks": self.interrupted_blocks,
+                "takeover": self.takeover,
             }
         )
 
@@ -790,6 +800,7 @@ class Shard:
                 continue  # cannot tell now: the next pass
             if not info or now - float(info.get("t", 0.0)) > DEAD_AFTER:
                 dead.add(sid)
+                self._last_beat[sid] = float(info.get("t", now)) if info else now
             else:
                 self.peers[sid] = Peer(sid, time.monotonic(), info)
         return dead
@@ -825,7 +836,9 @@ class Shard:
         from their states in ``owner``'s snapshot (``RESUME_PER_TICK`` a tick; their motion
         goes on from there, changes made after the snapshot applied), the rest from their
         spec."""
-        saved = await self._saved_states(owner, [cid for cid, _r, _v in items])
+        t_beat = self._last_beat.get(owner, time.time())
+        times = {"confirmed": time.time() - t_beat}
+        saved = await self._saved_states(owner, [cid for cid, _r, _v in items], times, t_beat)
         gate = asyncio.Semaphore(CLAIMS_IN_FLIGHT)
 
         async def claim(cid: str, rev: int, value: dict[str, Any]) -> dict[str, Any] | None:
@@ -833,6 +846,7 @@ class Shard:
                 return await self._claim(cid, rev, value)
 
         won = await asyncio.gather(*(claim(*it) for it in items))
+        times["claimed"] = time.time() - t_beat
         specs = [spec for spec in won if spec is not None]
         resumable = []
         for d in specs:
@@ -840,6 +854,7 @@ class Shard:
             if state is not None and str(state["sim.serial"]) == str(d.get("serial")):
                 resumable.append((d, state))  # (the same character: not deleted and made anew)
         resumed = await self._resume(resumable)
+        times["resumed"] = time.time() - t_beat
         self.claimed_saved += len(resumed)
         fresh = [d for d in specs if str(d["id"]) not in resumed]
 
@@ -848,22 +863,58 @@ class Shard:
                 return await self._add_from_spec(d)
 
         added = sum(await asyncio.gather(*(add(d) for d in fresh)))
+        times["added"] = time.time() - t_beat
         self.claimed += len(resumed) + added
         if specs:
+            await self._end_blocks_of(owner, {str(d["id"]) for d in specs})
+            self.takeover = {
+                "from": owner, "characters": len(items), "won": len(specs),
+                "from_snapshot": len(resumed), "from_spec": added,
+                "seconds": {k: round(v, 3) for k, v in times.items()},
+            }  # fmt: skip
             log.info("shard %s: took over %d characters from shard %r (%d from its snapshot, "
-                     "%d from their spec)", self.id, len(resumed) + added, owner, len(resumed),
-                     added)  # fmt: skip
+                     "%d from their spec); seconds after its last heartbeat: %s", self.id,
+                     len(resumed) + added, owner, len(resumed), added,
+                     ", ".join(f"{k} {v:.2f}" for k, v in times.items()))  # fmt: skip
 
-    async def _saved_states(self, owner: str, cids: list[str]) -> dict[str, dict[str, Any]]:
+    async def _end_blocks_of(self, owner: str, cids: set[str]) -> None:
+        """The BML blocks that ran on ``cids`` in stopped shard ``owner`` (its block
+        records) end as interrupted here: ``GET .../bml/{block}`` shows it, and the
+        gateway sessions that sent them are told (a warning, then the end)."""
+        st = self.st
+        assert st is not None
+        try:
+            running = await asyncio.to_thread(self.store.records, "block", owner)
+            mine = {k: d for k, d in running.items() if str(d.get("character")) in cids}
+            if not mine:
+                return
+            n = st.control.interrupted(
+                list(mine.values()), f"engine shard {owner} stopped while this block ran; it "
+                "was interrupted", self.last_tick or 0, st.clock.now(),
+            )  # fmt: skip
+            await asyncio.to_thread(self.store.forget, "block", list(mine), owner)
+        except Exception as e:
+            log.warning("shard %s: the blocks that ran on shard %s cannot be ended (%s: %s)",
+                        self.id, owner, type(e).__name__, e)  # fmt: skip
+            return
+        self.interrupted_blocks += n
+        log.info("shard %s: %d BML blocks that ran on shard %r ended as interrupted", self.id,
+                 n, owner)  # fmt: skip
+
+    async def _saved_states(
+        self, owner: str, cids: list[str], times: dict[str, float], t0: float
+    ) -> dict[str, dict[str, Any]]:
         """The engine states of ``cids`` in stopped shard ``owner``'s last snapshot (its
         blob in the object store, restored on a scratch simulation in a worker thread):
         ``Simulation.export_character`` arrays by id, for those it holds (none when it has
-        no snapshot or the snapshot does not fit)."""
+        no snapshot or the snapshot does not fit). Notes in ``times`` when the blob was
+        read and when restored (seconds after ``t0``)."""
         st = self.st
         assert st is not None
         sim = st.sim
         try:
             blob = await asyncio.to_thread(self.store.get_blob, SNAPSHOT_BLOB, owner)
+            times["snapshot_read"] = time.time() - t0
         except Exception as e:
             log.warning("shard %s: shard %s's snapshot cannot be read (%s: %s)", self.id, owner,
                         type(e).__name__, e)  # fmt: skip
@@ -878,7 +929,9 @@ class Shard:
                     if c in scratch.characters and scratch.movable(c)}  # fmt: skip
 
         try:
-            return await asyncio.to_thread(extract)
+            out = await asyncio.to_thread(extract)
+            times["snapshot_restored"] = time.time() - t0
+            return out
         except Exception as e:  # (another database or format, a damaged blob)
             log.warning("shard %s: shard %s's snapshot cannot be used (%s: %s); its characters "
                         "start afresh", self.id, owner, type(e).__name__, e)  # fmt: skip

@@ -120,8 +120,8 @@ class NatsStore:
         return fut.result(CALL_TIMEOUT + 1.0)
 
     # ------------------------------------------------------------------ records
-    def _state_key(self, kind: str, key: str) -> str:
-        return f"{self.shard}.{kind}.{key.encode().hex() or '-'}"
+    def _state_key(self, kind: str, key: str, shard: str | None = None) -> str:
+        return f"{shard or self.shard}.{kind}.{key.encode().hex() or '-'}"
 
     def put(self, kind: str, key: str, value: Mapping[str, Any]) -> None:
         """Queue the write of record ``(kind, key)`` (returns at once; see the module)."""
@@ -252,18 +252,30 @@ class NatsStore:
         except jse.KeyWrongLastSequenceError:
             pass
 
-    def records(self, kind: str) -> dict[str, dict[str, Any]]:
-        self.flush()  # (what was written before is read back)
-        return self._call(self._records(kind))
+    def records(self, kind: str, shard: str | None = None) -> dict[str, dict[str, Any]]:
+        """This shard's records of ``kind``, or (``shard``) a stopped shard's."""
+        if shard is None or shard == self.shard:
+            self.flush()  # (what was written before is read back)
+        return self._call(self._records(kind, shard or self.shard))
 
-    async def _records(self, kind: str) -> dict[str, dict[str, Any]]:
+    def forget(self, kind: str, keys: list[str], shard: str) -> None:
+        """Delete records ``keys`` of ``kind`` of stopped shard ``shard`` now (taken over:
+        that shard, started again, must not act on them again)."""
+
+        async def run() -> None:
+            for key in keys:
+                await self._state.delete(self._state_key(kind, key, shard))
+
+        self._call(run())
+
+    async def _records(self, kind: str, shard: str) -> dict[str, dict[str, Any]]:
         out: dict[str, dict[str, Any]] = {}
         if kind == "character":
             for key, value, _rev in await scan(self._dir):
-                if value.get("shard") == self.shard and value.get("spec") is not None:
+                if value.get("shard") == shard and value.get("spec") is not None:
                     out[id_of(key)] = value["spec"]
             return out
-        prefix = f"{self.shard}.{kind}."
+        prefix = f"{shard}.{kind}."
         for key, value, _rev in await scan(self._state, prefix + ">"):
             raw = key[len(prefix) :]
             out[bytes.fromhex("" if raw == "-" else raw).decode()] = value
