@@ -170,3 +170,65 @@ def test_several_move_at_once_as_each_alone(starter_db: MotionDB, lib: IdleLibra
         fresh.import_characters([states[0], states[0]])
     assert list(fresh.characters) == ["c0"] and int(fresh.crowd.active.sum()) == 1
     assert fresh.step().ids.tolist() == ["c0"]
+
+
+def test_characters_read_from_a_snapshot_as_restored_and_exported(
+    starter_db: MotionDB, lib: IdleLibrary
+) -> None:
+    """A failover's shortcut: ``characters_in_snapshot`` reads the characters of a
+    snapshot without restoring it, and ``import_batch`` (whole or in parts, ``take``)
+    gives, frame for frame, what restoring it on a scratch simulation, exporting each and
+    ``import_characters`` gives; ids it does not hold are left out; a batch that does
+    not fit adds nothing."""
+    from posecast.engine.idle.persist import take
+    from posecast.engine.simulation import characters_in_snapshot
+
+    ids = [f"m{i}" for i in range(8)]
+    a = _crowd(starter_db, lib, ids, seed=6)
+    for _ in range(40):
+        a.step()
+    a.remove_character("m2")  # (a free slot in the snapshot)
+    a.add_character("late", position=(9.0, 0.0, 1.0))  # (added after the last step: no pose)
+    blob = _through_bytes(a.snapshot())
+    want = ["m7", "m0", "late", "m3", "m5", "gone"]
+
+    scratch = a.blank()
+    scratch.restore(blob)
+    states = [scratch.export_character(c) for c in want if c in scratch.characters]
+    batch = characters_in_snapshot(blob, want)
+    assert batch["sim.ids"].tolist() == ["m0", "late", "m3", "m5", "m7"]  # (by slot: m2's)
+
+    sims = [_crowd(starter_db, lib, ["b0", "b1", "b2"], seed=7) for _ in range(3)]
+    for sim in sims:
+        for _ in range(13):
+            sim.step()
+        sim.remove_character("b1")
+    by_export = {c: s for c, s in zip([c for c in want if c in scratch.characters], states,
+                                      strict=True)}  # fmt: skip
+    sims[0].import_characters([by_export[c] for c in batch["sim.ids"].tolist()])
+    sims[1].import_batch(batch)
+    sims[2].import_batch(take(batch, [0, 1]))
+    sims[2].import_batch(take(batch, np.array([False, False, True, True, True])))
+    for sim in sims[1:]:
+        assert {c: i.slot for c, i in sim.characters.items()} == {
+            c: i.slot for c, i in sims[0].characters.items()
+        }
+        assert sim.characters["late"].name == sims[0].characters["late"].name
+    for _ in range(120):
+        x, *ys = (sim.step() for sim in sims)
+        for y in ys:
+            assert list(x.ids) == list(y.ids)
+            np.testing.assert_array_equal(x.poses.rotations, y.poses.rotations)
+            np.testing.assert_array_equal(x.poses.root_pos, y.poses.root_pos)
+
+    fresh = _crowd(starter_db, lib, ["c0"], seed=8)
+    broken = {k: v for k, v in batch.items() if k != "crowd.phase"}
+    with pytest.raises(SnapshotError, match="phase"):
+        fresh.import_batch(broken)
+    with pytest.raises(ValueError, match="already exists"):
+        fresh.import_batch(characters_in_snapshot(_through_bytes(_crowd(
+            starter_db, lib, ["c0"], seed=9).snapshot())))  # fmt: skip
+    other = Simulation(starter_db, library=lib, tick_rate=60.0)
+    with pytest.raises(SnapshotError, match="Hz"):
+        other.import_batch(batch)
+    assert list(fresh.characters) == ["c0"] and int(fresh.crowd.active.sum()) == 1

@@ -135,3 +135,14 @@ def shard_and_gateway(
             return gw
         time.sleep(0.1)
     pytest.fail(f"shard {shard_id} never showed alive: {shards}")
+
+
+def stages_in_order(sec: dict[str, float]) -> None:
+    """A takeover's stages (seconds after the stopped shard's last heartbeat) in their
+    order: its snapshot read, then its states taken, while its entries are claimed; then
+    the characters resumed, then those added from their specs."""
+    first = sec["confirmed"]
+    assert first >= 1.5, sec  # (DEAD_AFTER)
+    assert first <= sec.get("snapshot_read", first) <= sec.get("snapshot_restored", first + 99)
+    assert first <= sec["claimed"] <= sec["resumed"] <= sec["added"], sec
+    assert sec.get("snapshot_restored", first) <= sec["resumed"], sec

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from cluster_support import nats_server_binary
+from cluster_support import nats_server_binary, stages_in_order
 
 from posecast.cli import main
 
@@ -144,6 +144,7 @@ def test_failover_json(starter_db_file: Path) -> None:
     """``bench failover``, tiny, with its baseline: the killed shard's characters leave
     the frames and all come back, from the snapshot in one run and from their specs in
     the other, and the survivor's stages come in order."""
+
     binary = nats_server_binary()
     r = subprocess.run(
         [sys.executable, "-m", "posecast.cli", "bench", "failover", "--characters", "5",
@@ -162,10 +163,8 @@ def test_failover_json(starter_db_file: Path) -> None:
         assert took["from"] == "s2" and took["won"] == held, took
         assert (took["from_snapshot"], took["from_spec"]) == ((held, 0) if run["snapshots"]
                                                               else (0, held)), took  # fmt: skip
-        order = ["confirmed", "snapshot_read", "snapshot_restored", "claimed", "resumed",
-                 "added"]  # fmt: skip
-        sec = [took["seconds"][k] for k in order if k in took["seconds"]]
-        assert sec == sorted(sec) and sec[0] >= 1.5 and len(sec) >= 5, took
+        stages_in_order(took["seconds"])
+        assert ("snapshot_restored" in took["seconds"]) == run["snapshots"], took
     assert {"all_back_after_s_from_snapshot", "all_back_after_s_from_spec"} <= set(out)
     nums = _numbers(out)
     assert nums and all(math.isfinite(v) for v in nums)

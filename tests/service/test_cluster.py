@@ -21,7 +21,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from cluster_support import ClusterProcess, NatsServer
+from cluster_support import ClusterProcess, NatsServer, stages_in_order
 from websockets.asyncio.client import connect as ws_connect
 
 from posecast.service.cluster.bus import id_of
@@ -605,11 +605,12 @@ def test_shard_kill_9_failover_within_3_seconds(cluster: Cluster, starter_db_fil
     _wait(lambda: _heartbeats(cluster)["s1"].get("takeover") is not None, 5.0, "the takeover")
     beats = _heartbeats(cluster)
     assert beats["s1"]["interrupted_blocks"] == 1
-    took = beats["s1"]["takeover"]  # its stages, in order, after s2's last heartbeat
+    took = beats["s1"]["takeover"]  # its stages after s2's last heartbeat
     assert took["from"] == "s2" and took["from_snapshot"] == len(moved), took
     sec = took["seconds"]
-    order = ["confirmed", "snapshot_read", "snapshot_restored", "claimed", "resumed", "added"]
-    assert set(sec) == set(order) and [sec[k] for k in order] == sorted(sec.values()), sec
+    assert set(sec) == {"confirmed", "snapshot_read", "snapshot_restored", "claimed", "resumed",
+                        "added"}, sec  # fmt: skip
+    stages_in_order(sec)
     assert 1.5 <= sec["confirmed"] < sec["added"] < 3.0, sec
     # each resumed from the dead shard's last snapshot: the first frames with it again are
     # that snapshot's continuation, step for step (a start from its spec would not be)

@@ -111,6 +111,49 @@ def _header(arrays: dict[str, NDArray[Any]]) -> tuple[str, str, int, int, str, i
         raise SnapshotError(f"not a character's state: {e}") from None
 
 
+def characters_in_snapshot(
+    arrays: dict[str, NDArray[Any]], ids: list[str] | None = None
+) -> dict[str, NDArray[Any]]:
+    """The characters ``ids`` (default: all) of a :meth:`Simulation.snapshot`, read from
+    its arrays without restoring it, as one batch for :meth:`Simulation.import_batch`:
+    ``crowd.*`` (``persist.rows_of_snapshot``), ``sim.ids``, ``sim.names``,
+    ``sim.seeds``, ``sim.created``, ``sim.serials`` and ``sim.tick`` (the snapshot's,
+    per character), one row per character, in the snapshot's slot order. Ids it does not
+    hold are left out (``sim.ids`` says which came).
+
+    Raises:
+        engine.idle.persist.SnapshotError: missing or malformed arrays.
+    """
+    from posecast.engine.idle import persist
+
+    try:
+        all_ids = [str(v) for v in np.asarray(arrays["sim.ids"]).tolist()]
+        slots = np.asarray(arrays["sim.slots"], np.int64)
+        tick = int(np.asarray(arrays["sim.tick"]))
+        cols = {k: np.asarray(arrays[f"sim.{k}"]) for k in ("names", "seeds", "created")}
+        serials = np.asarray(arrays.get("sim.serials", np.array([""] * len(all_ids))))
+    except (KeyError, TypeError, ValueError) as e:
+        raise persist.SnapshotError(f"not a simulation's snapshot: {e}") from None
+    if slots.shape != (len(all_ids),):
+        raise persist.SnapshotError("the snapshot's ids and slots do not match")
+    rows = np.arange(len(all_ids))
+    if ids is not None:
+        want = set(ids)
+        rows = np.array([i for i, c in enumerate(all_ids) if c in want], np.int64)
+    order = rows[np.argsort(slots[rows], kind="stable")]
+    crowd = {k[6:]: v for k, v in arrays.items() if k.startswith("crowd.")}
+    out = {f"crowd.{k}": v for k, v in persist.rows_of_snapshot(crowd, slots[order]).items()}
+    out.update({
+        "sim.ids": np.array([all_ids[i] for i in order.tolist()], dtype=str),
+        "sim.names": cols["names"][order],
+        "sim.seeds": cols["seeds"][order],
+        "sim.created": cols["created"][order],
+        "sim.serials": serials[order],
+        "sim.tick": np.full(order.size, tick, np.int64),
+    })  # fmt: skip
+    return out
+
+
 class Simulation:
     """Characters by id, stepped together.
 
@@ -430,32 +473,76 @@ class Simulation:
             ValueError: an id exists here or comes twice;
             engine.idle.persist.SnapshotError: another database, tick rate or format.
         """
+        from posecast.engine.idle import persist
+
+        if not states:
+            return []
         heads = [_header(a) for a in states]
-        ids = [h[0] for h in heads]
+        crowd = persist.stack(
+            self.crowd, [{k[6:]: v for k, v in a.items() if k.startswith("crowd.")} for a in states]
+        )
+        faces = [{k[5:]: v for k, v in a.items() if k.startswith("face.")} for a in states]
+        ids, names, seeds, created, serials, ticks = (list(c) for c in zip(*heads, strict=True))
+        return self._import(crowd, ids, names, seeds, created, serials, ticks, faces)
+
+    def import_batch(self, batch: dict[str, NDArray[Any]]) -> list[CharacterInfo]:
+        """:meth:`import_characters` of a batch (:func:`characters_in_snapshot`: a stopped
+        process's characters read from its snapshot), all or none; each gets a fresh face
+        (a snapshot holds none, as :meth:`restore` gives)."""
+        from posecast.engine.idle.persist import SnapshotError
+
+        try:
+            ids = [str(v) for v in np.asarray(batch["sim.ids"]).tolist()]
+            names = [str(v) for v in np.asarray(batch["sim.names"]).tolist()]
+            seeds = [int(v) for v in np.asarray(batch["sim.seeds"]).tolist()]
+            created = [int(v) for v in np.asarray(batch["sim.created"]).tolist()]
+            serials = [str(v) for v in np.asarray(batch["sim.serials"]).tolist()]
+            ticks = [int(v) for v in np.asarray(batch["sim.tick"]).tolist()]
+        except (KeyError, TypeError, ValueError) as e:
+            raise SnapshotError(f"not a batch of characters: {e}") from None
+        crowd = {k[6:]: v for k, v in batch.items() if k.startswith("crowd.")}
+        return self._import(crowd, ids, names, seeds, created, serials, ticks, None)
+
+    def check_batch(self, batch: dict[str, NDArray[Any]]) -> None:
+        """Raise ``SnapshotError`` (saying why) unless :meth:`import_batch` of ``batch``
+        fits this simulation's database, tick rate and format (ids aside: they are
+        checked at the import). Safe from another thread while this one steps."""
+        from posecast.engine.idle import persist
+
+        persist.check_batch(self.crowd, {k[6:]: v for k, v in batch.items()
+                                         if k.startswith("crowd.")})  # fmt: skip
+
+    def _import(
+        self,
+        crowd: dict[str, NDArray[Any]],
+        ids: list[str],
+        names: list[str],
+        seeds: list[int],
+        created: list[int],
+        serials: list[str],
+        ticks: list[int],
+        faces: list[dict[str, NDArray[Any]]] | None,
+    ) -> list[CharacterInfo]:
         for cid in ids:
             if cid in self.characters:
                 raise ValueError(f"character {cid!r} already exists")
         if len(set(ids)) != len(ids):
             raise ValueError("a character comes twice")
-        slots = self.crowd.import_slots(
-            [{k[6:]: v for k, v in a.items() if k.startswith("crowd.")} for a in states],
-            self.tick,
-        )
+        slots = self.crowd.import_batch(crowd, self.tick)
         out = []
-        for arrays, (cid, name, seed, created, serial, tick), slot in zip(
-            states, heads, slots, strict=True
-        ):
+        for i, slot in enumerate(slots):
             if self.face is not None:
-                face = {k[5:]: v for k, v in arrays.items() if k.startswith("face.")}
                 try:
-                    self.face.import_slot(slot, face, self.tick - tick)
+                    if faces is None:
+                        raise KeyError("no face")
+                    self.face.import_slot(slot, faces[i], self.tick - ticks[i])
                 except (KeyError, ValueError):  # exported without a face: a new one
-                    self.face.add(slot, seed, self.tick)
+                    self.face.add(slot, seeds[i], self.tick)
             prof = self.crowd.profiles[slot]
             assert prof is not None
-            info = CharacterInfo(cid, slot, seed, prof, name, created)
-            if serial:
-                info.meta["serial"] = serial
+            info = CharacterInfo(ids[i], slot, seeds[i], prof, names[i], created[i])
+            if serials[i]:
+                info.meta["serial"] = serials[i]
             self._enter(info)
             out.append(info)
         return out

@@ -264,12 +264,13 @@ class EngineHost:
 
         return self.call(run)
 
-    def import_characters(self, states: list[dict[str, Any]]) -> asyncio.Future[list[int]]:
-        """Add the characters of several ``export_character`` states at the next tick, all
-        or none (``Simulation.import_characters``); the future gets their table indices."""
+    def import_batch(self, batch: dict[str, Any]) -> asyncio.Future[list[int]]:
+        """Add a batch of characters (``simulation.characters_in_snapshot``) at the next
+        tick, all or none (``Simulation.import_batch``); the future gets their table
+        indices."""
 
         def run(sim: Simulation) -> list[int]:
-            return [self._enter(i.id, i.name, i.slot) for i in sim.import_characters(states)]
+            return [self._enter(i.id, i.name, i.slot) for i in sim.import_batch(batch)]
 
         return self.call(run)
 

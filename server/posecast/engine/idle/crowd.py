@@ -552,17 +552,26 @@ class Crowd:
         placed; their last poses join in one insertion); returns their slots."""
         from posecast.engine.idle import persist
 
+        return self.import_batch(persist.stack(self, states), tick)
+
+    def import_batch(self, batch: dict[str, NDArray[Any]], tick: int | None = None) -> list[int]:
+        """:meth:`import_slots` of a batch of characters (``persist.stack``, or
+        ``persist.rows_of_snapshot``: a stopped process's snapshot read directly), each
+        array assigned once for all; returns their slots."""
+        from posecast.engine.idle import persist
+
         if tick is None:
             tick = -1 if self.last_tick is None else self.last_tick
-        slots, shifts, poses = persist.import_slots(self, states, tick)
+        slots, shifts, poses = persist.import_batch(self, batch, tick)
         if poses is not None:
             self.last_poses = Poses(**poses)
-        freq = np.asarray(self.lib.noise_freq, np.float32).astype(np.float64)
-        for s, shift in zip(slots, shifts, strict=True):
-            if shift:
-                dt = shift / self.tick_rate
-                self.noise_phase[s] -= dt * freq * self.params.noise_speed[s]
-                self.foot_phase[s] -= dt * FOOT_FREQ.astype(np.float64)
+        moved = [(s, sh) for s, sh in zip(slots, shifts, strict=True) if sh]
+        if moved:
+            freq = np.asarray(self.lib.noise_freq, np.float32).astype(np.float64)
+            rows = np.array([s for s, _ in moved], np.int64)
+            dt = np.array([sh / self.tick_rate for _, sh in moved])[:, None]
+            self.noise_phase[rows] -= dt * freq * self.params.noise_speed[rows][:, None]
+            self.foot_phase[rows] -= dt * FOOT_FREQ.astype(np.float64)
         return slots
 
     # ------------------------------------------------------------------ decisions

@@ -300,76 +300,203 @@ def import_slot(
 def import_slots(
     crowd: Crowd, states: list[dict[str, NDArray[Any]]], tick: int
 ) -> tuple[list[int], list[int], dict[str, Any] | None]:
-    """:func:`import_slot` of several characters at once: every state is checked before
-    any is placed (one that does not fit raises and places none), and their last poses
-    join ``last_poses`` in one insertion (one at a time, each import copied the whole
-    crowd's last poses: a thousand imports into a crowd of thousands took a second).
-    Returns their ``(slots, shifts, poses)``."""
-    checked = []
+    """:func:`import_slot` of several characters at once (:func:`stack` of their states,
+    then :func:`import_batch`): every state is checked before any is placed (one that
+    does not fit raises and places none). Returns their ``(slots, shifts, poses)``."""
+    return import_batch(crowd, stack(crowd, states), tick)
+
+
+#: The rows of a batch that are not per-slot arrays or tables: each character's tick and
+#: profile, and its last pose (``pose.has``: whether it has one).
+_HEAD = ("version", "num_clips", "num_frames", "tick_rate")
+
+
+def stack(crowd: Crowd, states: list[dict[str, NDArray[Any]]]) -> dict[str, NDArray[Any]]:
+    """A batch of characters from :func:`export_slot` states (each checked against
+    ``crowd``: format, database, tick rate, its arrays): every per-character array with a
+    leading axis of ``len(states)`` rows (``tick``, the per-slot arrays and tables,
+    ``profile.*``, ``pose.has`` and the ``pose.*`` rows, zero where a state has none),
+    and the format's scalars, for :func:`import_batch`.
+
+    Raises:
+        SnapshotError: a state that does not fit, or a missing array.
+    """
+    if not states:
+        raise SnapshotError("no characters to stack")
+    names = [*SLOT_ARRAYS, *(f"{t}.{f}" for t in SLOT_TABLES
+                             for f in getattr(crowd, t).__dataclass_fields__)]  # fmt: skip
+    prof = [f"profile.{f}" for f in ("present", *TEXT_FIELDS, *NUMBER_FIELDS)]
+    cols: dict[str, list[NDArray[Any]]] = {k: [] for k in (*names, *prof, "tick")}
     for arrays in states:
         get = _checked(crowd, arrays, "the character's state")
-        profiles = _profiles_of(arrays, 1)
-        if len(profiles) != 1 or profiles[0] is None:
-            raise SnapshotError("the character's state has no profile")
-        rows: dict[str, NDArray[Any]] = {}
-        for name in SLOT_ARRAYS:
-            a, cur = get(name), getattr(crowd, name)
-            if a.shape != cur.shape[1:]:
-                raise SnapshotError(f"{name}: shape {a.shape}, expected {cur.shape[1:]}")
-            rows[name] = a
-        for table in SLOT_TABLES:
-            t = getattr(crowd, table)
-            for f in t.__dataclass_fields__:
-                a, cur = get(f"{table}.{f}"), getattr(t, f)
-                if a.shape != cur.shape[1:]:
-                    raise SnapshotError(f"{table}.{f}: shape {a.shape}, expected {cur.shape[1:]}")
-                rows[f"{table}.{f}"] = a
-        if not bool(rows["active"]):
-            raise SnapshotError("the character's state is of an empty slot")
-        checked.append((rows, profiles[0], int(get("tick"))))
-    slots: list[int] = []
-    shifts: list[int] = []
-    for rows, prof, their_tick in checked:
-        free = np.flatnonzero(~crowd.active)
-        if free.size == 0:
-            crowd._grow()
-            free = np.flatnonzero(~crowd.active)
-        s = int(free[0])
-        shift = int(tick) - their_tick
-        for name in SLOT_ARRAYS:
-            getattr(crowd, name)[s] = rows[name]
-        for table in SLOT_TABLES:
-            t = getattr(crowd, table)
-            for f in t.__dataclass_fields__:
-                getattr(t, f)[s] = rows[f"{table}.{f}"]
-        for name in TICK_ARRAYS:
-            getattr(crowd, name)[s] += shift
-        for table, f in TICK_FIELDS:
-            getattr(getattr(crowd, table), f)[s] += shift
-        crowd.profiles[s] = prof
-        crowd.clip_masks[s] = None
-        crowd.mask_row[s] = 0
-        _derive_mask(crowd, s, prof)
-        crowd.settled[s] = False
-        crowd._fresh.discard(s)
-        slots.append(s)
-        shifts.append(shift)
+        for k in cols:
+            cols[k].append(get(k))
+    out: dict[str, NDArray[Any]] = {k: np.asarray(states[0][k]) for k in _HEAD}
+    for k, col in cols.items():
+        try:
+            out[k] = np.concatenate(col) if k in prof else np.stack(col)
+        except ValueError as e:  # (rows of different shapes)
+            raise SnapshotError(f"{k}: {e}") from None
+    keys = [f"pose.{f}" for f in _POSES[1:]]
+    has = np.array([all(k in a for k in keys[:4]) for a in states], bool)
+    out["pose.has"] = has
+    for k in keys:
+        got = [a.get(k) for a, h in zip(states, has, strict=True) if h]
+        if not got or any(r is None for r in got):
+            continue  # (q16 where some state lacks it: the poses' q16 is then None)
+        first = np.asarray(got[0])
+        rows = np.zeros((len(states), *first.shape), first.dtype)
+        try:
+            rows[has] = np.stack([np.asarray(r) for r in got])
+        except ValueError as e:
+            raise SnapshotError(f"{k}: {e}") from None
+        out[k] = rows
+    return out
+
+
+def rows_of_snapshot(arrays: dict[str, NDArray[Any]], slots: NDArray[np.int64]) -> dict[str, Any]:
+    """The batch (:func:`stack`'s form) of the characters in ``slots`` of a crowd
+    :func:`snapshot`, read from its arrays without restoring it: what :func:`export_slot`
+    of each on the restored crowd would give, stacked (a stopped shard's characters
+    resumed elsewhere, in one pass over the arrays).
+
+    Raises:
+        SnapshotError: a missing array, or a slot that holds no character.
+    """
+
+    def get(name: str) -> NDArray[Any]:
+        if name not in arrays:
+            raise SnapshotError(f"the snapshot has no array {name!r}")
+        return np.asarray(arrays[name])
+
+    slots = np.asarray(slots, np.int64)
+    cap = int(get("capacity"))
+    if slots.size and not (0 <= int(slots.min()) and int(slots.max()) < cap):
+        raise SnapshotError("a slot beyond the snapshot's capacity")
+    if not bool(get("active")[slots].all()):
+        raise SnapshotError("a slot of the snapshot that holds no character")
+    out: dict[str, Any] = {k: get(k) for k in _HEAD}
+    for name in SLOT_ARRAYS:
+        out[name] = get(name)[slots]
+    tables = {k for k in arrays if k.split(".", 1)[0] in SLOT_TABLES}
+    for k in tables:
+        out[k] = get(k)[slots]
+    for f in ("present", *TEXT_FIELDS, *NUMBER_FIELDS):
+        out[f"profile.{f}"] = get(f"profile.{f}")[slots]
+    out["tick"] = np.full(slots.size, int(get("last_tick")), np.int64)
+    has = np.zeros(slots.size, bool)
+    if "poses.tick" in arrays:
+        ps = get("poses.slots")
+        at = np.minimum(np.searchsorted(ps, slots), max(0, ps.size - 1))
+        has = (ps[at] == slots) if ps.size else has
+        has &= ~np.isin(slots, get("fresh"))
+        for f in _POSES[1:]:
+            if f"poses.{f}" in arrays:
+                v = get(f"poses.{f}")
+                rows = np.zeros((slots.size, *v.shape[1:]), v.dtype)
+                rows[has] = v[at[has]]
+                out[f"pose.{f}"] = rows
+    out["pose.has"] = has
+    return out
+
+
+def take(batch: dict[str, Any], rows: Any) -> dict[str, Any]:
+    """The characters ``rows`` (indices or a mask) of a batch (any of this module's or a
+    ``Simulation``'s: every array with a first axis is per character, 0-d ones are the
+    format's)."""
+    return {k: (v[rows] if np.ndim(v) else v) for k, v in batch.items()}
+
+
+def check_batch(
+    crowd: Crowd, batch: dict[str, NDArray[Any]]
+) -> tuple[int, dict[str, NDArray[Any]], list[Profile | None]]:
+    """Check that a batch (:func:`stack`, :func:`rows_of_snapshot`) fits ``crowd``
+    (format, database, tick rate, every array's shape, a profile each) without placing
+    it: ``(characters, their per-slot rows, their profiles)``. Reads only what a crowd
+    never changes but its capacity: another thread may call it while the crowd steps.
+
+    Raises:
+        SnapshotError: what does not fit, said.
+    """
+    get = _checked(crowd, batch, "the characters' states")
+    n = int(get("tick").shape[0])
+    rows: dict[str, NDArray[Any]] = {}
+    for name in SLOT_ARRAYS:
+        a, cur = get(name), getattr(crowd, name)
+        if a.shape != (n, *cur.shape[1:]):
+            raise SnapshotError(f"{name}: shape {a.shape[1:]}, expected {cur.shape[1:]}")
+        rows[name] = a
+    for table in SLOT_TABLES:
+        t = getattr(crowd, table)
+        for f in t.__dataclass_fields__:
+            a, cur = get(f"{table}.{f}"), getattr(t, f)
+            if a.shape != (n, *cur.shape[1:]):
+                raise SnapshotError(f"{table}.{f}: shape {a.shape[1:]}, expected {cur.shape[1:]}")
+            rows[f"{table}.{f}"] = a
+    if not bool(np.all(rows["active"])):
+        raise SnapshotError("the character's state is of an empty slot")
+    profiles = _profiles_of(batch, n)
+    if len(profiles) != n or any(p is None for p in profiles):
+        raise SnapshotError("the character's state has no profile")
+    return n, rows, profiles
+
+
+def import_batch(
+    crowd: Crowd, batch: dict[str, NDArray[Any]], tick: int
+) -> tuple[list[int], list[int], dict[str, Any] | None]:
+    """Put the characters of a batch (:func:`stack`, :func:`rows_of_snapshot`) into free
+    slots of ``crowd``, whose last step was ``tick``, all checked before any is placed,
+    each array assigned once for all of them, their last poses joining ``last_poses`` in
+    one insertion. Returns ``(slots, shifts, poses)`` as :func:`import_slot` does, one
+    entry per character.
+
+    Raises:
+        SnapshotError: another format, database or tick rate, or a malformed row.
+    """
+    n, rows, profiles = check_batch(crowd, batch)
+    if n == 0:
+        return [], [], None
+    while int(np.count_nonzero(~crowd.active)) < n:
+        crowd._grow()
+    s = np.flatnonzero(~crowd.active)[:n]  # (ascending: as one by one would take them)
+    shift = int(tick) - np.asarray(batch["tick"]).astype(np.int64)
+    for name in SLOT_ARRAYS:
+        getattr(crowd, name)[s] = rows[name]
+    for table in SLOT_TABLES:
+        t = getattr(crowd, table)
+        for f in t.__dataclass_fields__:
+            getattr(t, f)[s] = rows[f"{table}.{f}"]
+
+    def shifted(a: NDArray[Any]) -> None:
+        a[s] += shift.reshape(n, *([1] * (a.ndim - 1))).astype(a.dtype)
+
+    for name in TICK_ARRAYS:
+        shifted(getattr(crowd, name))
+    for table, f in TICK_FIELDS:
+        shifted(getattr(getattr(crowd, table), f))
+    slots = s.tolist()
+    for slot, prof in zip(slots, profiles, strict=True):
+        assert prof is not None
+        crowd.profiles[slot] = prof
+        crowd.clip_masks[slot] = None
+        crowd.mask_row[slot] = 0
+        _derive_mask(crowd, slot, prof)
+    crowd.settled[s] = False
+    crowd._fresh.difference_update(slots)
     crowd._all_settled = False
     crowd._relayout()
     # their last poses join the last step's (what the next step's decisions compare with)
-    keys = [f"pose.{f}" for f in ("root_pos", "rotations", "expmap", "feet")]
-    posed = sorted((s, a) for s, a in zip(slots, states, strict=True) if all(k in a for k in keys))
-    if not posed:
-        return slots, shifts, None
-    new = np.array([s for s, _a in posed], np.int64)
+    has = np.asarray(batch.get("pose.has", np.zeros(n, bool)), bool)
+    if not has.any():
+        return slots, shift.tolist(), None
+    new = s[has]  # (ascending)
     p = crowd.last_poses
     parts: dict[str, Any] = {}
     if p is None:
         parts = {"tick": int(tick), "slots": new}
         for f in _POSES[1:]:
-            got = [a.get(f"pose.{f}") for _s, a in posed]
-            parts[f] = (None if any(r is None for r in got)
-                        else np.stack([np.asarray(r) for r in got]))  # fmt: skip
+            got = batch.get(f"pose.{f}")
+            parts[f] = None if got is None else np.asarray(got)[has]
     else:
         # (a slot freed since that step keeps its old row there: the import's replaces it)
         keep = ~np.isin(np.asarray(p.slots), new)
@@ -377,11 +504,10 @@ def import_slots(
         at = np.searchsorted(old, new)  # (positions in the old rows; new is ascending)
         parts = {"tick": p.tick, "slots": np.insert(old, at, new)}
         for f in _POSES[1:]:
-            v, got = getattr(p, f), [a.get(f"pose.{f}") for _s, a in posed]
-            if v is None or any(r is None for r in got):
+            v, got = getattr(p, f), batch.get(f"pose.{f}")
+            if v is None or got is None:
                 parts[f] = None
             else:
-                stacked = np.stack([np.asarray(r) for r in got])
-                parts[f] = np.insert(np.asarray(v)[keep], at, stacked, axis=0)
+                parts[f] = np.insert(np.asarray(v)[keep], at, np.asarray(got)[has], axis=0)
     parts["slots"].setflags(write=False)
-    return slots, shifts, parts
+    return slots, shift.tolist(), parts

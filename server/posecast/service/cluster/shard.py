@@ -58,6 +58,8 @@ from urllib.parse import unquote
 import msgpack
 import numpy as np
 
+from posecast.engine.idle.persist import take
+from posecast.engine.simulation import characters_in_snapshot
 from posecast_protocol.client_messages import parse_client_message
 from posecast_protocol.errors import ErrorCode, ProtocolError
 from posecast_protocol.quaternions import pack_wxyz
@@ -832,28 +834,36 @@ class Shard:
 
     async def _claim_from(self, owner: str, items: list[tuple[str, int, dict[str, Any]]]) -> None:
         """Take ``items`` (id, directory revision, entry) of stopped shard ``owner``: each
-        entry by compare-and-swap (``CLAIMS_IN_FLIGHT`` at once), then the characters won
-        from their states in ``owner``'s snapshot (``RESUME_PER_TICK`` a tick; their motion
-        goes on from there, changes made after the snapshot applied), the rest from their
-        spec."""
+        entry by compare-and-swap (``CLAIMS_IN_FLIGHT`` at once) while its snapshot is
+        read, then the characters won from their states in that snapshot
+        (``RESUME_PER_TICK`` a tick; their motion goes on from there, changes made after
+        the snapshot applied), the rest from their spec."""
         t_beat = self._last_beat.get(owner, time.time())
         times = {"confirmed": time.time() - t_beat}
-        saved = await self._saved_states(owner, [cid for cid, _r, _v in items], times, t_beat)
         gate = asyncio.Semaphore(CLAIMS_IN_FLIGHT)
 
         async def claim(cid: str, rev: int, value: dict[str, Any]) -> dict[str, Any] | None:
             async with gate:
                 return await self._claim(cid, rev, value)
 
-        won = await asyncio.gather(*(claim(*it) for it in items))
-        times["claimed"] = time.time() - t_beat
+        async def claims() -> list[dict[str, Any] | None]:
+            won = await asyncio.gather(*(claim(*it) for it in items))
+            times["claimed"] = time.time() - t_beat
+            return won
+
+        won, saved = await asyncio.gather(
+            claims(), self._saved_states(owner, [cid for cid, _r, _v in items], times, t_beat)
+        )
         specs = [spec for spec in won if spec is not None]
-        resumable = []
-        for d in specs:
-            state = saved.get(str(d["id"]))
-            if state is not None and str(state["sim.serial"]) == str(d.get("serial")):
-                resumable.append((d, state))  # (the same character: not deleted and made anew)
-        resumed = await self._resume(resumable)
+        resumable: list[tuple[dict[str, Any], int]] = []
+        if saved is not None:
+            row_of = {c: i for i, c in enumerate(saved["sim.ids"].tolist())}
+            serials = saved["sim.serials"].tolist()
+            for spec in specs:
+                i = row_of.get(str(spec["id"]))
+                if i is not None and str(serials[i]) == str(spec.get("serial")):
+                    resumable.append((spec, i))  # (the same character: not made anew)
+        resumed = await self._resume(saved, resumable)
         times["resumed"] = time.time() - t_beat
         self.claimed_saved += len(resumed)
         fresh = [d for d in specs if str(d["id"]) not in resumed]
@@ -903,12 +913,12 @@ class Shard:
 
     async def _saved_states(
         self, owner: str, cids: list[str], times: dict[str, float], t0: float
-    ) -> dict[str, dict[str, Any]]:
+    ) -> dict[str, Any] | None:
         """The engine states of ``cids`` in stopped shard ``owner``'s last snapshot (its
-        blob in the object store, restored on a scratch simulation in a worker thread):
-        ``Simulation.export_character`` arrays by id, for those it holds (none when it has
-        no snapshot or the snapshot does not fit). Notes in ``times`` when the blob was
-        read and when restored (seconds after ``t0``)."""
+        blob in the object store, read in a worker thread without restoring it:
+        ``simulation.characters_in_snapshot``), checked against this shard's engine; None
+        when it has no snapshot or the snapshot does not fit. Notes in ``times`` when the
+        blob was read and when its states were taken (seconds after ``t0``)."""
         st = self.st
         assert st is not None
         sim = st.sim
@@ -918,15 +928,14 @@ class Shard:
         except Exception as e:
             log.warning("shard %s: shard %s's snapshot cannot be read (%s: %s)", self.id, owner,
                         type(e).__name__, e)  # fmt: skip
-            return {}
+            return None
         if blob is None:
-            return {}
+            return None
 
-        def extract() -> dict[str, dict[str, Any]]:
-            scratch = sim.blank()
-            scratch.restore(decode_snapshot(blob))
-            return {c: scratch.export_character(c) for c in cids
-                    if c in scratch.characters and scratch.movable(c)}  # fmt: skip
+        def extract() -> dict[str, Any]:
+            batch = characters_in_snapshot(decode_snapshot(blob), cids)
+            sim.check_batch(batch)
+            return batch
 
         try:
             out = await asyncio.to_thread(extract)
@@ -935,7 +944,7 @@ class Shard:
         except Exception as e:  # (another database or format, a damaged blob)
             log.warning("shard %s: shard %s's snapshot cannot be used (%s: %s); its characters "
                         "start afresh", self.id, owner, type(e).__name__, e)  # fmt: skip
-            return {}
+            return None
 
     async def _claim(self, cid: str, rev: int, value: dict[str, Any]) -> dict[str, Any] | None:
         """The directory entry of ``cid`` (a stopped shard's) by compare-and-swap on
@@ -976,28 +985,34 @@ class Shard:
             return False
         return True
 
-    async def _resume(self, items: list[tuple[dict[str, Any], dict[str, Any]]]) -> set[str]:
-        """Add claimed characters from their snapshot states (``(spec, state)`` pairs),
-        ``RESUME_PER_TICK`` at once before a step (``Simulation.import_characters``), each
-        then made to say what its record says; the ids added (the others could not be: they
-        start from their spec)."""
+    async def _resume(
+        self, saved: dict[str, Any] | None, items: list[tuple[dict[str, Any], int]]
+    ) -> set[str]:
+        """Add claimed characters from their snapshot states (``(spec, row of saved)``
+        pairs), ``RESUME_PER_TICK`` at once before a step (``Simulation.import_batch``),
+        each then made to say what its record says; the ids added (the others could not
+        be: they start from their spec)."""
         out: set[str] = set()
+        if saved is None:
+            return out
         for i in range(0, len(items), RESUME_PER_TICK):
-            out |= await self._resume_some(items[i : i + RESUME_PER_TICK])
+            out |= await self._resume_some(saved, items[i : i + RESUME_PER_TICK])
         return out
 
-    async def _resume_some(self, items: list[tuple[dict[str, Any], dict[str, Any]]]) -> set[str]:
+    async def _resume_some(
+        self, saved: dict[str, Any], items: list[tuple[dict[str, Any], int]]
+    ) -> set[str]:
         st = self.st
         assert st is not None
         ok = []
-        for spec_d, state in items:
+        for spec_d, row in items:
             try:
-                ok.append((spec_d, spec_of(spec_d), state))
+                ok.append((spec_d, spec_of(spec_d), row))
             except (KeyError, TypeError, ValueError, IndexError):
                 continue
         if not ok:
             return set()
-        specs = [spec for _d, spec, _st in ok]
+        specs = [spec for _d, spec, _r in ok]
 
         def reconcile(sim: Any) -> None:
             for spec in specs:
@@ -1008,7 +1023,7 @@ class Shard:
                                 "(%s: %s)", self.id, spec.id, type(e).__name__, e)  # fmt: skip
 
         # (queued together: the import and the reconciliation run before the same step)
-        fut = st.host.import_characters([state for _d, _s, state in ok])
+        fut = st.host.import_batch(take(saved, np.array([r for _d, _s, r in ok], np.int64)))
         then = st.host.call(reconcile)
         try:
             indices = await fut
@@ -1019,13 +1034,13 @@ class Shard:
                             self.id, ok[0][1].id, type(e).__name__, e)  # fmt: skip
                 return set()
             out: set[str] = set()
-            for one in ok:
-                out |= await self._resume_some([(one[0], one[2])])
+            for spec_d, _spec, row in ok:
+                out |= await self._resume_some(saved, [(spec_d, row)])
             return out
         await then
-        for (spec_d, spec, _state), index in zip(ok, indices, strict=True):
+        for (spec_d, spec, _row), index in zip(ok, indices, strict=True):
             st.roster.adopt(CharacterRecord(spec, int(spec_d.get("created_tick", 0)), index))
-        return {spec.id for _d, spec, _s in ok}
+        return {spec.id for _d, spec, _r in ok}
 
     # ------------------------------------------------------------------ rebalancing
     async def _rebalance(self) -> None:
