@@ -146,3 +146,32 @@ def test_writes_made_while_nats_is_away_land_when_it_is_back(bus: Bus) -> None:
     barrier.result(60.0)
     assert set(store.records("character")) == {"early", "late"}
     assert store.records("block") == {"k": {"n": 1}}
+
+
+def test_blobs_and_another_shards_records(bus: Bus) -> None:
+    """A snapshot-sized blob (8 MB: many flow-control windows of nats-py's own reader)
+    comes back whole, this shard's and, by name, another's; a missing one is None. A
+    stopped shard's records are read and forgotten by the shard that takes over."""
+    nats, store = bus
+    other = NatsStore(BusOptions(nats.url), "s2")
+    try:
+        data = bytes(range(256)) * (8_000_000 // 256) + b"tail"
+        other.put_blob("engine/snapshot.npz", data)
+        store.put_blob("engine/snapshot.npz", b"mine")
+        t0 = time.perf_counter()
+        assert store.get_blob("engine/snapshot.npz", "s2") == data
+        took = time.perf_counter() - t0
+        assert store.get_blob("engine/snapshot.npz") == b"mine"
+        assert store.get_blob("engine/snapshot.npz", "s3") is None
+        store.put_blob("empty", b"")
+        assert store.get_blob("empty") == b""
+        assert took < 5.0, took
+        other.put("block", "a\x1fb1", {"character": "a", "block": "b1"})
+        other.put("block", "c\x1fb2", {"character": "c", "block": "b2"})
+        other.flush()
+        got = store.records("block", "s2")
+        assert set(got) == {"a\x1fb1", "c\x1fb2"} and store.records("block") == {}
+        store.forget("block", ["a\x1fb1"], "s2")
+        assert set(other.records("block")) == {"c\x1fb2"}
+    finally:
+        other.close()

@@ -105,9 +105,10 @@ REBALANCE_RATE = 20.0
 MOVE_GRACE = 0.5
 #: Directory claims (compare-and-swap) and additions from a spec in flight at once.
 CLAIMS_IN_FLIGHT = 64
-#: Claimed characters resumed from a snapshot at once, before one step (0.17-0.26 ms
-#: each in a batch, 1.1 ms each alone, into a 2,500-character crowd: BENCHMARKS.md).
-RESUME_PER_TICK = 100
+#: Claimed characters resumed from a snapshot at once, before one step (``import_batch``
+#: into a 2,500-character crowd: 17 ms for 250, 7 for 100; BENCHMARKS.md). (Resuming
+#: while the claims go on was slower: both are the loop's and the tick's Python.)
+RESUME_PER_TICK = 250
 #: Seconds a handover may take, from the export to the new owner's answer.
 MOVE_TIMEOUT = 5.0
 

@@ -293,11 +293,9 @@ class NatsStore:
         import nats.js.errors as jse
 
         try:
-            res = await self._blobs.get(name)
+            return await read_object(self._js, self._blobs, self.opts.bucket("blobs"), name)
         except (jse.ObjectNotFoundError, jse.ObjectDeletedError, jse.NotFoundError):
             return None
-        data: bytes | None = res.data
-        return data
 
     def delete_blob(self, name: str) -> None:
         self._call(self._delete_blob(f"{self.shard}/{name}"))
@@ -329,6 +327,53 @@ class NatsStore:
         self._thread.join(5.0)
         if not self._thread.is_alive():
             self._loop.close()
+
+
+async def read_object(js: Any, store: Any, bucket: str, name: str) -> bytes:
+    """Object ``name`` of object store ``store`` (bucket ``bucket``), its chunks read by a
+    pull consumer and checked against the object's SHA-256 digest.
+
+    nats-py's own ``get`` reads them through a push consumer with flow control that
+    stalls about 0.25 s every 2-3 MB (an 8 MB engine snapshot took 0.52 s, 0.04 s so;
+    ``tests/service/test_cluster_store.py``). Raises nats-py's not-found errors as its
+    ``get`` does, ``ValueError`` for a digest that does not match."""
+    import base64
+    import hashlib
+
+    from nats.js.api import AckPolicy, ConsumerConfig, DeliverPolicy
+
+    info = await store.get_info(name)
+    if not info.nuid:
+        raise ValueError(f"object {name!r} has no chunks' id")
+    if info.is_link():
+        raise ValueError(f"object {name!r} is a link")
+    size = int(info.size or 0)
+    if size == 0:
+        return b""
+    chunks = int(info.chunks or 0)
+    config = ConsumerConfig(
+        ack_policy=AckPolicy.NONE,
+        deliver_policy=DeliverPolicy.ALL,
+        inactive_threshold=CALL_TIMEOUT,
+    )
+    sub = await js.pull_subscribe(
+        f"$O.{bucket}.C.{info.nuid}", stream=f"OBJ_{bucket}", config=config
+    )
+    parts: list[bytes] = []
+    digest = hashlib.sha256()
+    try:
+        while len(parts) < chunks:
+            for msg in await sub.fetch(batch=min(256, chunks - len(parts)), timeout=CALL_TIMEOUT):
+                parts.append(msg.data)
+                digest.update(msg.data)
+    finally:
+        await sub.unsubscribe()
+    data = b"".join(parts)
+    want = str(info.digest or "").split("=", 1)[-1]
+    sha = base64.urlsafe_b64decode(want + "=" * (-len(want) % 4))
+    if len(data) != size or digest.digest() != sha:
+        raise ValueError(f"object {name!r} does not match its size or digest")
+    return data
 
 
 #: Seconds ``scan`` waits for entries after the watcher's "nothing stored" marker.
