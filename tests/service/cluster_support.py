@@ -143,6 +143,6 @@ def stages_in_order(sec: dict[str, float]) -> None:
     the characters resumed, then those added from their specs."""
     first = sec["confirmed"]
     assert first >= 1.5, sec  # (DEAD_AFTER)
-    assert first <= sec.get("snapshot_read", first) <= sec.get("snapshot_restored", first + 99)
+    assert first <= sec.get("snapshot_read", first) <= sec.get("snapshot_states", first + 99)
     assert first <= sec["claimed"] <= sec["resumed"] <= sec["added"], sec
-    assert sec.get("snapshot_restored", first) <= sec["resumed"], sec
+    assert sec.get("snapshot_states", first) <= sec["resumed"], sec

@@ -164,7 +164,7 @@ def test_failover_json(starter_db_file: Path) -> None:
         assert (took["from_snapshot"], took["from_spec"]) == ((held, 0) if run["snapshots"]
                                                               else (0, held)), took  # fmt: skip
         stages_in_order(took["seconds"])
-        assert ("snapshot_restored" in took["seconds"]) == run["snapshots"], took
+        assert ("snapshot_states" in took["seconds"]) == run["snapshots"], took
     assert {"all_back_after_s_from_snapshot", "all_back_after_s_from_spec"} <= set(out)
     nums = _numbers(out)
     assert nums and all(math.isfinite(v) for v in nums)

@@ -88,7 +88,8 @@ def test_frames_identical_to_the_http_ports(service: RunningServer) -> None:
     port = _stream_port(service)
     tag = uuid.uuid4().hex[:6]
     ids = [f"bc{tag}-{i}" for i in range(4)]
-    specs = [{"id": c, "position": [200.0 + i, 0.0, 30.0]} for i, c in enumerate(ids)]
+    # 2 m apart: a root that drifts in a balance shift never enters the next one's region
+    specs = [{"id": c, "position": [200.0 + 2.0 * i, 0.0, 30.0]} for i, c in enumerate(ids)]
 
     async def run() -> dict[str, Any]:
         await _create(url, ADMIN_KEY, specs)
@@ -100,7 +101,7 @@ def test_frames_identical_to_the_http_ports(service: RunningServer) -> None:
             subs[name].append(
                 await c.subscribe(characters=ids[:2], encoding="f32", world_positions=True)
             )
-            subs[name].append(await c.subscribe(characters=Region(201.0, 30.0, 0.6), divisor=3))
+            subs[name].append(await c.subscribe(characters=Region(202.0, 30.0, 0.6), divisor=3))
         got: dict[str, dict[tuple[int, int], Any]] = {"http": {}, "fast": {}}
 
         async def consume(name: str, c: Any) -> None:

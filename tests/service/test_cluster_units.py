@@ -22,7 +22,7 @@ from posecast.service.cluster.bus import (
     key_of,
 )
 from posecast.service.cluster.gateway import Gateway
-from posecast.service.cluster.shard import rendezvous
+from posecast.service.cluster.shard import Shard, rendezvous
 from posecast.service.cluster.ticker import tick_of
 from posecast.service.settings import Settings
 from posecast_protocol.quaternions import pack_wxyz
@@ -251,7 +251,6 @@ def test_q16_on_the_bus_and_the_rest_only_when_wanted() -> None:
     subscriptions need, the shards add them while some gateway wants them; until they
     come, float rotations (f32 and pca frames, world positions) are decoded from the
     words within the q16 bound of the engine's."""
-    from posecast.service.cluster.shard import Shard
     from posecast.service.fanout import StreamSpec
     from posecast_protocol.frames import Encoding
 
@@ -403,8 +402,6 @@ def test_a_character_being_handed_over_refuses_changes() -> None:
     503 and Retry-After, reads as usual; the others are not touched."""
     import msgpack
 
-    from posecast.service.cluster.shard import Shard
-
     sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")
     sh.moving.add("m1")
     sh.moved_out["m2"] = "s2"
@@ -494,3 +491,19 @@ def test_a_forwarded_request_reaches_the_shards_app_as_a_clients_would() -> None
             await asgi_request(app, "GET", "/boom", [], b"")
 
     asyncio.run(run())
+
+
+def test_the_claim_passes_of_one_stop_add_up() -> None:
+    """A takeover's passes (a claim lost to a stale revision is won by a later pass) add
+    up in the heartbeat's ``takeover``: counts summed, each stage the last pass's (the
+    first confirmation's); another stop starts afresh."""
+    sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")
+    sh._note_takeover("s2", 100.0, 9, 7, 6, 1, {"confirmed": 1.6, "claimed": 2.0, "added": 2.4})
+    sh._note_takeover("s2", 100.0, 2, 2, 0, 2, {"confirmed": 1.9, "claimed": 2.2, "added": 2.8})
+    t = sh.takeover
+    assert t is not None
+    assert (t["characters"], t["won"], t["from_snapshot"], t["from_spec"]) == (11, 9, 6, 3)
+    assert t["seconds"] == {"confirmed": 1.6, "claimed": 2.2, "added": 2.8}
+    sh._note_takeover("s2", 200.0, 3, 3, 3, 0, {"confirmed": 1.7, "claimed": 1.9, "added": 2.0})
+    assert sh.takeover is not None and sh.takeover["won"] == 3
+    assert sh.takeover["seconds"]["added"] == 2.0

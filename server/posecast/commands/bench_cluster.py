@@ -947,8 +947,8 @@ def run_failover(args: argparse.Namespace) -> int:
     first frame lacks the killed shard's characters and when every one is back (seconds
     after the kill), and each survivor's own account of its takeover (its heartbeat:
     seconds after the killed shard's last heartbeat until it was confirmed dead, its
-    snapshot read and restored, the directory entries claimed, the characters resumed
-    and added), ticks the survivors skipped. ``--baseline``: the same without snapshots
+    snapshot read, the states taken from it, the directory entries claimed, the characters
+    resumed and added), ticks the survivors skipped. ``--baseline``: the same without snapshots
     (each character from its spec, as before snapshots were used)."""
     try:
         if not 1 <= args.characters <= 100_000:

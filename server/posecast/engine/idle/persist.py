@@ -424,14 +424,15 @@ def check_batch(
     for name in SLOT_ARRAYS:
         a, cur = get(name), getattr(crowd, name)
         if a.shape != (n, *cur.shape[1:]):
-            raise SnapshotError(f"{name}: shape {a.shape[1:]}, expected {cur.shape[1:]}")
+            raise SnapshotError(f"{name}: shape {a.shape}, expected {(n, *cur.shape[1:])}")
         rows[name] = a
     for table in SLOT_TABLES:
         t = getattr(crowd, table)
         for f in t.__dataclass_fields__:
             a, cur = get(f"{table}.{f}"), getattr(t, f)
             if a.shape != (n, *cur.shape[1:]):
-                raise SnapshotError(f"{table}.{f}: shape {a.shape[1:]}, expected {cur.shape[1:]}")
+                want = (n, *cur.shape[1:])
+                raise SnapshotError(f"{table}.{f}: shape {a.shape}, expected {want}")
             rows[f"{table}.{f}"] = a
     if not bool(np.all(rows["active"])):
         raise SnapshotError("the character's state is of an empty slot")
@@ -482,11 +483,13 @@ def import_batch(
         crowd.mask_row[slot] = 0
         _derive_mask(crowd, slot, prof)
     crowd.settled[s] = False
-    crowd._fresh.difference_update(slots)
+    has = np.asarray(batch.get("pose.has", np.zeros(n, bool)), bool)
+    # (one without a last pose is as new: its slot's old row is another character's)
+    crowd._fresh.difference_update(s[has].tolist())
+    crowd._fresh.update(s[~has].tolist())
     crowd._all_settled = False
     crowd._relayout()
     # their last poses join the last step's (what the next step's decisions compare with)
-    has = np.asarray(batch.get("pose.has", np.zeros(n, bool)), bool)
     if not has.any():
         return slots, shift.tolist(), None
     new = s[has]  # (ascending)

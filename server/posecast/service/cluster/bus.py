@@ -123,7 +123,7 @@ class BusOptions:
         async def error_cb(e: BaseException) -> None:  # (kept for a failed first connection)
             if not refused.is_set():  # (a refusal outranks the resets that follow it)
                 last[:] = [e]
-            if _is_refusal(e):
+            if _is_refusal(e) and len(kw["servers"]) == 1:  # (another server may say yes)
                 refused.set()
             if passed_cb is not None:
                 await passed_cb(e)
@@ -152,14 +152,20 @@ class BusOptions:
         # CONNECT_SECONDS, or at once when the server refuses the credentials
         connecting = asyncio.ensure_future(nats.connect(**kw))
         told = asyncio.ensure_future(refused.wait())
-        await asyncio.wait((connecting, told), timeout=CONNECT_SECONDS,
-                           return_when=asyncio.FIRST_COMPLETED)  # fmt: skip
-        told.cancel()
-        if connecting.done():
+        gave_up = True
+        try:
+            await asyncio.wait((connecting, told), timeout=CONNECT_SECONDS,
+                               return_when=asyncio.FIRST_COMPLETED)  # fmt: skip
+            gave_up = not connecting.done()
+        finally:
+            told.cancel()
+            if gave_up:  # (given up, or our caller cancelled)
+                connecting.cancel()
+        if not gave_up:
             return connecting.result()
-        connecting.cancel()
-        with contextlib.suppress(BaseException):
-            await connecting
+        with contextlib.suppress(asyncio.CancelledError):
+            late = await connecting  # (connected as it was cancelled: not ours to keep)
+            await late.close()
         why = f"; last error: {type(last[0]).__name__}: {last[0]}" if last else ""
         if refused.is_set():
             raise ConnectionError(f"NATS at {self.url} refused the connection{why}")

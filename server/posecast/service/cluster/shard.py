@@ -689,6 +689,7 @@ class Shard:
             self.peers.pop(key, None)
         else:
             self.peers[key] = Peer(key, time.monotonic(), value)
+            self._last_beat.pop(key, None)  # (alive: a later stop is timed from then)
 
     async def _disconnected(self) -> None:
         self._lost_at = time.monotonic()
@@ -852,10 +853,13 @@ class Shard:
             times["claimed"] = time.time() - t_beat
             return won
 
+        blocks = self._spawn(self._running_blocks(owner))  # (read while the others go on)
         won, saved = await asyncio.gather(
             claims(), self._saved_states(owner, [cid for cid, _r, _v in items], times, t_beat)
         )
         specs = [spec for spec in won if spec is not None]
+        if specs:  # (before they enter: no block of theirs here yet)
+            self._end_blocks(owner, await blocks, {str(d["id"]) for d in specs})
         resumable: list[tuple[dict[str, Any], int]] = []
         if saved is not None:
             row_of = {c: i for i, c in enumerate(saved["sim.ids"].tolist())}
@@ -877,40 +881,67 @@ class Shard:
         times["added"] = time.time() - t_beat
         self.claimed += len(resumed) + added
         if specs:
-            await self._end_blocks_of(owner, {str(d["id"]) for d in specs})
-            self.takeover = {
-                "from": owner, "characters": len(items), "won": len(specs),
-                "from_snapshot": len(resumed), "from_spec": added,
-                "seconds": {k: round(v, 3) for k, v in times.items()},
-            }  # fmt: skip
+            self._note_takeover(owner, t_beat, len(items), len(specs), len(resumed), added,
+                                times)  # fmt: skip
             log.info("shard %s: took over %d characters from shard %r (%d from its snapshot, "
                      "%d from their spec); seconds after its last heartbeat: %s", self.id,
                      len(resumed) + added, owner, len(resumed), added,
                      ", ".join(f"{k} {v:.2f}" for k, v in times.items()))  # fmt: skip
 
-    async def _end_blocks_of(self, owner: str, cids: set[str]) -> None:
-        """The BML blocks that ran on ``cids`` in stopped shard ``owner`` (its block
-        records) end as interrupted here: ``GET .../bml/{block}`` shows it, and the
-        gateway sessions that sent them are told (a warning, then the end)."""
+    def _note_takeover(
+        self, owner: str, t_beat: float, items: int, won: int, saved: int, added: int,
+        times: dict[str, float],
+    ) -> None:  # fmt: skip
+        """Record a claim pass in :attr:`takeover`; the passes of one stop (the same last
+        heartbeat: a claim lost to a stale revision is won by a later pass) add up, each
+        stage's time the last pass's (the first's for ``confirmed``)."""
+        t = self.takeover
+        sec = {k: round(v, 3) for k, v in times.items()}
+        if t is not None and t["from"] == owner and t.get("beat") == t_beat:
+            sec = {k: (min if k == "confirmed" else max)(v, t["seconds"].get(k, v))
+                   for k, v in sec.items()}  # fmt: skip
+            items, won = items + t["characters"], won + t["won"]
+            saved, added = saved + t["from_snapshot"], added + t["from_spec"]
+        self.takeover = {"from": owner, "beat": t_beat, "characters": items, "won": won,
+                         "from_snapshot": saved, "from_spec": added, "seconds": sec}  # fmt: skip
+
+    async def _running_blocks(self, owner: str) -> dict[str, dict[str, Any]]:
+        """Stopped shard ``owner``'s records of the BML blocks that ran on it (none when
+        they cannot be read: said in the log)."""
+        try:
+            return await asyncio.to_thread(self.store.records, "block", owner)
+        except Exception as e:
+            log.warning("shard %s: the blocks that ran on shard %s cannot be read (%s: %s); "
+                        "they are not ended", self.id, owner, type(e).__name__, e)  # fmt: skip
+            return {}
+
+    def _end_blocks(self, owner: str, running: dict[str, dict[str, Any]], cids: set[str]) -> None:
+        """End the blocks of ``running`` (``owner``'s records) that ran on ``cids`` as
+        interrupted here: ``GET .../bml/{block}`` shows it, and the gateway sessions that
+        sent them are told (a warning, then the end). Called before the characters enter
+        this shard (no new block on them yet). Their records are then deleted: ``owner``,
+        started again, does not end them a second time."""
         st = self.st
         assert st is not None
-        try:
-            running = await asyncio.to_thread(self.store.records, "block", owner)
-            mine = {k: d for k, d in running.items() if str(d.get("character")) in cids}
-            if not mine:
-                return
-            n = st.control.interrupted(
-                list(mine.values()), f"engine shard {owner} stopped while this block ran; it "
-                "was interrupted", self.last_tick or 0, st.clock.now(),
-            )  # fmt: skip
-            await asyncio.to_thread(self.store.forget, "block", list(mine), owner)
-        except Exception as e:
-            log.warning("shard %s: the blocks that ran on shard %s cannot be ended (%s: %s)",
-                        self.id, owner, type(e).__name__, e)  # fmt: skip
+        mine = {k: d for k, d in running.items() if str(d.get("character")) in cids}
+        if not mine:
             return
+        n = st.control.interrupted(
+            list(mine.values()), f"engine shard {owner} stopped while this block ran; it was "
+            "interrupted", self.last_tick or 0, st.clock.now(),
+        )  # fmt: skip
         self.interrupted_blocks += n
         log.info("shard %s: %d BML blocks that ran on shard %r ended as interrupted", self.id,
                  n, owner)  # fmt: skip
+
+        async def forget() -> None:
+            try:
+                await asyncio.to_thread(self.store.forget, "block", list(mine), owner)
+            except Exception as e:
+                log.warning("shard %s: the records of %d blocks of shard %s stay (%s: %s)",
+                            self.id, len(mine), owner, type(e).__name__, e)  # fmt: skip
+
+        self._spawn(forget())
 
     async def _saved_states(
         self, owner: str, cids: list[str], times: dict[str, float], t0: float
@@ -940,7 +971,7 @@ class Shard:
 
         try:
             out = await asyncio.to_thread(extract)
-            times["snapshot_restored"] = time.time() - t0
+            times["snapshot_states"] = time.time() - t0
             return out
         except Exception as e:  # (another database or format, a damaged blob)
             log.warning("shard %s: shard %s's snapshot cannot be used (%s: %s); its characters "

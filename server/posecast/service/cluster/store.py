@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import logging
 import threading
 from collections.abc import Callable, Coroutine, Mapping
@@ -263,8 +264,13 @@ class NatsStore:
         that shard, started again, must not act on them again)."""
 
         async def run() -> None:
-            for key in keys:
-                await self._state.delete(self._state_key(kind, key, shard))
+            gate = asyncio.Semaphore(64)
+
+            async def one(key: str) -> None:
+                async with gate:
+                    await self._state.delete(self._state_key(kind, key, shard))
+
+            await asyncio.gather(*(one(k) for k in keys))
 
         self._call(run())
 
@@ -343,10 +349,10 @@ async def read_object(js: Any, store: Any, bucket: str, name: str) -> bytes:
     from nats.js.api import AckPolicy, ConsumerConfig, DeliverPolicy
 
     info = await store.get_info(name)
-    if not info.nuid:
-        raise ValueError(f"object {name!r} has no chunks' id")
     if info.is_link():
         raise ValueError(f"object {name!r} is a link")
+    if not info.nuid:
+        raise ValueError(f"object {name!r} has no chunks' id")
     size = int(info.size or 0)
     if size == 0:
         return b""
@@ -368,6 +374,8 @@ async def read_object(js: Any, store: Any, bucket: str, name: str) -> bytes:
                 digest.update(msg.data)
     finally:
         await sub.unsubscribe()
+        with contextlib.suppress(Exception):  # (else it stays for inactive_threshold)
+            await js.delete_consumer(f"OBJ_{bucket}", sub._consumer)
     data = b"".join(parts)
     want = str(info.digest or "").split("=", 1)[-1]
     sha = base64.urlsafe_b64decode(want + "=" * (-len(want) % 4))
