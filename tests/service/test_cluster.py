@@ -682,16 +682,18 @@ def test_a_new_shard_fills_up_without_a_jump_then_sigterm_hands_over(
     assert set(before.values()) == {"s1"}, before  # (s2 was killed)
     n = len(before)
 
-    async def watch(seconds: float) -> list[Any]:
+    # both watch until 8 s after s3 is up (its start takes longer on a busy machine)
+    deadline = [time.monotonic() + 90.0]
+
+    async def watch() -> list[Any]:
         client = await connect(g1, STREAM)
         frames: list[Any] = []
         try:
             await client.subscribe("all", encoding="f32")
-            t_end = time.monotonic() + seconds
             async for f in client.frames(timeout=10.0):
                 frames.append((f.ids, f.indices.copy(), f.rotations.copy(),
                                f.root_positions.copy(), f.frame_number))  # fmt: skip
-                if time.monotonic() > t_end:
+                if time.monotonic() > deadline[0]:
                     break
         finally:
             await client.close()
@@ -699,15 +701,14 @@ def test_a_new_shard_fills_up_without_a_jump_then_sigterm_hands_over(
 
     order: list[str] = []  # the characters as the directory names s3 their owner
 
-    async def follow(seconds: float) -> None:
+    async def follow() -> None:
         import nats
 
         nc = await nats.connect(cluster.nats.url)
         try:
             kv = await nc.jetstream().key_value("posecast-directory")
             w = await kv.watch(">", include_history=False)
-            t_end = time.monotonic() + seconds
-            while time.monotonic() < t_end:
+            while time.monotonic() < deadline[0]:
                 try:
                     e = await w.updates(timeout=0.5)
                 except Exception:
@@ -721,10 +722,11 @@ def test_a_new_shard_fills_up_without_a_jump_then_sigterm_hands_over(
             await nc.close()
 
     async def run() -> list[Any]:
-        task = asyncio.create_task(watch(16.0))
-        dir_task = asyncio.create_task(follow(16.0))
+        task = asyncio.create_task(watch())
+        dir_task = asyncio.create_task(follow())
         await asyncio.sleep(1.0)
         await asyncio.to_thread(lambda: cluster.add_shard("s3").ready())
+        deadline[0] = time.monotonic() + 8.0
         await dir_task
         return await task
 
