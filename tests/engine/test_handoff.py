@@ -206,6 +206,8 @@ def test_characters_read_from_a_snapshot_as_restored_and_exported(
     by_export = {c: s for c, s in zip([c for c in want if c in scratch.characters], states,
                                       strict=True)}  # fmt: skip
     sims[0].import_characters([by_export[c] for c in batch["sim.ids"].tolist()])
+    sims[1].check_batch(batch)  # (as a failover checks it: its profiles kept for the import)
+    assert len(batch["crowd.profile.objects"]) == 5
     sims[1].import_batch(batch)
     sims[2].import_batch(take(batch, [0, 1]))
     sims[2].import_batch(take(batch, np.array([False, False, True, True, True])))

@@ -506,11 +506,17 @@ class Simulation:
     def check_batch(self, batch: dict[str, NDArray[Any]]) -> None:
         """Raise ``SnapshotError`` (saying why) unless :meth:`import_batch` of ``batch``
         fits this simulation's database, tick rate and format (ids aside: they are
-        checked at the import). Safe from another thread while this one steps."""
+        checked at the import). Safe from another thread while this one steps. Keeps
+        the characters' profiles it built in the batch (``crowd.profile.objects``, one
+        per row), so that the import, in the tick, does not build them again."""
         from posecast.engine.idle import persist
 
-        persist.check_batch(self.crowd, {k[6:]: v for k, v in batch.items()
-                                         if k.startswith("crowd.")})  # fmt: skip
+        _n, _rows, profiles = persist.check_batch(
+            self.crowd, {k[6:]: v for k, v in batch.items() if k.startswith("crowd.")}
+        )
+        objects = np.empty(len(profiles), dtype=object)
+        objects[:] = profiles
+        batch["crowd.profile.objects"] = objects
 
     def _import(
         self,

@@ -436,8 +436,9 @@ def check_batch(
             rows[f"{table}.{f}"] = a
     if not bool(np.all(rows["active"])):
         raise SnapshotError("the character's state is of an empty slot")
-    profiles = _profiles_of(batch, n)
-    if len(profiles) != n or any(p is None for p in profiles):
+    made = batch.get("profile.objects")  # (built by an earlier check: not again)
+    profiles = list(made) if made is not None else _profiles_of(batch, n)
+    if len(profiles) != n or any(not isinstance(p, Profile) for p in profiles):
         raise SnapshotError("the character's state has no profile")
     return n, rows, profiles
 
