@@ -138,7 +138,7 @@ def test_writes_made_while_nats_is_away_land_when_it_is_back(bus: Bus) -> None:
     t0 = time.perf_counter()
     store.put("character", "late", {"id": "late"})
     store.put("block", "k", {"n": 1})
-    assert time.perf_counter() - t0 < 0.05  # queued, not waited for
+    assert time.perf_counter() - t0 < 0.5  # queued, not waited for (a wait takes seconds)
     barrier = store.barrier()
     time.sleep(1.0)
     assert not barrier.done() and store.pending() == 2

@@ -326,13 +326,15 @@ def test_stalled_subscriber_is_dropped_and_slows_nobody(strict_service: RunningS
         name = f"posecast_{name}_seconds"
         return (b[f"{name}_sum"] - a[f"{name}_sum"]) / (b[f"{name}_count"] - a[f"{name}_count"])
 
-    # The tick neither started later nor took longer while the subscriber was stalled.
+    # The tick neither started later nor took longer while the subscriber was stalled. A tick
+    # that waited on the stalled socket would take up to the 1.5 s limit; the bounds leave room
+    # for a loaded 2-core host (the test polls health meanwhile), where means moved by 1.5x.
     late_before = mean("tick_lateness", r["m_start"], r["m0"]) * 1e3
     late_during = mean("tick_lateness", r["m0"], r["m1"]) * 1e3
     dur_before = mean("tick_duration", r["m_start"], r["m0"]) * 1e3
     dur_during = mean("tick_duration", r["m0"], r["m1"]) * 1e3
-    assert late_during < late_before + 5.0, (late_before, late_during)
-    assert dur_during < dur_before + 5.0, (dur_before, dur_during)
+    assert late_during < 2.0 * late_before + 5.0, (late_before, late_during)
+    assert dur_during < 2.0 * dur_before + 5.0, (dur_before, dur_during)
     skipped = r["m1"]["posecast_ticks_skipped_total"] - r["m0"]["posecast_ticks_skipped_total"]
     ticks = r["m1"]["posecast_ticks_total"] - r["m0"]["posecast_ticks_total"]
     print(
