@@ -322,11 +322,11 @@ def test_merged_frames_over_websocket(cluster: Cluster) -> None:
     pos = {c: p for c, p in zip(f1[-1].ids, f1[-1].root_positions, strict=True)}
     for cid, c in listed.items():
         assert np.allclose(pos[cid][[0, 2]], np.array(c["position"])[[0, 2]], atol=1.0), cid
-    # the shards put the face on the bus only once a gateway has a face subscriber: its
-    # first frames may come without it (body only), then every frame has it
+    # the shards put the face on the bus only once a gateway has a face subscriber; the
+    # gateway holds the subscription's frames until they do: every frame has it
     ff = asyncio.run(_frames(g1, 45, characters="all", channels=("body", "face")))
     with_face = [f.face_weights is not None for f in ff]
-    assert with_face[-1] and all(with_face[with_face.index(True) :]), with_face
+    assert all(with_face), with_face
     assert ff[-1].face_weights.shape == (len(ff[-1].ids), 52)
 
 
@@ -357,6 +357,59 @@ def test_selection_across_shards(cluster: Cluster) -> None:
     got = asyncio.run(_frames(g1, 5, characters=Box(0.5, -1.0, 6.5, 1.0)))
     _selected(got, inbox)
     assert {d[c] for c in inbox} == {"s1", "s2"}
+
+
+def _rows_per_tick(url: str, seconds: float = 1.5) -> dict[str, float]:
+    """Rows per tick part that this gateway received from each shard over ``seconds``."""
+
+    def counts() -> dict[str, tuple[float, float]]:
+        text = httpx.get(f"{url}/metrics", headers=H, timeout=10).text
+        v = {x.rsplit(" ", 1)[0]: float(x.rsplit(" ", 1)[1])
+             for x in text.splitlines() if x.startswith("posecast_cluster_")}  # fmt: skip
+        return {s: (v.get(f'posecast_cluster_rows_total{{shard="{s}"}}', 0.0),
+                    v.get(f'posecast_cluster_parts_total{{shard="{s}"}}', 0.0))
+                for s in ("s1", "s2")}  # fmt: skip
+
+    a = counts()
+    time.sleep(seconds)
+    b = counts()
+    return {s: (b[s][0] - a[s][0]) / max(1.0, b[s][1] - a[s][1]) for s in a}
+
+
+def test_shards_publish_only_the_rows_gateways_select(cluster: Cluster) -> None:
+    """Interest: with no subscriber anywhere the shards' parts carry no rows; with one
+    subscriber of one character (on the other gateway), one row of that shard; with one of
+    all, every row. A new subscription's first frame already has what it selected."""
+    g1, g2 = cluster.urls
+    d = _directory(cluster)
+    a = next(c for c in sorted(d) if d[c] == "s1")
+    on = {s: sum(1 for v in d.values() if v == s) for s in ("s1", "s2")}
+
+    async def while_subscribed(**sub: Any) -> tuple[dict[str, float], list[Any]]:
+        client = await connect(g1, STREAM)
+        frames: list[Any] = []
+        try:
+            await client.subscribe(**sub)
+            async for fr in client.frames(timeout=20.0):
+                frames.append(fr)
+                break
+            rows = await asyncio.to_thread(_rows_per_tick, g2)
+        finally:
+            await client.close()
+        return rows, frames
+
+    time.sleep(0.5)  # (the last test's subscribers are gone: their gateways said so)
+    idle = _rows_per_tick(g2)
+    one, first = asyncio.run(while_subscribed(characters=[a]))
+    every, first_all = asyncio.run(while_subscribed(characters="all"))
+    assert idle == {"s1": 0.0, "s2": 0.0}, idle
+    assert one == {"s1": 1.0, "s2": 0.0}, one
+    assert every["s1"] >= on["s1"] - 0.5 and every["s2"] >= on["s2"] - 0.5, (every, on)
+    assert first[0].ids == [a]
+    # (each shard whose part came in time has all its rows in the first frame)
+    by = {s: {c for c in d if d[c] == s} for s in ("s1", "s2")}
+    got = set(first_all[0].ids)
+    assert got in (by["s1"] | by["s2"], by["s1"], by["s2"]), (sorted(got), by)
 
 
 def test_feedback_routed_to_the_asking_socket(cluster: Cluster) -> None:

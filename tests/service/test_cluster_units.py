@@ -112,7 +112,10 @@ def _gateway(groups: Any = ()) -> tuple[Gateway, list[Any]]:
         host=SimpleNamespace(table_entries=[], table_version=0, tick=0),
         metrics=SimpleNamespace(ticks=counter),
         control=SimpleNamespace(last_tick=(0, 0.0)),
-        fanout=SimpleNamespace(publish=published.append, groups={g: None for g in groups}),
+        fanout=SimpleNamespace(
+            publish=lambda out, covered=None: published.append(out),
+            groups={g: SimpleNamespace(hold=None) for g in groups},
+        ),
     )
     for s in ("s1", "s2"):
         sv = gw._shard(s)
@@ -285,8 +288,9 @@ def test_q16_on_the_bus_and_the_rest_only_when_wanted() -> None:
 
         gw, o = asyncio.run(run())
         assert np.array_equal(o.rotations_q16, a["rotations_q16"])  # the words, as sent
-        want = {"face": any("face" in g.channels for g in groups), "f32": decoded}
-        assert gw.sent[-1] == ("posecast.want", {"gw": "gwtest", **want})
+        want = {"face": any("face" in g.channels for g in groups), "f32": decoded, "sel": "all"}
+        subject, told = gw.sent[-1]
+        assert subject == "posecast.want" and told == {"gw": "gwtest", "n": gw.wish_seq, **want}
         if floats_sent:
             assert np.array_equal(o.rotations, ref)  # the engine's own floats
         elif decoded:
@@ -308,8 +312,8 @@ def test_q16_on_the_bus_and_the_rest_only_when_wanted() -> None:
     assert sh.wants() == (True, True)
     asyncio.run(sh._on_want(_Msg(b'{"gw": "g1", "face": false, "f32": false}')))
     assert sh.wants() == (False, True)
-    sh.wishes["g2"] = (sh.wishes["g2"][0] - 10.0, False, True)
-    assert sh.wants() == (False, False) and not sh.wishes
+    sh.wishes["g2"] = (sh.wishes["g2"][0] - 10.0, *sh.wishes["g2"][1:])
+    assert sh.wants() == (False, False) and set(sh.wishes) == {"g1", "g3"}
 
 
 def test_a_blanked_row_of_one_shard_keeps_the_others_valid() -> None:
@@ -507,3 +511,103 @@ def test_the_claim_passes_of_one_stop_add_up() -> None:
     sh._note_takeover("s2", 200.0, 3, 3, 3, 0, {"confirmed": 1.7, "claimed": 1.9, "added": 2.0})
     assert sh.takeover is not None and sh.takeover["won"] == 3
     assert sh.takeover["seconds"]["added"] == 2.0
+
+
+def test_interest_what_a_gateway_selects_and_what_a_shard_sends() -> None:
+    """A gateway's interest is the union of its subscriptions' selections ("all" wins, and
+    too many ids is "all"); a shard sends the rows some live gateway's interest holds (an
+    id, a root in an area widened by AREA_MARGIN), every row while one wants all or none
+    has told it; a wish that is not one is refused whole."""
+    from posecast.service.cluster.bus import (
+        AREA_MARGIN,
+        MAX_INTEREST_IDS,
+        check_interest,
+        interest_indices,
+        interest_mask,
+        interest_of,
+    )
+    from posecast_protocol.client_messages import Box, Region
+
+    assert interest_of([]) == {"ids": [], "areas": []}
+    sel = interest_of([("b", "a"), ("a",), Region(1.0, 2.0, 3.0), Box(0.0, 0.0, 1.0, 1.0)])
+    assert sel == {"ids": ["a", "b"], "areas": [["b", 0.0, 0.0, 1.0, 1.0], ["r", 1.0, 2.0, 3.0]]}
+    assert interest_of([("a",), "all"]) == "all"
+    assert interest_of([tuple(f"c{i}" for i in range(MAX_INTEREST_IDS + 1))]) == "all"
+    assert check_interest(json.loads(json.dumps(sel))) == sel
+    for bad in ({"ids": [1], "areas": []}, {"ids": [], "areas": [["r", 1.0, 2.0]]},
+                {"ids": [], "areas": [["r", 1.0, float("nan"), 3.0]]}, {"ids": []},
+                {"ids": [], "areas": [[["r"], 1.0, 2.0, 3.0]]}, "some"):  # fmt: skip
+        with pytest.raises(ValueError):
+            check_interest(bad)
+
+    index = {"a": 3, "b": 7}
+    indices = np.array([3, 5, 7, 9], dtype=np.int64)
+    root = np.array(
+        [[0, 0, 0], [10, 0, 0], [20, 0, 0], [30 + AREA_MARGIN - 0.01, 0, 5]], np.float32
+    )
+    two = [{"ids": ["b", "elsewhere"], "areas": []}, {"ids": [], "areas": [["r", 30.0, 5.0, 0.0]]}]
+    ix = interest_indices(two, index.get)
+    assert ix is not None and ix.tolist() == [7]
+    assert interest_mask(two, indices, root, ix).tolist() == [False, False, True, True]
+    box = [{"ids": [], "areas": [["b", 9.0, -1.0, 11.0, 1.0]]}]
+    mask = interest_mask(box, indices, root, np.zeros(0, np.int64))
+    assert mask.tolist() == [False, True, False, False]
+    assert interest_indices([{"ids": ["a"], "areas": []}, "all"], index.get) is None
+
+    sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")
+    sh.st = SimpleNamespace(  # type: ignore[assignment]
+        host=SimpleNamespace(index_of=index.get, table_version=1)
+    )
+    out = SimpleNamespace(indices=indices, root_pos=root)
+    assert sh.rows_wanted(out) is None  # no gateway has said anything: every row
+    for m in (b'{"gw": "g1", "face": false, "f32": false, "sel": {"ids": ["a"], "areas": []},'
+              b' "n": 5}',
+              b'{"gw": "g2", "face": false, "f32": false, "sel": {"ids": [], "areas": []}, "n": 1}',
+              b'{"gw": "g1", "face": false, "f32": false, "sel": "all", "n": 4}',  # older: ignored
+              b'{"gw": "g3", "face": false, "f32": false, "sel": {"ids": 5, "areas": []}}',
+              ):  # fmt: skip
+        asyncio.run(sh._on_want(_Msg(m)))
+    assert set(sh.wishes) == {"g1", "g2"}
+    mask = sh.rows_wanted(out)
+    assert mask is not None and mask.tolist() == [True, False, False, False]
+    asyncio.run(sh._on_want(_Msg(b'{"gw": "g4", "face": false, "f32": false}')))  # no "sel"
+    assert sh.rows_wanted(out) is None
+
+
+def test_a_new_subscription_waits_for_the_shards_to_apply_its_interest() -> None:
+    """A gateway holds a new group's frames until every shard of a tick echoes the wish
+    that holds it; a shard that does not echo (it sends every row) does not hold it."""
+    from posecast.service.fanout import StreamSpec
+    from posecast_protocol.frames import Encoding
+
+    async def run() -> list[Any]:
+        gw, _ = _gateway()
+        calls: list[Any] = []
+        group = SimpleNamespace(hold=None)
+        spec = StreamSpec(("c0",), Encoding.Q16, 0, False, 1)
+        gw.st.fanout = SimpleNamespace(  # type: ignore[union-attr]
+            publish=lambda o, covered=None: calls.append(covered), groups={spec: group}
+        )
+        gw._dir_update(key_of("c0"), {"shard": "s1", "spec": {}}, 1)
+        seq0 = gw.wish_seq
+        gw._groups_changed()
+        await asyncio.sleep(0)
+        assert gw.wish_seq == seq0 + 1 and group.hold == gw.wish_seq
+        assert gw.sent[-1][1]["sel"] == {"ids": ["c0"], "areas": []}
+        add = {"version": 1, "added": [[0, "c0", ""]], "removed": []}
+        # each tick: (s1's echo, s2's echo); None: no echo (a shard that sends every row)
+        echoes = {30: (seq0, seq0 + 1), 31: (seq0 + 1, None), 32: (seq0 + 1, seq0 + 1)}
+        for tick, (e1, e2) in echoes.items():
+            d = add if tick == 30 else None
+            for m in encode_parts("s1", "g", tick, 0.0, 1, d, _arrays(1), 0.0, 1 << 20,
+                                  echo={"gwtest": e1}):  # fmt: skip
+                await gw._on_part(_Msg(m))
+            for m in encode_parts("s2", "g", tick, 0.0, 0, None, _arrays(0), 0.0, 1 << 20,
+                                  echo=None if e2 is None else {"gwtest": e2}):  # fmt: skip
+                await gw._on_part(_Msg(m))
+            gw._merge(tick)
+        return calls, group.hold  # type: ignore[return-value]
+
+    calls, hold = asyncio.run(run())
+    # tick 30: s1 had not applied it (held); 31: s1 had, s2 sends every row; 32: both had
+    assert calls[0] < hold and calls[1] >= hold and calls[2] >= hold, (calls, hold)

@@ -256,6 +256,9 @@ class Group:
     receivers: dict[int, list[BroadcastConnection]] = field(default_factory=dict)
     ids_version: int = -1
     id_indices: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    #: A cluster gateway's wish number that must be in place before this group's first
+    #: frame (None: not held; see :meth:`Fanout.publish`).
+    hold: int | None = None
 
 
 #: Called to close a connection: (connection, bye code, reason).
@@ -301,6 +304,8 @@ class Fanout:
         self.connections: set[StreamConnection] = set()
         self.groups: dict[StreamSpec, Group] = {}
         self.publish_seconds = 0.0
+        #: Called after a subscription began or ended (a cluster gateway's hook).
+        self.on_change: Callable[[], None] | None = None
 
     # ------------------------------------------------------------------ connections
     def connect(self, outbox: Outbox, fmt: Format = "json") -> StreamConnection:
@@ -341,6 +346,8 @@ class Fanout:
             self.connections.discard(conn)
         self._count_connections()
         self._count_subscribers()
+        if self.on_change is not None:
+            self.on_change()
 
     @property
     def num_subscribers(self) -> int:
@@ -385,6 +392,8 @@ class Fanout:
         else:
             group.members.append(sub)
         self._count_subscribers()
+        if self.on_change is not None:
+            self.on_change()
         return sub
 
     def unsubscribe(
@@ -408,6 +417,8 @@ class Fanout:
         for n in numbers:
             self._leave(conn.subscriptions.pop(n))
         self._count_subscribers()
+        if self.on_change is not None:
+            self.on_change()
         return numbers
 
     def _leave(self, sub: Subscription) -> None:
@@ -427,8 +438,10 @@ class Fanout:
             del self.groups[sub.spec]
 
     # ------------------------------------------------------------------ per tick
-    def publish(self, out: TickOutput) -> None:
-        """Encode this tick's frame for every due group and hand it to the members."""
+    def publish(self, out: TickOutput, covered: int | None = None) -> None:
+        """Encode this tick's frame for every due group and hand it to the members;
+        ``covered``: a cluster gateway's wish number that every shard of this tick had
+        applied (a group held for a later one skips this tick)."""
         t0 = time.perf_counter()
         if out.table_delta is not None:
             self.mirror.apply(out.table_delta)
@@ -441,6 +454,8 @@ class Fanout:
         for group in list(self.groups.values()):
             spec = group.spec
             if out.tick % spec.rate_divisor:
+                continue
+            if covered is not None and group.hold is not None and group.hold > covered:
                 continue
             sel = spec.selection
             rows: NDArray[np.int64] | slice

@@ -10,10 +10,20 @@ Subjects (``P`` is the prefix, default ``posecast``):
 ``P.shard.<shard>.socket``      a control-socket message (BML, emotion) for the shard
 ``P.shard.<shard>.table``       request-reply: the shard's whole character table
 ``P.gw.<gateway>.s.<session>``  a shard's answers and feedback for one gateway session
-``P.want``                      each gateway's wishes, every ``HEARTBEAT_SECONDS``: whether
-                                one of its subscriptions takes the face channel, or needs
-                                float rotations
+``P.want``                      each gateway's wishes, every ``HEARTBEAT_SECONDS`` and when
+                                they change: whether one of its subscriptions takes the face
+                                channel, or needs float rotations, and its interest (below)
 ==============================  ===========================================================
+
+**Interest.** A gateway's wish also says which characters its subscribers select
+(:func:`interest_of`): ``"all"``, or the union of the ids and the areas (regions, boxes)
+they name. A shard publishes only the rows that some live gateway wants
+(:func:`interest_mask`: an id named, or a root within an area widened by
+``AREA_MARGIN``); every row while some gateway wants all, or when no gateway has told it
+anything. Each wish carries a sequence number that grows with every change; a shard
+echoes every gateway's latest in its tick's part 0, and a gateway holds a new
+subscription's frames until every shard of the tick has echoed the interest that holds it
+(so a subscriber's first frame has all it selected, as from one process).
 
 What a tick part carries per character: its shard table index (int64, 8 bytes), root
 position (3 float32, 12), rotations as the protocol's q16 smallest-three words (25 joints x
@@ -43,7 +53,7 @@ import math
 import re
 import ssl
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -64,6 +74,11 @@ READ_BUFFER_BYTES = 1 << 20
 CONNECT_SECONDS = 15.0
 #: Seconds between two heartbeats of a shard.
 HEARTBEAT_SECONDS = 0.3
+#: Above this many ids (or areas) selected on a gateway, its interest is "all".
+MAX_INTEREST_IDS = 4096
+MAX_INTEREST_AREAS = 256
+#: Metres an area of interest is widened by at the shard (the gateway selects exactly).
+AREA_MARGIN = 0.5
 
 log = logging.getLogger("posecast.cluster")
 
@@ -309,6 +324,8 @@ class Part:
         step_seconds: the shard's engine step, seconds.
         published: when the shard encoded the tick's parts, Unix seconds (its lateness,
             step and hand-over after ``stamp``).
+        echo: on part 0, each gateway's latest interest sequence number that the shard
+            had applied to this tick's rows (None: from a shard that publishes every row).
     """
 
     shard: str
@@ -322,6 +339,95 @@ class Part:
     arrays: dict[str, NDArray[Any]]
     step_seconds: float
     published: float
+    echo: dict[str, int] | None = None
+
+
+def interest_of(selections: Iterable[Any]) -> Any:
+    """A gateway's interest from its subscriptions' selections (``"all"``, a tuple of ids,
+    a ``Region`` or a ``Box``): ``"all"`` when one of them is (or there are more than
+    ``MAX_INTEREST_IDS`` ids or ``MAX_INTEREST_AREAS`` areas), else ``{"ids": sorted ids,
+    "areas": [["r", x, z, radius] | ["b", min_x, min_z, max_x, max_z], ...]}`` (metres)."""
+    ids: set[str] = set()
+    areas: set[tuple[Any, ...]] = set()
+    for sel in selections:
+        if sel == "all":
+            return "all"
+        if isinstance(sel, tuple):
+            ids.update(sel)
+        elif hasattr(sel, "radius"):
+            areas.add(("r", float(sel.x), float(sel.z), float(sel.radius)))
+        else:
+            areas.add(("b", float(sel.min_x), float(sel.min_z), float(sel.max_x), float(sel.max_z)))
+    if len(ids) > MAX_INTEREST_IDS or len(areas) > MAX_INTEREST_AREAS:
+        return "all"
+    return {"ids": sorted(ids), "areas": [list(a) for a in sorted(areas)]}
+
+
+def check_interest(sel: Any) -> Any:
+    """A wish's interest as :func:`interest_of` makes it (ValueError if it is not one;
+    every number finite)."""
+    if sel == "all":
+        return sel
+    if not isinstance(sel, dict) or set(sel) != {"ids", "areas"}:
+        raise ValueError("an interest is 'all' or {ids, areas}")
+    ids, areas = sel["ids"], sel["areas"]
+    if not isinstance(ids, list) or not all(isinstance(c, str) for c in ids):
+        raise ValueError("interest ids must be a list of strings")
+    if not isinstance(areas, list):
+        raise ValueError("interest areas must be a list")
+    if len(ids) > MAX_INTEREST_IDS or len(areas) > MAX_INTEREST_AREAS:
+        raise ValueError("an interest names more ids or areas than a gateway sends")
+    for a in areas:
+        kind = a[0] if isinstance(a, list) and a and isinstance(a[0], str) else ""
+        if {"r": 4, "b": 5}.get(kind) != len(a):
+            raise ValueError(f"not an area of interest: {a!r}")
+        if not all(isinstance(v, int | float) and math.isfinite(v) for v in a[1:]):
+            raise ValueError(f"an area of interest with a number that is not finite: {a!r}")
+    return sel
+
+
+def interest_indices(
+    interests: Iterable[Any], index_of: Callable[[str], int | None]
+) -> NDArray[np.int64] | None:
+    """The table indices of the characters that the ``interests`` name by id, on a shard
+    whose ``index_of`` gives a character's index there (None: another shard's); None
+    when some interest is ``"all"``."""
+    wanted: list[int] = []
+    for sel in interests:
+        if sel == "all":
+            return None
+        for c in sel["ids"]:
+            i = index_of(c)
+            if i is not None:
+                wanted.append(i)
+    return np.unique(np.asarray(wanted, dtype=np.int64))
+
+
+def interest_mask(
+    interests: Iterable[Any],
+    indices: NDArray[np.int64],
+    root_pos: NDArray[np.float32],
+    wanted: NDArray[np.int64],
+) -> NDArray[np.bool_]:
+    """The rows of a shard's tick that some gateway wants, as a mask over its ``indices``
+    (n,) int64 table indices and ``root_pos`` (n, 3) float32 metres: those of ``wanted``
+    (:func:`interest_indices`), and those whose root is in one of the interests' areas,
+    widened by ``AREA_MARGIN``."""
+    want = np.isin(indices, wanted) if wanted.size else np.zeros(indices.shape[0], np.bool_)
+    x = z = None
+    for sel in interests:
+        for a in sel["areas"]:
+            if x is None:
+                x = root_pos[:, 0].astype(np.float64)
+                z = root_pos[:, 2].astype(np.float64)
+            assert z is not None
+            if a[0] == "r":
+                r = a[3] + AREA_MARGIN
+                want |= (x - a[1]) ** 2 + (z - a[2]) ** 2 <= r * r
+            else:
+                m = AREA_MARGIN
+                want |= (x >= a[1] - m) & (x <= a[3] + m) & (z >= a[2] - m) & (z <= a[4] + m)
+    return want
 
 
 def encode_parts(
@@ -335,9 +441,11 @@ def encode_parts(
     step_seconds: float,
     max_bytes: int,
     published: float | None = None,
+    echo: dict[str, int] | None = None,
 ) -> list[bytes]:
     """One shard's tick as messages of at most ``max_bytes`` (rows split evenly; at least
-    one part, even with no rows); ``published`` (Unix seconds) defaults to now."""
+    one part, even with no rows); ``published`` (Unix seconds) defaults to now; ``echo``:
+    each gateway's latest interest sequence number, on part 0."""
     published = time.time() if published is None else published
     present: dict[str, NDArray[Any]] = {
         k: np.ascontiguousarray(v, _DTYPES[k]) for k, v in arrays.items() if v is not None
@@ -358,12 +466,21 @@ def encode_parts(
             "np": parts,
             "v": table_version,
             "d": delta if p == 0 else None,
+            "w": echo if p == 0 else None,
             "st": step_seconds,
             "pt": published,
             "a": {k: [a.shape[1:], a[lo:hi].tobytes()] for k, a in present.items()},
         }
         out.append(msgpack.packb(msg, use_bin_type=True))
     return out
+
+
+def _echo(w: Any) -> dict[str, int] | None:
+    if w is None:
+        return None
+    if not isinstance(w, dict):
+        raise ValueError("a part's interest echo must be a map")
+    return {str(k): int(v) for k, v in w.items()}
 
 
 def decode_part(data: bytes) -> Part:
@@ -388,6 +505,7 @@ def decode_part(data: bytes) -> Part:
             arrays,
             float(m["st"]),
             float(m["pt"]),
+            _echo(m.get("w")),
         )
     except (KeyError, TypeError, ValueError, msgpack.UnpackException) as e:
         raise ValueError(f"not a tick part: {e}") from None

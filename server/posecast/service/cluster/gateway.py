@@ -21,6 +21,11 @@ own simulation. Instead:
   frame-number sequence (the cluster tick), one character table (this gateway's indices,
   mapped from each shard's), so subscriptions, selections by id, region or box, both
   sockets and the broadcast port work across shards as on one process.
+* **Interest.** The gateway tells the shards which characters its subscriptions select
+  (``P.want``, :func:`.bus.interest_of`) when that changes and every
+  ``HEARTBEAT_SECONDS``; the shards publish only the rows some gateway wants. A new
+  subscription's frames wait until every shard of a tick has applied the interest that
+  holds it (its echo of this gateway's sequence number in part 0), usually one tick.
 * **Fencing.** A shard's rows count only while the directory names it as the owner of
   the character; when a character moves (failover), the old shard's rows are dropped from
   then on even if it still publishes. A shard whose table version jumps (a part lost, a
@@ -63,6 +68,7 @@ from .bus import (
     decode_part,
     dumps,
     id_of,
+    interest_of,
     join,
     key_of,
     loads,
@@ -90,6 +96,10 @@ def _store_error(e: Exception) -> ApiError:
     return ApiError(
         503, ErrorCode.ENGINE_UNAVAILABLE, f"the cluster's store did not answer: {type(e).__name__}"
     )
+
+
+#: ``covered`` of a tick with no shard that selects rows (nothing is missing from it).
+_ALL_APPLIED = 2**62
 
 
 class ShardGauge(_Metric):
@@ -171,8 +181,11 @@ class Gateway:
         self.sessions: dict[str, SessionBase] = {}
         self._placing: dict[str, int] = {}
         #: What this gateway last told the shards it wants (``P.want``: face, float
-        #: rotations), or None.
-        self.told: tuple[bool, bool] | None = None
+        #: rotations, interest), or None; the sequence number of that wish (it grows
+        #: with every change, from the start time in ms so that a restart does not
+        #: reuse one).
+        self.told: tuple[bool, bool, Any] | None = None
+        self.wish_seq = int(time.time() * 1000)
         #: Characters whose frames cross-fade from the shard they left (rebalancing):
         #: id -> [that shard, its table index there, frames faded so far].
         self.fading: dict[str, list[Any]] = {}
@@ -183,6 +196,12 @@ class Gateway:
     def _metrics(self) -> None:
         self.m_parts = Counter(
             "posecast_cluster_parts_total", "Tick parts received, by shard.", ("shard",)
+        )
+        self.m_rows = Counter(
+            "posecast_cluster_rows_total",
+            "Character rows received in tick parts, by shard (the shards send only the rows "
+            "some gateway's subscribers select).",
+            ("shard",),
         )
         self.m_part_bytes = Counter(
             "posecast_cluster_part_bytes_total",
@@ -303,11 +322,13 @@ class Gateway:
         self.st = st
         st.cluster = self
         st.ticker = GatewayTicker(self, st.metrics)
+        st.fanout.on_change = self._groups_changed
         m = st.metrics
         m.all.extend(
             [
                 self.m_parts,
                 self.m_part_bytes,
+                self.m_rows,
                 self.m_late_parts,
                 self.m_late,
                 self.m_fenced,
@@ -359,21 +380,40 @@ class Gateway:
         self._spawn(self._tell_wants())
 
     # ------------------------------------------------------------------ wishes
-    def wants(self) -> tuple[bool, bool]:
-        """(face, float): whether one of this gateway's subscriptions takes the face
-        channel, and whether one needs float rotations (f32 or pca frames, world
-        positions) that the gateway decodes from the bus's q16 words."""
+    def wants(self) -> tuple[bool, bool, Any]:
+        """(face, float, interest): whether one of this gateway's subscriptions takes
+        the face channel, whether one needs float rotations (f32 or pca frames, world
+        positions) that the gateway otherwise decodes from the bus's q16 words, and the
+        characters they select (:func:`.bus.interest_of`)."""
         face = f32 = False
+        selections = []
         if self.st is not None:
             for spec in self.st.fanout.groups:
                 face = face or "face" in spec.channels
                 f32 = f32 or spec.encoding is not Encoding.Q16 or spec.world_positions
-        return face, f32
+                selections.append(spec.selection)
+        return face, f32, interest_of(selections)
 
-    def _tell(self, wants: tuple[bool, bool]) -> None:
-        self.told = wants
-        msg = dumps({"gw": self.id, "face": wants[0], "f32": wants[1]})
+    def _tell(self, wants: tuple[bool, bool, Any]) -> None:
+        if wants != self.told:
+            self.wish_seq += 1
+            self.told = wants
+        msg = dumps(
+            {"gw": self.id, "face": wants[0], "f32": wants[1], "sel": wants[2], "n": self.wish_seq}
+        )
         self._spawn(self.nc.publish(self.opts.subject("want"), msg))
+
+    def _groups_changed(self) -> None:
+        """A subscription began or ended: tell the shards at once if the wishes changed,
+        and hold the frames of a new group until the shards have applied them."""
+        if self.st is None:
+            return
+        wants = self.wants()
+        if wants != self.told:
+            self._tell(wants)
+        for group in self.st.fanout.groups.values():
+            if group.hold is None:
+                group.hold = self.wish_seq
 
     async def _tell_wants(self) -> None:
         """Say what this gateway wants every ``HEARTBEAT_SECONDS`` (``_merge`` also says
@@ -617,6 +657,7 @@ class Gateway:
             return
         self.m_parts.inc(1.0, part.shard)
         self.m_part_bytes.inc(float(len(msg.data)), part.shard)
+        self.m_rows.inc(float(part.arrays["indices"].shape[0]), part.shard)
         sv = self._shard(part.shard)
         if sv.seen > -math.inf:  # its parts say it lives as well as its heartbeats do (and
             sv.seen = max(sv.seen, time.monotonic())  # reach this loop sooner when busy)
@@ -681,6 +722,7 @@ class Gateway:
         stamp = self.clock.time_of(tick)
         step = 0.0
         ready = -math.inf
+        covered = _ALL_APPLIED  # this gateway's latest wish every shard here applied
         taken: list[tuple[Part, NDArray[np.int64], NDArray[np.bool_] | None]] = []
         for sid in sorted(slots):
             parts = slots[sid]
@@ -697,6 +739,8 @@ class Gateway:
                     self.m_fenced.inc(float(p.arrays["indices"].shape[0]), sid)
                 continue
             sv.last_tick = tick
+            if p0.echo is not None:
+                covered = min(covered, p0.echo.get(self.id, -1))
             step = max(step, p0.step_seconds)
             ready = max(ready, p0.published)
             gl = sv.g_of_local
@@ -713,11 +757,10 @@ class Gateway:
                     taken.append((p, g[mask], mask))
                 else:  # every row: copied without a mask
                     taken.append((p, g, None))
-        wants = self.wants()
-        if wants != self.told:
-            self._tell(wants)
+        self._groups_changed()
+        f32 = self.wants()[1]
         delta = self.table.take_delta()
-        out = _merged(tick, stamp, self.table.version, delta, taken, step, wants[1])
+        out = _merged(tick, stamp, self.table.version, delta, taken, step, f32)
         if self.fading:
             self._cross_fade(out, slots)
         if delta is not None:
@@ -732,7 +775,7 @@ class Gateway:
             self.m_bus.observe(max(0.0, now - ready))
         st.metrics.ticks.inc()
         st.control.last_tick = (tick, stamp)
-        st.fanout.publish(out)
+        st.fanout.publish(out, covered)
 
     def _cross_fade(self, out: TickOutput, parts: dict[str, list[Part | None]]) -> None:
         """Blend the rows of characters that just moved between shards by rebalancing (the

@@ -12,9 +12,10 @@ realizer, durability) without an HTTP listener; NATS is its only way in and out:
   errors and BML feedback go to ``P.gw.<gateway>.s.<session>``;
 * ``P.shard.<id>.table`` (request-reply): the shard's whole character table;
 * ``P.tick.<id>``: each tick's output (:func:`.bus.encode_parts`), labelled with the
-  cluster tick (:class:`.ticker.ClusterTicker`): q16 rotation words always, the face,
-  eyes and float32 rotations while some gateway wants them (``P.want``, :meth:`wants`) or,
-  for the floats, on a tick with rows blanked by fault isolation.
+  cluster tick (:class:`.ticker.ClusterTicker`): the rows of the characters that some
+  gateway's subscribers select (``P.want``'s interest, :meth:`rows_wanted`), with q16
+  rotation words always, the face, eyes and float32 rotations while some gateway wants
+  them (:meth:`wants`) or, for the floats, on a tick with rows blanked by fault isolation.
 
 Its state store is :class:`.store.NatsStore`: the characters it owns in the directory
 (compare-and-swap), its snapshot in the object store. It heartbeats in ``P-shards``
@@ -57,6 +58,7 @@ from urllib.parse import unquote
 
 import msgpack
 import numpy as np
+from numpy.typing import NDArray
 
 from posecast.engine.idle.persist import take
 from posecast.engine.simulation import characters_in_snapshot
@@ -79,9 +81,12 @@ from .bus import (
     DEAD_AFTER,
     HEARTBEAT_SECONDS,
     BusOptions,
+    check_interest,
     dumps,
     encode_parts,
     id_of,
+    interest_indices,
+    interest_mask,
     join,
     key_of,
     loads,
@@ -346,9 +351,12 @@ class Shard:
         self._claiming: set[str] = set()
         #: The engine step of the last 90 ticks, seconds (the heartbeat reports the median).
         self.steps: deque[float] = deque(maxlen=90)
-        #: What the gateways want beyond q16 bodies: gateway id -> (monotonic time of
-        #: the wish, face channel, float rotations).
-        self.wishes: dict[str, tuple[float, bool, bool]] = {}
+        #: What the gateways want: gateway id -> (monotonic time of the wish, face
+        #: channel, float rotations, interest, its sequence number); see ``.bus``.
+        self.wishes: dict[str, tuple[float, bool, bool, Any, int]] = {}
+        #: The table indices the wishes name by id (None: all), and what they were for.
+        self._interest_ids: NDArray[np.int64] | None = None
+        self._interest_key: Any = None
         #: Characters being handed over (inputs refused meanwhile), and those handed
         #: over whose directory entry names the new owner: id -> that shard.
         self.moving: set[str] = set()
@@ -384,27 +392,47 @@ class Shard:
 
     def wants(self) -> tuple[bool, bool]:
         """(face, float): whether some gateway said, less than ``DEAD_AFTER`` s ago, that
-        one of its subscriptions takes the face channel, or needs float rotations."""
+        one of its subscriptions takes the face channel, or needs float rotations (the
+        wishes of gateways silent for longer are forgotten)."""
         now = time.monotonic()
         face = f32 = False
-        for gw, (t, fa, fl) in list(self.wishes.items()):
+        for gw, (t, fa, fl, _, _) in list(self.wishes.items()):
             if now - t > DEAD_AFTER:
                 del self.wishes[gw]
             else:
                 face, f32 = face or fa, f32 or fl
         return face, f32
 
+    def rows_wanted(self, out: TickOutput) -> NDArray[np.bool_] | None:
+        """The rows of ``out`` that some live gateway wants (call after :meth:`wants`),
+        or None for all: some gateway wants all, or none has told its interest. The ids'
+        table indices are looked up again only when the wishes or the table change."""
+        host = self.st.host if self.st is not None else None
+        if not self.wishes or host is None:
+            return None
+        interests = [w[3] for w in self.wishes.values()]
+        key = (host.table_version, tuple(w[4] for w in self.wishes.values()), tuple(self.wishes))
+        if key != self._interest_key:
+            self._interest_ids = interest_indices(interests, host.index_of)
+            self._interest_key = key
+        if self._interest_ids is None:
+            return None
+        return interest_mask(interests, out.indices, out.root_pos, self._interest_ids)
+
     async def _on_want(self, msg: Any) -> None:
         try:
             d = loads(msg.data)
             gw, face, f32 = str(d["gw"]), bool(d["face"]), bool(d["f32"])
-        except (ValueError, KeyError, TypeError) as e:
+            # (a gateway of a version without interest wants every row)
+            sel = check_interest(d.get("sel", "all"))
+            seq = int(d.get("n", 0))
+        except (ValueError, KeyError, TypeError, IndexError) as e:
             log.warning("shard %s: a wish that is not one: %s", self.id, e)
             return
-        if face or f32:
-            self.wishes[gw] = (time.monotonic(), face, f32)
-        else:
-            self.wishes.pop(gw, None)
+        had = self.wishes.get(gw)
+        if had is not None and seq < had[4]:
+            return  # an older wish that came late
+        self.wishes[gw] = (time.monotonic(), face, f32, sel, seq)
 
     def _publish_tick(self, out: TickOutput) -> None:
         self.steps.append(out.step_seconds)
@@ -425,6 +453,18 @@ class Shard:
         face, f32 = self.wants()
         # rows blanked by fault isolation: q16 frames are then packed from the floats
         f32 = f32 or (out.valid is not None and not bool(out.valid.all()))
+        arrays: dict[str, NDArray[Any] | None] = {
+            "indices": out.indices,
+            "root_pos": out.root_pos,
+            "rotations_q16": words,
+            "rotations": out.rotations if f32 else None,
+            "face_weights": out.face_weights if face else None,
+            "eyes": out.eyes if face else None,
+            "valid": out.valid,
+        }
+        rows = self.rows_wanted(out)
+        if rows is not None:
+            arrays = {k: None if a is None else a[rows] for k, a in arrays.items()}
         parts = encode_parts(
             self.id,
             self.gen,
@@ -432,17 +472,10 @@ class Shard:
             out.timestamp,
             out.table_version,
             delta,
-            {
-                "indices": out.indices,
-                "root_pos": out.root_pos,
-                "rotations_q16": words,
-                "rotations": out.rotations if f32 else None,
-                "face_weights": out.face_weights if face else None,
-                "eyes": out.eyes if face else None,
-                "valid": out.valid,
-            },
+            arrays,
             out.step_seconds,
             self.nc.max_payload,
+            echo={gw: w[4] for gw, w in self.wishes.items()},
         )
         subject = self.opts.subject("tick", self.id)
         for p in parts:
