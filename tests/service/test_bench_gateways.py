@@ -80,7 +80,7 @@ SHARD_FIELDS = {
     "shards", "characters", "create_seconds", "step_p50_ms", "budget_characters_per_tick",
     "frames", "latency_p50_ms", "latency_p99_ms", "stages_ms", "skipped_ticks", "late_shards",
     "late_parts", "parts_per_tick", "bus_bytes_per_character_tick", "cpu_cores",
-    "emotion_changes", "emotion_p50_ms", "emotion_p99_ms",
+    "emotion_changes", "emotion_p50_ms", "emotion_p99_ms", "bus_rows_per_tick", "selected",
 }  # fmt: skip
 
 
@@ -106,6 +106,9 @@ def test_shards_json(starter_db_file: Path) -> None:
         # 10 emotion changes a second for 2 s went through the gateway meanwhile
         assert 15 <= s["emotion_changes"] <= 21 and 0 < s["emotion_p50_ms"] <= s["emotion_p99_ms"]
         assert len(s["step_p50_ms"]) == s["shards"] and s["budget_characters_per_tick"] > 0
+        # the shards sent only the rows of the 8 characters selected (6 of 6 with one shard)
+        assert s["selected"] == min(8, s["characters"])
+        assert 0.8 * s["selected"] <= s["bus_rows_per_tick"] <= s["selected"] + 1, s
         st = s["stages_ms"]
         assert set(st) == {"shard_ready", "last_part_arrived", "merged", "bus_added"}
         for q in ("p50", "p99"):
@@ -132,6 +135,8 @@ def test_shards_json(starter_db_file: Path) -> None:
         (["--shards", "1", "--emotion-rate", "nan"], "--emotion-rate must be in"),
         (["--shards", "1", "--seconds", "-1"], "--seconds must be in"),
         (["--shards", "1", "--characters", "0"], "--characters must be in"),
+        (["--shards", "1", "--select", "some"], "--select must be 'all' or a count"),
+        (["--shards", "1", "--select", "0"], "--select must be 'all' or a count"),
     ],
 )
 def test_bad_arguments(argv: list[str], said: str, capsys: pytest.CaptureFixture[str]) -> None:

@@ -7,9 +7,10 @@ per shard are created through the gateway, then for ``--seconds``:
 * **budget**: each shard's engine step (median of its last 90 ticks, from its
   heartbeat); characters per tick budget = characters / step x tick period, summed over
   the shards; the 2-shard figure over the 1-shard one is the scaling;
-* **merge latency**: a subscriber on the gateway (``q16``, a selection of 8 characters
-  from every shard: the gateway merges every shard's whole tick before it can send any
-  part of it) records each frame's receipt minus the tick's scheduled time: p50, p99;
+* **merge latency**: a subscriber on the gateway (``q16``, ``--select`` characters spread
+  over every shard, default 8, or ``all``: the shards publish only the rows some gateway
+  selects, and the gateway merges every shard's part of a tick before it sends any of it)
+  records each frame's receipt minus the tick's scheduled time: p50, p99;
   ticks skipped by the shards, late shards and late parts (the gateway's counters);
   and where that time goes, from the gateway's histograms (p50/p99 as the upper bound of
   their bucket): ``shard_ready``, the scheduled time to the publication of the tick's
@@ -19,7 +20,8 @@ per shard are created through the gateway, then for ``--seconds``:
   the slowest merged shard's publication to the merge (what the bus and the merge add to
   the engine's own time); the rest is the fan-out and the subscriber;
 * **bus bytes**: the tick parts' payload bytes the gateway received over the measured
-  seconds, per frame and character, and per second; the 1-minute load at the end.
+  seconds, per frame and character, and per second, and the rows per tick; the 1-minute
+  load at the end.
 
 With ``--gateways 1,2`` it measures subscribers at 60 Hz through 1 and then 2 gateways
 instead (BENCHMARKS.md, "Subscribers at 60 Hz, 1 vs 2 gateways"). For each gateway count
@@ -70,7 +72,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -105,6 +107,9 @@ def register(bs: Any) -> None:
                    help="with --shards: emotion changes per second sent through the gateway "
                    "during the measured window (REST, spread over the characters; default "
                    "0)")  # fmt: skip
+    q.add_argument("--select", default="8",
+                   help="with --shards: what the latency subscriber selects, N characters "
+                   "spread over the shards (default 8) or 'all'")  # fmt: skip
     q.add_argument("--database", default=None, help="database file (default: built-in)")
     q.add_argument("--nats-server", default=None, help="nats-server binary (default: PATH)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
@@ -318,7 +323,7 @@ async def _create(url: str, ids: list[str]) -> list[str]:
     return ids
 
 
-async def _latency(url: str, ids: list[str], seconds: float) -> list[float]:
+async def _latency(url: str, ids: list[str] | Literal["all"], seconds: float) -> list[float]:
     from posecast_client import connect
 
     client = await connect(url)
@@ -371,7 +376,7 @@ async def _emotions(url: str, ids: list[str], seconds: float, rate: float) -> li
 
 
 async def _window(
-    url: str, sel: list[str], ids: list[str], seconds: float, rate: float
+    url: str, sel: list[str] | Literal["all"], ids: list[str], seconds: float, rate: float
 ) -> tuple[list[float], list[float]]:
     """The subscriber's frame latencies and the emotion changes' latencies, at once."""
     lat, took = await asyncio.gather(
@@ -475,7 +480,8 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
         m0 = httpx.get(f"{http}/metrics", timeout=60).text
         hb0 = asyncio.run(_heartbeats(url))
         d = set(made)
-        sel = made[:: max(1, len(made) // 8)][:8]
+        k = 0 if args.select == "all" else min(len(made), int(args.select))
+        sel: list[str] | Literal["all"] = made[:: max(1, len(made) // k)][:k] if k else "all"
         names = ["nats", *(f"s{i + 1}" for i in range(shards)), "gateway"]
         pids = dict(zip(names, (p.p.pid for p in procs), strict=True))
         cpu0, mach0 = {k: _cpu_seconds(v) for k, v in pids.items()}, _machine()
@@ -500,6 +506,15 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
             "cpu_cores": {k: round((cpu1[k] - cpu0[k]) / args.seconds, 3) for k in cpu0},
             "bus_bytes_per_character_tick": round(part_bytes / ticks / max(1, len(d)), 1),
             "bus_mb_per_second": round(part_bytes / args.seconds / 1e6, 2),
+            "bus_rows_per_tick": round(
+                (
+                    _metric(m1, "posecast_cluster_rows_total")
+                    - _metric(m0, "posecast_cluster_rows_total")
+                )
+                / ticks,
+                1,
+            ),
+            "selected": len(d) if sel == "all" else len(sel),
             "characters": len(d),
             "create_seconds": round(create_s, 2),
             "step_p50_ms": {k: round(1e3 * v, 2) for k, v in steps.items() if v},
@@ -827,6 +842,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--seconds must be in (0, 3600], got {args.seconds}")
         if not 0 <= args.emotion_rate <= 10_000:  # (NaN fails too)
             raise ValueError(f"--emotion-rate must be in [0, 10000], got {args.emotion_rate}")
+        if args.select != "all" and not (args.select.isdigit() and int(args.select) >= 1):
+            raise ValueError(f"--select must be 'all' or a count >= 1, got {args.select!r}")
     except ValueError as e:
         print(f"posecast bench cluster: error: {e}", file=sys.stderr)
         return 2

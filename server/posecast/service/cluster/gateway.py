@@ -186,6 +186,10 @@ class Gateway:
         #: reuse one).
         self.told: tuple[bool, bool, Any] | None = None
         self.wish_seq = int(time.time() * 1000)
+        self._wants: tuple[tuple[Any, ...] | None, tuple[bool, bool, Any]] = (
+            None,
+            (False, False, "all"),
+        )
         #: Characters whose frames cross-fade from the shard they left (rebalancing):
         #: id -> [that shard, its table index there, frames faded so far].
         self.fading: dict[str, list[Any]] = {}
@@ -385,14 +389,16 @@ class Gateway:
         the face channel, whether one needs float rotations (f32 or pca frames, world
         positions) that the gateway otherwise decodes from the bus's q16 words, and the
         characters they select (:func:`.bus.interest_of`)."""
+        specs = tuple(self.st.fanout.groups) if self.st is not None else ()
+        if specs == self._wants[0]:  # (asked every tick: the same groups, the same wishes)
+            return self._wants[1]
         face = f32 = False
-        selections = []
-        if self.st is not None:
-            for spec in self.st.fanout.groups:
-                face = face or "face" in spec.channels
-                f32 = f32 or spec.encoding is not Encoding.Q16 or spec.world_positions
-                selections.append(spec.selection)
-        return face, f32, interest_of(selections)
+        for spec in specs:
+            face = face or "face" in spec.channels
+            f32 = f32 or spec.encoding is not Encoding.Q16 or spec.world_positions
+        wants = (face, f32, interest_of(spec.selection for spec in specs))
+        self._wants = (specs, wants)
+        return wants
 
     def _tell(self, wants: tuple[bool, bool, Any]) -> None:
         if wants != self.told:
