@@ -261,6 +261,39 @@ def test_fanout_encodes_once_per_group_and_patches_subscription_numbers(sim_fact
     assert decode_frame(f0).num_characters == 5
 
 
+def test_fanout_holds_a_new_group_until_its_wish_is_covered(sim_factory: Any) -> None:
+    """A cluster gateway's hold: a group waits for the tick whose shards applied its wish
+    number, then has every frame (held never again); without ``covered`` (one process)
+    nothing is held; ``on_change`` is called when a subscription begins or ends."""
+
+    async def run() -> tuple[list[int], int]:
+        host = EngineHost(sim_factory())
+        host.add_character(_spec("c0"))
+        host.step(10.0)
+        m = Metrics()
+        fan = Fanout(m, None, 5.0, 4, lambda c, code, msg: None)
+        changed: list[int] = []
+        fan.on_change = lambda: changed.append(len(fan.groups))
+        peer = _Peer()
+        conn = fan.connect(Outbox(peer))
+        conn.outbox.start()
+        fan.subscribe(conn, Subscribe())
+        (group,) = fan.groups.values()
+        group.hold = 5
+        got = []
+        for t, covered in enumerate((4, 5, -1, None)):
+            out = host.step(10.0 + t)
+            before = m.frames_encoded.get()
+            fan.publish(out, covered)
+            got.append(int(m.frames_encoded.get() - before))
+        fan.unsubscribe(conn, None)
+        await conn.outbox.stop()
+        return got, len(changed)
+
+    got, changes = asyncio.run(run())
+    assert got == [0, 1, 1, 1] and changes == 2
+
+
 def test_outbox_one_slot_and_stall_detection() -> None:
     async def run() -> dict[str, Any]:
         peer = _Peer()

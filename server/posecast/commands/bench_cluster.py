@@ -2,7 +2,10 @@
 
 For 1 and then 2 engine shard processes (each a fresh nats-server with JetStream on a
 temporary store, the shards, one gateway, all on loopback): ``--characters`` characters
-per shard are created through the gateway, then for ``--seconds``:
+per shard are created through the gateway, then (``SETTLE_SECONDS`` later: each process
+has made its last garbage-collector freeze of the new crowd, ``service.memory``, a
+stall of tens of ms that comes once after every 1,000 characters created) for
+``--seconds``:
 
 * **budget**: each shard's engine step (median of its last 90 ticks, from its
   heartbeat); characters per tick budget = characters / step x tick period, summed over
@@ -76,6 +79,10 @@ from typing import Any, Literal
 
 import numpy as np
 
+from posecast.service.memory import CHECK_SECONDS
+
+#: Seconds between the last create and the measured window (see ``_setup``).
+SETTLE_SECONDS = CHECK_SECONDS + 3.0
 #: The flags of a gateway (after ``serve --nats URL``): any free HTTP port, no broadcast port.
 GATEWAY = ["--role", "gateway", "--port", "0", "--stream-port", "-1", "--log-level", "warning"]
 
@@ -107,6 +114,9 @@ def register(bs: Any) -> None:
                    help="with --shards: emotion changes per second sent through the gateway "
                    "during the measured window (REST, spread over the characters; default "
                    "0)")  # fmt: skip
+    q.add_argument("--snapshot-seconds", type=float, default=5.0,
+                   help="with --shards: the shards' seconds between engine snapshots "
+                   "(default 5, the server's; 0: none while measured)")  # fmt: skip
     q.add_argument("--select", default="8",
                    help="with --shards: what the latency subscriber selects, N characters "
                    "spread over the shards (default 8) or 'all'")  # fmt: skip
@@ -456,7 +466,15 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
         for i in range(shards):
             procs.append(
                 _Proc(
-                    [*cmd, "--role", "engine", "--shard-id", f"s{i + 1}"],
+                    [
+                        *cmd,
+                        "--role",
+                        "engine",
+                        "--shard-id",
+                        f"s{i + 1}",
+                        "--snapshot-seconds",
+                        f"{args.snapshot_seconds:g}",
+                    ],
                     root / f"s{shards}-{i + 1}.log",
                 )
             )
@@ -476,7 +494,10 @@ def _setup(shards: int, args: argparse.Namespace, binary: str, root: Path) -> di
         t0 = time.perf_counter()
         made = asyncio.run(_create(http, [f"b{i}" for i in range(args.characters * shards)]))
         create_s = time.perf_counter() - t0
-        time.sleep(3.0)  # the steps settle (every character entered, caches warm)
+        # the steps settle (every character entered, caches warm), and each process has
+        # made its last freeze of the new crowd (service.memory: one full collection, tens
+        # of ms, within CHECK_SECONDS of the change) before the window
+        time.sleep(SETTLE_SECONDS)
         m0 = httpx.get(f"{http}/metrics", timeout=60).text
         hb0 = asyncio.run(_heartbeats(url))
         d = set(made)
@@ -842,6 +863,9 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--seconds must be in (0, 3600], got {args.seconds}")
         if not 0 <= args.emotion_rate <= 10_000:  # (NaN fails too)
             raise ValueError(f"--emotion-rate must be in [0, 10000], got {args.emotion_rate}")
+        if not 0 <= args.snapshot_seconds <= 3600:  # (NaN fails too)
+            raise ValueError(f"--snapshot-seconds must be in [0, 3600], got "
+                             f"{args.snapshot_seconds}")  # fmt: skip
         if args.select != "all" and not (args.select.isdigit() and int(args.select) >= 1):
             raise ValueError(f"--select must be 'all' or a count >= 1, got {args.select!r}")
     except ValueError as e:

@@ -59,6 +59,8 @@ log = logging.getLogger("posecast.fanout")
 
 #: Byte offset of the uint16 subscription number in the frame header (its last field).
 SUBSCRIPTION_OFFSET = HEADER_SIZE - 2
+#: ``Group.hold`` of a group that has had its first frame.
+RELEASED = -(1 << 62)
 #: Table deltas kept for connections that fall behind.
 TABLE_HISTORY = 512
 
@@ -257,7 +259,7 @@ class Group:
     ids_version: int = -1
     id_indices: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     #: A cluster gateway's wish number that must be in place before this group's first
-    #: frame (None: not held; see :meth:`Fanout.publish`).
+    #: frame (None: not set; ``RELEASED`` once it had one; see :meth:`Fanout.publish`).
     hold: int | None = None
 
 
@@ -455,8 +457,11 @@ class Fanout:
             spec = group.spec
             if out.tick % spec.rate_divisor:
                 continue
-            if covered is not None and group.hold is not None and group.hold > covered:
-                continue
+            if covered is not None and group.hold is not None:
+                if group.hold > covered:
+                    continue
+                group.hold = RELEASED  # (never held again: a shard that forgot this
+                # gateway's wish meanwhile sends what the others want, as a late one would)
             sel = spec.selection
             rows: NDArray[np.int64] | slice
             if sel == "all":

@@ -416,6 +416,10 @@ class Gateway:
             return
         wants = self.wants()
         if wants != self.told:
+            try:
+                asyncio.get_running_loop()
+            except RuntimeError:  # (the loop is gone: the gateway is stopping)
+                return
             self._tell(wants)
         for group in self.st.fanout.groups.values():
             if group.hold is None:
