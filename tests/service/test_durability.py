@@ -18,7 +18,7 @@ from conftest import RunningServer
 from posecast.engine.gesture.realizer import Realizer
 from posecast.engine.simulation import Simulation
 from posecast.formats.database import open_database
-from posecast.service.durable import SNAPSHOT_BLOB, decode_snapshot
+from posecast.service.durable import SNAPSHOT_BLOB, decode_snapshot, encode_snapshot
 from posecast_client import connect
 
 PRESETS = ["default", "calm", "restless", "fidgety", "stoic"]
@@ -332,3 +332,34 @@ def test_a_damaged_snapshot_costs_the_motion_only(serve: Any, tmp_path: Path) ->
     assert h["status"] == "ok" and h["state"]["restored_from_tick"] is None
     assert "engine snapshot cannot be used" in b.log()
     b.stop()
+
+
+def test_snapshot_blob_round_trip_old_format_and_damage() -> None:
+    """Every kind of array a snapshot holds comes back equal, writable and aligned; an
+    older ``.npz`` snapshot still reads; a cut or forged blob is a ValueError."""
+    import io
+
+    arrays = {
+        "f": np.arange(12, dtype=np.float32).reshape(3, 4),
+        "i": np.array(7, np.int64),
+        "b": np.array([True, False, True]),
+        "u": np.array(["a", "bcd", ""], dtype=str),
+        "e": np.zeros((0, 25), np.float64),
+        "s": np.arange(10, dtype=np.int16)[::2],  # not contiguous
+    }
+    blob = encode_snapshot(arrays)
+    back = decode_snapshot(blob)
+    assert list(back) == list(arrays)
+    for k, v in arrays.items():
+        assert back[k].dtype == v.dtype and back[k].shape == v.shape, k
+        assert np.array_equal(back[k], v) and back[k].flags.writeable, k
+        assert back[k].ctypes.data % back[k].dtype.alignment == 0, k
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    old = decode_snapshot(buf.getvalue())
+    assert all(np.array_equal(old[k], v) for k, v in arrays.items())
+    for bad in (blob[:-3], blob[:12], blob[:14] + b"{" + blob[15:]):
+        with pytest.raises(ValueError):
+            decode_snapshot(bad)
+    with pytest.raises(ValueError, match="Python objects"):
+        encode_snapshot({"o": np.array([{}], dtype=object)})

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import io
+import json
 import logging
 import time
 import uuid
@@ -116,15 +117,59 @@ def spec_of(d: dict[str, Any]) -> CharacterSpec:
     )
 
 
+#: The first bytes of an engine snapshot (then a little-endian u64 header length, the
+#: JSON header ``[[name, dtype, shape, offset, nbytes], ...]`` and the arrays' raw bytes,
+#: each at an offset from the end of the header that is a multiple of 16).
+SNAPSHOT_MAGIC = b"\x93PCSNAP1"
+
+
 def encode_snapshot(arrays: dict[str, Any]) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
+    """The arrays (numeric, bool or fixed-width text; no objects) as one blob: their raw
+    bytes after a JSON header. It replaced ``np.savez`` (a zip with a CRC per array: 33
+    ms of CPU for a 5,000-character crowd's 16 MB, against about 5 ms)."""
+    header = []
+    chunks: list[Any] = []
+    offset = 0
+    for name, value in arrays.items():
+        a = np.asarray(value)
+        a = a if a.flags.c_contiguous else a.copy()  # (ascontiguousarray makes 0-d 1-d)
+        if a.dtype.hasobject:
+            raise ValueError(f"snapshot array {name!r} holds Python objects")
+        pad = -offset % 16
+        if pad:
+            chunks.append(bytes(pad))
+            offset += pad
+        header.append([name, a.dtype.str, list(a.shape), offset, a.nbytes])
+        chunks.append(a.reshape(-1).view(np.uint8).data if a.size else b"")
+        offset += a.nbytes
+    head = json.dumps(header).encode()
+    return b"".join([SNAPSHOT_MAGIC, len(head).to_bytes(8, "little"), head, *chunks])
 
 
 def decode_snapshot(data: bytes) -> dict[str, Any]:
-    with np.load(io.BytesIO(data), allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    """The arrays of :func:`encode_snapshot` (copies, writable), or of an older ``.npz``
+    snapshot; ValueError if ``data`` is neither (or is cut short)."""
+    if not data.startswith(SNAPSHOT_MAGIC):
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    start = len(SNAPSHOT_MAGIC) + 8
+    n = int.from_bytes(data[len(SNAPSHOT_MAGIC) : start], "little")
+    try:
+        header = json.loads(data[start : start + n])
+    except ValueError as e:
+        raise ValueError(f"a snapshot whose header is not JSON: {e}") from None
+    base = start + n
+    out: dict[str, Any] = {}
+    for name, dtype, shape, offset, nbytes in header:
+        dt = np.dtype(dtype)
+        if dt.hasobject or offset < 0 or base + offset + nbytes > len(data):
+            raise ValueError(f"snapshot array {name!r} is cut short or not an array")
+        count = int(np.prod(shape)) if shape else 1
+        if count * dt.itemsize != nbytes:
+            raise ValueError(f"snapshot array {name!r}: {nbytes} bytes for shape {shape}")
+        a = np.frombuffer(data, dt, count, base + offset) if count else np.zeros(0, dt)
+        out[str(name)] = a.reshape(shape).copy()
+    return out
 
 
 class Durability:

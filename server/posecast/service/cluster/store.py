@@ -38,6 +38,8 @@ T = TypeVar("T")
 
 log = logging.getLogger("posecast.cluster.store")
 
+#: A blob's chunks, as a fraction of the server's payload limit (headroom for headers).
+BLOB_CHUNK_FRACTION = 0.9
 #: Seconds one store call waits for NATS before it fails.
 CALL_TIMEOUT = 10.0
 #: Record writes in flight at once (different keys).
@@ -289,7 +291,18 @@ class NatsStore:
 
     # ------------------------------------------------------------------ blobs
     def put_blob(self, name: str, data: bytes) -> None:
-        self._call(self._blobs.put(f"{self.shard}/{name}", data))
+        """Store blob ``name`` of this shard, in chunks of ``BLOB_CHUNK_FRACTION`` of the
+        server's payload limit (nats-py's default 128 KiB made a 16 MB snapshot 128
+        acknowledged publishes, 99 ms of this thread's time; 18 chunks of ~0.9 MB take a
+        fraction of that: BENCHMARKS.md)."""
+        self._call(self._put_blob(f"{self.shard}/{name}", data))
+
+    async def _put_blob(self, name: str, data: bytes) -> None:
+        import nats.js.api as api
+
+        chunk = max(128 * 1024, int(self._nc.max_payload * BLOB_CHUNK_FRACTION))
+        meta = api.ObjectMeta(name=name, options=api.ObjectMetaOptions(max_chunk_size=chunk))
+        await self._blobs.put(name, data, meta=meta)
 
     def get_blob(self, name: str, shard: str | None = None) -> bytes | None:
         """Blob ``name`` of this shard, or of shard ``shard`` (a stopped one's snapshot)."""
