@@ -7,7 +7,8 @@ a finished take as a blob) and the BML blocks accepted but not yet ended.
 
 **An engine snapshot every** ``snapshot_seconds`` (``Simulation.snapshot``: every motion
 program, generator state and cache, the tick), taken in the tick's thread between two
-steps and written by a worker thread as one blob (numpy ``.npz``).
+steps and written by a worker thread as one blob (:func:`encode_snapshot`: the raw arrays
+after a JSON header; older ``.npz`` snapshots still read).
 
 **On start** (:meth:`Durability.restore`): the snapshot's engine state is restored (the
 crowd resumes where it was), then reconciled with the records, which are newer: a
@@ -73,7 +74,8 @@ class ServiceState(Protocol):
 
 log = logging.getLogger("posecast.durable")
 
-#: Blob of the engine snapshot.
+#: Blob of the engine snapshot (its name kept from the ``.npz`` format, so that a state
+#: store written before reads on).
 SNAPSHOT_BLOB = "engine/snapshot.npz"
 #: Longest a shutdown waits for interrupted gestures to fade out, seconds.
 DRAIN_SECONDS = 2.0
