@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from posecast.service.cluster.bus import (
     BusOptions,
@@ -611,3 +613,70 @@ def test_a_new_subscription_waits_for_the_shards_to_apply_its_interest() -> None
     calls, hold = asyncio.run(run())
     # tick 30: s1 had not applied it (held); 31: s1 had, s2 sends every row; 32: both had
     assert calls[0] < hold and calls[1] >= hold and calls[2] >= hold, (calls, hold)
+
+
+_ANY = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats() | st.text(max_size=6),
+    lambda inner: (
+        st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=5), inner, max_size=4)
+    ),
+    max_leaves=24,
+)
+_AREA = st.lists(st.sampled_from(["r", "b", "x"]) | st.floats() | st.integers(-9, 9), max_size=6)
+_SEL = st.sampled_from(["all", "some"]) | _ANY | st.fixed_dictionaries(
+    {"ids": st.lists(st.text(max_size=4) | st.integers(), max_size=4),
+     "areas": st.lists(_AREA, max_size=4)})  # fmt: skip
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(max_size=6) | st.integers(), st.booleans(), _ANY, _SEL, st.floats() | _ANY)
+def test_a_wish_from_the_bus_fuzzed(gw: Any, face: bool, f32: Any, sel: Any, n: Any) -> None:
+    """Whatever a wish on ``P.want`` holds, the shard keeps it whole or drops it with a
+    warning, and the rows it then sends are a mask (or all) without an exception."""
+    sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")
+    index = {"a": 0, "b": 1}
+    sh.st = SimpleNamespace(  # type: ignore[assignment]
+        host=SimpleNamespace(index_of=index.get, table_version=1)
+    )
+    msg = {"gw": gw, "face": face, "f32": f32, "sel": sel, "n": n}
+    try:
+        data = json.dumps(msg, allow_nan=True).encode()
+    except (TypeError, ValueError):
+        return
+    asyncio.run(sh._on_want(_Msg(data)))
+    sh.wants()
+    out = SimpleNamespace(
+        indices=np.array([0, 1, 2], np.int64),
+        root_pos=np.zeros((3, 3), np.float32),
+    )
+    mask = sh.rows_wanted(out)
+    assert mask is None or (mask.dtype == np.bool_ and mask.shape == (3,))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.dictionaries(
+        st.sampled_from(["s", "g", "t", "ts", "p", "np", "v", "d", "w", "st", "pt", "a", "x"]),
+        st.floats() | _ANY,
+        max_size=13,
+    ),
+    st.lists(st.tuples(st.integers(0, 4000), st.integers(0, 255)), max_size=4),
+)
+def test_tick_part_decoder_fuzzed(fields: dict[str, Any], flips: list[tuple[int, int]]) -> None:
+    """A forged or damaged tick part decodes or is a ValueError (the gateway logs and drops
+    it), never another exception."""
+    import msgpack
+
+    good = encode_parts("s1", "g", 7, 1.25, 3, None, _arrays(3), 0.002, 1 << 20, echo={"g": 1})[0]
+    m = msgpack.unpackb(good, raw=False)
+    m.update(fields)
+    try:
+        blob = bytearray(msgpack.packb(m, use_bin_type=True))
+    except OverflowError:  # (an integer msgpack cannot carry: no such message exists)
+        return
+    for at, value in flips:
+        blob[at % len(blob)] = value
+    try:
+        decode_part(bytes(blob))
+    except ValueError:
+        pass

@@ -14,6 +14,8 @@ import httpx
 import numpy as np
 import pytest
 from conftest import RunningServer
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from posecast.engine.gesture.realizer import Realizer
 from posecast.engine.simulation import Simulation
@@ -363,3 +365,50 @@ def test_snapshot_blob_round_trip_old_format_and_damage() -> None:
             decode_snapshot(bad)
     with pytest.raises(ValueError, match="Python objects"):
         encode_snapshot({"o": np.array([{}], dtype=object)})
+
+
+def _snapshot_blob() -> bytes:
+    return encode_snapshot({"f": np.arange(6, dtype=np.float32).reshape(2, 3),
+                            "u": np.array(["ab", "c"]), "t": np.array(3, np.int64)})  # fmt: skip
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(st.tuples(st.integers(0, 400), st.integers(0, 255)), max_size=6),
+    st.integers(0, 400),
+)
+def test_snapshot_decoder_fuzzed_bytes(flips: list[tuple[int, int]], cut: int) -> None:
+    """A damaged snapshot blob (bytes changed, cut short) decodes or is a ValueError."""
+    blob = bytearray(_snapshot_blob())
+    for at, value in flips:
+        blob[at % len(blob)] = value
+    try:
+        decode_snapshot(bytes(blob[: len(blob) - cut % len(blob)]))
+    except ValueError:
+        pass
+
+
+_JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats() | st.text(max_size=8),
+    lambda inner: (
+        st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=5), inner, max_size=4)
+    ),
+    max_leaves=20,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.text(max_size=6), st.text(max_size=12), _JSON, _JSON, _JSON),
+                max_size=4))  # fmt: skip
+def test_snapshot_decoder_fuzzed_headers(entries: list[tuple[Any, ...]]) -> None:
+    """Forged headers ([name, dtype, shape, offset, nbytes] of any JSON) are a ValueError,
+    never another exception or a read outside the blob."""
+    from posecast.service.durable import SNAPSHOT_MAGIC
+
+    head = json.dumps([list(e) for e in entries]).encode()
+    blob = SNAPSHOT_MAGIC + len(head).to_bytes(8, "little") + head + bytes(64)
+    try:
+        out = decode_snapshot(blob)
+    except ValueError:
+        return
+    assert all(a.nbytes <= 64 for a in out.values())

@@ -31,6 +31,7 @@ import asyncio
 import io
 import json
 import logging
+import math
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -161,13 +162,20 @@ def decode_snapshot(data: bytes) -> dict[str, Any]:
     except ValueError as e:
         raise ValueError(f"a snapshot whose header is not JSON: {e}") from None
     base = start + n
+    if not isinstance(header, list) or n > len(data) - start:
+        raise ValueError("a snapshot cut short in its header")
     out: dict[str, Any] = {}
-    for name, dtype, shape, offset, nbytes in header:
-        dt = np.dtype(dtype)
-        if dt.hasobject or offset < 0 or base + offset + nbytes > len(data):
+    for entry in header:
+        try:
+            name, dtype, shape, offset, nbytes = entry
+            dt = np.dtype(str(dtype))
+            ok = all(type(v) is int and v >= 0 for v in (*shape, offset, nbytes))
+        except (TypeError, ValueError):
+            raise ValueError(f"not a snapshot array: {str(entry)[:80]}") from None
+        if not ok or dt.hasobject or base + offset + nbytes > len(data):
             raise ValueError(f"snapshot array {name!r} is cut short or not an array")
-        count = int(np.prod(shape)) if shape else 1
-        if count * dt.itemsize != nbytes:
+        count = math.prod(shape)
+        if count * dt.itemsize != nbytes or (count and not dt.itemsize):
             raise ValueError(f"snapshot array {name!r}: {nbytes} bytes for shape {shape}")
         a = np.frombuffer(data, dt, count, base + offset) if count else np.zeros(0, dt)
         out[str(name)] = a.reshape(shape).copy()

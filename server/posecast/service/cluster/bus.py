@@ -480,7 +480,9 @@ def _echo(w: Any) -> dict[str, int] | None:
         return None
     if not isinstance(w, dict):
         raise ValueError("a part's interest echo must be a map")
-    return {str(k): int(v) for k, v in w.items()}
+    if not all(type(v) is int for v in w.values()):
+        raise ValueError("a part's interest echo maps gateways to integers")
+    return {str(k): v for k, v in w.items()}
 
 
 def decode_part(data: bytes) -> Part:
@@ -507,7 +509,8 @@ def decode_part(data: bytes) -> Part:
             float(m["pt"]),
             _echo(m.get("w")),
         )
-    except (KeyError, TypeError, ValueError, msgpack.UnpackException) as e:
+    except (KeyError, TypeError, ValueError, AttributeError, OverflowError,
+            msgpack.UnpackException) as e:  # fmt: skip
         raise ValueError(f"not a tick part: {e}") from None
 
 

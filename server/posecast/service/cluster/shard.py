@@ -422,10 +422,14 @@ class Shard:
     async def _on_want(self, msg: Any) -> None:
         try:
             d = loads(msg.data)
-            gw, face, f32 = str(d["gw"]), bool(d["face"]), bool(d["f32"])
+            gw, face, f32 = d["gw"], d["face"], d["f32"]
             # (a gateway of a version without interest wants every row)
             sel = check_interest(d.get("sel", "all"))
-            seq = int(d.get("n", 0))
+            seq = d.get("n", 0)
+            if not (isinstance(gw, str) and type(face) is bool and type(f32) is bool):
+                raise ValueError("gw must be a string, face and f32 booleans")
+            if type(seq) is not int:
+                raise ValueError("n must be an integer")
         except (ValueError, KeyError, TypeError, IndexError) as e:
             log.warning("shard %s: a wish that is not one: %s", self.id, e)
             return
