@@ -1116,7 +1116,13 @@ class Gateway:
         if self.st is not None and session not in set(self.st.sessions):
             del self.sessions[sid]  # closed
             return
-        session.send(msg.data if session.fmt == "msgpack" else msg.data.decode())
+        if session.fmt == "msgpack":
+            session.send(msg.data)
+            return
+        try:
+            session.send(msg.data.decode())
+        except UnicodeDecodeError as e:  # (a shard sends JSON text: never seen)
+            log.warning("gateway %s: a reply for session %s that is not UTF-8: %s", self.id, sid, e)
 
     # ------------------------------------------------------------------ health
     def health(self) -> dict[str, Any]:
