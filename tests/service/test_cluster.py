@@ -359,10 +359,10 @@ def test_selection_across_shards(cluster: Cluster) -> None:
     assert {d[c] for c in inbox} == {"s1", "s2"}
 
 
-def _rows_per_tick(url: str, seconds: float = 1.5) -> dict[str, float]:
-    """Rows per tick part that this gateway received from each shard over ``seconds``."""
+def _rows_per_tick(urls: list[str], seconds: float = 1.5) -> list[dict[str, float]]:
+    """Rows per tick part that each gateway received from each shard over ``seconds``."""
 
-    def counts() -> dict[str, tuple[float, float]]:
+    def counts(url: str) -> dict[str, tuple[float, float]]:
         text = httpx.get(f"{url}/metrics", headers=H, timeout=10).text
         v = {x.rsplit(" ", 1)[0]: float(x.rsplit(" ", 1)[1])
              for x in text.splitlines() if x.startswith("posecast_cluster_")}  # fmt: skip
@@ -370,22 +370,24 @@ def _rows_per_tick(url: str, seconds: float = 1.5) -> dict[str, float]:
                     v.get(f'posecast_cluster_parts_total{{shard="{s}"}}', 0.0))
                 for s in ("s1", "s2")}  # fmt: skip
 
-    a = counts()
+    a = [counts(u) for u in urls]
     time.sleep(seconds)
-    b = counts()
-    return {s: (b[s][0] - a[s][0]) / max(1.0, b[s][1] - a[s][1]) for s in a}
+    b = [counts(u) for u in urls]
+    return [{s: (y[s][0] - x[s][0]) / max(1.0, y[s][1] - x[s][1]) for s in x}
+            for x, y in zip(a, b, strict=True)]  # fmt: skip
 
 
 def test_shards_publish_only_the_rows_gateways_select(cluster: Cluster) -> None:
-    """Interest: with no subscriber anywhere the shards' parts carry no rows; with one
-    subscriber of one character (on the other gateway), one row of that shard; with one of
-    all, every row. A new subscription's first frame already has what it selected."""
+    """Interest: each gateway receives from each shard the rows its own subscribers select:
+    none without a subscriber, one row of that shard for a subscriber of one character,
+    every row for one of all; the other gateway meanwhile none. A new subscription's first
+    frame already has what it selected."""
     g1, g2 = cluster.urls
     d = _directory(cluster)
     a = next(c for c in sorted(d) if d[c] == "s1")
     on = {s: sum(1 for v in d.values() if v == s) for s in ("s1", "s2")}
 
-    async def while_subscribed(**sub: Any) -> tuple[dict[str, float], list[Any]]:
+    async def while_subscribed(**sub: Any) -> tuple[list[dict[str, float]], list[Any]]:
         client = await connect(g1, STREAM)
         frames: list[Any] = []
         try:
@@ -393,18 +395,20 @@ def test_shards_publish_only_the_rows_gateways_select(cluster: Cluster) -> None:
             async for fr in client.frames(timeout=20.0):
                 frames.append(fr)
                 break
-            rows = await asyncio.to_thread(_rows_per_tick, g2)
+            rows = await asyncio.to_thread(_rows_per_tick, [g1, g2])
         finally:
             await client.close()
         return rows, frames
 
     time.sleep(0.5)  # (the last test's subscribers are gone: their gateways said so)
-    idle = _rows_per_tick(g2)
-    one, first = asyncio.run(while_subscribed(characters=[a]))
-    every, first_all = asyncio.run(while_subscribed(characters="all"))
-    assert idle == {"s1": 0.0, "s2": 0.0}, idle
+    idle = _rows_per_tick([g1, g2])
+    (one, other_one), first = asyncio.run(while_subscribed(characters=[a]))
+    (every, other_all), first_all = asyncio.run(while_subscribed(characters="all"))
+    none = {"s1": 0.0, "s2": 0.0}
+    assert idle == [none, none], idle
     assert one == {"s1": 1.0, "s2": 0.0}, one
     assert every["s1"] >= on["s1"] - 0.5 and every["s2"] >= on["s2"] - 0.5, (every, on)
+    assert other_one == none and other_all == none, (other_one, other_all)
     assert first[0].ids == [a]
     # (each shard whose part came in time has all its rows in the first frame)
     by = {s: {c for c in d if d[c] == s} for s in ("s1", "s2")}

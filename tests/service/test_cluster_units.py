@@ -5,6 +5,7 @@ one sequence), fencing of a shard that lost a character, late and incomplete sha
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import time
 from types import SimpleNamespace
@@ -314,7 +315,7 @@ def test_q16_on_the_bus_and_the_rest_only_when_wanted() -> None:
     assert sh.wants() == (True, True)
     asyncio.run(sh._on_want(_Msg(b'{"gw": "g1", "face": false, "f32": false}')))
     assert sh.wants() == (False, True)
-    sh.wishes["g2"] = (sh.wishes["g2"][0] - 10.0, *sh.wishes["g2"][1:])
+    sh.wishes["g2"] = dataclasses.replace(sh.wishes["g2"], at=sh.wishes["g2"].at - 10.0)
     assert sh.wants() == (False, False) and set(sh.wishes) == {"g1", "g3"}
 
 
@@ -556,24 +557,48 @@ def test_interest_what_a_gateway_selects_and_what_a_shard_sends() -> None:
     assert mask.tolist() == [False, True, False, False]
     assert interest_indices([{"ids": ["a"], "areas": []}, "all"], index.get) is None
 
+    # a shard publishes to each gateway what it wants, once per group of gateways alike
     sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")
     sh.st = SimpleNamespace(  # type: ignore[assignment]
         host=SimpleNamespace(index_of=index.get, table_version=1)
     )
-    out = SimpleNamespace(indices=indices, root_pos=root)
-    assert sh.rows_wanted(out) is None  # no gateway has said anything: every row
+    sent: list[tuple[str, bytes]] = []
+    sh.publish = lambda subject, data: sent.append((subject, data))  # type: ignore[method-assign]
+    sh.nc = SimpleNamespace(max_payload=1 << 20)
+    sh.clock = ClusterClock(0.0, 30.0)
+    n = indices.size
+    out = SimpleNamespace(
+        indices=indices, root_pos=root, rotations=_rotations(n),
+        rotations_q16=pack_wxyz(_rotations(n)).reshape(n, J, 3),
+        face_weights=np.zeros((n, 52), np.float32), eyes=np.zeros((n, 2, 2), np.float32),
+        valid=None, timestamp=10.0, table_delta=None, table_version=1, step_seconds=0.005,
+    )  # fmt: skip
+    sh._publish_tick(out)  # type: ignore[arg-type]
+    assert sent == []  # no gateway has said anything: nobody to send to
     for m in (b'{"gw": "g1", "face": false, "f32": false, "sel": {"ids": ["a"], "areas": []},'
               b' "n": 5}',
-              b'{"gw": "g2", "face": false, "f32": false, "sel": {"ids": [], "areas": []}, "n": 1}',
+              b'{"gw": "g2", "face": true, "f32": false, "sel": "all", "n": 1}',
+              b'{"gw": "g3", "face": false, "f32": false, "sel": {"ids": ["a"], "areas": []},'
+              b' "n": 2}',
               b'{"gw": "g1", "face": false, "f32": false, "sel": "all", "n": 4}',  # older: ignored
-              b'{"gw": "g3", "face": false, "f32": false, "sel": {"ids": 5, "areas": []}}',
+              b'{"gw": "g4", "face": false, "f32": false, "sel": {"ids": 5, "areas": []}}',
+              b'{"gw": "g.5", "face": false, "f32": false, "sel": "all"}',  # not a subject token
+              b'{"gw": "g6", "face": false, "f32": true}',  # no "sel": an older gateway
               ):  # fmt: skip
         asyncio.run(sh._on_want(_Msg(m)))
-    assert set(sh.wishes) == {"g1", "g2"}
-    mask = sh.rows_wanted(out)
-    assert mask is not None and mask.tolist() == [True, False, False, False]
-    asyncio.run(sh._on_want(_Msg(b'{"gw": "g4", "face": false, "f32": false}')))  # no "sel"
-    assert sh.rows_wanted(out) is None
+    assert set(sh.wishes) == {"g1", "g2", "g3", "g6"}
+    sh._publish_tick(out)  # type: ignore[arg-type]
+    got = {subject: decode_part(data) for subject, data in sent}
+    assert set(got) == {"posecast.tick.s1.g1", "posecast.tick.s1.g2", "posecast.tick.s1.g3",
+                        "posecast.tick.s1"}  # fmt: skip
+    assert dict(sent)["posecast.tick.s1.g1"] == dict(sent)["posecast.tick.s1.g3"]  # encoded once
+    g1, g2, old = got["posecast.tick.s1.g1"], got["posecast.tick.s1.g2"], got["posecast.tick.s1"]
+    assert g1.arrays["indices"].tolist() == [3] and set(g1.arrays) == {
+        "indices", "root_pos", "rotations_q16"}  # fmt: skip
+    assert g1.echo == {"g1": 5, "g3": 2} and g2.echo == {"g2": 1}
+    assert g2.arrays["indices"].tolist() == indices.tolist() and "face_weights" in g2.arrays
+    assert "rotations" in old.arrays and "face_weights" not in old.arrays
+    assert sh.rows_for(sh.wishes["g2"], out) is None  # type: ignore[arg-type]
 
 
 def test_a_new_subscription_waits_for_the_shards_to_apply_its_interest() -> None:
@@ -649,8 +674,10 @@ def test_a_wish_from_the_bus_fuzzed(gw: Any, face: bool, f32: Any, sel: Any, n: 
         indices=np.array([0, 1, 2], np.int64),
         root_pos=np.zeros((3, 3), np.float32),
     )
-    mask = sh.rows_wanted(out)
-    assert mask is None or (mask.dtype == np.bool_ and mask.shape == (3,))
+    for wish, gws in sh.audiences():
+        assert gws and all(sh.wishes[g] == wish or sh.wishes[g].key == wish.key for g in gws)
+        mask = sh.rows_for(wish, out)  # type: ignore[arg-type]
+        assert mask is None or (mask.dtype == np.bool_ and mask.shape == (3,))
 
 
 @settings(max_examples=300, deadline=None)

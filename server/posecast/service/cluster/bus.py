@@ -5,7 +5,9 @@ shard's tick output (msgpack maps of raw little-endian arrays, split in parts).
 Subjects (``P`` is the prefix, default ``posecast``):
 
 ==============================  ===========================================================
-``P.tick.<shard>``              a shard's tick output, one message per part
+``P.tick.<shard>.<gateway>``    a shard's tick output for one gateway, one message per part
+                                (``P.tick.<shard>``: for gateways of a version without
+                                interest)
 ``P.shard.<shard>.http``        request-reply: an HTTP request for the shard's API
 ``P.shard.<shard>.socket``      a control-socket message (BML, emotion) for the shard
 ``P.shard.<shard>.table``       request-reply: the shard's whole character table
@@ -17,23 +19,24 @@ Subjects (``P`` is the prefix, default ``posecast``):
 
 **Interest.** A gateway's wish also says which characters its subscribers select
 (:func:`interest_of`): ``"all"``, or the union of the ids and the areas (regions, boxes)
-they name. A shard publishes only the rows that some live gateway wants
-(:func:`interest_mask`: an id named, or a root within an area widened by
-``AREA_MARGIN``); every row while some gateway wants all, or when no gateway has told it
-anything. Each wish carries a sequence number that grows with every change; a shard
-echoes every gateway's latest in its tick's part 0, and a gateway holds a new
-subscription's frames until every shard of the tick has echoed the interest that holds it
-(so a subscriber's first frame has all it selected, as from one process).
+they name. A shard publishes to each live gateway (one whose wish is less than
+``DEAD_AFTER`` s old) only the rows it wants (:func:`interest_mask`: an id named, or a
+root within an area widened by ``AREA_MARGIN``), with the face and float rotations only
+if it wants them; gateways that want the same get the same bytes, encoded once. Each
+wish carries a sequence number that grows with every change; a shard echoes the
+gateway's latest in its tick's part 0, and a gateway holds a new subscription's frames
+until every shard of the tick has echoed the wish that holds it (so a subscriber's first
+frame has all it selected, as from one process).
 
 What a tick part carries per character: its shard table index (int64, 8 bytes), root
 position (3 float32, 12), rotations as the protocol's q16 smallest-three words (25 joints x
 3 uint16, 150; ``posecast_protocol.quaternions.pack_wxyz``, the codec of q16 frames) and
-the valid flag (1): 171 bytes. Only while some gateway wants them (``P.want``; a shard
+the valid flag (1): 171 bytes. Only to a gateway that wants them (``P.want``; a shard
 drops a gateway's wish ``DEAD_AFTER`` seconds after its last one): the face (52 float32
 weights, 208 bytes) and eyes (2 x 2 float32, 16), and the engine's float32 rotations (25 x
 4 float32, 400) for f32 and pca frames and world positions, which are then exactly the
-single process's. Until every shard's part of a tick has them (the first few ticks of
-such a subscription), a gateway decodes its float rotations from the q16 words (each
+single process's. When a shard's part of a tick lacks them (a shard that did not know
+the wish yet), a gateway decodes its float rotations from the q16 words (each
 component within 1.5 / (16383 * sqrt 2) = 6.5e-5 of the engine's, up to the sign of the
 whole quaternion: three are rounded to half a step, the largest is recomputed).
 
@@ -90,6 +93,13 @@ def check_prefix(prefix: str) -> str:
     if not _PREFIX_RE.match(prefix):
         raise ValueError(f"--nats-prefix must be 1-32 letters, digits, - or _ (got {prefix!r})")
     return prefix
+
+
+def check_gateway_id(gateway: str) -> str:
+    """A gateway id as it goes in subjects (ValueError if it cannot)."""
+    if not _SHARD_RE.match(gateway):
+        raise ValueError(f"a gateway id must be 1-64 letters, digits, - or _ (got {gateway!r})")
+    return gateway
 
 
 def check_shard_id(shard: str) -> str:

@@ -13,7 +13,8 @@ own simulation. Instead:
   create the shard refuses removes the entry again. Ids left out are ``c<n>`` from a
   counter in ``P-cluster`` (compare-and-swap). ``GET /v1/characters`` is answered from
   the directory.
-* **Merging.** Every shard's tick parts (``P.tick.*``) are collected per cluster tick;
+* **Merging.** Every shard's tick parts for this gateway (``P.tick.*.<gateway>``) are
+  collected per cluster tick;
   a tick is merged when every alive shard's parts are in, or half a tick after its first
   part arrived (the shards missing are counted late: their characters are absent from
   that frame). Ticks merge in order; a part of a tick already merged is dropped
@@ -23,7 +24,7 @@ own simulation. Instead:
   sockets and the broadcast port work across shards as on one process.
 * **Interest.** The gateway tells the shards which characters its subscriptions select
   (``P.want``, :func:`.bus.interest_of`) when that changes and every
-  ``HEARTBEAT_SECONDS``; the shards publish only the rows some gateway wants. A new
+  ``HEARTBEAT_SECONDS``; the shards publish to each gateway only the rows it wants. A new
   subscription's frames wait until every shard of a tick has applied the interest that
   holds it (its echo of this gateway's sequence number in part 0), usually one tick.
 * **Fencing.** A shard's rows count only while the directory names it as the owner of
@@ -367,7 +368,7 @@ class Gateway:
 
     async def _start_watches(self) -> None:
         await self.nc.subscribe(
-            self.opts.subject("tick", "*"),
+            self.opts.subject("tick", "*", self.id),  # (every shard's ticks for this gateway)
             cb=self._on_part,
             pending_msgs_limit=100_000,
             pending_bytes_limit=1 << 30,

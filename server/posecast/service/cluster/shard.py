@@ -11,11 +11,12 @@ realizer, durability) without an HTTP listener; NATS is its only way in and out:
   a :class:`RemoteSession` runs it as the single process's socket does, and its acks,
   errors and BML feedback go to ``P.gw.<gateway>.s.<session>``;
 * ``P.shard.<id>.table`` (request-reply): the shard's whole character table;
-* ``P.tick.<id>``: each tick's output (:func:`.bus.encode_parts`), labelled with the
-  cluster tick (:class:`.ticker.ClusterTicker`): the rows of the characters that some
-  gateway's subscribers select (``P.want``'s interest, :meth:`rows_wanted`), with q16
-  rotation words always, the face, eyes and float32 rotations while some gateway wants
-  them (:meth:`wants`) or, for the floats, on a tick with rows blanked by fault isolation.
+* ``P.tick.<id>.<gateway>``: each tick's output for one gateway (:func:`.bus.encode_parts`),
+  labelled with the cluster tick (:class:`.ticker.ClusterTicker`): the rows of the
+  characters that the gateway's subscribers select (``P.want``'s interest,
+  :meth:`rows_for`), with q16 rotation words always, the face, eyes and float32 rotations
+  when it wants them or, for the floats, on a tick with rows blanked by fault isolation
+  (gateways that want the same get the same bytes, :meth:`audiences`).
 
 Its state store is :class:`.store.NatsStore`: the characters it owns in the directory
 (compare-and-swap), its snapshot in the object store. It heartbeats in ``P-shards``
@@ -81,6 +82,7 @@ from .bus import (
     DEAD_AFTER,
     HEARTBEAT_SECONDS,
     BusOptions,
+    check_gateway_id,
     check_interest,
     dumps,
     encode_parts,
@@ -296,6 +298,22 @@ def decode_state(d: Any) -> dict[str, Any]:
     return out
 
 
+@dataclass(frozen=True)
+class Wish:
+    """A gateway's latest wish (``P.want``): when it came (monotonic seconds), whether its
+    subscriptions take the face channel or need float rotations, its interest
+    (``.bus.interest_of``; None from a gateway of a version without one: every row, on
+    the shared subject ``P.tick.<shard>``), its sequence number, and the interest's key
+    (its JSON)."""
+
+    at: float
+    face: bool
+    f32: bool
+    sel: Any
+    seq: int
+    key: str
+
+
 def rendezvous(char_id: str, shards: list[str]) -> str:
     """The shard of ``shards`` that takes over ``char_id`` (highest hash wins: when a
     shard leaves, only its characters move)."""
@@ -351,12 +369,10 @@ class Shard:
         self._claiming: set[str] = set()
         #: The engine step of the last 90 ticks, seconds (the heartbeat reports the median).
         self.steps: deque[float] = deque(maxlen=90)
-        #: What the gateways want: gateway id -> (monotonic time of the wish, face
-        #: channel, float rotations, interest, its sequence number); see ``.bus``.
-        self.wishes: dict[str, tuple[float, bool, bool, Any, int]] = {}
-        #: The table indices the wishes name by id (None: all), and what they were for.
-        self._interest_ids: NDArray[np.int64] | None = None
-        self._interest_key: Any = None
+        #: What the gateways want (``.bus``): gateway id -> its latest wish.
+        self.wishes: dict[str, Wish] = {}
+        #: Per interest (its key): the table version and the table indices it names by id.
+        self._interest_ids: dict[str, tuple[int, NDArray[np.int64] | None]] = {}
         #: Characters being handed over (inputs refused meanwhile), and those handed
         #: over whose directory entry names the new owner: id -> that shard.
         self.moving: set[str] = set()
@@ -395,50 +411,60 @@ class Shard:
         one of its subscriptions takes the face channel, or needs float rotations (the
         wishes of gateways silent for longer are forgotten)."""
         now = time.monotonic()
-        face = f32 = False
-        for gw, (t, fa, fl, _, _) in list(self.wishes.items()):
-            if now - t > DEAD_AFTER:
+        for gw, w in list(self.wishes.items()):
+            if now - w.at > DEAD_AFTER:
                 del self.wishes[gw]
-            else:
-                face, f32 = face or fa, f32 or fl
-        return face, f32
+        ws = self.wishes.values()
+        return any(w.face for w in ws), any(w.f32 for w in ws)
 
-    def rows_wanted(self, out: TickOutput) -> NDArray[np.bool_] | None:
-        """The rows of ``out`` that some live gateway wants (call after :meth:`wants`),
-        or None for all: some gateway wants all, or none has told its interest. The ids'
-        table indices are looked up again only when the wishes or the table change."""
+    def audiences(self) -> list[tuple[Wish, list[str]]]:
+        """The live gateways grouped by what they want (face, float, interest): one wish of
+        each group and the group's gateway ids (call after :meth:`wants`)."""
+        groups: dict[tuple[bool, bool, str], tuple[Wish, list[str]]] = {}
+        for gw, w in self.wishes.items():
+            groups.setdefault((w.face, w.f32, w.key), (w, []))[1].append(gw)
+        return list(groups.values())
+
+    def rows_for(self, wish: Wish, out: TickOutput) -> NDArray[np.bool_] | None:
+        """The rows of ``out`` that ``wish``'s interest selects, or None for all. The ids'
+        table indices are looked up again only when the table changes."""
         host = self.st.host if self.st is not None else None
-        if not self.wishes or host is None:
+        if wish.sel == "all" or host is None:
             return None
-        interests = [w[3] for w in self.wishes.values()]
-        key = (host.table_version, tuple(w[4] for w in self.wishes.values()), tuple(self.wishes))
-        if key != self._interest_key:
-            self._interest_ids = interest_indices(interests, host.index_of)
-            self._interest_key = key
-        if self._interest_ids is None:
+        have = self._interest_ids.get(wish.key)
+        if have is None or have[0] != host.table_version:
+            have = (host.table_version, interest_indices([wish.sel], host.index_of))
+            self._interest_ids[wish.key] = have
+        if have[1] is None:
             return None
-        return interest_mask(interests, out.indices, out.root_pos, self._interest_ids)
+        return interest_mask([wish.sel], out.indices, out.root_pos, have[1])
 
     async def _on_want(self, msg: Any) -> None:
         try:
             d = loads(msg.data)
             gw, face, f32 = d["gw"], d["face"], d["f32"]
-            # (a gateway of a version without interest wants every row)
-            sel = check_interest(d.get("sel", "all"))
+            # (a gateway of a version without interest wants every row, on P.tick.<shard>)
+            sel = check_interest(d["sel"]) if "sel" in d else None
             seq = d.get("n", 0)
             if not (isinstance(gw, str) and type(face) is bool and type(f32) is bool):
                 raise ValueError("gw must be a string, face and f32 booleans")
             if type(seq) is not int:
                 raise ValueError("n must be an integer")
+            check_gateway_id(gw)
         except (ValueError, KeyError, TypeError, IndexError) as e:
             log.warning("shard %s: a wish that is not one: %s", self.id, e)
             return
         had = self.wishes.get(gw)
-        if had is not None and seq < had[4]:
+        if had is not None and seq < had.seq:
             return  # an older wish that came late
-        self.wishes[gw] = (time.monotonic(), face, f32, sel, seq)
+        key = "legacy" if sel is None else json.dumps(sel, sort_keys=True)
+        self.wishes[gw] = Wish(time.monotonic(), face, f32, sel, seq, key)
 
     def _publish_tick(self, out: TickOutput) -> None:
+        """Publish this tick to every gateway that wants it (``P.tick.<id>.<gateway>``),
+        each group of gateways that want the same encoded once: its rows, with the face
+        and float rotations when it wants them (floats also on a tick with rows blanked
+        by fault isolation: q16 frames are then packed from them)."""
         self.steps.append(out.step_seconds)
         tick = tick_of(self.clock, out.timestamp)
         self.last_tick = tick
@@ -454,36 +480,45 @@ class Shard:
         words = out.rotations_q16
         if words is None:  # (the engine's backend did not pack them)
             words = pack_wxyz(out.rotations).reshape(*out.rotations.shape[:2], 3)
-        face, f32 = self.wants()
-        # rows blanked by fault isolation: q16 frames are then packed from the floats
-        f32 = f32 or (out.valid is not None and not bool(out.valid.all()))
-        arrays: dict[str, NDArray[Any] | None] = {
-            "indices": out.indices,
-            "root_pos": out.root_pos,
-            "rotations_q16": words,
-            "rotations": out.rotations if f32 else None,
-            "face_weights": out.face_weights if face else None,
-            "eyes": out.eyes if face else None,
-            "valid": out.valid,
-        }
-        rows = self.rows_wanted(out)
-        if rows is not None:
-            arrays = {k: None if a is None else a[rows] for k, a in arrays.items()}
-        parts = encode_parts(
-            self.id,
-            self.gen,
-            tick,
-            out.timestamp,
-            out.table_version,
-            delta,
-            arrays,
-            out.step_seconds,
-            self.nc.max_payload,
-            echo={gw: w[4] for gw, w in self.wishes.items()},
-        )
-        subject = self.opts.subject("tick", self.id)
-        for p in parts:
-            self.publish(subject, p)
+        self.wants()
+        blanked = out.valid is not None and not bool(out.valid.all())
+        used: set[str] = set()
+        for wish, gws in self.audiences():
+            f32 = wish.f32 or blanked
+            arrays: dict[str, NDArray[Any] | None] = {
+                "indices": out.indices,
+                "root_pos": out.root_pos,
+                "rotations_q16": words,
+                "rotations": out.rotations if f32 else None,
+                "face_weights": out.face_weights if wish.face else None,
+                "eyes": out.eyes if wish.face else None,
+                "valid": out.valid,
+            }
+            used.add(wish.key)
+            rows = None if wish.sel is None else self.rows_for(wish, out)
+            if rows is not None:
+                arrays = {k: None if a is None else a[rows] for k, a in arrays.items()}
+            parts = encode_parts(
+                self.id,
+                self.gen,
+                tick,
+                out.timestamp,
+                out.table_version,
+                delta,
+                arrays,
+                out.step_seconds,
+                self.nc.max_payload,
+                echo={gw: self.wishes[gw].seq for gw in gws},
+            )
+            if wish.sel is None:
+                subjects = [self.opts.subject("tick", self.id)]
+            else:
+                subjects = [self.opts.subject("tick", self.id, gw) for gw in gws]
+            for subject in subjects:
+                for p in parts:
+                    self.publish(subject, p)
+        for key in [k for k in self._interest_ids if k not in used]:
+            del self._interest_ids[key]
 
     # ------------------------------------------------------------------ run
     async def run(self, stop: asyncio.Event | None = None) -> None:
