@@ -168,9 +168,10 @@ def decode_snapshot(data: bytes) -> dict[str, Any]:
     for entry in header:
         try:
             name, dtype, shape, offset, nbytes = entry
+            # (np.dtype parses some strings as Python: "," is a SyntaxError)
             dt = np.dtype(str(dtype))
             ok = all(type(v) is int and v >= 0 for v in (*shape, offset, nbytes))
-        except (TypeError, ValueError):
+        except Exception:
             raise ValueError(f"not a snapshot array: {str(entry)[:80]}") from None
         if not ok or dt.hasobject or base + offset + nbytes > len(data):
             raise ValueError(f"snapshot array {name!r} is cut short or not an array")
