@@ -707,3 +707,14 @@ def test_tick_part_decoder_fuzzed(fields: dict[str, Any], flips: list[tuple[int,
         decode_part(bytes(blob))
     except ValueError:
         pass
+
+
+def test_a_stale_heartbeat_read_back_is_not_a_live_shard() -> None:
+    """A shard's heartbeat entry that the gateway reads afresh (its start, a watch restarted
+    after NATS came back) counts from when it was written: a dead shard's old entry does
+    not make it alive (a create was once placed on a shard killed minutes before)."""
+    gw, _ = _gateway()
+    now = time.time()
+    beats = {"old": now - 120.0, "new": now - 0.1, "odd": "x", "s1": now, "s2": now}
+    gw._shards_snapshot({k: ({"t": t}, i) for i, (k, t) in enumerate(beats.items())})
+    assert gw.alive() == ["new", "odd", "s1", "s2"]

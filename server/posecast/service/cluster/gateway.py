@@ -99,6 +99,16 @@ def _store_error(e: Exception) -> ApiError:
     )
 
 
+def _beat_age(beat: Any) -> float:
+    """Seconds since a heartbeat was written (its ``t``, Unix time: the machines' clocks are
+    synchronized for the cluster clock anyway); 0 when it does not say."""
+    try:
+        t = float(beat["t"])
+    except (KeyError, TypeError, ValueError):
+        return 0.0
+    return max(0.0, time.time() - t) if math.isfinite(t) else 0.0
+
+
 #: ``covered`` of a tick with no shard that selects rows (nothing is missing from it).
 _ALL_APPLIED = 2**62
 
@@ -454,8 +464,8 @@ class Gateway:
                 sv.seen = -math.inf
         for k, (v, _rev) in snap.items():
             sv = self._shard(k)
-            if sv.seen == -math.inf:
-                sv.seen = now
+            if sv.seen == -math.inf:  # (taken as seen when it beat: a dead shard's last
+                sv.seen = now - _beat_age(v)  # entry, read back after NATS restarted, is old)
             sv.info = v
 
     def _shard_update(self, key: str, value: Any, rev: int) -> None:
