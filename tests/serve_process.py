@@ -40,6 +40,8 @@ class ServeProcess:
         env: variables added to this process's environment.
         preexec_fn: run in the child before ``exec`` (e.g. resource limits).
         start_seconds: how long :meth:`wait_for` (and so :attr:`url`) waits.
+        prefix: words before the command that run it elsewhere and exec it (e.g. ``ip netns
+            exec NS``: the process keeps its pid, so its signals still reach it).
     """
 
     def __init__(
@@ -49,13 +51,14 @@ class ServeProcess:
         env: dict[str, str] | None = None,
         preexec_fn: Callable[[], None] | None = None,
         start_seconds: float = 120.0,
+        prefix: list[str] | None = None,
     ) -> None:
         self.args = args
         self.log_path = log_path
         self.start_seconds = start_seconds
         self._log = open(log_path, "wb")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "posecast.cli", "serve", *args],
+            [*(prefix or []), sys.executable, "-m", "posecast.cli", "serve", *args],
             stdout=self._log,
             stderr=subprocess.STDOUT,
             env={**os.environ, **(env or {})},

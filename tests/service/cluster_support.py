@@ -83,8 +83,14 @@ class ClusterProcess(ServeProcess):
     """One ``posecast serve --nats ... --role ...`` subprocess (``wait_for`` and ``url``
     wait up to ``START_SECONDS``)."""
 
-    def __init__(self, args: list[str], log: Path, env: dict[str, str] | None = None) -> None:
-        super().__init__(args, log, env, start_seconds=START_SECONDS)
+    def __init__(
+        self,
+        args: list[str],
+        log: Path,
+        env: dict[str, str] | None = None,
+        prefix: list[str] | None = None,
+    ) -> None:
+        super().__init__(args, log, env, start_seconds=START_SECONDS, prefix=prefix)
 
     def ready(self) -> None:
         self.wait_for(r"posecast: engine shard \S+ on")

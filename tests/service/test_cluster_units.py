@@ -718,3 +718,29 @@ def test_a_stale_heartbeat_read_back_is_not_a_live_shard() -> None:
     beats = {"old": now - 120.0, "new": now - 0.1, "odd": "x", "s1": now, "s2": now}
     gw._shards_snapshot({k: ({"t": t}, i) for i, (k, t) in enumerate(beats.items())})
     assert gw.alive() == ["new", "odd", "s1", "s2"]
+
+
+def test_a_shard_whose_own_heartbeats_stall_judges_nobody_dead() -> None:
+    """While NATS has not taken this shard's own heartbeat for ``BEATS_LATE`` s it makes
+    no claim (it may be the one cut off); once they get through again, the shards that
+    were alive when its silence began are timed from then (the real partition:
+    ``test_cluster_network.test_nats_cut_off_judges_nobody_dead``)."""
+    from posecast.service.cluster.bus import BEATS_LATE, DEAD_AFTER
+    from posecast.service.cluster.shard import Peer
+
+    sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")
+    now = time.monotonic()
+    sh.store = SimpleNamespace(beat_taken=now, beat_break=None)  # type: ignore[assignment]
+    sh.started = now - 10
+    sh.peers = {"s2": Peer("s2", now - 0.2, {}), "gone": Peer("gone", now - 30, {})}
+    assert not sh._beats_late()
+    sh.store.beat_taken = now - BEATS_LATE - 0.1  # stalled: no claims
+    assert sh._beats_late() and sh.breaks == 0
+    # 5 s later they get through again; s2 was silent all along, as this shard was
+    sh.peers["s2"].seen = now - 5
+    sh.store.beat_taken, sh.store.beat_break = now, (now - 5.1, now)
+    assert sh._beats_late() and sh.breaks == 1  # (this pass still makes none)
+    assert sh.peers["s2"].seen >= now and sh.peers["gone"].seen == now - 30
+    assert sh.alive() == ["s1", "s2"]
+    assert time.monotonic() - sh.started < DEAD_AFTER  # the others' first heartbeats first
+    assert not sh._beats_late() and sh.breaks == 1  # (one break, counted once)

@@ -17,7 +17,6 @@ import asyncio
 import json
 import os
 import re
-import shlex
 import socket
 import subprocess
 import sys
@@ -28,60 +27,18 @@ from typing import Any
 
 import httpx
 import pytest
-import yaml
 from cluster_support import ClusterProcess, nats_server_binary
+from compose_support import compose_services, container_port, dockerfile, interpolate
 from serve_process import terminate
 
 from posecast_client import connect
 
 pytestmark = pytest.mark.server
 
-REPO = Path(__file__).resolve().parents[2]
-COMPOSE = REPO / "docker" / "compose.cluster.yml"
-DOCKERFILE = REPO / "docker" / "Dockerfile"
 KEY = "compose-test-admin-key"
 H = {"X-API-Key": KEY}
 #: The environment the compose file asks for (its own comment's example).
 OUTSIDE = {"POSECAST_API_KEYS": json.dumps({KEY: ["admin"]})}
-
-
-def dockerfile() -> tuple[list[str], dict[str, str]]:
-    """The last stage's ENTRYPOINT (exec form) and ENV of ``docker/Dockerfile``."""
-    text = re.sub(r"\\\n", " ", DOCKERFILE.read_text())
-    entry: list[str] = []
-    env: dict[str, str] = {}
-    for line in text.splitlines():
-        word, _, rest = line.strip().partition(" ")
-        word = word.upper()
-        if word == "FROM":
-            entry, env = [], {}
-        elif word == "ENV":
-            parts = shlex.split(rest)
-            if parts and "=" not in parts[0]:  # the legacy form: ENV NAME value
-                env[parts[0]] = " ".join(parts[1:])
-            else:
-                env.update(p.split("=", 1) for p in parts)  # type: ignore[misc]
-        elif word == "ENTRYPOINT":
-            entry = json.loads(rest)
-    return entry, env
-
-
-def interpolate(value: str, outside: dict[str, str]) -> str:
-    """Compose's ``${NAME}``, ``${NAME:-default}``, ``${NAME:?error}`` and ``$$``."""
-
-    def one(m: re.Match[str]) -> str:
-        if m.group(0) == "$$":
-            return "$"
-        name, op, arg = m.group(1), m.group(2), m.group(3) or ""
-        got = outside.get(name)
-        if op == ":?" and not got:
-            raise ValueError(f"the compose file needs {name}: {arg}")
-        if op == ":-" and not got:
-            return arg
-        return got or ""
-
-    # the error and default texts may hold braces of their own (a JSON example)
-    return re.sub(r"\$\$|\$\{(\w+)(?:(:[?-])((?:[^{}]|\{[^{}]*\})*))?\}", one, value)
 
 
 def _free_run(n: int) -> int:
@@ -111,8 +68,7 @@ class Plan:
     """The compose file turned into local processes (see the module docstring)."""
 
     def __init__(self, root: Path) -> None:
-        spec = yaml.safe_load(COMPOSE.read_text())
-        self.services: dict[str, Any] = spec["services"]
+        self.services: dict[str, Any] = compose_services()
         self.root = root
         entry, self.image_env = dockerfile()
         assert entry and entry[0] == "posecast", entry
@@ -121,17 +77,13 @@ class Plan:
         self.posecast = {n: s for n, s in self.services.items() if "build" in s}
         others = set(self.services) - set(self.posecast)
         assert others == {"nats"}, others
-        ports = sorted({self._container_port(p) for s in self.posecast.values()
+        ports = sorted({container_port(p) for s in self.posecast.values()
                         for p in s.get("ports", [])})  # fmt: skip
         base = _free_run(ports[-1] - ports[0] + 1)
         #: container port -> local port
         self.ports = {p: base + p - ports[0] for p in ports}
         self.nats_port = _free_run(1)
         self.nats_names = {"nats": self.nats_port}
-
-    @staticmethod
-    def _container_port(mapping: str | int) -> int:
-        return int(str(mapping).split(":")[-1].split("/")[0])
 
     def _rewrite(self, arg: str) -> str:
         for name, port in self.nats_names.items():
@@ -228,7 +180,7 @@ def test_the_compose_cluster_runs(cluster: Cluster) -> None:
         _wait(lambda u=url: sorted(s["id"] for s in _health(u)["shards"] if s["alive"])
               == engines, 45.0, f"{n}: both shards alive")  # fmt: skip
         # the broadcast port is where the service's ports publish it
-        published = [cluster.plan._container_port(p) for p in cluster.plan.posecast[n]["ports"]]
+        published = [container_port(p) for p in cluster.plan.posecast[n]["ports"]]
         assert _health(url)["stream_port"] in [cluster.plan.ports[p] for p in published]
         assert _health(url)["tick_rate"] == 30.0
     # the first gateway's --demo crowd, placed over both shards

@@ -77,6 +77,10 @@ READ_BUFFER_BYTES = 1 << 20
 CONNECT_SECONDS = 15.0
 #: Seconds between two heartbeats of a shard.
 HEARTBEAT_SECONDS = 0.3
+#: Seconds without a heartbeat of its own taken by NATS after which a shard counts the
+#: silence as its own (it may be the one cut off): it judges nobody dead meanwhile, and
+#: once its heartbeats get through again it times the others' silence from then.
+BEATS_LATE = 3 * HEARTBEAT_SECONDS
 #: Above this many ids (or areas) selected on a gateway, its interest is "all".
 MAX_INTEREST_IDS = 4096
 MAX_INTEREST_AREAS = 256

@@ -79,6 +79,7 @@ from ..settings import Scope, Settings
 from ..sockets import SessionBase
 from ..state import ServiceState
 from .bus import (
+    BEATS_LATE,
     DEAD_AFTER,
     HEARTBEAT_SECONDS,
     BusOptions,
@@ -364,6 +365,11 @@ class Shard:
         self._last_beat: dict[str, float] = {}  # stopped shard -> wall time of its last beat
         self.lost = 0
         self.started = time.monotonic()
+        #: The store's last break in this shard's heartbeats already taken into account.
+        self._beat_break: tuple[float, float] | None = None
+        #: Times this shard's silence was its own (a break in its heartbeats, or in its
+        #: connection) and it timed the others' silence afresh.
+        self.breaks = 0
         self.st: ServiceState | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self._claiming: set[str] = set()
@@ -735,6 +741,7 @@ class Shard:
                 "claimed": self.claimed,
                 "claimed_saved": self.claimed_saved,
                 "lost": self.lost,
+                "breaks": self.breaks,
                 "step_p50": float(np.median(steps)) if steps else None,
                 "skipped": st.ticker.skipped,
                 "moved": self.moved,
@@ -768,16 +775,39 @@ class Shard:
 
     async def _reconnected(self) -> None:
         """Back on NATS after a break: watch again, and judge nobody dead on silence that
-        was ours (no claims for a while)."""
-        now = time.monotonic()
-        self.started = now
-        for p in self.peers.values():
-            if p.seen > self._lost_at - DEAD_AFTER:  # alive when the connection broke
-                p.seen = now
+        was ours."""
+        self._silence_was_ours(self._lost_at)
         self._restart_shards.set()
         self._restart_dir.set()
         self._restart_points.set()
         log.warning("shard %s: reconnected to NATS", self.id)
+
+    def _silence_was_ours(self, since: float) -> None:
+        """This shard heard nothing from NATS (or NATS nothing from it) from monotonic time
+        ``since`` to now: the shards alive then are timed from now, and no claim is made
+        for ``DEAD_AFTER`` (the first heartbeats after a break may be on their way)."""
+        now = time.monotonic()
+        self.started = now
+        self.breaks += 1
+        for p in self.peers.values():
+            if p.seen > since - DEAD_AFTER:  # alive when the silence began
+                p.seen = now
+
+    def _beats_late(self) -> bool:
+        """Whether this shard's own heartbeats are not getting through (it may be cut off
+        from NATS: the others' silence would be its own); after such a break, once they
+        get through again, the others are timed afresh (:meth:`_silence_was_ours`)."""
+        store = self.store
+        if time.monotonic() - store.beat_taken > BEATS_LATE:
+            return True
+        brk = store.beat_break
+        if brk is not None and brk != self._beat_break:
+            self._beat_break = brk
+            log.warning("shard %s: its heartbeats did not get through for %.1f s; the other "
+                        "shards are timed afresh", self.id, brk[1] - brk[0])  # fmt: skip
+            self._silence_was_ours(brk[0])
+            return True
+        return False
 
     def owner_of(self, cid: str) -> str | None:
         """The shard the directory (as last watched) names for ``cid``."""
@@ -850,7 +880,7 @@ class Shard:
                 # this loop was held (a long tick, a burst of requests): heartbeats may be
                 # waiting in the watch's queue; judge nobody on what it has not read yet
                 continue
-            if time.monotonic() - self.started < DEAD_AFTER:
+            if self._beats_late() or time.monotonic() - self.started < DEAD_AFTER:
                 continue  # first learn who is alive
             try:
                 await self._claim_pass()

@@ -28,11 +28,12 @@ import concurrent.futures
 import contextlib
 import logging
 import threading
+import time
 from collections.abc import Callable, Coroutine, Mapping
 from typing import Any, TypeVar
 
 from ..store import StoreError
-from .bus import BusOptions, buckets, dumps, id_of, key_of, loads
+from .bus import BEATS_LATE, BusOptions, buckets, dumps, id_of, key_of, loads
 
 T = TypeVar("T")
 
@@ -82,6 +83,11 @@ class NatsStore:
         #: Writes dropped (refused for placement) and retried (NATS), since the start.
         self.dropped = 0
         self.retried = 0
+        #: Monotonic time of the last heartbeat NATS took (acknowledged), and the last
+        #: break in them (the last taken before it, the first after), if any: read from
+        #: the shard's loop, written here (each a single assignment).
+        self.beat_taken = time.monotonic()
+        self.beat_break: tuple[float, float] | None = None
         self._thread.start()
         try:
             self._call(self._open())
@@ -102,12 +108,17 @@ class NatsStore:
         store's thread, until :meth:`close`."""
         first = payload()
         self._call(self._shards.put(self.shard, first))
+        self.beat_taken = time.monotonic()
 
         async def beat() -> None:
             while True:
                 await asyncio.sleep(seconds)
                 try:
                     await self._shards.put(self.shard, payload())
+                    now = time.monotonic()
+                    if now - self.beat_taken > BEATS_LATE:
+                        self.beat_break = (self.beat_taken, now)
+                    self.beat_taken = now
                 except asyncio.CancelledError:
                     raise
                 except Exception as e:  # NATS reconnecting: the next one
