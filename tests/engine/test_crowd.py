@@ -7,7 +7,7 @@ import pytest
 
 from posecast.engine.core import rotations as R
 from posecast.engine.core.skeleton import NUM_JOINTS
-from posecast.engine.database.motiondb import MotionDB, Posture
+from posecast.engine.database.motiondb import ClipKind, MotionDB, Posture
 from posecast.engine.idle.crowd import Crowd, Overlay, Poses
 from posecast.engine.idle.library import IdleLibrary, build_library
 from posecast.engine.idle.profile import Profile
@@ -273,3 +273,36 @@ def test_last_expmap_is_the_last_output(starter_db: MotionDB, lib: IdleLibrary,
     assert not np.array_equal(got[2], p.expmap[2])
     p = crowd.step(21)
     np.testing.assert_array_equal(crowd.last_expmap(slots), p.expmap)
+
+
+def test_posture_noise_keeps_characters_in_place_with_their_feet_down(
+    starter_db: MotionDB, lib: IdleLibrary
+) -> None:
+    """Posture noise is measured within resting motion: on the starter database (no REST
+    clip shares a source with a balance shift) it once came from the balance shifts
+    themselves, and noise of a weight shift's size, times the profile's amplitude, carried
+    roots up to 1.5 m from their places in 4 s with both feet 0.1 m off the floor."""
+    from posecast.engine.database.build import representative_rests
+
+    kind = np.asarray(starter_db.clip_kind)
+    seconds = (
+        np.asarray(starter_db.clip_stop) - np.asarray(starter_db.clip_start)
+    ) / starter_db.fps
+    chosen = representative_rests(kind, starter_db.clip_sources, np.asarray(starter_db.clip_from),
+                                  seconds)  # fmt: skip
+    assert chosen.size and set(kind[chosen].tolist()) == {int(ClipKind.REST)}
+    assert float(np.max(lib.noise_std)) < 0.05, lib.noise_std  # (a shift's PC: 0.17)
+    from posecast.engine.simulation import Simulation
+
+    sim = Simulation(starter_db, library=lib, seed=0)
+    n = 100
+    place = np.array([[3.0 * i, 0.0, 0.0] for i in range(n)])
+    for i in range(n):
+        sim.add_character(f"c{i:03d}", position=tuple(place[i]))
+    off, foot = [], []
+    for _ in range(150):
+        p = sim.step().poses
+        off.append(np.hypot(*(np.asarray(p.root_pos) - place)[:, [0, 2]].T))
+        foot.append(np.asarray(p.feet)[:, :, 1].min(axis=1))  # the lower ankle, metres
+    assert np.max(off) < 0.15, float(np.max(off))  # (lod 1, no noise at all: 0.04)
+    assert np.max(foot) < 0.08, float(np.max(foot))  # (an ankle on the floor: 0.07)

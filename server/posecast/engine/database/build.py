@@ -492,7 +492,8 @@ def representative_rests(
     among the recordings that also hold balance shifts (TRANSITION clips; a gesture
     file's standing ends are posture, not idle), per recording and resting posture the
     ``REPRESENTATIVE_RESTS`` longest (ties: the earlier clip). Without any such
-    recording, every REST clip. ``kind``, ``posture`` (``clip_from``), ``seconds``:
+    recording (no REST clip shares a source with a TRANSITION clip: the procedural
+    starter database names each clip its own source), every REST clip. ``kind``, ``posture`` (``clip_from``), ``seconds``:
     ``(C,)`` per clip; ``source`` the C clips' sources. Returns clip indices, ascending.
 
     The compact built-in database keeps exactly these (their first
@@ -511,6 +512,8 @@ def representative_rests(
     sec = np.asarray(seconds, np.float64)
     keep = [i for g in groups.values()
             for i in sorted(g, key=lambda c: (-sec[c], c))[:REPRESENTATIVE_RESTS]]  # fmt: skip
+    if not keep:
+        return rest
     return np.array(sorted(keep), np.int64)
 
 

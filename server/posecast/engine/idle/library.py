@@ -126,6 +126,7 @@ def build_library(db: MotionDB) -> IdleLibrary:
     # same ones, and the same seconds, as the compact built-in database keeps)
     seconds = (np.asarray(db.clip_stop) - np.asarray(db.clip_start)) / db.fps
     chosen = representative_rests(kind, db.clip_sources, frm, seconds)
+    # (no REST clip at all: the spread within the balance shifts, an upper bound)
     idle_clips = chosen if chosen.size else trans
     first = round(REPRESENTATIVE_REST_S * db.fps)
     noise_std = _within_clip_std(db, idle_clips, k, first).astype(np.float32)
