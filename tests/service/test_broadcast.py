@@ -88,8 +88,10 @@ def test_frames_identical_to_the_http_ports(service: RunningServer) -> None:
     port = _stream_port(service)
     tag = uuid.uuid4().hex[:6]
     ids = [f"bc{tag}-{i}" for i in range(4)]
-    # 2 m apart: a root that drifts in a balance shift never enters the next one's region
-    specs = [{"id": c, "position": [200.0 + 2.0 * i, 0.0, 30.0]} for i, c in enumerate(ids)]
+    # 6 m apart, and seeds whose roots stay within 0.15 m of their places for 10 s (on the
+    # starter database a root may stray 1.5 m in 4 s: a random one left a 0.6 m region)
+    specs = [{"id": c, "position": [200.0 + 6.0 * i, 0.0, 30.0], "seed": 101 + i}
+             for i, c in enumerate(ids)]  # fmt: skip
 
     async def run() -> dict[str, Any]:
         await _create(url, ADMIN_KEY, specs)
@@ -101,7 +103,7 @@ def test_frames_identical_to_the_http_ports(service: RunningServer) -> None:
             subs[name].append(
                 await c.subscribe(characters=ids[:2], encoding="f32", world_positions=True)
             )
-            subs[name].append(await c.subscribe(characters=Region(202.0, 30.0, 0.6), divisor=3))
+            subs[name].append(await c.subscribe(characters=Region(206.0, 30.0, 1.0), divisor=3))
         got: dict[str, dict[tuple[int, int], Any]] = {"http": {}, "fast": {}}
 
         async def consume(name: str, c: Any) -> None:
@@ -141,20 +143,14 @@ def test_frames_identical_to_the_http_ports(service: RunningServer) -> None:
     assert len(by_sub[0]) >= 30 and len(by_sub[1]) >= 30 and len(by_sub[2]) >= 8, by_sub
     for k in common:
         assert http_frames[k].data == fast_frames[k].data, k
-    # the region's frames hold ids[1] alone; one came without it in a CI run (its cause not
-    # found: the character drifts at most 0.18 m, and an unknown index would read None):
-    # at most one may, and the root of ids[1] in that tick's frame of all is reported
-    empty = []
+    # the region's frames hold ids[1] alone (its root where that tick's frame of all has it)
     for s, n in by_sub[2]:
         got = fast_frames[(s, n)].ids
-        assert n % 3 == 0 and got in ([ids[1]], []), (n, got)
-        if not got:
-            full = fast_frames.get((0, n))
-            where = None
-            if full is not None and ids[1] in full.ids:
-                where = full.root_positions[full.ids.index(ids[1])].tolist()
-            empty.append((n, where))
-    assert len(empty) <= 1, (empty, [n for _, n in by_sub[2]])
+        full = fast_frames.get((0, n))
+        where = None
+        if full is not None and ids[1] in full.ids:
+            where = full.root_positions[full.ids.index(ids[1])].tolist()
+        assert n % 3 == 0 and got == [ids[1]], (n, got, where)
     fast_nums = sorted(n for s, n in fast_frames if s == 0)
     assert np.all(np.diff(fast_nums) == 1)  # every tick, in order
     f = fast_frames[by_sub[1][-1]]

@@ -352,7 +352,10 @@ def test_selections_table_and_encodings(service: RunningServer) -> None:
     tag = uuid.uuid4().hex[:6]
     near = [f"sel{tag}-{i}" for i in range(3)]
     far = f"sel{tag}-far"
-    specs = [{"id": c, "position": [100.0 + i, 0.0, 50.0]} for i, c in enumerate(near)]
+    # 3 m apart, and seeds whose roots stay within 0.15 m of their places for 10 s (on the
+    # starter database a root may stray 1.5 m in 4 s, out of a region or into another's)
+    specs = [{"id": c, "position": [100.0 + 3.0 * i, 0.0, 50.0], "seed": 101 + i}
+             for i, c in enumerate(near)]  # fmt: skip
     specs.append({"id": far, "position": [-100.0, 0.0, -50.0]})
 
     async def run() -> dict[str, Any]:
@@ -362,7 +365,7 @@ def test_selections_table_and_encodings(service: RunningServer) -> None:
             s_ids = await c.subscribe(
                 characters=[near[0], far], encoding="f32", world_positions=True
             )
-            s_reg = await c.subscribe(characters=Region(101.0, 50.0, 0.5), divisor=3)
+            s_reg = await c.subscribe(characters=Region(103.0, 50.0, 1.0), divisor=3)
             s_box = await c.subscribe(characters=Box(95.0, 45.0, 110.0, 55.0), encoding="pca")
             s_all = await c.subscribe(characters="all", encoding="q16", divisor=2)
             got: dict[int, list[Any]] = {0: [], 1: [], 2: [], 3: []}
@@ -374,7 +377,9 @@ def test_selections_table_and_encodings(service: RunningServer) -> None:
             # A new character appears in the table (a delta) before the frames that use it.
             newcomer = f"sel{tag}-new"
             v0 = c.table.version
-            await _create(url, ADMIN_KEY, [{"id": newcomer, "position": [101.0, 0, 50.0]}])
+            await _create(
+                url, ADMIN_KEY, [{"id": newcomer, "position": [103.0, 0, 50.0], "seed": 104}]
+            )
             seen_new = None
             async with asyncio.timeout(30):  # a loaded machine
                 async for f in c.frames():
@@ -415,7 +420,7 @@ def test_selections_table_and_encodings(service: RunningServer) -> None:
     for f in got[1]:
         assert f.frame_number % 3 == 0 and f.ids == [near[1]]
         x, z = f.root_positions[:, 0], f.root_positions[:, 2]
-        assert np.all(np.hypot(x - 101.0, z - 50.0) <= 0.5)
+        assert np.all(np.hypot(x - 103.0, z - 50.0) <= 1.0)
     for f in got[2]:
         assert set(f.ids) == set(near) and f.rotations.shape == (3, 25, 4)
     numbers = [f.frame_number for f in got[3]]
