@@ -548,14 +548,14 @@ def test_interest_what_a_gateway_selects_and_what_a_shard_sends() -> None:
     root = np.array(
         [[0, 0, 0], [10, 0, 0], [20, 0, 0], [30 + AREA_MARGIN - 0.01, 0, 5]], np.float32
     )
-    two = [{"ids": ["b", "elsewhere"], "areas": []}, {"ids": [], "areas": [["r", 30.0, 5.0, 0.0]]}]
-    ix = interest_indices(two, index.get)
+    both = {"ids": ["b", "elsewhere"], "areas": [["r", 30.0, 5.0, 0.0]]}
+    ix = interest_indices(both, index.get)
     assert ix is not None and ix.tolist() == [7]
-    assert interest_mask(two, indices, root, ix).tolist() == [False, False, True, True]
-    box = [{"ids": [], "areas": [["b", 9.0, -1.0, 11.0, 1.0]]}]
+    assert interest_mask(both, indices, root, ix).tolist() == [False, False, True, True]
+    box = {"ids": [], "areas": [["b", 9.0, -1.0, 11.0, 1.0]]}
     mask = interest_mask(box, indices, root, np.zeros(0, np.int64))
     assert mask.tolist() == [False, True, False, False]
-    assert interest_indices([{"ids": ["a"], "areas": []}, "all"], index.get) is None
+    assert interest_indices("all", index.get) is None
 
     # a shard publishes to each gateway what it wants, once per group of gateways alike
     sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")

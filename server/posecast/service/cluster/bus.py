@@ -400,46 +400,35 @@ def check_interest(sel: Any) -> Any:
     return sel
 
 
-def interest_indices(
-    interests: Iterable[Any], index_of: Callable[[str], int | None]
-) -> NDArray[np.int64] | None:
-    """The table indices of the characters that the ``interests`` name by id, on a shard
+def interest_indices(sel: Any, index_of: Callable[[str], int | None]) -> NDArray[np.int64] | None:
+    """The table indices of the characters that interest ``sel`` names by id, on a shard
     whose ``index_of`` gives a character's index there (None: another shard's); None
-    when some interest is ``"all"``."""
-    wanted: list[int] = []
-    for sel in interests:
-        if sel == "all":
-            return None
-        for c in sel["ids"]:
-            i = index_of(c)
-            if i is not None:
-                wanted.append(i)
+    when ``sel`` is ``"all"``."""
+    if sel == "all":
+        return None
+    wanted = [i for i in map(index_of, sel["ids"]) if i is not None]
     return np.unique(np.asarray(wanted, dtype=np.int64))
 
 
 def interest_mask(
-    interests: Iterable[Any],
+    sel: Any,
     indices: NDArray[np.int64],
     root_pos: NDArray[np.float32],
     wanted: NDArray[np.int64],
 ) -> NDArray[np.bool_]:
-    """The rows of a shard's tick that some gateway wants, as a mask over its ``indices``
-    (n,) int64 table indices and ``root_pos`` (n, 3) float32 metres: those of ``wanted``
-    (:func:`interest_indices`), and those whose root is in one of the interests' areas,
-    widened by ``AREA_MARGIN``."""
+    """The rows of a shard's tick that interest ``sel`` (not ``"all"``) selects, as a mask
+    over its ``indices`` (n,) int64 table indices and ``root_pos`` (n, 3) float32 metres:
+    those of ``wanted`` (:func:`interest_indices`), and those whose root is in one of its
+    areas, widened by ``AREA_MARGIN``."""
     want = np.isin(indices, wanted) if wanted.size else np.zeros(indices.shape[0], np.bool_)
-    x = z = None
-    for sel in interests:
+    if sel["areas"]:
+        x = root_pos[:, 0].astype(np.float64)
+        z = root_pos[:, 2].astype(np.float64)
+        m = AREA_MARGIN
         for a in sel["areas"]:
-            if x is None:
-                x = root_pos[:, 0].astype(np.float64)
-                z = root_pos[:, 2].astype(np.float64)
-            assert z is not None
             if a[0] == "r":
-                r = a[3] + AREA_MARGIN
-                want |= (x - a[1]) ** 2 + (z - a[2]) ** 2 <= r * r
+                want |= (x - a[1]) ** 2 + (z - a[2]) ** 2 <= (a[3] + m) ** 2
             else:
-                m = AREA_MARGIN
                 want |= (x >= a[1] - m) & (x <= a[3] + m) & (z >= a[2] - m) & (z <= a[4] + m)
     return want
 

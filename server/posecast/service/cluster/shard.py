@@ -432,18 +432,19 @@ class Shard:
         return list(groups.values())
 
     def rows_for(self, wish: Wish, out: TickOutput) -> NDArray[np.bool_] | None:
-        """The rows of ``out`` that ``wish``'s interest selects, or None for all. The ids'
-        table indices are looked up again only when the table changes."""
+        """The rows of ``out`` that ``wish``'s interest selects, or None for all (it wants
+        all, or has no interest: an older gateway). The ids' table indices are looked up
+        again only when the table changes."""
         host = self.st.host if self.st is not None else None
-        if wish.sel == "all" or host is None:
+        if wish.sel is None or wish.sel == "all" or host is None:
             return None
         have = self._interest_ids.get(wish.key)
         if have is None or have[0] != host.table_version:
-            have = (host.table_version, interest_indices([wish.sel], host.index_of))
+            have = (host.table_version, interest_indices(wish.sel, host.index_of))
             self._interest_ids[wish.key] = have
         if have[1] is None:
             return None
-        return interest_mask([wish.sel], out.indices, out.root_pos, have[1])
+        return interest_mask(wish.sel, out.indices, out.root_pos, have[1])
 
     async def _on_want(self, msg: Any) -> None:
         try:
@@ -501,7 +502,7 @@ class Shard:
                 "valid": out.valid,
             }
             used.add(wish.key)
-            rows = None if wish.sel is None else self.rows_for(wish, out)
+            rows = self.rows_for(wish, out)
             if rows is not None:
                 arrays = {k: None if a is None else a[rows] for k, a in arrays.items()}
             parts = encode_parts(
