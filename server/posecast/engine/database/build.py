@@ -493,8 +493,9 @@ def representative_rests(
     file's standing ends are posture, not idle), per recording and resting posture the
     ``REPRESENTATIVE_RESTS`` longest (ties: the earlier clip). Without any such
     recording (no REST clip shares a source with a TRANSITION clip: the procedural
-    starter database names each clip its own source), every REST clip. ``kind``, ``posture`` (``clip_from``), ``seconds``:
-    ``(C,)`` per clip; ``source`` the C clips' sources. Returns clip indices, ascending.
+    starter database names each clip its own source), every REST clip. ``kind``,
+    ``posture`` (``clip_from``), ``seconds``: ``(C,)`` per clip; ``source`` the C clips'
+    sources. Returns clip indices, ascending.
 
     The compact built-in database keeps exactly these (their first
     ``REPRESENTATIVE_REST_S`` seconds) and the idle library measures posture noise on
