@@ -262,6 +262,7 @@ def test_a_cut_off_shard_is_replaced_then_fenced_when_it_returns(hosts: Hosts) -
     watch = Watch(g1)
     marks: dict[str, float] = {}
     taken: dict[str, str] = {}  # the directory while the shard is cut off
+    answers: list[Any] = []
 
     async def run() -> None:
         stop = asyncio.Event()
@@ -278,7 +279,10 @@ def test_a_cut_off_shard_is_replaced_then_fenced_when_it_returns(hosts: Hosts) -
                 back = [f for f in watch.frames if f[0] > gone[-1][0]]
                 if back:
                     marks["resumed"] = back[0][0]
-        await asyncio.sleep(2.0)  # (the cut lasts on after the takeover)
+        # while it is cut off, its characters answer on the survivor: an emotion and a
+        # BML block through the gateway, the block's feedback to its end
+        answers.extend(await asyncio.to_thread(_operate, g1, moved[0]))
+        await asyncio.sleep(1.0)  # (the cut lasts on after the takeover)
         taken.update(await asyncio.to_thread(hosts.directory))
         marks["heal"] = time.monotonic()
         hosts.net.heal(lost_shard)
@@ -295,6 +299,9 @@ def test_a_cut_off_shard_is_replaced_then_fenced_when_it_returns(hosts: Hosts) -
     assert "resumed" in marks, "the cut-off shard's characters never came back in the frames"
     resumed = marks["resumed"] - marks["cut"]
     assert resumed < RESUME_SECONDS, resumed
+    (emotion, block) = answers
+    assert emotion.status_code == 200 and emotion.json()["evaluation"] == 0.5, emotion.text
+    assert block.status_code == 200 and block.json()["done"] is True, block.text
     # the survivor took them; back, the returned shard dropped every one (fenced), and
     # gets some back by rebalancing
     assert sorted(taken) == sorted(before)
@@ -321,6 +328,20 @@ def test_a_cut_off_shard_is_replaced_then_fenced_when_it_returns(hosts: Hosts) -
         pos = np.array([p[ids.index(c)] for _t, ids, p in track])
         step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
         assert step.max() < 0.05, (c, float(step.max()))  # m per frame (a walk is ~0.05)
+
+
+def _operate(url: str, cid: str) -> list[httpx.Response]:
+    """Set ``cid``'s emotion, run a BML beat on it and wait for its end, through ``url``:
+    the answers of the emotion and of the block's long poll."""
+    xml = f'<bml id="cut-{cid}"><gesture id="g1" lexeme="beat"/></bml>'
+    with httpx.Client(headers=H, timeout=30) as h:
+        emotion = h.put(f"{url}/v1/characters/{cid}/emotion",
+                        json={"evaluation": 0.5, "activation": -0.25})  # fmt: skip
+        r = h.post(f"{url}/v1/characters/{cid}/bml", content=xml,
+                   headers={"content-type": "application/xml"})  # fmt: skip
+        assert r.status_code == 202, r.text
+        block = h.get(f"{url}/v1/characters/{cid}/bml/cut-{cid}", params={"wait": 15})
+    return [emotion, block]
 
 
 def test_a_cut_off_gateway_costs_the_other_nothing_and_serves_again(hosts: Hosts) -> None:

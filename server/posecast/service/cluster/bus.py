@@ -75,6 +75,13 @@ DEAD_AFTER = 1.5
 READ_BUFFER_BYTES = 1 << 20
 #: Seconds a process tries to reach NATS at its start before it gives up.
 CONNECT_SECONDS = 15.0
+#: Seconds between a process's pings of NATS, and how many may go unanswered before it
+#: takes its connection for dead and opens another (nats-py's defaults, 120 s and 2, leave
+#: a connection silenced by a network partition to TCP's retransmission back-off; a new
+#: one works at once: a shard cut off for 15 s was alive again 0.2 s after its network
+#: came back, 1.1 s with the defaults, ``tests/service/test_cluster_network.py``).
+PING_SECONDS = 2.0
+MAX_PINGS_OUT = 2
 #: Seconds between two heartbeats of a shard.
 HEARTBEAT_SECONDS = 0.3
 #: Seconds without a heartbeat of its own taken by NATS after which a shard counts the
@@ -163,6 +170,8 @@ class BusOptions:
             "max_reconnect_attempts": -1,
             "reconnect_time_wait": 0.5,
             "allow_reconnect": True,
+            "ping_interval": PING_SECONDS,
+            "max_outstanding_pings": MAX_PINGS_OUT,
             "error_cb": error_cb,
             **options,
         }
