@@ -744,3 +744,66 @@ def test_a_shard_whose_own_heartbeats_stall_judges_nobody_dead() -> None:
     assert sh.alive() == ["s1", "s2"]
     assert time.monotonic() - sh.started < DEAD_AFTER  # the others' first heartbeats first
     assert not sh._beats_late() and sh.breaks == 1  # (one break, counted once)
+
+
+def test_a_late_shards_last_tick_stands_in_for_it() -> None:
+    """A shard always a little more than half a tick behind (slower, or further away) has
+    each tick merged without it: its newest tick that came whole, late, stands in for it
+    in the next tick it misses (its characters a tick behind rather than never there),
+    once, and not when older than ``STAND_IN_TICKS``; incomplete, it does not."""
+    from posecast.service.cluster.gateway import STAND_IN_TICKS
+
+    async def run() -> None:
+        gw, out = _gateway()
+        gw._dir_update(key_of("a"), {"shard": "s1", "spec": {}}, 1)
+        gw._dir_update(key_of("b"), {"shard": "s2", "spec": {}}, 2)
+        add_a = {"version": 1, "added": [[0, "a", "A"]], "removed": []}
+        add_b = {"version": 1, "added": [[0, "b", "B"]], "removed": []}
+        await _feed(gw, "s1", 10, 1, add_a, _arrays(1, 0.0))
+        gw._merge(10)  # without s2
+        await _feed(gw, "s2", 10, 1, add_b, _arrays(1, 50.0))  # s2's tick 10, late
+        assert gw.m_late_parts.get("s2") == 1.0
+        xs = []
+        for t in range(11, 15):
+            await _feed(gw, "s1", t, 1, None, _arrays(1, float(t)))
+            gw._merge(t)  # s2's tick t comes after it (late), as in every tick
+            o = out[-1]
+            ids = {gw.table.entries()[[e.index for e in gw.table.entries()].index(int(i))].id:
+                   float(p[0]) for i, p in zip(o.indices, o.root_pos, strict=True)}  # fmt: skip
+            xs.append(ids)
+            await _feed(gw, "s2", t, 1, None, _arrays(1, 50.0 + t))
+        # every merged tick has "b", from s2's tick before it
+        assert xs == [{"a": 11.0, "b": 50.0}, {"a": 12.0, "b": 61.0}, {"a": 13.0, "b": 62.0},
+                      {"a": 14.0, "b": 63.0}]  # fmt: skip
+        assert gw.m_late.get("s2") == 5.0 and gw.m_stand_in.get("s2") == 4.0
+        assert _health_tick(gw, "s2") == 13
+        # its kept tick 14 stands in once: the next tick it misses as well has no "b"
+        await _feed(gw, "s1", 15, 1, None, _arrays(1, 15.0))
+        gw._merge(15)
+        await _feed(gw, "s1", 16, 1, None, _arrays(1, 16.0))
+        gw._merge(16)
+        assert len(out[-2].indices) == 2 and len(out[-1].indices) == 1
+        # too old (s2 on time in between, then missing again), or not whole: no stand-in
+        await _feed(gw, "s2", 16, 1, None, _arrays(1, 66.0))  # (late: kept)
+        last = 17 + STAND_IN_TICKS
+        for t in range(17, last):
+            await _feed(gw, "s1", t, 1, None, _arrays(1, float(t)))
+            await _feed(gw, "s2", t, 1, None, _arrays(1, 50.0 + t))
+            gw._merge(t)
+            assert len(out[-1].indices) == 2
+        await _feed(gw, "s1", last, 1, None, _arrays(1, 0.0))
+        gw._merge(last)
+        assert len(out[-1].indices) == 1, "a tick more than STAND_IN_TICKS old stood in"
+        msgs = encode_parts("s2", "g", last, 0.0, 1, None, _arrays(2, 0.0), 0.0, 4800)
+        assert len(msgs) == 2
+        await gw._on_part(_Msg(msgs[0]))  # one of its two parts, late
+        await _feed(gw, "s1", last + 1, 1, None, _arrays(1, 0.0))
+        gw._merge(last + 1)
+        assert len(out[-1].indices) == 1
+        assert gw.m_stand_in.get("s2") == 5.0
+
+    asyncio.run(run())
+
+
+def _health_tick(gw: Gateway, sid: str) -> int | None:
+    return next(s["tick"] for s in gw.health()["shards"] if s["id"] == sid)

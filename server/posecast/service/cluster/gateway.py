@@ -16,12 +16,16 @@ own simulation. Instead:
 * **Merging.** Every shard's tick parts for this gateway (``P.tick.*.<gateway>``) are
   collected per cluster tick;
   a tick is merged when every alive shard's parts are in, or half a tick after its first
-  part arrived (the shards missing are counted late: their characters are absent from
-  that frame). Ticks merge in order; a part of a tick already merged is dropped
-  (counted). The merged tick goes to the unchanged fan-out as one ``TickOutput``: one
-  frame-number sequence (the cluster tick), one character table (this gateway's indices,
-  mapped from each shard's), so subscriptions, selections by id, region or box, both
-  sockets and the broadcast port work across shards as on one process.
+  part arrived (the shards missing are counted late). A part of a tick already merged is
+  kept aside (counted late): a late shard's newest tick that came whole stands in for it
+  in the next tick it misses, if at most ``STAND_IN_TICKS`` older (a shard that is always
+  a little more than half a tick behind, being slower or further away, shows its
+  characters a tick behind instead of never); else its characters are absent from that
+  frame. Ticks merge in order. The merged tick goes to the unchanged fan-out as one
+  ``TickOutput``: one frame-number sequence (the cluster tick), one character table
+  (this gateway's indices, mapped from each shard's), so subscriptions, selections by
+  id, region or box, both sockets and the broadcast port work across shards as on one
+  process.
 * **Interest.** The gateway tells the shards which characters its subscriptions select
   (``P.want``, :func:`.bus.interest_of`) when that changes and every
   ``HEARTBEAT_SECONDS``; the shards publish to each gateway only the rows it wants. A new
@@ -84,6 +88,9 @@ log = logging.getLogger("posecast.cluster.gateway")
 
 #: Seconds over which a character moved between shards cross-fades from its old copy.
 CROSS_FADE_SECONDS = 0.3
+#: A shard's last tick that came whole but late stands in for it in a merged tick at most
+#: this many ticks younger (its characters that much behind, rather than absent).
+STAND_IN_TICKS = 2
 #: Seconds a forwarded request waits for the shard (beyond a long poll's own wait).
 REQUEST_TIMEOUT = 15.0
 #: Bucket bounds of the merge's stages, seconds (1 ms .. 1 s; finest around one tick).
@@ -186,6 +193,9 @@ class Gateway:
         #: Per pending tick: the Unix time its last part so far arrived.
         self.last_seen: dict[int, float] = {}
         self.last_merged: int | None = None
+        #: Per shard: the parts of its newest tick that came after that tick was merged
+        #: (``tick``, parts): whole, it stands in for the shard in a later tick it misses.
+        self.late: dict[str, tuple[int, list[Part | None]]] = {}
         self._wake = asyncio.Event()
         self._tasks: set[asyncio.Task[Any]] = set()
         self.st: ServiceState | None = None
@@ -230,7 +240,14 @@ class Gateway:
         )
         self.m_late = Counter(
             "posecast_cluster_late_shards_total",
-            "Ticks merged without this shard (it was more than half a tick late).",
+            "Ticks merged without this shard's own parts (it was more than half a tick "
+            "late), by shard.",
+            ("shard",),
+        )
+        self.m_stand_in = Counter(
+            "posecast_cluster_stand_in_ticks_total",
+            "Of those, ticks in which the shard's last late tick stood in for it (its "
+            "characters one or two ticks behind rather than absent), by shard.",
             ("shard",),
         )
         self.m_fenced = Counter(
@@ -346,6 +363,7 @@ class Gateway:
                 self.m_rows,
                 self.m_late_parts,
                 self.m_late,
+                self.m_stand_in,
                 self.m_fenced,
                 self.m_forwarded,
                 self.m_merge,
@@ -686,6 +704,13 @@ class Gateway:
             self.m_late_parts.inc(1.0, part.shard)
             if part.part == 0 and part.delta is not None:
                 self._follow(self._shard(part.shard), part)  # its rows are late, not its delta
+            kept = self.late.get(part.shard)
+            if kept is None or kept[0] < part.tick or len(kept[1]) != part.parts:
+                if kept is not None and kept[0] > part.tick:
+                    return  # (an older tick than the one kept)
+                kept = self.late[part.shard] = (part.tick, [None] * part.parts)
+            if part.part < len(kept[1]):
+                kept[1][part.part] = part
             return
         slots = self.pending.setdefault(part.tick, {})
         have = slots.get(part.shard)
@@ -740,6 +765,11 @@ class Gateway:
         for sid in self.alive():
             if sid not in slots or any(p is None for p in slots[sid]):
                 self.m_late.inc(1.0, sid)
+                kept = self.late.pop(sid, None)
+                if (kept is not None and tick - kept[0] <= STAND_IN_TICKS
+                        and all(p is not None for p in kept[1])):  # fmt: skip
+                    slots[sid] = kept[1]  # its last tick, late but whole, stands in
+                    self.m_stand_in.inc(1.0, sid)
         stamp = self.clock.time_of(tick)
         step = 0.0
         ready = -math.inf
@@ -759,9 +789,9 @@ class Gateway:
                     assert p is not None
                     self.m_fenced.inc(float(p.arrays["indices"].shape[0]), sid)
                 continue
-            sv.last_tick = tick
             if p0.echo is not None:
                 covered = min(covered, p0.echo.get(self.id, -1))
+            sv.last_tick = p0.tick
             step = max(step, p0.step_seconds)
             ready = max(ready, p0.published)
             gl = sv.g_of_local
