@@ -295,7 +295,10 @@ def test_scene_points_vmc_and_recordings_on_a_gateway(cluster: Cluster) -> None:
         r = h.get(f"{g2}/v1/recordings/{rec['id']}/export", params={"format": "bvh",
                                                                    "character": b})  # fmt: skip
         assert r.status_code == 200 and r.text.startswith("HIERARCHY"), r.text[:200]
-        assert "Frames: 30" in r.text
+        # (b's poses from its first to its last in the take: a tick merged while its shard
+        # was late twice running, at an end, lacks it: a CI run exported fewer than 30)
+        frames = int(r.text.split("Frames:")[1].split()[0])
+        assert 28 <= frames <= 30, frames
         r = h.post(f"{g2}/v1/recordings", json={"characters": ["nobody"], "seconds": 1.0})
         assert r.status_code == 404
 

@@ -801,6 +801,18 @@ def test_a_late_shards_last_tick_stands_in_for_it() -> None:
         gw._merge(last + 1)
         assert len(out[-1].indices) == 1
         assert gw.m_stand_in.get("s2") == 5.0
+        # a kept tick older than the shard's last merged one never stands in (a step back)
+        t = last + 2
+        await _feed(gw, "s1", t, 1, None, _arrays(1, 0.0))
+        gw._merge(t)
+        await _feed(gw, "s2", t, 1, None, _arrays(1, 0.0))  # late: kept
+        await _feed(gw, "s1", t + 1, 1, None, _arrays(1, 0.0))
+        await _feed(gw, "s2", t + 1, 1, None, _arrays(1, 0.0))  # on time
+        gw._merge(t + 1)
+        assert len(out[-1].indices) == 2
+        await _feed(gw, "s1", t + 2, 1, None, _arrays(1, 0.0))
+        gw._merge(t + 2)
+        assert len(out[-1].indices) == 1 and gw.m_stand_in.get("s2") == 5.0
 
     asyncio.run(run())
 

@@ -766,7 +766,9 @@ class Gateway:
             if sid not in slots or any(p is None for p in slots[sid]):
                 self.m_late.inc(1.0, sid)
                 kept = self.late.pop(sid, None)
+                last = self._shard(sid).last_tick
                 if (kept is not None and tick - kept[0] <= STAND_IN_TICKS
+                        and (last is None or kept[0] > last)  # (never a step back in time)
                         and all(p is not None for p in kept[1])):  # fmt: skip
                     slots[sid] = kept[1]  # its last tick, late but whole, stands in
                     self.m_stand_in.inc(1.0, sid)
