@@ -115,6 +115,9 @@ class Plan:
         env = {k: self._rewrite(v) if k.startswith("POSECAST_") else v for k, v in env.items()}
         # the image's volume of this container
         env["POSECAST_STATE_DIR"] = str(self.root / name / "state")
+        # the container's other paths (its numba cache) under this test's directory too
+        env = {k: str(self.root / name) + v if v.startswith("/var/") else v
+               for k, v in env.items()}  # fmt: skip
         cmd = list(s.get("entrypoint") or self.entry)
         return [*cmd, *(self._rewrite(str(a)) for a in s["command"])], env
 
