@@ -8,7 +8,9 @@ import shutil
 import socket
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 from serve_process import ServeProcess, terminate
@@ -97,6 +99,51 @@ class ClusterProcess(ServeProcess):
 
     def stop(self, timeout: float = 20.0) -> int:
         return super().stop(timeout)
+
+
+def read_bucket(nats_url: str, name: str) -> dict[str, Any]:
+    """Every live entry of KV bucket ``name`` on the NATS at ``nats_url``: key -> JSON
+    value (read as the cluster reads it, ``store.scan``: nats-py's ``keys()`` may miss
+    entries under load; JetStream may be busy a moment after a restart or a break)."""
+    import asyncio
+
+    import nats
+
+    from posecast.service.cluster.store import scan
+
+    async def read() -> dict[str, Any]:
+        nc = await nats.connect(nats_url)
+        try:
+            for attempt in range(10):
+                try:
+                    kv = await nc.jetstream().key_value(name)
+                    return {k: v for k, v, _rev in await scan(kv)}
+                except Exception:
+                    if attempt == 9:
+                        raise
+                    await asyncio.sleep(0.5)
+            raise AssertionError("unreachable")
+        finally:
+            await nc.close()
+
+    return asyncio.run(read())
+
+
+def wait_until(cond: Callable[[], object], seconds: float, what: str) -> float:
+    """Seconds until ``cond()`` is true (an HTTP error counts as not yet: a process may be
+    starting); fails the test after ``seconds``."""
+    import httpx
+
+    t0 = time.monotonic()
+    while True:
+        try:
+            if cond():
+                return time.monotonic() - t0
+        except httpx.HTTPError:
+            pass
+        if time.monotonic() - t0 > seconds:
+            pytest.fail(f"not within {seconds} s: {what}")
+        time.sleep(0.1)
 
 
 def frame_ids_with(url: str, char_id: str, seconds: float = 20.0) -> list[str | None]:

@@ -21,11 +21,10 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from cluster_support import ClusterProcess, NatsServer, stages_in_order
+from cluster_support import ClusterProcess, NatsServer, read_bucket, stages_in_order
 from websockets.asyncio.client import connect as ws_connect
 
 from posecast.service.cluster.bus import id_of
-from posecast.service.cluster.store import scan
 from posecast_client import Box, Region, connect
 
 pytestmark = pytest.mark.server
@@ -116,26 +115,8 @@ def _heartbeats(c: Cluster) -> dict[str, dict[str, Any]]:
 
 
 def _bucket(c: Cluster, name: str) -> dict[str, Any]:
-    """Every live entry of KV bucket ``name``: key -> JSON value (read as the cluster reads
-    it, ``store.scan``: nats-py's ``keys()`` may miss entries under load)."""
-    import nats
-
-    async def read() -> dict[str, Any]:
-        nc = await nats.connect(c.nats.url)
-        try:
-            for attempt in range(5):  # (JetStream may be busy a moment after a restart)
-                try:
-                    kv = await nc.jetstream().key_value(name)
-                    return {k: v for k, v, _rev in await scan(kv)}
-                except Exception:
-                    if attempt == 4:
-                        raise
-                    await asyncio.sleep(0.5)
-            raise AssertionError("unreachable")
-        finally:
-            await nc.close()
-
-    return asyncio.run(read())
+    """Every live entry of KV bucket ``name``: key -> JSON value."""
+    return read_bucket(c.nats.url, name)
 
 
 async def _frames(url: str, n: int, **sub: Any) -> list[Any]:

@@ -16,7 +16,7 @@ from typing import Any
 
 import httpx
 import pytest
-from cluster_support import ClusterProcess, NatsServer, free_port
+from cluster_support import ClusterProcess, NatsServer, free_port, wait_until
 
 from posecast_client import connect
 
@@ -129,19 +129,6 @@ def far(tmp_path_factory: pytest.TempPathFactory, starter_db_file: Path) -> Iter
         c.close()
 
 
-def _wait(cond: Any, seconds: float, what: str) -> None:
-    t_end = time.monotonic() + seconds
-    while True:
-        try:
-            if cond():
-                return
-        except httpx.HTTPError:
-            pass
-        if time.monotonic() > t_end:
-            pytest.fail(f"not within {seconds} s: {what}")
-        time.sleep(0.2)
-
-
 def _metric(text: str, name: str, shard: str) -> float:
     prefix = f'{name}{{shard="{shard}"}} '
     return sum(float(x[len(prefix) :]) for x in text.splitlines() if x.startswith(prefix))
@@ -150,14 +137,14 @@ def _metric(text: str, name: str, shard: str) -> float:
 def test_a_far_shard_is_a_tick_behind_not_absent(far: Far) -> None:
     url = far.gw.url
     health = lambda: httpx.get(f"{url}/v1/health", headers=H, timeout=10).json()  # noqa: E731
-    _wait(lambda: sorted(s["id"] for s in health()["shards"] if s["alive"]) == ["far", "near"],
+    wait_until(lambda: sorted(s["id"] for s in health()["shards"] if s["alive"]) == ["far", "near"],
           60.0, "both shards alive")  # fmt: skip
     ids = [f"l{i}" for i in range(8)]
     with httpx.Client(headers=H, timeout=30) as h:
         for i, c in enumerate(ids):
             r = h.post(f"{url}/v1/characters", json={"id": c, "position": [2.0 * i, 0, 0]})
             assert r.status_code == 201, r.text
-    _wait(lambda: all(s["characters"] == 4 for s in health()["shards"]), 30.0, "4 on each")
+    wait_until(lambda: all(s["characters"] == 4 for s in health()["shards"]), 30.0, "4 on each")
     before = httpx.get(f"{url}/metrics", headers=H, timeout=10).text
 
     async def frames() -> list[Any]:

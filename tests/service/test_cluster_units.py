@@ -819,3 +819,22 @@ def test_a_late_shards_last_tick_stands_in_for_it() -> None:
 
 def _health_tick(gw: Gateway, sid: str) -> int | None:
     return next(s["tick"] for s in gw.health()["shards"] if s["id"] == sid)
+
+
+def test_a_directory_read_older_than_a_shards_own_write_fences_nothing() -> None:
+    """After a break, a shard's directory watch starts again with a snapshot read key by
+    key; a character it claimed or adopted meanwhile may be read at the revision before
+    its own write. That older entry neither fences it nor names its old owner, and a late
+    update older than its write is ignored (a partition test once lost a character so)."""
+    sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")
+    fenced: list[str] = []
+    sh._fence = fenced.append  # type: ignore[method-assign]
+    mine = {"shard": "s1", "spec": None}
+    sh._took("a", 10, mine)
+    sh._dir_snapshot({key_of("a"): ({"shard": "s2", "spec": None}, 7),
+                      key_of("b"): ({"shard": "s2", "spec": None}, 8)})  # fmt: skip
+    assert fenced == ["b"] and sh.owner_of("a") == "s1" and sh.owners["s1"] == 1
+    sh._dir_update(key_of("a"), {"shard": "s2", "spec": None}, 9)  # older than ours
+    assert fenced == ["b"] and sh.owner_of("a") == "s1"
+    sh._dir_update(key_of("a"), {"shard": "s2", "spec": None}, 12)  # newer: it moved on
+    assert fenced == ["b", "a"] and sh.owner_of("a") == "s2" and not sh._own_rev

@@ -20,14 +20,13 @@ import re
 import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
-from cluster_support import ClusterProcess, nats_server_binary
+from cluster_support import ClusterProcess, nats_server_binary, wait_until
 from compose_support import compose_services, container_port, dockerfile, interpolate
 from serve_process import terminate
 
@@ -154,19 +153,6 @@ def _health(url: str) -> dict[str, Any]:
     return httpx.get(f"{url}/v1/health", headers=H, timeout=10).json()  # type: ignore[no-any-return]
 
 
-def _wait(cond: Any, seconds: float, what: str) -> None:
-    t_end = time.monotonic() + seconds
-    while True:
-        try:
-            if cond():
-                return
-        except httpx.HTTPError:
-            pass
-        if time.monotonic() > t_end:
-            pytest.fail(f"not within {seconds} s: {what}")
-        time.sleep(0.2)
-
-
 def test_interpolation() -> None:
     assert interpolate('${A:?set A, e.g. {"K": ["x"]}}', {"A": "v"}) == "v"
     assert interpolate("${B:-30}", {}) == "30" and interpolate("$${B}", {"B": "1"}) == "${B}"
@@ -180,7 +166,7 @@ def test_the_compose_cluster_runs(cluster: Cluster) -> None:
     assert len(gws) == 2 and len(engines) == 2, cluster.procs
     urls = {n: cluster.procs[n].url for n in gws}
     for n, url in urls.items():
-        _wait(lambda u=url: sorted(s["id"] for s in _health(u)["shards"] if s["alive"])
+        wait_until(lambda u=url: sorted(s["id"] for s in _health(u)["shards"] if s["alive"])
               == engines, 45.0, f"{n}: both shards alive")  # fmt: skip
         # the broadcast port is where the service's ports publish it
         published = [container_port(p) for p in cluster.plan.posecast[n]["ports"]]
@@ -190,8 +176,8 @@ def test_the_compose_cluster_runs(cluster: Cluster) -> None:
     first = cluster.plan.posecast[gws[0]]["command"]
     n_demo = int(first[first.index("--demo") + 1])
     g1 = urls[gws[0]]
-    _wait(lambda: _health(g1)["characters"] == n_demo, 30.0, "the demo crowd")
-    _wait(lambda: all(s["characters"] > 0 for s in _health(g1)["shards"]), 10.0, "spread")
+    wait_until(lambda: _health(g1)["characters"] == n_demo, 30.0, "the demo crowd")
+    wait_until(lambda: all(s["characters"] > 0 for s in _health(g1)["shards"]), 10.0, "spread")
 
     async def frames(url: str, port: Any) -> list[Any]:
         client = await connect(url, KEY, stream_port=port)

@@ -364,6 +364,8 @@ class Shard:
         self.takeover: dict[str, Any] | None = None
         self._last_beat: dict[str, float] = {}  # stopped shard -> wall time of its last beat
         self.lost = 0
+        #: Directory entries this shard wrote naming itself: id -> (revision, entry).
+        self._own_rev: dict[str, tuple[int, dict[str, Any]]] = {}
         self.started = time.monotonic()
         #: The store's last break in this shard's heartbeats already taken into account.
         self._beat_break: tuple[float, float] | None = None
@@ -822,8 +824,20 @@ class Shard:
     async def _watch_directory(self) -> None:
         await watch_kv(self.kv_dir, self._dir_snapshot, self._dir_update, self._restart_dir)
 
+    def _took(self, cid: str, rev: int, entry: dict[str, Any]) -> None:
+        """This shard wrote ``cid``'s entry naming itself at revision ``rev`` (a claim, an
+        adoption): a directory read begun before that (a watch's snapshot after a break)
+        must neither fence it nor name its old owner."""
+        self._own_rev[cid] = (int(rev), entry)
+
     def _dir_snapshot(self, snap: dict[str, Any]) -> None:
         self.directory = {id_of(k): (rev, v) for k, (v, rev) in snap.items()}
+        for cid, (rev, entry) in list(self._own_rev.items()):
+            have = self.directory.get(cid)
+            if have is not None and have[0] < rev:
+                self.directory[cid] = (rev, entry)  # (the snapshot read it before our write)
+            else:
+                del self._own_rev[cid]  # (the snapshot has it, or something newer)
         self.owners = Counter(str(v.get("shard")) for _rev, v in self.directory.values())
         for cid, (_rev, v) in list(self.directory.items()):
             if v.get("shard") != self.id:
@@ -831,6 +845,11 @@ class Shard:
 
     def _dir_update(self, key: str, value: Any, rev: int) -> None:
         cid = id_of(key)
+        own = self._own_rev.get(cid)
+        if own is not None:
+            if rev < own[0]:
+                return  # older than this shard's own write of it: a late delivery
+            del self._own_rev[cid]
         old = self.directory.get(cid)
         if old is not None:
             self.owners[str(old[1].get("shard"))] -= 1
@@ -1093,13 +1112,20 @@ class Shard:
             if spec is None:  # placed but never created (its shard died first): drop it
                 await self.kv_dir.delete(key, last=rev)
                 return None
-            await self.kv_dir.update(key, dumps({"shard": self.id, "spec": spec}), last=rev)
+            entry = {"shard": self.id, "spec": spec}
+            self._took(cid, await self.kv_dir.update(key, dumps(entry), last=rev), entry)
         except jse.KeyWrongLastSequenceError:
             return None
         return dict(spec)
 
     async def _add_from_spec(self, spec: dict[str, Any]) -> bool:
-        """Add a claimed character afresh from its durable spec (as a create would)."""
+        """Add a claimed character afresh from its durable spec (as a create would); one
+        still here (the copy this shard keeps stepping for a while after handing it over,
+        to a shard that then stopped) is this shard's again, as it is."""
+        st = self.st
+        if st is not None and str(spec["id"]) in st.roster.records:
+            self.moved_out.pop(str(spec["id"]), None)
+            return True
         body = {
             "id": spec["id"],
             "name": spec["name"],
@@ -1318,7 +1344,7 @@ class Shard:
             pass
         try:
             entry = {"shard": self.id, "spec": spec_d, "moved_from": m.get("from")}
-            await self.kv_dir.update(key_of(cid), dumps(entry), last=rev)
+            self._took(cid, await self.kv_dir.update(key_of(cid), dumps(entry), last=rev), entry)
         except jse.KeyWrongLastSequenceError:
             self._drop(cid)
             st.control.forget_character(cid)
