@@ -344,15 +344,7 @@ def test_a_cut_off_gateway_costs_the_other_nothing_and_serves_again(hosts: Hosts
     # back, it serves again: both shards alive, and frames of the whole crowd
     wait_until(lambda: _alive(g2) == hosts.engines, 30.0, "the gateway sees the shards again")
 
-    async def frames() -> list[Any]:
-        client = await connect(g2, KEY)
-        try:
-            await client.subscribe("all")
-            return [f async for f in _take(client.frames(timeout=10.0), 10)]
-        finally:
-            await client.close()
-
-    got = asyncio.run(frames())
+    got = asyncio.run(_first_frames(g2, 10))
     assert len(got) == 10 and max(len(f.ids) for f in got) == _n_demo(hosts)
 
 
@@ -372,22 +364,20 @@ def test_nats_cut_off_judges_nobody_dead(hosts: Hosts) -> None:
     after = {s: int(v.get("claimed", 0)) for s, v in hosts.beats().items()}
     assert after == claimed, (claimed, after)
 
-    async def frames() -> list[Any]:
-        client = await connect(g1, KEY)
-        try:
-            await client.subscribe("all")
-            return [f async for f in _take(client.frames(timeout=10.0), 10)]
-        finally:
-            await client.close()
-
-    got = asyncio.run(frames())
+    got = asyncio.run(_first_frames(g1, 10))
     assert len(got) == 10 and max(len(f.ids) for f in got) == _n_demo(hosts)
 
 
-async def _take(it: Any, n: int) -> Any:
-    k = 0
-    async for x in it:
-        yield x
-        k += 1
-        if k >= n:
-            return
+async def _first_frames(url: str, n: int) -> list[Any]:
+    """The first ``n`` frames of a subscriber of every character on ``url``."""
+    client = await connect(url, KEY)
+    out: list[Any] = []
+    try:
+        await client.subscribe("all")
+        async for f in client.frames(timeout=10.0):
+            out.append(f)
+            if len(out) >= n:
+                break
+    finally:
+        await client.close()
+    return out
