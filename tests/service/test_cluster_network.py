@@ -10,7 +10,8 @@ Then hosts are cut off (their packets dropped, their connections left open and s
 in a network partition) and put back: an engine shard (the others take its characters
 within 3 s; back, it is fenced: it drops them, and no frame shows one twice),
 a gateway (the other's subscribers see nothing of it; back, it serves again) and NATS
-itself (nobody is judged dead for a silence that was everybody's)."""
+itself (nobody is judged dead for a silence that was everybody's, even when one shard
+gets through again later than the others)."""
 
 from __future__ import annotations
 
@@ -348,21 +349,36 @@ def test_a_cut_off_gateway_costs_the_other_nothing_and_serves_again(hosts: Hosts
     assert len(got) == 10 and max(len(f.ids) for f in got) == _n_demo(hosts)
 
 
-def test_nats_cut_off_judges_nobody_dead(hosts: Hosts) -> None:
+@pytest.mark.parametrize("late", [0.0, 2.5], ids=["together", "one-shard-back-later"])
+def test_nats_cut_off_judges_nobody_dead(hosts: Hosts, late: float) -> None:
     """All of them lose NATS at once for longer than a shard may be silent: back, every
-    character is where it was (no false failover) and the frames go on."""
+    character is where it was (no false failover) and the frames go on; also when one
+    shard gets through again ``late`` s after the others (as a connection left to TCP's
+    back-off does: once in CI, the first shard back took the other's characters)."""
     _settled(hosts)
     before = hosts.directory()
     claimed = {s: int(v.get("claimed", 0)) for s, v in hosts.beats().items()}
+    slow = hosts.engines[0]
     hosts.net.cut("nats")
     time.sleep(4.0)
+    if late:
+        hosts.net.cut(slow)
     hosts.net.heal("nats")
+    if late:
+        time.sleep(late)
+        hosts.net.heal(slow)
     g1 = hosts.urls[hosts.gateways[0]]
     wait_until(lambda: _alive(g1) == hosts.engines, 60.0, "the shards alive again")
     time.sleep(3.0)  # (time for a wrong claim to happen)
-    assert hosts.directory() == before
-    after = {s: int(v.get("claimed", 0)) for s, v in hosts.beats().items()}
-    assert after == claimed, (claimed, after)
+    beats = hosts.beats()
+    said = {e: re.findall(r".*(?:NATS|heartbeats).*", hosts.procs[e].log()) for e in hosts.engines}
+    why = {e: (beats[e].get("breaks"), beats[e].get("takeover"), said[e]) for e in hosts.engines}
+    now = hosts.directory()
+    moved = {c: (before.get(c), now.get(c)) for c in before.keys() | now.keys()
+             if before.get(c) != now.get(c)}  # fmt: skip
+    assert not moved, (moved, why)
+    after = {s: int(v.get("claimed", 0)) for s, v in beats.items()}
+    assert after == claimed, (claimed, after, why)
 
     got = asyncio.run(_first_frames(g1, 10))
     assert len(got) == 10 and max(len(f.ids) for f in got) == _n_demo(hosts)

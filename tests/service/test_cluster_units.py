@@ -723,15 +723,16 @@ def test_a_stale_heartbeat_read_back_is_not_a_live_shard() -> None:
 def test_a_shard_whose_own_heartbeats_stall_judges_nobody_dead() -> None:
     """While NATS has not taken this shard's own heartbeat for ``BEATS_LATE`` s it makes
     no claim (it may be the one cut off); once they get through again, the shards that
-    were alive when its silence began are timed from then (the real partition:
-    ``test_cluster_network.test_nats_cut_off_judges_nobody_dead``)."""
-    from posecast.service.cluster.bus import BEATS_LATE, DEAD_AFTER
+    were alive when its silence began are timed from then, and nobody is judged dead for
+    as long again as the silence lasted, up to ``BREAK_GRACE_MAX`` (the others may be back
+    later: the real partition, ``test_cluster_network.test_nats_cut_off_judges_nobody_dead``)."""
+    from posecast.service.cluster.bus import BEATS_LATE, BREAK_GRACE_MAX, DEAD_AFTER
     from posecast.service.cluster.shard import Peer
 
     sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")
     now = time.monotonic()
     sh.store = SimpleNamespace(beat_taken=now, beat_break=None)  # type: ignore[assignment]
-    sh.started = now - 10
+    sh.started = sh.judge_after = now - 10
     sh.peers = {"s2": Peer("s2", now - 0.2, {}), "gone": Peer("gone", now - 30, {})}
     assert not sh._beats_late()
     sh.store.beat_taken = now - BEATS_LATE - 0.1  # stalled: no claims
@@ -742,8 +743,13 @@ def test_a_shard_whose_own_heartbeats_stall_judges_nobody_dead() -> None:
     assert sh._beats_late() and sh.breaks == 1  # (this pass still makes none)
     assert sh.peers["s2"].seen >= now and sh.peers["gone"].seen == now - 30
     assert sh.alive() == ["s1", "s2"]
-    assert time.monotonic() - sh.started < DEAD_AFTER  # the others' first heartbeats first
+    # no claim before the others, silenced as long, had as long to get through again
+    assert sh.judge_after - now == pytest.approx(DEAD_AFTER + 5.1, abs=0.1)
     assert not sh._beats_late() and sh.breaks == 1  # (one break, counted once)
+    # a long silence: the pings open a new connection at most BREAK_GRACE_MAX s into it
+    sh.store.beat_break = (now - 60.0, now)
+    assert sh._beats_late() and sh.breaks == 2
+    assert sh.judge_after - now == pytest.approx(DEAD_AFTER + BREAK_GRACE_MAX, abs=0.1)
 
 
 def test_a_late_shards_last_tick_stands_in_for_it() -> None:

@@ -88,6 +88,14 @@ HEARTBEAT_SECONDS = 0.3
 #: silence as its own (it may be the one cut off): it judges nobody dead meanwhile, and
 #: once its heartbeats get through again it times the others' silence from then.
 BEATS_LATE = 3 * HEARTBEAT_SECONDS
+#: After a silence of its own of B seconds, a shard judges nobody dead for
+#: ``DEAD_AFTER + min(B, BREAK_GRACE_MAX)`` s: the others were likely silenced as long, and
+#: a connection silenced for B s can be left by TCP's retransmission back-off up to about B s
+#: more after the network returns, until the pings open a new one (at most
+#: ``PING_SECONDS * (MAX_PINGS_OUT + 1)`` s into the silence). With ``DEAD_AFTER`` alone, one
+#: shard back 0.5 s after NATS returned took every character of another that was back 3 s
+#: after (``tests/service/test_cluster_network.py``, NATS cut off for 4 s, once in CI).
+BREAK_GRACE_MAX = PING_SECONDS * (MAX_PINGS_OUT + 1)
 #: Above this many ids (or areas) selected on a gateway, its interest is "all".
 MAX_INTEREST_IDS = 4096
 MAX_INTEREST_AREAS = 256

@@ -80,6 +80,7 @@ from ..sockets import SessionBase
 from ..state import ServiceState
 from .bus import (
     BEATS_LATE,
+    BREAK_GRACE_MAX,
     DEAD_AFTER,
     HEARTBEAT_SECONDS,
     BusOptions,
@@ -367,6 +368,9 @@ class Shard:
         #: Directory entries this shard wrote naming itself: id -> (revision, entry).
         self._own_rev: dict[str, tuple[int, dict[str, Any]]] = {}
         self.started = time.monotonic()
+        #: Monotonic time before which this shard judges no other shard dead: its start, or
+        #: the end of a silence of its own (:meth:`_silence_was_ours`), plus a grace.
+        self.judge_after = self.started + DEAD_AFTER
         #: The store's last break in this shard's heartbeats already taken into account.
         self._beat_break: tuple[float, float] | None = None
         #: Times this shard's silence was its own (a break in its heartbeats, or in its
@@ -783,14 +787,19 @@ class Shard:
         self._restart_shards.set()
         self._restart_dir.set()
         self._restart_points.set()
-        log.warning("shard %s: reconnected to NATS", self.id)
+        log.warning("shard %s: reconnected to NATS, %.1f s after the connection was taken for "
+                    "lost", self.id, time.monotonic() - self._lost_at)  # fmt: skip
 
     def _silence_was_ours(self, since: float) -> None:
         """This shard heard nothing from NATS (or NATS nothing from it) from monotonic time
         ``since`` to now: the shards alive then are timed from now, and no claim is made
-        for ``DEAD_AFTER`` (the first heartbeats after a break may be on their way)."""
+        for ``DEAD_AFTER`` plus as long as the silence, up to ``BREAK_GRACE_MAX`` (the
+        others, silenced too, may take that long to get through again)."""
         now = time.monotonic()
         self.started = now
+        self.judge_after = max(
+            self.judge_after, now + DEAD_AFTER + min(max(now - since, 0.0), BREAK_GRACE_MAX)
+        )
         self.breaks += 1
         for p in self.peers.values():
             if p.seen > since - DEAD_AFTER:  # alive when the silence began
@@ -900,7 +909,7 @@ class Shard:
                 # this loop was held (a long tick, a burst of requests): heartbeats may be
                 # waiting in the watch's queue; judge nobody on what it has not read yet
                 continue
-            if self._beats_late() or time.monotonic() - self.started < DEAD_AFTER:
+            if self._beats_late() or time.monotonic() < self.judge_after:
                 continue  # first learn who is alive
             try:
                 await self._claim_pass()
