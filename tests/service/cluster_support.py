@@ -129,6 +129,36 @@ def read_bucket(nats_url: str, name: str) -> dict[str, Any]:
     return asyncio.run(read())
 
 
+def read_keys(nats_url: str, name: str, keys: list[str]) -> dict[str, Any]:
+    """The entries ``keys`` of KV bucket ``name`` (key -> JSON value; a key without one is
+    left out), each read by itself: exact while other keys are written (a scan of a bucket
+    written 3 times a second once missed one of its keys, under CI's load)."""
+    import asyncio
+
+    import nats
+    import nats.js.errors
+
+    from posecast.service.cluster.bus import loads
+
+    async def read() -> dict[str, Any]:
+        nc = await nats.connect(nats_url)
+        try:
+            kv = await nc.jetstream().key_value(name)
+            out = {}
+            for k in keys:
+                try:
+                    e = await kv.get(k)
+                except nats.js.errors.KeyNotFoundError:
+                    continue
+                if e.value:
+                    out[k] = loads(e.value)
+            return out
+        finally:
+            await nc.close()
+
+    return asyncio.run(read())
+
+
 def wait_until(cond: Callable[[], object], seconds: float, what: str) -> float:
     """Seconds until ``cond()`` is true (an HTTP error counts as not yet: a process may be
     starting); fails the test after ``seconds``."""

@@ -30,7 +30,13 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from cluster_support import ClusterProcess, nats_server_binary, read_bucket, wait_until
+from cluster_support import (
+    ClusterProcess,
+    nats_server_binary,
+    read_bucket,
+    read_keys,
+    wait_until,
+)
 from compose_support import compose_services, container_port, dockerfile, interpolate
 from netns import Network
 from serve_process import READY, terminate
@@ -114,8 +120,8 @@ class Hosts:
         return {id_of(k): v["shard"] for k, v in self.bucket("posecast-directory").items()}
 
     def beats(self) -> dict[str, Any]:
-        """Each shard's last heartbeat."""
-        return self.bucket("posecast-shards")
+        """Each shard's last heartbeat (every engine's, read by key)."""
+        return read_keys(self.nats_url, "posecast-shards", self.engines)
 
     def close(self) -> None:
         for p in self.procs.values():
@@ -372,7 +378,8 @@ def test_nats_cut_off_judges_nobody_dead(hosts: Hosts, late: float) -> None:
     time.sleep(3.0)  # (time for a wrong claim to happen)
     beats = hosts.beats()
     said = {e: re.findall(r".*(?:NATS|heartbeats).*", hosts.procs[e].log()) for e in hosts.engines}
-    why = {e: (beats[e].get("breaks"), beats[e].get("takeover"), said[e]) for e in hosts.engines}
+    why = {e: (beats.get(e, {}).get("breaks"), beats.get(e, {}).get("takeover"), said[e])
+           for e in hosts.engines}  # fmt: skip
     now = hosts.directory()
     moved = {c: (before.get(c), now.get(c)) for c in before.keys() | now.keys()
              if before.get(c) != now.get(c)}  # fmt: skip
