@@ -22,7 +22,7 @@ SETUP_FIELDS = {
     "frames_delivered_per_second", "frames_per_second_per_subscriber", "latency_p50_ms",
     "latency_p99_ms", "capacity_frames_per_second", "cores_per_gateway", "per_gateway",
     "shard_cpu_seconds", "shard_skipped_ticks", "nats_cpu_seconds", "clients_cpu_seconds",
-    "load_1min",
+    "load_1min", "shards_to_nats_mb_s", "nats_to_gateways_mb_s",
 }  # fmt: skip
 GATEWAY_FIELDS = {
     "gateway", "subscribers", "subscribers_connected", "tick_rate", "frames_delivered",
@@ -62,6 +62,8 @@ def test_gateways_json(starter_db_file: Path) -> None:
         assert sum(g["subscribers"] for g in s["per_gateway"]) == 6
         assert s["tick_rate"] > 0 and s["frames_delivered_per_second"] > 0
         assert s["capacity_frames_per_second"] > 0
+        # (NATS's own count of the bytes its clients sent and got)
+        assert s["shards_to_nats_mb_s"] > 0 and s["nats_to_gateways_mb_s"] > 0
         for g in s["per_gateway"]:
             assert GATEWAY_FIELDS <= set(g), GATEWAY_FIELDS - set(g)
             assert g["errors"] == 0, g["first_errors"]

@@ -22,6 +22,7 @@ from posecast.service.cluster.bus import (
     decode_part,
     encode_parts,
     id_of,
+    interest_token,
     key_of,
 )
 from posecast.service.cluster.gateway import Gateway
@@ -93,8 +94,9 @@ def test_clock_keys_rendezvous_and_options() -> None:
 
 
 class _Msg:
-    def __init__(self, data: bytes) -> None:
+    def __init__(self, data: bytes, subject: str = "posecast.tick.s.gwtest") -> None:
         self.data = data
+        self.subject = subject
 
 
 def _gateway(groups: Any = ()) -> tuple[Gateway, list[Any]]:
@@ -107,7 +109,15 @@ def _gateway(groups: Any = ()) -> tuple[Gateway, list[Any]]:
     async def publish(subject: str, data: bytes) -> None:
         told.append((subject, json.loads(data)))
 
-    gw.nc = SimpleNamespace(publish=publish)
+    async def subscribe(subject: str, **kw: Any) -> Any:
+        told.append(("SUB", subject))
+
+        async def unsubscribe() -> None:
+            told.append(("UNSUB", subject))
+
+        return SimpleNamespace(unsubscribe=unsubscribe)
+
+    gw.nc = SimpleNamespace(publish=publish, subscribe=subscribe)
     gw.sent = told  # type: ignore[attr-defined]
     published: list[Any] = []
     counter = SimpleNamespace(inc=lambda *a: None)
@@ -293,7 +303,11 @@ def test_q16_on_the_bus_and_the_rest_only_when_wanted() -> None:
         assert np.array_equal(o.rotations_q16, a["rotations_q16"])  # the words, as sent
         want = {"face": any("face" in g.channels for g in groups), "f32": decoded, "sel": "all"}
         subject, told = gw.sent[-1]
-        assert subject == "posecast.want" and told == {"gw": "gwtest", "n": gw.wish_seq, **want}
+        token = interest_token(want["face"], want["f32"], want["sel"])
+        assert subject == "posecast.want" and told == {"gw": "gwtest", "n": gw.wish_seq,
+                                                       "to": token, **want}  # fmt: skip
+        assert ("SUB", f"posecast.tick.*.i.{token}") in gw.sent  # (before the wish)
+        assert gw.sent.index(("SUB", f"posecast.tick.*.i.{token}")) < len(gw.sent) - 1
         if floats_sent:
             assert np.array_equal(o.rotations, ref)  # the engine's own floats
         elif decoded:
@@ -599,6 +613,20 @@ def test_interest_what_a_gateway_selects_and_what_a_shard_sends() -> None:
     assert g2.arrays["indices"].tolist() == indices.tolist() and "face_weights" in g2.arrays
     assert "rotations" in old.arrays and "face_weights" not in old.arrays
     assert sh.rows_for(sh.wishes["g2"], out) is None  # type: ignore[arg-type]
+    # gateways that give their wish's token share one subject: one publication for all
+    sent.clear()
+    sh.wishes.clear()
+    tok = interest_token(False, False, "all")
+    for gw_id, n_seq in (("g7", 3), ("g8", 9)):
+        m = {"gw": gw_id, "face": False, "f32": False, "sel": "all", "n": n_seq, "to": tok}
+        asyncio.run(sh._on_want(_Msg(json.dumps(m).encode())))
+    for bad in ("x" * 24, tok.upper(), 5, tok + "0"):  # not a token: the wish is dropped
+        m = {"gw": "g9", "face": False, "f32": False, "sel": "all", "to": bad}
+        asyncio.run(sh._on_want(_Msg(json.dumps(m).encode())))
+    assert set(sh.wishes) == {"g7", "g8"}
+    sh._publish_tick(out)  # type: ignore[arg-type]
+    assert [subject for subject, _d in sent] == [f"posecast.tick.s1.i.{tok}"]
+    assert decode_part(sent[0][1]).echo == {"g7": 3, "g8": 9}
 
 
 def test_a_new_subscription_waits_for_the_shards_to_apply_its_interest() -> None:
@@ -640,6 +668,65 @@ def test_a_new_subscription_waits_for_the_shards_to_apply_its_interest() -> None
     assert calls[0] < hold and calls[1] >= hold and calls[2] >= hold, (calls, hold)
 
 
+def test_a_gateway_changing_its_interest_takes_each_tick_from_one_subject() -> None:
+    """Its wish changes: it subscribes to the new token's subject before telling the
+    shards; until every shard echoes the new wish it listens on both, taking each tick's
+    parts from the subject whose part 0 echoes it (the old subject still carries the tick
+    for another gateway: counted foreign, not merged twice), then leaves the old one."""
+    from posecast.service.fanout import StreamSpec
+    from posecast_protocol.frames import Encoding
+
+    async def run() -> None:
+        gw, published = _gateway()
+        gw.shards.pop("s2")
+        group = SimpleNamespace(hold=None)
+        gw.st.fanout.groups = {}  # type: ignore[union-attr]
+        gw._tell(gw.wants())  # its first subject
+        for _ in range(3):
+            await asyncio.sleep(0)
+        assert gw.told is not None
+        old = interest_token(*gw.told)  # (no subscription yet: no character)
+        assert gw.sent[0] == ("SUB", f"posecast.tick.*.i.{old}")
+        assert gw.sent[1][1]["to"] == old
+        seq_old = gw.wish_seq
+        spec = StreamSpec(("c0",), Encoding.Q16, 0, False, 1)
+        gw.st.fanout.groups = {spec: group}  # type: ignore[union-attr]
+        gw._groups_changed()
+        for _ in range(3):
+            await asyncio.sleep(0)
+        new = interest_token(False, False, {"ids": ["c0"], "areas": []})
+        assert gw.sent[2] == ("SUB", f"posecast.tick.*.i.{new}") and gw.sent[3][1]["to"] == new
+        seq_new = gw.wish_seq
+        old_s, new_s = f"posecast.tick.s1.i.{old}", f"posecast.tick.s1.i.{new}"
+        gw._dir_update(key_of("c0"), {"shard": "s1", "spec": {}}, 1)
+        gw._dir_update(key_of("c1"), {"shard": "s1", "spec": {}}, 2)
+        add = {"version": 1, "added": [[0, "c0", ""], [1, "c1", ""]], "removed": []}
+
+        async def feed(tick: int, subject: str, echo: dict[str, int], n: int,
+                       d: Any = None) -> None:  # fmt: skip
+            # (small parts: a tick in several)
+            for m in encode_parts("s1", "g", tick, 0.0, 1, d, _arrays(n), 0.0, 600,
+                                  echo=echo):  # fmt: skip
+                await gw._on_part(_Msg(m, subject))
+
+        # tick 40: s1 has not applied the new wish: the old subject, echoing the old seq
+        await feed(40, old_s, {"gwtest": seq_old, "other": 1}, 2, add)
+        gw._merge(40)
+        assert published[-1].indices.size == 2
+        # tick 41: s1 has; the old subject carries it on for another gateway
+        await feed(41, new_s, {"gwtest": seq_new}, 1)
+        await feed(41, old_s, {"other": 1}, 2)
+        assert gw.m_foreign.get("s1") > 1  # (every part of it)
+        gw._merge(41)
+        assert published[-1].indices.tolist() == [0]  # the new subject's, once
+        for _ in range(3):
+            await asyncio.sleep(0)
+        assert ("UNSUB", f"posecast.tick.*.i.{old}") in gw.sent
+        assert set(gw._tick_subs) == {new}
+
+    asyncio.run(run())
+
+
 _ANY = st.recursive(
     st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats() | st.text(max_size=6),
     lambda inner: (
@@ -653,9 +740,15 @@ _SEL = st.sampled_from(["all", "some"]) | _ANY | st.fixed_dictionaries(
      "areas": st.lists(_AREA, max_size=4)})  # fmt: skip
 
 
+_TOKEN = st.sampled_from([interest_token(False, False, "all"), "0" * 23]) | _ANY
+
+
 @settings(max_examples=300, deadline=None)
-@given(st.text(max_size=6) | st.integers(), st.booleans(), _ANY, _SEL, st.floats() | _ANY)
-def test_a_wish_from_the_bus_fuzzed(gw: Any, face: bool, f32: Any, sel: Any, n: Any) -> None:
+@given(st.text(max_size=6) | st.integers(), st.booleans(), _ANY, _SEL, st.floats() | _ANY,
+       _TOKEN)  # fmt: skip
+def test_a_wish_from_the_bus_fuzzed(
+    gw: Any, face: bool, f32: Any, sel: Any, n: Any, to: Any
+) -> None:
     """Whatever a wish on ``P.want`` holds, the shard keeps it whole or drops it with a
     warning, and the rows it then sends are a mask (or all) without an exception."""
     sh = Shard(Settings(), BusOptions("nats://127.0.0.1:1"), "s1")
@@ -663,7 +756,7 @@ def test_a_wish_from_the_bus_fuzzed(gw: Any, face: bool, f32: Any, sel: Any, n: 
     sh.st = SimpleNamespace(  # type: ignore[assignment]
         host=SimpleNamespace(index_of=index.get, table_version=1)
     )
-    msg = {"gw": gw, "face": face, "f32": f32, "sel": sel, "n": n}
+    msg = {"gw": gw, "face": face, "f32": f32, "sel": sel, "n": n, "to": to}
     try:
         data = json.dumps(msg, allow_nan=True).encode()
     except (TypeError, ValueError):
@@ -676,6 +769,7 @@ def test_a_wish_from_the_bus_fuzzed(gw: Any, face: bool, f32: Any, sel: Any, n: 
     )
     for wish, gws in sh.audiences():
         assert gws and all(sh.wishes[g] == wish or sh.wishes[g].key == wish.key for g in gws)
+        assert wish.to is None or (len(wish.to) == 24 and int(wish.to, 16) >= 0)
         mask = sh.rows_for(wish, out)  # type: ignore[arg-type]
         assert mask is None or (mask.dtype == np.bool_ and mask.shape == (3,))
 

@@ -429,15 +429,21 @@ STAGES = {
 }
 
 
+#: NATS URL -> the address of that nats-server's monitoring port (``/connz``).
+_MONITOR: dict[str, str] = {}
+
+
 def _nats(binary: str, root: Path, tag: str, procs: list[_Proc]) -> str:
-    """Start nats-server (JetStream, its store under ``root``, loopback, a free port),
-    append it to ``procs``; returns its URL once it accepts connections."""
-    port = _free_port()
+    """Start nats-server (JetStream, its store under ``root``, loopback, a free port, its
+    monitoring on another), append it to ``procs``; returns its URL once it accepts
+    connections."""
+    port, mport = _free_port(), _free_port()
     store = root / f"js-{tag}"
     nats = _Proc(
-        [binary, "-js", "-sd", str(store), "-a", "127.0.0.1", "-p", str(port)],
+        [binary, "-js", "-sd", str(store), "-a", "127.0.0.1", "-p", str(port), "-m", str(mport)],
         root / f"nats-{tag}.log",
     )
+    _MONITOR[f"nats://127.0.0.1:{port}"] = f"http://127.0.0.1:{mport}"
     procs.append(nats)
     t_end = time.monotonic() + 20.0
     while True:
@@ -653,15 +659,19 @@ def _loads(cfgs: list[Any], seconds: float, pids: dict[str, int], url: str) -> d
     hb0: dict[str, dict[str, Any]] = {}
     hb1: dict[str, dict[str, Any]] = {}
     mach0: list[int] = []
+    bytes0: dict[str, tuple[int, int]] = {}
+    bytes1: dict[str, tuple[int, int]] = {}
     mach1: list[int] = []
     if opened.is_set():
         time.sleep(max(0.0, at[0] - time.time()))
         cpu0 = {k: _cpu_seconds(v) for k, v in pids.items()}
         mach0 = _machine()
+        bytes0 = _connection_bytes(url)
         hb0 = asyncio.run(_heartbeats(url))
         time.sleep(max(0.0, at[0] + seconds - time.time()))
         cpu1 = {k: _cpu_seconds(v) for k, v in pids.items()}
         mach1 = _machine()
+        bytes1 = _connection_bytes(url)
         hb1 = asyncio.run(_heartbeats(url))
     for t in threads:
         t.join()
@@ -673,7 +683,45 @@ def _loads(cfgs: list[Any], seconds: float, pids: dict[str, int], url: str) -> d
         "skipped_ticks": {k: v["skipped"] - hb0.get(k, v)["skipped"] for k, v in hb1.items()},
         "load_1min": os.getloadavg()[0],
         "machine_cpu": _machine_shares(mach0, mach1),
+        "bus": _bus_rates(bytes0, bytes1, seconds),
     }
+
+
+def _connection_bytes(url: str) -> dict[str, tuple[int, int]]:
+    """Per client connection of the nats-server at ``url`` (by its name, e.g.
+    ``posecast-shard-s1``): the bytes NATS has received from it and sent to it so far
+    (its monitoring's ``/connz``); empty when that cannot be read."""
+    import httpx
+
+    mon = _MONITOR.get(url)
+    if mon is None:
+        return {}
+    try:
+        conns = httpx.get(f"{mon}/connz?limit=1024", timeout=5.0).json()["connections"]
+    except (httpx.HTTPError, ValueError, KeyError):
+        return {}
+    out: dict[str, tuple[int, int]] = {}
+    for c in conns:
+        name = str(c.get("name", ""))
+        a, b = out.get(name, (0, 0))
+        out[name] = (a + int(c.get("in_bytes", 0)), b + int(c.get("out_bytes", 0)))
+    return out
+
+
+def _bus_rates(
+    b0: dict[str, tuple[int, int]], b1: dict[str, tuple[int, int]], seconds: float
+) -> dict[str, float | None]:
+    """MB/s NATS received from the shards and sent to the gateways between two
+    :func:`_connection_bytes` readings (None when NATS's monitoring was not read)."""
+    if not b0 or not b1:
+        return {"shards_to_nats_mb_s": None, "nats_to_gateways_mb_s": None}
+
+    def rate(prefix: str, i: int) -> float:
+        n = sum(v[i] - b0.get(k, (0, 0))[i] for k, v in b1.items() if k.startswith(prefix))
+        return round(n / seconds / 1e6, 2)
+
+    return {"shards_to_nats_mb_s": rate("posecast-shard-", 0),
+            "nats_to_gateways_mb_s": rate("posecast-gateway-", 1)}  # fmt: skip
 
 
 def _r(x: float | None, nd: int = 2) -> float | None:
@@ -778,6 +826,7 @@ def _gateway_setup(
         "shard_cpu_seconds": _r(run["cpu_seconds"]["shard"], 3),
         "shard_skipped_ticks": run["skipped_ticks"],
         "nats_cpu_seconds": _r(run["cpu_seconds"]["nats"], 3),
+        **run["bus"],
         "clients_cpu_seconds": _r(sum(r.clients_cpu_seconds for r in run["results"])),
         "load_1min": _r(run["load_1min"]),
         "machine_cpu": run["machine_cpu"],

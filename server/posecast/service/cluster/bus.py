@@ -5,9 +5,12 @@ shard's tick output (msgpack maps of raw little-endian arrays, split in parts).
 Subjects (``P`` is the prefix, default ``posecast``):
 
 ==============================  ===========================================================
-``P.tick.<shard>.<gateway>``    a shard's tick output for one gateway, one message per part
-                                (``P.tick.<shard>``: for gateways of a version without
-                                interest)
+``P.tick.<shard>.i.<token>``    a shard's tick output for the gateways that want the same
+                                (:func:`interest_token`), one message per part: published
+                                once, whatever the number of such gateways (nats-server
+                                copies it to each)
+``P.tick.<shard>.<gateway>``    the same for one gateway of a version without a token
+                                (``P.tick.<shard>``: without interest)
 ``P.shard.<shard>.http``        request-reply: an HTTP request for the shard's API
 ``P.shard.<shard>.socket``      a control-socket message (BML, emotion) for the shard
 ``P.shard.<shard>.table``       request-reply: the shard's whole character table
@@ -22,11 +25,15 @@ Subjects (``P`` is the prefix, default ``posecast``):
 they name. A shard publishes to each live gateway (one whose wish is less than
 ``DEAD_AFTER`` s old) only the rows it wants (:func:`interest_mask`: an id named, or a
 root within an area widened by ``AREA_MARGIN``), with the face and float rotations only
-if it wants them; gateways that want the same get the same bytes, encoded once. Each
-wish carries a sequence number that grows with every change; a shard echoes the
-gateway's latest in its tick's part 0, and a gateway holds a new subscription's frames
-until every shard of the tick has echoed the wish that holds it (so a subscriber's first
-frame has all it selected, as from one process).
+if it wants them; gateways that want the same get the same bytes, encoded and published
+once, on the subject of their wish's token. Each wish carries a sequence number that
+grows with every change; a shard echoes the latest of each gateway it published the tick
+for in its part 0, and a gateway holds a new subscription's frames until every shard of
+the tick has echoed the wish that holds it (so a subscriber's first frame has all it
+selected, as from one process). A gateway whose wish changes subscribes to the new
+token's subject before it tells the shards, and leaves the old one once every shard has
+echoed the new wish; meanwhile it takes a tick's parts from the subject whose part 0
+echoes it (the old subject may still carry that tick for other gateways).
 
 What a tick part carries per character: its shard table index (int64, 8 bytes), root
 position (3 float32, 12), rotations as the protocol's q16 smallest-three words (25 joints x
@@ -50,6 +57,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
 import json
 import logging
 import math
@@ -119,6 +127,24 @@ def check_gateway_id(gateway: str) -> str:
     if not _SHARD_RE.match(gateway):
         raise ValueError(f"a gateway id must be 1-64 letters, digits, - or _ (got {gateway!r})")
     return gateway
+
+
+_TOKEN_RE = re.compile(r"^[0-9a-f]{24}$")
+
+
+def interest_token(face: bool, f32: bool, sel: Any) -> str:
+    """The subject token of a wish (face channel, float rotations, interest as
+    :func:`interest_of` makes it): 24 hex digits of the SHA-256 of its canonical JSON, the
+    same for every gateway that wants the same."""
+    blob = json.dumps([bool(face), bool(f32), sel], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:24]
+
+
+def check_token(token: Any) -> str:
+    """A wish's token as :func:`interest_token` makes it (ValueError if it is not one)."""
+    if not isinstance(token, str) or not _TOKEN_RE.match(token):
+        raise ValueError(f"a wish's token must be 24 hex digits (got {token!r})")
+    return token
 
 
 def check_shard_id(shard: str) -> str:

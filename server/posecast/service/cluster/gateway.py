@@ -13,8 +13,10 @@ own simulation. Instead:
   create the shard refuses removes the entry again. Ids left out are ``c<n>`` from a
   counter in ``P-cluster`` (compare-and-swap). ``GET /v1/characters`` is answered from
   the directory.
-* **Merging.** Every shard's tick parts for this gateway (``P.tick.*.<gateway>``) are
-  collected per cluster tick;
+* **Merging.** Every shard's tick parts for this gateway (``P.tick.*.i.<token>``, the
+  subject of its wish's token, shared with the gateways that want the same;
+  ``P.tick.*.<gateway>`` from a shard of a version without tokens) are collected per
+  cluster tick;
   a tick is merged when every alive shard's parts are in, or half a tick after its first
   part arrived (the shards missing are counted late). A part of a tick already merged is
   kept aside (counted late): a late shard's newest tick that came whole stands in for it
@@ -74,6 +76,7 @@ from .bus import (
     dumps,
     id_of,
     interest_of,
+    interest_token,
     join,
     key_of,
     loads,
@@ -196,6 +199,16 @@ class Gateway:
         #: Per shard: the parts of its newest tick that came after that tick was merged
         #: (``tick``, parts): whole, it stands in for the shard in a later tick it misses.
         self.late: dict[str, tuple[int, list[Part | None]]] = {}
+        #: Per (shard, tick): the subject this gateway takes that tick's parts from (the
+        #: one whose part 0 echoes this gateway; while its interest changes it listens on
+        #: two, and the old one may carry the tick for other gateways too).
+        self._source: dict[tuple[str, int], str] = {}
+        #: Token -> the subscription (a task giving it) of ``P.tick.*.i.<token>``: the
+        #: current wish's, and the one before it until every shard has echoed the new
+        #: wish; the current token and the wish sequence number it came with.
+        self._tick_subs: dict[str, asyncio.Future[Any]] = {}
+        self._token: str | None = None
+        self._token_seq = 0
         self._wake = asyncio.Event()
         self._tasks: set[asyncio.Task[Any]] = set()
         self.st: ServiceState | None = None
@@ -231,6 +244,12 @@ class Gateway:
         self.m_part_bytes = Counter(
             "posecast_cluster_part_bytes_total",
             "Bytes of tick parts received (message payloads), by shard.",
+            ("shard",),
+        )
+        self.m_foreign = Counter(
+            "posecast_cluster_foreign_parts_total",
+            "Tick parts received for other gateways (on the subject of this gateway's "
+            "previous interest, left once every shard has applied the new one), by shard.",
             ("shard",),
         )
         self.m_late_parts = Counter(
@@ -430,13 +449,49 @@ class Gateway:
         return wants
 
     def _tell(self, wants: tuple[bool, bool, Any]) -> None:
+        """Publish the wish ``wants`` on ``P.want`` (a new sequence number if it changed),
+        after subscribing to its token's tick subject (on the server before any shard reads
+        the wish)."""
         if wants != self.told:
             self.wish_seq += 1
             self.told = wants
-        msg = dumps(
-            {"gw": self.id, "face": wants[0], "f32": wants[1], "sel": wants[2], "n": self.wish_seq}
-        )
-        self._spawn(self.nc.publish(self.opts.subject("want"), msg))
+        token = interest_token(*wants)
+        if token != self._token:
+            self._token, self._token_seq = token, self.wish_seq
+        sub = self._tick_subs.get(token)
+        if sub is None:
+            sub = self._tick_subs[token] = asyncio.ensure_future(
+                self.nc.subscribe(
+                    self.opts.subject("tick", "*", "i", token),
+                    cb=self._on_part,
+                    pending_msgs_limit=100_000,
+                    pending_bytes_limit=1 << 30,
+                )
+            )
+        msg = dumps({"gw": self.id, "face": wants[0], "f32": wants[1], "sel": wants[2],
+                     "n": self.wish_seq, "to": token})  # fmt: skip
+        self._spawn(self._say(token, sub, msg))
+
+    async def _say(self, token: str, sub: asyncio.Future[Any], msg: bytes) -> None:
+        try:
+            await asyncio.shield(sub)
+        except Exception as e:
+            if self._tick_subs.get(token) is sub:
+                del self._tick_subs[token]  # (the next wish subscribes again)
+            log.warning("gateway %s: cannot subscribe to its ticks: %s", self.id, e)
+            return
+        await self.nc.publish(self.opts.subject("want"), msg)
+
+    def _leave_old_subjects(self) -> None:
+        """Unsubscribe from the tick subjects of the wishes before the current one (every
+        shard of the tick just merged has echoed the current one)."""
+
+        def leave(task: asyncio.Future[Any]) -> None:
+            if not task.cancelled() and task.exception() is None:
+                self._spawn(task.result().unsubscribe())
+
+        for token in [t for t in self._tick_subs if t != self._token]:
+            self._tick_subs.pop(token).add_done_callback(leave)
 
     def _groups_changed(self) -> None:
         """A subscription began or ended: tell the shards at once if the wishes changed,
@@ -694,6 +749,9 @@ class Gateway:
         except ValueError as e:
             log.warning("gateway %s: %s", self.id, e)
             return
+        if not self._for_us(msg.subject, part):
+            self.m_foreign.inc(1.0, part.shard)
+            return
         self.m_parts.inc(1.0, part.shard)
         self.m_part_bytes.inc(float(len(msg.data)), part.shard)
         self.m_rows.inc(float(part.arrays["indices"].shape[0]), part.shard)
@@ -721,6 +779,18 @@ class Gateway:
         self.first_seen.setdefault(part.tick, time.monotonic())
         self.last_seen[part.tick] = time.time()
         self._wake.set()
+
+    def _for_us(self, subject: str, part: Part) -> bool:
+        """Whether ``part``, received on ``subject``, is of the parts this gateway takes for
+        its tick: part 0 when it echoes this gateway (or echoes none: a shard of a version
+        without echoes), which picks its subject; a later part when it came on that."""
+        key = (part.shard, part.tick)
+        if part.part == 0:
+            if part.echo is not None and self.id not in part.echo:
+                return False  # (published for other gateways)
+            self._source[key] = subject
+            return True
+        return self._source.get(key) == subject
 
     def _complete(self, tick: int) -> bool:
         slots = self.pending.get(tick, {})
@@ -762,6 +832,9 @@ class Gateway:
         self.first_seen.pop(tick, None)
         arrived = self.last_seen.pop(tick, math.nan)
         self.last_merged = tick
+        if len(self._source) > 64 * max(1, len(self.shards)):
+            old = tick - STAND_IN_TICKS - 8
+            self._source = {k: v for k, v in self._source.items() if k[1] > old}
         for sid in self.alive():
             if sid not in slots or any(p is None for p in slots[sid]):
                 self.m_late.inc(1.0, sid)
@@ -829,6 +902,8 @@ class Gateway:
         st.metrics.ticks.inc()
         st.control.last_tick = (tick, stamp)
         st.fanout.publish(out, covered)
+        if len(self._tick_subs) > 1 and self._token_seq <= covered < _ALL_APPLIED:
+            self._leave_old_subjects()
 
     def _cross_fade(self, out: TickOutput, parts: dict[str, list[Part | None]]) -> None:
         """Blend the rows of characters that just moved between shards by rebalancing (the

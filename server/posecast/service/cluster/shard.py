@@ -11,12 +11,13 @@ realizer, durability) without an HTTP listener; NATS is its only way in and out:
   a :class:`RemoteSession` runs it as the single process's socket does, and its acks,
   errors and BML feedback go to ``P.gw.<gateway>.s.<session>``;
 * ``P.shard.<id>.table`` (request-reply): the shard's whole character table;
-* ``P.tick.<id>.<gateway>``: each tick's output for one gateway (:func:`.bus.encode_parts`),
-  labelled with the cluster tick (:class:`.ticker.ClusterTicker`): the rows of the
-  characters that the gateway's subscribers select (``P.want``'s interest,
-  :meth:`rows_for`), with q16 rotation words always, the face, eyes and float32 rotations
-  when it wants them or, for the floats, on a tick with rows blanked by fault isolation
-  (gateways that want the same get the same bytes, :meth:`audiences`).
+* ``P.tick.<id>.i.<token>``: each tick's output for the gateways whose wishes share the
+  token (:func:`.bus.encode_parts`, published once for all of them), labelled with the
+  cluster tick (:class:`.ticker.ClusterTicker`): the rows of the characters that their
+  subscribers select (``P.want``'s interest, :meth:`rows_for`), with q16 rotation words
+  always, the face, eyes and float32 rotations when they want them or, for the floats, on
+  a tick with rows blanked by fault isolation (:meth:`audiences`; a gateway of a version
+  without a token gets them on ``P.tick.<id>.<gateway>``).
 
 Its state store is :class:`.store.NatsStore`: the characters it owns in the directory
 (compare-and-swap), its snapshot in the object store. It heartbeats in ``P-shards``
@@ -86,6 +87,7 @@ from .bus import (
     BusOptions,
     check_gateway_id,
     check_interest,
+    check_token,
     dumps,
     encode_parts,
     id_of,
@@ -305,8 +307,9 @@ class Wish:
     """A gateway's latest wish (``P.want``): when it came (monotonic seconds), whether its
     subscriptions take the face channel or need float rotations, its interest
     (``.bus.interest_of``; None from a gateway of a version without one: every row, on
-    the shared subject ``P.tick.<shard>``), its sequence number, and the interest's key
-    (its JSON)."""
+    the shared subject ``P.tick.<shard>``), its sequence number, the interest's key (its
+    JSON), and the token of the subject it takes its ticks on (``.bus.interest_token``;
+    None from a gateway of a version without one: ``P.tick.<shard>.<gateway>``)."""
 
     at: float
     face: bool
@@ -314,6 +317,7 @@ class Wish:
     sel: Any
     seq: int
     key: str
+    to: str | None = None
 
 
 def rendezvous(char_id: str, shards: list[str]) -> str:
@@ -430,11 +434,12 @@ class Shard:
         return any(w.face for w in ws), any(w.f32 for w in ws)
 
     def audiences(self) -> list[tuple[Wish, list[str]]]:
-        """The live gateways grouped by what they want (face, float, interest): one wish of
-        each group and the group's gateway ids (call after :meth:`wants`)."""
-        groups: dict[tuple[bool, bool, str], tuple[Wish, list[str]]] = {}
+        """The live gateways grouped by what they want (face, float, interest, the subject
+        they take it on): one wish of each group and the group's gateway ids (call after
+        :meth:`wants`)."""
+        groups: dict[tuple[bool, bool, str, str | None], tuple[Wish, list[str]]] = {}
         for gw, w in self.wishes.items():
-            groups.setdefault((w.face, w.f32, w.key), (w, []))[1].append(gw)
+            groups.setdefault((w.face, w.f32, w.key, w.to), (w, []))[1].append(gw)
         return list(groups.values())
 
     def rows_for(self, wish: Wish, out: TickOutput) -> NDArray[np.bool_] | None:
@@ -459,6 +464,7 @@ class Shard:
             # (a gateway of a version without interest wants every row, on P.tick.<shard>)
             sel = check_interest(d["sel"]) if "sel" in d else None
             seq = d.get("n", 0)
+            to = check_token(d["to"]) if "to" in d else None
             if not (isinstance(gw, str) and type(face) is bool and type(f32) is bool):
                 raise ValueError("gw must be a string, face and f32 booleans")
             if type(seq) is not int:
@@ -471,13 +477,13 @@ class Shard:
         if had is not None and seq < had.seq:
             return  # an older wish that came late
         key = "legacy" if sel is None else json.dumps(sel, sort_keys=True)
-        self.wishes[gw] = Wish(time.monotonic(), face, f32, sel, seq, key)
+        self.wishes[gw] = Wish(time.monotonic(), face, f32, sel, seq, key, to)
 
     def _publish_tick(self, out: TickOutput) -> None:
-        """Publish this tick to every gateway that wants it (``P.tick.<id>.<gateway>``),
-        each group of gateways that want the same encoded once: its rows, with the face
-        and float rotations when it wants them (floats also on a tick with rows blanked
-        by fault isolation: q16 frames are then packed from them)."""
+        """Publish this tick to every gateway that wants it, each group of gateways that
+        want the same encoded and published once (``P.tick.<id>.i.<token>``): its rows,
+        with the face and float rotations when it wants them (floats also on a tick with
+        rows blanked by fault isolation: q16 frames are then packed from them)."""
         self.steps.append(out.step_seconds)
         tick = tick_of(self.clock, out.timestamp)
         self.last_tick = tick
@@ -525,6 +531,8 @@ class Shard:
             )
             if wish.sel is None:
                 subjects = [self.opts.subject("tick", self.id)]
+            elif wish.to is not None:
+                subjects = [self.opts.subject("tick", self.id, "i", wish.to)]
             else:
                 subjects = [self.opts.subject("tick", self.id, gw) for gw in gws]
             for subject in subjects:
