@@ -75,6 +75,39 @@ def test_parts_split_below_the_limit_and_round_trip() -> None:
         decode_part(b"\x93\x01\x02\x03")
 
 
+def test_the_face_travels_quantized_as_the_protocol_sends_it() -> None:
+    """A part carries the face as the wire does (u8 weights, i8 eye steps: 56 bytes a
+    character, not 224 as float32); decoded to float32 again, the frame a gateway encodes
+    from it is byte for byte the one encoded from the engine's own floats, rows blanked by
+    fault isolation (NaN) included."""
+    import posecast_protocol as pp
+
+    n = 40
+    rng = np.random.default_rng(3)
+    a = _arrays(n)
+    face = rng.uniform(-0.2, 1.2, (n, 52)).astype(np.float32)  # (clipped to [0, 1] on the wire)
+    face[:, 10:20] = 0.0  # (shapes nobody uses: not in the frame's mask)
+    eyes = rng.uniform(-1.3, 1.3, (n, 2, 2)).astype(np.float32)  # (beyond +-63.5 deg: clipped)
+    valid = np.ones(n, np.bool_)
+    valid[[3, 17]] = False
+    face[3], eyes[17] = np.nan, np.inf
+    a.update(face_weights=face, eyes=eyes, valid=valid)
+    (msg,) = encode_parts("s1", "g", 7, 1.25, 3, None, a, 0.0, 1 << 20)
+    p = decode_part(msg)
+    assert p.arrays["face_weights"].dtype == np.float32 and p.arrays["eyes"].dtype == np.float32
+    plain = dict(a, face_weights=None, eyes=None)
+    extra = len(msg) - len(encode_parts("s1", "g", 7, 1.25, 3, None, plain, 0.0, 1 << 20)[0])
+    assert extra < n * (52 + 4) + 64, extra  # (plus the two arrays' keys and shapes)
+
+    def frame(fw: Any, ey: Any) -> bytes:
+        rot = np.zeros((n, J, 4), np.float32)
+        rot[..., 0] = 1.0
+        return pp.encode_frame(1, 1.25, 3, a["indices"].astype(np.uint16), a["root_pos"], rot,
+                               valid=valid, face_weights=fw, eyes=ey)  # fmt: skip
+
+    assert frame(p.arrays["face_weights"], p.arrays["eyes"]) == frame(face, eyes)
+
+
 def test_clock_keys_rendezvous_and_options() -> None:
     c = ClusterClock(1000.0, 30.0)
     assert c.tick_at(1000.0) == 0 and c.tick_at(1000.0 + 10 / 30) == 10

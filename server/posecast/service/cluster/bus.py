@@ -39,13 +39,15 @@ What a tick part carries per character: its shard table index (int64, 8 bytes), 
 position (3 float32, 12), rotations as the protocol's q16 smallest-three words (25 joints x
 3 uint16, 150; ``posecast_protocol.quaternions.pack_wxyz``, the codec of q16 frames) and
 the valid flag (1): 171 bytes. Only to a gateway that wants them (``P.want``; a shard
-drops a gateway's wish ``DEAD_AFTER`` seconds after its last one): the face (52 float32
-weights, 208 bytes) and eyes (2 x 2 float32, 16), and the engine's float32 rotations (25 x
-4 float32, 400) for f32 and pca frames and world positions, which are then exactly the
-single process's. When a shard's part of a tick lacks them (a shard that did not know
-the wish yet), a gateway decodes its float rotations from the q16 words (each
-component within 1.5 / (16383 * sqrt 2) = 6.5e-5 of the engine's, up to the sign of the
-whole quaternion: three are rounded to half a step, the largest is recomputed).
+drops a gateway's wish ``DEAD_AFTER`` seconds after its last one): the face as the
+protocol quantizes it (52 u8 weights and 2 x 2 i8 eye angles, 56 bytes: a gateway's face
+channel is byte for byte one process's; its VMC senders get the weights in steps of
+1/255), and the engine's float32 rotations (25 x 4 float32, 400) for f32 and pca frames
+and world positions, which are then exactly the single process's. When a shard's part of
+a tick lacks them (a shard that did not know the wish yet), a gateway decodes its float
+rotations from the q16 words (each component within 1.5 / (16383 * sqrt 2) = 6.5e-5 of
+the engine's, up to the sign of the whole quaternion: three are rounded to half a step,
+the largest is recomputed).
 
 JetStream buckets: ``P-directory`` (KV: character -> owning shard and durable spec),
 ``P-shards`` (KV: each shard's heartbeat), ``P-cluster`` (KV: the clock's epoch and
@@ -71,6 +73,8 @@ from typing import Any
 import msgpack
 import numpy as np
 from numpy.typing import NDArray
+
+from posecast_protocol.face import EYE_STEP
 
 #: Largest part of a tick message we publish, as a fraction of the server's max_payload
 #: (the rest is headroom for the map's keys and the subject).
@@ -355,10 +359,31 @@ _DTYPES = {
     "root_pos": np.float32,
     "rotations_q16": np.uint16,
     "rotations": np.float32,
-    "face_weights": np.float32,
+    "face_weights": np.float32,  # (read from a shard of a version without face_u8)
     "eyes": np.float32,
     "valid": np.bool_,
+    "face_u8": np.uint8,
+    "eyes_i8": np.int8,
 }
+#: The face as it travels on the bus: the protocol's own quantization (u8 weights, i8 eye
+#: angles in steps of ``EYE_STEP``), so that a gateway's frames carry the very bytes one
+#: process sends; a part holds ``face_u8`` and ``eyes_i8``, decoded to float32 again.
+_FACE_ON_BUS = {"face_weights": "face_u8", "eyes": "eyes_i8"}
+_FACE_STEP = {"face_u8": np.float32(1.0 / 255.0), "eyes_i8": np.float32(EYE_STEP)}
+
+
+def _quantize_face(k: str, v: NDArray[Any]) -> NDArray[Any]:
+    """``face_weights`` (n, 52) in [0, 1] -> u8 of ``v * 255``; ``eyes`` (n, 2, 2)
+    radians -> i8 steps of ``EYE_STEP`` (as ``posecast_protocol.encode_frame`` does; a
+    value that is not finite, of a row fault isolation blanked, is 0)."""
+    f: NDArray[np.float32] = np.nan_to_num(
+        np.asarray(v, np.float32), nan=0.0, posinf=0.0, neginf=0.0
+    )
+    if k == "face_weights":
+        q = np.rint(np.clip(f, 0.0, 1.0) * 255.0)
+        return np.asarray(q, np.uint8)
+    q = np.clip(np.rint(f / EYE_STEP), -127, 127)
+    return np.asarray(q, np.int8)
 
 
 @dataclass(frozen=True, eq=False)
@@ -494,7 +519,11 @@ def encode_parts(
     each gateway's latest interest sequence number, on part 0."""
     published = time.time() if published is None else published
     present: dict[str, NDArray[Any]] = {
-        k: np.ascontiguousarray(v, _DTYPES[k]) for k, v in arrays.items() if v is not None
+        _FACE_ON_BUS[k] if k in _FACE_ON_BUS else k: (
+            _quantize_face(k, v) if k in _FACE_ON_BUS else np.ascontiguousarray(v, _DTYPES[k])
+        )
+        for k, v in arrays.items()
+        if v is not None
     }
     n = int(present["indices"].shape[0])
     row_bytes = sum(a[:1].nbytes if a.shape[0] else a.dtype.itemsize for a in present.values())
@@ -540,7 +569,10 @@ def decode_part(data: bytes) -> Part:
             if k not in _DTYPES:
                 continue
             flat: NDArray[Any] = np.frombuffer(raw, dtype=_DTYPES[k])
-            arrays[k] = flat.reshape((-1, *[int(s) for s in shape]))
+            a = flat.reshape((-1, *[int(s) for s in shape]))
+            if k in _FACE_STEP:  # (the face, quantized on the bus: float32 again)
+                k, a = ("face_weights" if k == "face_u8" else "eyes"), a * _FACE_STEP[k]
+            arrays[k] = a
         return Part(
             str(m["s"]),
             str(m["g"]),
