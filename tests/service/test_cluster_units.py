@@ -106,6 +106,15 @@ def test_the_face_travels_quantized_as_the_protocol_sends_it() -> None:
                                valid=valid, face_weights=fw, eyes=ey)  # fmt: skip
 
     assert frame(p.arrays["face_weights"], p.arrays["eyes"]) == frame(face, eyes)
+    # a shard of a version before this sent the face as float32: still read as it was
+    import msgpack
+
+    m = msgpack.unpackb(msg, raw=False)
+    del m["a"]["face_u8"], m["a"]["eyes_i8"]
+    m["a"]["face_weights"] = [[52], face.tobytes()]
+    old = decode_part(msgpack.packb(m, use_bin_type=True))
+    assert np.array_equal(old.arrays["face_weights"], face, equal_nan=True)
+    assert "eyes" not in old.arrays
 
 
 def test_clock_keys_rendezvous_and_options() -> None:
