@@ -980,3 +980,50 @@ def test_a_directory_read_older_than_a_shards_own_write_fences_nothing() -> None
     assert fenced == ["b"] and sh.owner_of("a") == "s1"
     sh._dir_update(key_of("a"), {"shard": "s2", "spec": None}, 12)  # newer: it moved on
     assert fenced == ["b", "a"] and sh.owner_of("a") == "s2" and not sh._own_rev
+
+
+def test_a_scan_reads_every_key_when_the_watcher_delivers_one_again() -> None:
+    """nats-py's watcher, under load, once delivered an entry again with another pending
+    count, so that a later entry said 0 pending before the bucket's last key had come (a
+    heartbeat scan then missed a shard; 5 scans of 400 under CPU load, none of 600 since).
+    The scan ends at the bucket's last revision as read first, counts an entry that came
+    again once, and then reads on until nothing new comes; deletes are left out."""
+    from posecast.service.cluster import store
+
+    def entry(key: str, delta: int, rev: int, op: str | None = None) -> Any:
+        value = b"" if op else json.dumps({"k": key}).encode()
+        return SimpleNamespace(key=key, delta=delta, revision=rev, operation=op, value=value)
+
+    class Watcher:
+        def __init__(self, entries: list[Any]) -> None:
+            self.entries = list(entries)
+
+        async def updates(self, timeout: float) -> Any:
+            if not self.entries:
+                raise TimeoutError
+            return self.entries.pop(0)
+
+        async def stop(self) -> None:
+            pass
+
+    class KV:
+        _stream, _pre = "KV_b", "$KV.b."
+
+        def __init__(self, last: int, entries: list[Any]) -> None:
+            async def get_last_msg(stream: str, subject: str) -> Any:
+                return SimpleNamespace(seq=last)
+
+            self._js = SimpleNamespace(get_last_msg=get_last_msg)
+            self.entries = entries
+
+        async def watch(self, keys: str) -> Watcher:
+            return Watcher(self.entries)
+
+    seen = [entry("e3", 2, 104), None, entry("e3", 1, 104), entry("e2", 0, 105),
+            entry("e1", 0, 106), entry("gone", 0, 107, "DEL")]  # fmt: skip
+    got = asyncio.run(store.scan(KV(104, seen)))
+    assert sorted(k for k, _v, _r in got) == ["e1", "e2", "e3"]
+    assert {k: r for k, _v, r in got} == {"e1": 106, "e2": 105, "e3": 104}
+    # without an entry again, the count is trusted: the scan ends at 0 pending
+    plain = [entry("e3", 1, 104), entry("e2", 0, 105), entry("late", 0, 200)]
+    assert [k for k, _v, _r in asyncio.run(store.scan(KV(105, plain)))] == ["e3", "e2"]

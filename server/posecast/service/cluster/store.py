@@ -408,39 +408,74 @@ async def read_object(js: Any, store: Any, bucket: str, name: str) -> bytes:
     return data
 
 
-#: Seconds ``scan`` waits for entries after the watcher's "nothing stored" marker.
-MARKER_GRACE = 0.25
+#: Seconds ``scan`` waits for more entries once it has its end, when the last count said
+#: more were pending.
+END_GRACE = 0.25
+END_GRACE_MAX = 2.0
+
+
+async def last_revision(kv: Any, keys: str = ">") -> int:
+    """The stream sequence of the last message of KV bucket ``kv`` among ``keys`` (a put,
+    or a delete marker), 0 when there is none: every entry live now has at most this
+    revision, or a newer one of its key comes after it."""
+    import nats.js.errors
+
+    try:
+        msg = await kv._js.get_last_msg(kv._stream, f"{kv._pre}{keys}")
+    except nats.js.errors.NotFoundError:
+        return 0
+    return int(msg.seq)
 
 
 async def scan(kv: Any, keys: str = ">") -> list[tuple[str, Any, int]]:
     """Every live entry of a KV bucket matching ``keys``: ``(key, JSON value, revision)``.
 
-    The watcher's marker for "no stored entries" is not trusted alone: nats-py sends it
-    when the consumer reports nothing pending and its callback has taken nothing yet,
-    which is also the case when every entry has been pushed to the client but not yet
-    handed over (seen on a loaded machine: a read of 200 records gave none). After the
-    marker, entries that still come within ``MARKER_GRACE`` s are read on to the last
-    (its ``delta`` is 0)."""
+    Its end is the bucket's last message among ``keys`` when the scan begins
+    (:func:`last_revision`): entries come in stream order, so once one of at least that
+    revision has come (a delete marker included: deletes are read, then left out), every
+    entry live at the start has come, or a newer one of its key; the scan then reads on
+    while ``delta`` says more are pending (entries written meanwhile). Neither the
+    watcher's "nothing stored" marker nor ``delta`` is trusted alone: under load nats-py's
+    ordered consumer delivers an entry again with another count (seen: one entry three
+    times, its ``delta`` down to 0, before the bucket's other keys had come), and sends
+    the marker before entries it has not handed over yet. An entry that came again
+    counts once (its newest revision)."""
     import nats.errors
 
-    w = await kv.watch(keys, ignore_deletes=True)
-    out = []
-    marker = False
+    end = await last_revision(kv, keys)
+    if end == 0:
+        return []
+    w = await kv.watch(keys)
+    got: dict[str, Any] = {}
+    reached = done = False
+    again = 0
+    t_done = 0.0
     try:
         while True:
             try:
-                e = await w.updates(timeout=MARKER_GRACE if marker else CALL_TIMEOUT)
+                e = await w.updates(timeout=END_GRACE if reached else CALL_TIMEOUT)
             except (TimeoutError, nats.errors.TimeoutError):
-                if marker:
-                    break
+                if reached:
+                    break  # (nothing more came)
                 raise
             if e is None:
-                marker = True
                 continue
-            if e.value:
-                out.append((e.key, loads(e.value), e.revision))
-            if e.delta == 0:
-                break
+            had = got.get(e.key)
+            if had is not None and had.revision >= e.revision:
+                again += 1  # (the counts that follow are off)
+                continue
+            got[e.key] = e
+            reached = reached or e.revision >= end
+            if reached and e.delta == 0:
+                if not again:
+                    break
+                # an entry came again, so this count may be one short: read on until
+                # nothing new comes for END_GRACE (at most END_GRACE_MAX)
+                if not done:
+                    done, t_done = True, time.monotonic()
+                if time.monotonic() - t_done > END_GRACE_MAX:
+                    break
     finally:
         await w.stop()
-    return out
+    return [(k, loads(e.value), e.revision) for k, e in got.items()
+            if e.value and e.operation not in ("DEL", "PURGE")]  # fmt: skip
