@@ -159,6 +159,25 @@ def read_keys(nats_url: str, name: str, keys: list[str]) -> dict[str, Any]:
     return asyncio.run(read())
 
 
+async def first_frames(url: str, key: str, n: int, timeout: float = 20.0, **sub: Any) -> list[Any]:
+    """The first ``n`` frames of a client of the gateway at ``url`` (API key ``key``)
+    subscribed with ``sub`` (``posecast_client``'s ``subscribe`` arguments); a frame that
+    takes longer than ``timeout`` s ends it early."""
+    from posecast_client import connect
+
+    client = await connect(url, key)
+    out: list[Any] = []
+    try:
+        await client.subscribe(**sub)
+        async for f in client.frames(timeout=timeout):
+            out.append(f)
+            if len(out) >= n:
+                break
+    finally:
+        await client.close()
+    return out
+
+
 def wait_until(cond: Callable[[], object], seconds: float, what: str) -> float:
     """Seconds until ``cond()`` is true (an HTTP error counts as not yet: a process may be
     starting); fails the test after ``seconds``."""

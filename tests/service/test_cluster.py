@@ -21,7 +21,13 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from cluster_support import ClusterProcess, NatsServer, read_bucket, stages_in_order
+from cluster_support import (
+    ClusterProcess,
+    NatsServer,
+    first_frames,
+    read_bucket,
+    stages_in_order,
+)
 from websockets.asyncio.client import connect as ws_connect
 
 from posecast.service.cluster.bus import id_of
@@ -120,17 +126,7 @@ def _bucket(c: Cluster, name: str) -> dict[str, Any]:
 
 
 async def _frames(url: str, n: int, **sub: Any) -> list[Any]:
-    client = await connect(url, STREAM)
-    out = []
-    try:
-        await client.subscribe(**sub)
-        async for fr in client.frames(timeout=20.0):
-            out.append(fr)
-            if len(out) >= n:
-                break
-    finally:
-        await client.close()
-    return out
+    return await first_frames(url, STREAM, n, **sub)
 
 
 # ---------------------------------------------------------------------- placement

@@ -32,6 +32,7 @@ import numpy as np
 import pytest
 from cluster_support import (
     ClusterProcess,
+    first_frames,
     nats_server_binary,
     read_bucket,
     read_keys,
@@ -393,14 +394,4 @@ def test_nats_cut_off_judges_nobody_dead(hosts: Hosts, late: float) -> None:
 
 async def _first_frames(url: str, n: int) -> list[Any]:
     """The first ``n`` frames of a subscriber of every character on ``url``."""
-    client = await connect(url, KEY)
-    out: list[Any] = []
-    try:
-        await client.subscribe("all")
-        async for f in client.frames(timeout=10.0):
-            out.append(f)
-            if len(out) >= n:
-                break
-    finally:
-        await client.close()
-    return out
+    return await first_frames(url, KEY, n, timeout=10.0, characters="all")

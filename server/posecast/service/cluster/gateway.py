@@ -414,12 +414,8 @@ class Gateway:
             log.error("gateway %s: task failed", self.id, exc_info=task.exception())
 
     async def _start_watches(self) -> None:
-        await self.nc.subscribe(
-            self.opts.subject("tick", "*", self.id),  # (every shard's ticks for this gateway)
-            cb=self._on_part,
-            pending_msgs_limit=100_000,
-            pending_bytes_limit=1 << 30,
-        )
+        # (every shard's ticks for this gateway, from shards of a version without tokens)
+        await self._subscribe_ticks(self.opts.subject("tick", "*", self.id))
         await self.nc.subscribe(self.opts.subject("gw", self.id, "s", "*"), cb=self._on_reply)
         self._spawn(self._watch_shards())
         self._spawn(self._watch_directory())
@@ -461,16 +457,18 @@ class Gateway:
         sub = self._tick_subs.get(token)
         if sub is None:
             sub = self._tick_subs[token] = asyncio.ensure_future(
-                self.nc.subscribe(
-                    self.opts.subject("tick", "*", "i", token),
-                    cb=self._on_part,
-                    pending_msgs_limit=100_000,
-                    pending_bytes_limit=1 << 30,
-                )
+                self._subscribe_ticks(self.opts.subject("tick", "*", "i", token))
             )
         msg = dumps({"gw": self.id, "face": wants[0], "f32": wants[1], "sel": wants[2],
                      "n": self.wish_seq, "to": token})  # fmt: skip
         self._spawn(self._say(token, sub, msg))
+
+    async def _subscribe_ticks(self, subject: str) -> Any:
+        """A subscription of tick parts on ``subject`` (a queue deep enough for a few
+        seconds of every shard's parts while the loop is busy)."""
+        return await self.nc.subscribe(
+            subject, cb=self._on_part, pending_msgs_limit=100_000, pending_bytes_limit=1 << 30
+        )
 
     async def _say(self, token: str, sub: asyncio.Future[Any], msg: bytes) -> None:
         try:
